@@ -1,0 +1,148 @@
+"""Robot descriptions: example-robot-data names, URDF files, DH tables (CSV), and the arms of the source documents.
+
+``load_robot(spec, base_frame, tool_frame, model)`` returns a Chain from
+  - an example-robot-data name (``ur5``, ``panda``, ``tiago``, ...), with default frames per robot,
+  - a path to a URDF file,
+  - a path to a DH table CSV (one row per joint; columns ``joint, type (R|P), theta_deg|theta, d, a,
+    alpha_deg|alpha`` and optionally ``lower, upper`` in rad/m; lengths in metres),
+  - a built-in DH arm: ``puma7`` (the 7-joint arm of 002 section 2.2), ``stanford`` (000).
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .chain import Chain
+from .skeleton import ChainError, skeleton_from_dh, skeleton_from_pinocchio
+
+# default (base frame, tool frame) of example-robot-data robots
+DEFAULT_FRAMES = {
+    "ur3": ("universe", "tool0"), "ur5": ("universe", "tool0"), "ur10": ("universe", "tool0"),
+    "panda": ("universe", "panda_hand"), "kinova": ("universe", "j2s6s200_end_effector"),
+    "tiago": ("universe", "wrist_ft_tool_link"),
+}
+
+D2R = np.pi / 180
+
+# 002 section 2.2: "a PUMA-like arm with an added telescopic link". Our reading (the report's matrices are
+# lost): the PUMA 560 (standard DH, metres) with a prismatic joint 4 along the forearm, between the elbow and the
+# wrist roll; its length is 0.2 m + q4, q4 in [-0.2, 0.5] m (the joint-4 column of the report's 12 joint sets).
+PUMA7_DH = [  # name, type, theta [deg], d [m], a [m], alpha [deg]
+    ("joint1", "R", 0.0, 0.0, 0.0, 90.0),
+    ("joint2", "R", 0.0, 0.0, 0.4318, 0.0),
+    ("joint3", "R", 0.0, 0.15005, 0.0203, -90.0),
+    ("joint4", "P", 0.0, 0.2, 0.0, 0.0),
+    ("joint5", "R", 0.0, 0.0, 0.0, 90.0),
+    ("joint6", "R", 0.0, 0.0, 0.0, -90.0),
+    ("joint7", "R", 0.0, 0.0563, 0.0, 0.0),
+]
+
+# 000: the Stanford arm (Paul's DH; link 1 alpha = -90 deg, a = d = 0; joint 3 prismatic).
+STANFORD_DH = [
+    ("joint1", "R", 0.0, 0.0, 0.0, -90.0),
+    ("joint2", "R", 0.0, 0.154, 0.0, 90.0),
+    ("joint3", "P", -90.0, 0.0, 0.0, 0.0),
+    ("joint4", "R", 0.0, 0.0, 0.0, -90.0),
+    ("joint5", "R", 0.0, 0.0, 0.0, 90.0),
+    ("joint6", "R", 0.0, 0.263, 0.0, 0.0),
+]
+
+BUILTIN_DH = {"puma7": PUMA7_DH, "stanford": STANFORD_DH}
+
+
+def _dh_chain(table, name, model, markers, limits=None):
+    rows = [(t * D2R, d, a, al * D2R) for _, _, t, d, a, al in table]
+    names = [r[0] for r in table]
+    kinds = [r[1] for r in table]
+    if limits is None:
+        limits = [(-np.pi, np.pi) if k == "R" else (-0.5, 1.0) for k in kinds]
+    sk = skeleton_from_dh(rows, names, kinds, limits, source=name)
+    return Chain(sk, model, markers, name=name)
+
+
+def read_dh_csv(path):
+    """A DH table from CSV; errors name the missing column or bad row."""
+    import pandas as pd
+
+    df = pd.read_csv(path, comment="#")
+    cols = set(df.columns)
+
+    def col(*names):
+        for n in names:
+            if n in cols:
+                return n
+        raise ChainError(f"{path}: DH table needs a column {' or '.join(names)} (has {', '.join(df.columns)})")
+
+    jc, tc = col("joint"), col("type")
+    th, d, a, al = col("theta_deg", "theta"), col("d", "d_m"), col("a", "a_m"), col("alpha_deg", "alpha")
+    table, limits = [], []
+    for i, r in df.iterrows():
+        kind = str(r[tc]).strip().upper()
+        if kind not in ("R", "P"):
+            raise ChainError(f"{path}: row {i + 1} ({r[jc]}): type must be R or P, got '{r[tc]}'")
+        vals = [r[th], r[d], r[a], r[al]]
+        if not np.all(np.isfinite(np.asarray(vals, float))):
+            raise ChainError(f"{path}: row {i + 1} ({r[jc]}): non-finite DH value")
+        t = float(r[th]) if th.endswith("_deg") else float(r[th]) / D2R
+        alp = float(r[al]) if al.endswith("_deg") else float(r[al]) / D2R
+        table.append((str(r[jc]), kind, t, float(r[d]), float(r[a]), alp))
+        if "lower" in cols and "upper" in cols:
+            limits.append((float(r["lower"]), float(r["upper"])))
+    return table, (limits or None)
+
+
+def load_pinocchio_model(spec):
+    """pinocchio Model from a URDF path or an example-robot-data name."""
+    import pinocchio as pin
+
+    if str(spec).endswith(".urdf"):
+        if not os.path.exists(spec):
+            raise ChainError(f"URDF file not found: {spec}")
+        try:
+            return pin.buildModelFromUrdf(str(spec))
+        except Exception as e:  # pinocchio raises plain RuntimeError/ValueError
+            raise ChainError(f"cannot load URDF {spec}: {e}") from None
+    import example_robot_data as erd
+
+    try:
+        return erd.load(spec).model
+    except Exception:
+        known = sorted(set(DEFAULT_FRAMES) | set(BUILTIN_DH))
+        raise ChainError(f"unknown robot '{spec}': not a URDF file, a DH .csv, a built-in arm or an "
+                         f"example-robot-data name (for example: {', '.join(known)})") from None
+
+
+def load_robot(spec: str = "ur5", base_frame: str | None = None, tool_frame: str | None = None,
+               model: str = "placement", markers=(1,)) -> Chain:
+    """A Chain for `spec` (see the module docstring)."""
+    spec = str(spec)
+    if spec in BUILTIN_DH:
+        return _dh_chain(BUILTIN_DH[spec], spec, model, markers)
+    if spec.endswith(".csv"):
+        if not os.path.exists(spec):
+            raise ChainError(f"DH table not found: {spec}")
+        table, limits = read_dh_csv(spec)
+        return _dh_chain(table, os.path.basename(spec), model, markers, limits)
+    pm = load_pinocchio_model(spec)
+    name = os.path.basename(spec) if spec.endswith(".urdf") else spec
+    db, dt = DEFAULT_FRAMES.get(spec, ("universe", None))
+    base_frame = base_frame or db
+    if tool_frame is None:
+        tool_frame = dt or pm.frames[len(pm.frames) - 1].name
+    sk = skeleton_from_pinocchio(pm, base_frame, tool_frame, source=name)
+    return Chain(sk, model, markers, name=name)
+
+
+def pinocchio_configuration(pm, chain: Chain, q):
+    """Full pinocchio configuration vector with the chain's joints at q (others neutral)."""
+    import pinocchio as pin
+
+    qf = pin.neutral(pm)
+    for j, qi in zip(chain.skeleton.joints, q):
+        jm = pm.joints[j.pin_index]
+        if jm.nq == 2:
+            qf[jm.idx_q], qf[jm.idx_q + 1] = np.cos(qi), np.sin(qi)
+        else:
+            qf[jm.idx_q] = qi
+    return qf

@@ -1,0 +1,275 @@
+"""Model structures: parameterisations that turn a Skeleton into named parameters and a forward kinematics.
+
+Each structure is a class registered by name (``@register_model("dh")``); a user adds one in a file of their own:
+
+    from kinecal.models import register_model, Structure
+    @register_model("my_cpc")
+    class MyCpc(Structure): ...
+
+A structure's ``fk(q, P)`` returns T_base_flange (4x4) where ``P(name)`` gives a parameter's value
+(a float or a CasADi symbol). All structures reproduce the skeleton exactly at their nominal parameters.
+Parameter names are ``<joint>.<component>``, units ``m`` or ``rad``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import transforms as tf
+from .params import Param
+from .skeleton import Skeleton, dh_matrix
+
+_MODELS: dict[str, type] = {}
+
+
+class UnknownModelError(KeyError):
+    def __str__(self):
+        return self.args[0]
+
+
+def register_model(name: str):
+    """Class decorator: register a model structure under `name` (a duplicate name is an error)."""
+
+    def deco(cls):
+        if name in _MODELS and _MODELS[name] is not cls:
+            raise ValueError(f"model structure '{name}' is already registered ({_MODELS[name].__module__})")
+        cls.model_name = name
+        _MODELS[name] = cls
+        return cls
+
+    return deco
+
+
+def get_model(name: str) -> type:
+    try:
+        return _MODELS[name]
+    except KeyError:
+        raise UnknownModelError(f"unknown model structure '{name}'; registered: {', '.join(sorted(_MODELS))}") from None
+
+
+def model_names() -> list[str]:
+    return sorted(_MODELS)
+
+
+class Structure:
+    """Base class. Subclasses set ``self.params`` (list of Param) in ``__init__`` and implement ``fk``."""
+
+    model_name = "?"
+    description = ""
+
+    def __init__(self, skeleton: Skeleton):
+        self.skeleton = skeleton
+        self.params: list[Param] = []
+
+    def fk(self, q, P):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def placement_transform(P, prefix):
+    """Small placement error: Trans(x, y, z) RPY(rx, ry, rz) [m, rad]."""
+    return tf.mul(tf.trans(P(prefix + ".x"), P(prefix + ".y"), P(prefix + ".z")),
+                  tf.rpy(P(prefix + ".rx"), P(prefix + ".ry"), P(prefix + ".rz")))
+
+
+def placement_params(prefix, nominal=(0, 0, 0, 0, 0, 0)):
+    return [Param(f"{prefix}.{c}", float(v), "m" if c in "xyz" else "rad")
+            for c, v in zip(("x", "y", "z", "rx", "ry", "rz"), nominal)]
+
+
+@register_model("placement")
+class Placement(Structure):
+    """URDF placement errors: each joint origin C_{i-1} becomes C_{i-1} Trans(x,y,z) RPY(rx,ry,rz) in the joint
+    frame, just before the joint motion (for a joint traversed backwards, the same error in the frame where its
+    motion acts). Six parameters per joint, nominal 0."""
+
+    description = "xyz + rpy error on every joint origin (URDF)"
+
+    def __init__(self, skeleton):
+        super().__init__(skeleton)
+        for j in skeleton.joints:
+            self.params += placement_params(j.name)
+
+    def fk(self, q, P):
+        sk = self.skeleton
+        T = sk.constants[0]
+        for i, j in enumerate(sk.joints):
+            T = tf.mul(T, placement_transform(P, j.name), j.motion(q[i]), sk.constants[i + 1])
+        return T
+
+
+# ---------------------------------------------------------------------------------------------------------
+# DH family: geometric conversion of the skeleton's axes into DH frames.
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+def dh_frames(skeleton: Skeleton, eps=1e-9):
+    """Paul DH parameters of a skeleton, found from its joint axes at q = 0.
+
+    Returns (pre, rows, post, parallel): T_base_flange(q) = pre * prod_i A_i * post with
+    A_i = Rz(theta_i [+ q_i]) Tz(d_i [+ q_i]) Tx(a_i) Rx(alpha_i); ``parallel[i]`` says axis i+1 is parallel to
+    axis i (where a modified-DH beta is needed). Parallel axes take the common normal through the previous origin
+    (d_i = 0); the last frame keeps the last axis with a = alpha = theta = 0.
+    """
+    axes = skeleton.axes_at_zero()
+    n = len(axes)
+    T0 = skeleton.fk(np.zeros(n))
+    p1, z1 = axes[0]
+    # frame 0: origin on axis 1, x from the base x axis projected on the plane normal to axis 1
+    x0 = np.array([1.0, 0, 0]) - z1 * z1[0]
+    if np.linalg.norm(x0) < 1e-6:
+        x0 = np.array([0, 1.0, 0]) - z1 * z1[1]
+    x0 = _unit(x0)
+    D = [np.eye(4)]
+    D[0][:3, :3] = np.column_stack([x0, np.cross(z1, x0), z1])
+    D[0][:3, 3] = p1
+    rows, parallel = [], []
+    for i in range(n):
+        o_prev, x_prev, z_i = D[i][:3, 3], D[i][:3, 0], D[i][:3, 2]
+        if i < n - 1:
+            p_next, z_next = axes[i + 1]
+            c = np.cross(z_i, z_next)
+            if np.linalg.norm(c) > eps:
+                # feet of the common normal: minimise |o_prev + s z_i - p_next - t z_next|
+                A = np.column_stack([z_i, -z_next])
+                s, t = np.linalg.lstsq(A, p_next - o_prev, rcond=None)[0]
+                f_i, f_next = o_prev + s * z_i, p_next + t * z_next
+                dv = f_next - f_i
+                x_i = _unit(dv) if np.linalg.norm(dv) > eps else _unit(c)
+                parallel.append(False)
+            else:
+                f_i = o_prev
+                f_next = p_next + z_next * (z_next @ (o_prev - p_next))
+                dv = f_next - f_i
+                x_i = _unit(dv) if np.linalg.norm(dv) > eps else x_prev
+                parallel.append(True)
+            z_new = z_next
+        else:
+            f_i = o_prev + z_i * (z_i @ (T0[:3, 3] - o_prev))
+            f_next, x_i, z_new = f_i, x_prev, z_i
+            parallel.append(False)
+        theta = np.arctan2(np.cross(x_prev, x_i) @ z_i, x_prev @ x_i)
+        d = (f_i - o_prev) @ z_i
+        a = (f_next - f_i) @ x_i
+        alpha = np.arctan2(np.cross(z_i, z_new) @ x_i, z_i @ z_new)
+        rows.append((theta, d, a, alpha))
+        Dn = np.eye(4)
+        Dn[:3, :3] = np.column_stack([x_i, np.cross(z_new, x_i), z_new])
+        Dn[:3, 3] = f_next
+        D.append(Dn)
+    post = tf.inv(D[n]) @ T0
+    return D[0], rows, post, parallel
+
+
+class _DHFamily(Structure):
+    """Shared machinery: A_i from the link parameters, joint variable added to theta (R) or d (P)."""
+
+    components: tuple = ()
+
+    def __init__(self, skeleton):
+        super().__init__(skeleton)
+        self.pre, rows, self.post, self.parallel = dh_frames(skeleton)
+        self.rows = rows
+        for j, (theta, d, a, alpha), par in zip(skeleton.joints, rows, self.parallel):
+            nominal = {"theta": theta, "d": d, "a": a, "alpha": alpha, "beta": 0.0, "g": 0.0, "gamma": 0.0}
+            for c in self.components_for(par):
+                self.params.append(Param(f"{j.name}.{c}", float(nominal[c]), "rad" if c in
+                                         ("theta", "alpha", "beta", "gamma") else "m"))
+
+    def components_for(self, parallel):
+        return self.components
+
+    def link(self, j, q, P, parallel):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def fk(self, q, P):
+        T = self.pre
+        for i, j in enumerate(self.skeleton.joints):
+            T = tf.mul(T, self.link(j, q[i], P, self.parallel[i]))
+        return tf.mul(T, self.post)
+
+    @staticmethod
+    def _joint_vars(j, qi, P):
+        theta, d = P(j.name + ".theta"), P(j.name + ".d")
+        return (theta + qi, d) if j.kind == "R" else (theta, d + qi)
+
+
+@register_model("dh")
+class DH(_DHFamily):
+    """Paul DH (000 eq 2.1): A = Rz(theta) Tz(d) Tx(a) Rx(alpha); four parameters per joint."""
+
+    description = "Denavit-Hartenberg (Paul): theta, d, a, alpha per joint"
+    components = ("theta", "d", "a", "alpha")
+
+    def link(self, j, qi, P, parallel):
+        theta, d = self._joint_vars(j, qi, P)
+        return dh_matrix(theta, d, P(j.name + ".a"), P(j.name + ".alpha"))
+
+
+@register_model("mdh")
+class MDH(_DHFamily):
+    """Modified DH / Hayati: A = Rz(theta) Tz(d) Tx(a) Rx(alpha) Ry(beta), with beta on links whose next axis is
+    (nominally) parallel, where plain DH is ill-conditioned."""
+
+    description = "modified DH (Hayati): DH plus beta about y for parallel consecutive axes"
+
+    def components_for(self, parallel):
+        return ("theta", "d", "a", "alpha", "beta") if parallel else ("theta", "d", "a", "alpha")
+
+    def link(self, j, qi, P, parallel):
+        theta, d = self._joint_vars(j, qi, P)
+        A = dh_matrix(theta, d, P(j.name + ".a"), P(j.name + ".alpha"))
+        return tf.mul(A, tf.ry(P(j.name + ".beta"))) if parallel else A
+
+
+@register_model("xdh")
+class ExtendedDH(_DHFamily):
+    """Extended DH of 003 eq 6: B = Tz(d) Rz(theta) Ty(g) Tx(a) Rx(alpha) Ry(gamma); six parameters per joint."""
+
+    description = "extended DH (003 eq 6): d, theta, g, a, alpha, gamma per joint"
+    components = ("theta", "d", "g", "a", "alpha", "gamma")
+
+    def link(self, j, qi, P, parallel):
+        theta, d = self._joint_vars(j, qi, P)
+        return tf.mul(tf.tz(d), tf.rz(theta), tf.ty(P(j.name + ".g")), tf.tx(P(j.name + ".a")),
+                      tf.rx(P(j.name + ".alpha")), tf.ry(P(j.name + ".gamma")))
+
+
+@register_model("poe")
+class ProductOfExponentials(Structure):
+    """Product of exponentials in the base frame: T = prod_i exp([xi_i] q_i) M.
+
+    Revolute joint: axis direction (wx, wy, wz) (normalised inside, so its length is a redundant parameter) and a
+    point (px, py, pz) [m] on the axis, xi = (w, -w x p). Prismatic: direction (vx, vy, vz), xi = (0, v/|v|).
+    M = T_base_flange(0) is constant (its errors are the tool block's)."""
+
+    description = "product of exponentials: a twist (axis + point) per joint"
+
+    def __init__(self, skeleton):
+        super().__init__(skeleton)
+        self.M = skeleton.fk(np.zeros(skeleton.n))
+        for j, (p, w) in zip(skeleton.joints, skeleton.axes_at_zero()):
+            if j.kind == "R":
+                # the point on the axis closest to the base origin keeps the along-axis component at 0
+                p = p - w * (w @ p)
+                self.params += [Param(f"{j.name}.w{c}", float(v), "1") for c, v in zip("xyz", w)]
+                self.params += [Param(f"{j.name}.p{c}", float(v), "m") for c, v in zip("xyz", p)]
+            else:
+                self.params += [Param(f"{j.name}.v{c}", float(v), "1") for c, v in zip("xyz", w)]
+
+    def fk(self, q, P):
+        T = None
+        for i, j in enumerate(self.skeleton.joints):
+            if j.kind == "R":
+                w = [P(f"{j.name}.w{c}") for c in "xyz"]
+                nrm = (w[0] ** 2 + w[1] ** 2 + w[2] ** 2) ** 0.5
+                w = [c / nrm for c in w]
+                p = [P(f"{j.name}.p{c}") for c in "xyz"]
+                v = [-(w[1] * p[2] - w[2] * p[1]), -(w[2] * p[0] - w[0] * p[2]), -(w[0] * p[1] - w[1] * p[0])]
+                E = tf.exp6(w, v, q[i])
+            else:
+                v = [P(f"{j.name}.v{c}") for c in "xyz"]
+                nrm = (v[0] ** 2 + v[1] ** 2 + v[2] ** 2) ** 0.5
+                E = tf.trans(v[0] / nrm * q[i], v[1] / nrm * q[i], v[2] / nrm * q[i])
+            T = E if T is None else tf.mul(T, E)
+        return tf.mul(T, self.M)

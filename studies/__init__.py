@@ -1,0 +1,1 @@
+"""kinecal.studies"""
