@@ -235,41 +235,51 @@ class ExtendedDH(_DHFamily):
                       tf.rx(P(j.name + ".alpha")), tf.ry(P(j.name + ".gamma")))
 
 
+def _perpendicular_basis(w):
+    """Two unit vectors completing the unit vector w to an orthonormal basis."""
+    w = np.asarray(w, float)
+    e = np.eye(3)[int(np.argmin(np.abs(w)))]
+    u = np.cross(w, e)
+    u /= np.linalg.norm(u)
+    return u, np.cross(w, u)
+
+
 @register_model("poe")
 class ProductOfExponentials(Structure):
-    """Product of exponentials in the base frame: T = prod_i exp([xi_i] q_i) M.
+    """Product of exponentials in the base frame, minimal form: T = prod_i exp([xi_i] q_i) M.
 
-    Revolute joint: axis direction (wx, wy, wz) (normalised inside, so its length is a redundant parameter) and a
-    point (px, py, pz) [m] on the axis, xi = (w, -w x p). Prismatic: direction (vx, vy, vz), xi = (0, v/|v|).
-    M = T_base_flange(0) is constant (its errors are the tool block's)."""
+    Revolute joint i: axis w_i = unit(w0 + wu u + wv v) (u, v perpendicular to the nominal axis w0; wu, wv [rad]
+    tilts) through the point p0 + pu u + pv v [m]; xi = (w, -w x p). Prismatic: direction unit(w0 + vu u + vv v).
+    Four parameters per revolute and two per prismatic joint, none redundant among themselves (joint offsets are
+    absorbed by the later twists and M); M = T_base_flange(0) is constant, its errors are the tool block's."""
 
-    description = "product of exponentials: a twist (axis + point) per joint"
+    description = "product of exponentials: a twist per joint (2 tilts + 2 shifts of its axis)"
 
     def __init__(self, skeleton):
         super().__init__(skeleton)
         self.M = skeleton.fk(np.zeros(skeleton.n))
+        self.axes = []
         for j, (p, w) in zip(skeleton.joints, skeleton.axes_at_zero()):
-            if j.kind == "R":
-                # the point on the axis closest to the base origin keeps the along-axis component at 0
-                p = p - w * (w @ p)
-                self.params += [Param(f"{j.name}.w{c}", float(v), "1") for c, v in zip("xyz", w)]
-                self.params += [Param(f"{j.name}.p{c}", float(v), "m") for c, v in zip("xyz", p)]
-            else:
-                self.params += [Param(f"{j.name}.v{c}", float(v), "1") for c, v in zip("xyz", w)]
+            u, v = _perpendicular_basis(w)
+            self.axes.append((w, p - w * (w @ p), u, v))
+            comps = ("wu", "wv", "pu", "pv") if j.kind == "R" else ("vu", "vv")
+            self.params += [Param(f"{j.name}.{c}", 0.0, "m" if c.startswith("p") else "rad") for c in comps]
 
     def fk(self, q, P):
         T = None
         for i, j in enumerate(self.skeleton.joints):
+            w0, p0, u, v = self.axes[i]
+            pre = "w" if j.kind == "R" else "v"
+            a, b = P(f"{j.name}.{pre}u"), P(f"{j.name}.{pre}v")
+            w = [w0[k] + a * u[k] + b * v[k] for k in range(3)]
+            nrm = (w[0] ** 2 + w[1] ** 2 + w[2] ** 2) ** 0.5
+            w = [c / nrm for c in w]
             if j.kind == "R":
-                w = [P(f"{j.name}.w{c}") for c in "xyz"]
-                nrm = (w[0] ** 2 + w[1] ** 2 + w[2] ** 2) ** 0.5
-                w = [c / nrm for c in w]
-                p = [P(f"{j.name}.p{c}") for c in "xyz"]
-                v = [-(w[1] * p[2] - w[2] * p[1]), -(w[2] * p[0] - w[0] * p[2]), -(w[0] * p[1] - w[1] * p[0])]
-                E = tf.exp6(w, v, q[i])
+                c1, c2 = P(f"{j.name}.pu"), P(f"{j.name}.pv")
+                p = [p0[k] + c1 * u[k] + c2 * v[k] for k in range(3)]
+                vv = [-(w[1] * p[2] - w[2] * p[1]), -(w[2] * p[0] - w[0] * p[2]), -(w[0] * p[1] - w[1] * p[0])]
+                E = tf.exp6(w, vv, q[i])
             else:
-                v = [P(f"{j.name}.v{c}") for c in "xyz"]
-                nrm = (v[0] ** 2 + v[1] ** 2 + v[2] ** 2) ** 0.5
-                E = tf.trans(v[0] / nrm * q[i], v[1] / nrm * q[i], v[2] / nrm * q[i])
+                E = tf.trans(w[0] * q[i], w[1] * q[i], w[2] * q[i])
             T = E if T is None else tf.mul(T, E)
         return tf.mul(T, self.M)

@@ -1,1 +1,8 @@
-"""kinecal.solvers"""
+"""kinecal.solvers: Ipopt and reference back ends, results, diagnostics."""
+from .diagnostics import IdentifiabilityError, Identifiability, identifiability, null_space_combinations
+from .evaluator import LeastSquaresEvaluator, compiled
+from .least_squares import LeastSquaresSolver
+from .result import Result, SolveError
+
+__all__ = ["IdentifiabilityError", "Identifiability", "identifiability", "null_space_combinations",
+           "LeastSquaresEvaluator", "compiled", "LeastSquaresSolver", "Result", "SolveError"]

@@ -1,0 +1,128 @@
+"""open_chain_ls: least-squares calibration of a serial chain from pose, position or partial measurements.
+
+Per measured row (joints q, measured pose T_m or marker positions P_m), with weights w = 1/sd per component:
+
+    pose:      r = w * [ p(q, x) - p_m ;  log(R_m' R(q, x)) ]          (metres, radians)
+    position:  r = w * [ P_k(q, x) - P_k,m ]  for each marker k         (metres)
+
+objective 0.5 sum |r|^2 + 0.5 sum ((x - x_prior) / sd_prior)^2. Weights come from standard deviations
+(``sigma_pos_m``, ``sigma_rot_rad``) or from a normalising length l as in 002 eq 28 (position divided by l).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from kinecal.models import transforms as tf
+from .measurements import Rows
+from .registry import register
+from .spec import NlpSpec
+
+
+@dataclass(frozen=True)
+class OpenChainOptions:
+    free: tuple | str | None = None  # names or globs to free (default: every parameter)
+    fix: tuple | str | None = None  # names or globs to fix
+    sigma_pos_m: float = 1e-3  # measurement sd of a position component [m]
+    sigma_rot_rad: float = 1e-3  # measurement sd of a rotation component [rad]
+    length_m: float | None = None  # normalising length l (002 eq 28): overrides the two sigmas' ratio
+    prior_sd_m: float | None = None  # Gaussian prior on the structure's length parameters [m]
+    prior_sd_rad: float | None = None  # and on its angle parameters [rad]
+    prior_frames: bool = False  # also put the prior on base/tool blocks (default: frames free)
+    x0: dict | None = None  # initial values by name (e.g. registered base and tool frames)
+
+
+_RESIDUAL_CACHE: dict = {}
+
+
+def residual_function(chain, kind: str) -> ca.Function:
+    """The per-row residual Function (x, q, y, w) -> r, built once per chain and measurement kind."""
+    key = (id(chain), kind)
+    hit = _RESIDUAL_CACHE.get(key)
+    if hit is not None and hit[0] is chain:
+        return hit[1]
+    n, npar, K = chain.n_joints, len(chain.params), len(chain.markers)
+    x = ca.SX.sym("x", npar)
+    q = ca.SX.sym("q", n)
+    if kind == "pose":
+        y = ca.SX.sym("y", 12)
+        w = ca.SX.sym("w", 6)
+        T = chain.symbolic_fk(q, x)
+        Tm = ca.vertcat(ca.horzcat(ca.reshape(y[3:12], 3, 3), y[0:3]), ca.DM([[0, 0, 0, 1]]))
+        r = tf.pose_error(Tm, T) * w
+    else:
+        y = ca.SX.sym("y", 3 * K)
+        w = ca.SX.sym("w", 3 * K)
+        pts = [chain.symbolic_fk(q, x, m)[:3, 3] for m in chain.markers]
+        r = (ca.vertcat(*pts) - y) * w
+    f = ca.Function("residual", [x, q, y, w], [r], ["x", "q", "y", "w"], ["r"])
+    _RESIDUAL_CACHE[key] = (chain, f)
+    return f
+
+
+def residual_names(kind, markers):
+    if kind == "pose":
+        return ("x", "y", "z", "rx", "ry", "rz")
+    return tuple(f"{c}{m}" for m in markers for c in "xyz")
+
+
+def structurally_absent(chain, kind) -> list[str]:
+    """Parameters that the residual does not depend on at all (e.g. tool rotation for position data)."""
+    f = residual_function(chain, kind)
+    x = ca.SX.sym("x", len(chain.params))
+    r = f(x, ca.SX.sym("q", chain.n_joints), ca.SX.sym("y", f.size1_in(2)), ca.SX.sym("w", f.size1_in(3)))
+    J = ca.jacobian(r, x)
+    return [n for k, n in enumerate(chain.params.names) if J[:, k].nnz() == 0]
+
+
+def weights(rows: Rows, opts: OpenChainOptions) -> np.ndarray:
+    if rows.kind == "pose":
+        if opts.length_m is not None:
+            base = np.array([1, 1, 1, opts.length_m, opts.length_m, opts.length_m]) / opts.length_m
+        else:
+            base = np.array([1 / opts.sigma_pos_m] * 3 + [1 / opts.sigma_rot_rad] * 3)
+    else:
+        base = np.full(rows.mask.shape[1], 1 / (opts.length_m or opts.sigma_pos_m))
+    return rows.mask * base
+
+
+def prior_sd_vector(chain, opts: OpenChainOptions) -> np.ndarray | None:
+    if opts.prior_sd_m is None and opts.prior_sd_rad is None:
+        return None
+    sd = np.full(len(chain.params), np.inf)
+    frame_blocks = {"base"} | {n.split(".")[0] for n in chain.params.names if n.startswith("tool")}
+    for k, p in enumerate(chain.params):
+        if p.name.split(".")[0] in frame_blocks and not opts.prior_frames:
+            continue
+        if p.unit == "m" and opts.prior_sd_m is not None:
+            sd[k] = opts.prior_sd_m
+        elif p.unit in ("rad", "1") and opts.prior_sd_rad is not None:
+            sd[k] = opts.prior_sd_rad
+    return sd
+
+
+@register("open_chain_ls")
+def open_chain_ls(chain, rows: Rows, options: OpenChainOptions | None = None) -> NlpSpec:
+    """Least-squares calibration of a serial chain from pose, position or partial measurements."""
+    opts = options or OpenChainOptions()
+    pv = chain.params.with_free(opts.free, opts.fix)
+    absent = set(structurally_absent(chain, rows.kind))
+    free = np.array([p.free and p.name not in absent for p in pv])
+    x0 = pv.vector(opts.x0)
+    sd = prior_sd_vector(chain, opts)
+    return NlpSpec(
+        problem="open_chain_ls",
+        x_names=tuple(pv.names),
+        units=tuple(pv.units),
+        x0=x0,
+        free=free,
+        residual=residual_function(chain, rows.kind),
+        rows={"q": rows.q, "y": rows.y, "w": weights(rows, opts)},
+        residual_names=residual_names(rows.kind, chain.markers),
+        prior_mean=None if sd is None else pv.nominal,
+        prior_sd=sd,
+        meta={"kind": rows.kind, "structurally_absent": sorted(absent), "chain": chain.name,
+              "model": chain.model},
+    )

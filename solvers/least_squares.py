@@ -1,0 +1,317 @@
+"""Solving sum-of-squares NlpSpecs: Ipopt with a Gauss-Newton Hessian, plus scipy and plain Gauss-Newton references.
+
+``LeastSquaresSolver(spec)`` builds the chunked evaluator once (per residual Function, compiled and cached) and
+solves the spec or any spec with the same residual and other data, free sets, priors or starts:
+
+    solver = LeastSquaresSolver(spec)
+    res = solver.solve(spec)                       # Ipopt
+    res2 = solver.solve(spec.with_rows(**other))   # same built solver, new data
+
+Ipopt sees an NLP over the free parameters whose objective, gradient J'r and Hessian J'J come from one pass over the
+data (CasADi Callbacks around the evaluator), so building the NLP costs milliseconds whatever the number of rows.
+"""
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+
+from .diagnostics import IdentifiabilityError, identifiability
+from .evaluator import LeastSquaresEvaluator
+from .result import Result
+
+IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+class _Problem:
+    """f, gradient and GN Hessian over the free parameters, with the Gaussian prior, from the evaluator."""
+
+    def __init__(self, ev: LeastSquaresEvaluator, spec, free):
+        self.ev, self.free = ev, np.asarray(free, bool)
+        self.x_full = np.asarray(spec.x0, float).copy()
+        if spec.prior_sd is not None:
+            sd = np.asarray(spec.prior_sd, float)
+            self.prec = np.where(np.isfinite(sd), 1.0 / np.where(np.isfinite(sd), sd, 1.0) ** 2, 0.0)
+            self.mu = np.asarray(spec.prior_mean, float)
+        else:
+            self.prec, self.mu = np.zeros(len(self.x_full)), self.x_full.copy()
+
+    def full(self, z):
+        x = self.x_full.copy()
+        x[self.free] = np.asarray(z, float).ravel()
+        return x
+
+    def fgh(self, z):
+        x = self.full(z)
+        f, g, H = self.ev.evaluate(x)
+        d = x - self.mu
+        f = f + 0.5 * np.sum(self.prec * d * d)
+        g = g + self.prec * d
+        H = H + np.diag(self.prec)
+        fr = self.free
+        return f, g[fr], H[np.ix_(fr, fr)]
+
+
+def _callbacks(prob: _Problem, n: int):
+    """CasADi Callbacks: f(x) whose Jacobian callback gives the gradient and whose Hessian callback gives J'J."""
+
+    class Hess(ca.Callback):
+        def __init__(self, name, opts={}):
+            ca.Callback.__init__(self)
+            self.construct(name, opts)
+
+        def get_n_in(self):
+            return 5
+
+        def get_n_out(self):
+            return 6
+
+        def get_sparsity_in(self, i):
+            return [ca.Sparsity.dense(n, 1), ca.Sparsity(0, 1), ca.Sparsity.dense(1, 1), ca.Sparsity.dense(1, n),
+                    ca.Sparsity(1, 0)][i]
+
+        def get_sparsity_out(self, i):
+            return [ca.Sparsity.dense(n, n), ca.Sparsity(n, 0), ca.Sparsity(n, 1), ca.Sparsity(0, n),
+                    ca.Sparsity(0, 0), ca.Sparsity(0, 1)][i]
+
+        def eval(self, arg):
+            H = prob.fgh(arg[0])[2]
+            return [H, ca.DM(n, 0), ca.DM(n, 1), ca.DM(0, n), ca.DM(0, 0), ca.DM(0, 1)]
+
+    class Grad(ca.Callback):
+        def __init__(self, name, opts={}):
+            ca.Callback.__init__(self)
+            self.construct(name, opts)
+
+        def get_n_in(self):
+            return 3
+
+        def get_n_out(self):
+            return 2
+
+        def get_sparsity_in(self, i):
+            return [ca.Sparsity.dense(n, 1), ca.Sparsity(0, 1), ca.Sparsity.dense(1, 1)][i]
+
+        def get_sparsity_out(self, i):
+            return [ca.Sparsity.dense(1, n), ca.Sparsity(1, 0)][i]
+
+        def eval(self, arg):
+            return [prob.fgh(arg[0])[1].reshape(1, -1), ca.DM(1, 0)]
+
+        def has_jacobian(self):
+            return True
+
+        def get_jacobian(self, name, inames, onames, opts):
+            self._h = Hess(name, opts)
+            return self._h
+
+    class F(ca.Callback):
+        def __init__(self, name, opts={}):
+            ca.Callback.__init__(self)
+            self.construct(name, opts)
+
+        def get_n_in(self):
+            return 2
+
+        def get_n_out(self):
+            return 1
+
+        def get_sparsity_in(self, i):
+            return [ca.Sparsity.dense(n, 1), ca.Sparsity(0, 1)][i]
+
+        def get_sparsity_out(self, i):
+            return ca.Sparsity.dense(1, 1)
+
+        def eval(self, arg):
+            return [prob.fgh(arg[0])[0]]
+
+        def has_jacobian(self):
+            return True
+
+        def get_jacobian(self, name, inames, onames, opts):
+            self._g = Grad(name, opts)
+            return self._g
+
+    return F("kc_f")
+
+
+DEFAULT_IPOPT = {
+    "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+    "ipopt.tol": 1e-10, "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 2,
+    "ipopt.max_iter": 200, "ipopt.hessian_constant": "no",
+}
+
+
+class LeastSquaresSolver:
+    """Build once per residual Function; ``solve(spec)`` with backend 'ipopt' (default), 'scipy' or 'gn'."""
+
+    def __init__(self, spec, compile: bool = True, chunk: int = 512, ipopt_options: dict | None = None):
+        t0 = time.perf_counter()
+        self.evaluator = LeastSquaresEvaluator(spec.residual, chunk=chunk, compile=compile)
+        self.ipopt_options = {**DEFAULT_IPOPT, **(ipopt_options or {})}
+        self.build_s = time.perf_counter() - t0
+        self.residual = spec.residual
+
+    # -- identifiability -------------------------------------------------------------------------------
+    def jacobian(self, spec, x=None):
+        self._load(spec)
+        return self.evaluator.residuals_and_jacobian(spec.x0 if x is None else x)
+
+    def check_identifiability(self, spec, tol=1e-8, preference=None):
+        """(free mask to use, Identifiability of the free columns, warnings) at the initial guess."""
+        from .diagnostics import DEFAULT_PREFERENCE
+
+        _, J = self.jacobian(spec)
+        free = np.asarray(spec.free, bool)
+        names = [n for n, f in zip(spec.x_names, free) if f]
+        ident = identifiability(J[:, free], names, tol=tol, preference=preference or DEFAULT_PREFERENCE)
+        has_prior = spec.prior_sd is not None and np.any(np.isfinite(np.asarray(spec.prior_sd)[free]))
+        warns = []
+        m = int(np.count_nonzero(spec.rows["w"]))
+        if not has_prior:
+            if m < len(names):
+                raise IdentifiabilityError(
+                    f"{spec.n_rows} rows give {m} measured components for {len(names)} free parameters: measure "
+                    f"more poses, free fewer parameters (--fix) or give a prior (--prior-mm/--prior-deg)")
+            if ident.unidentifiable:
+                newfree = free.copy()
+                for n in ident.unidentifiable:
+                    newfree[spec.x_names.index(n)] = False
+                warns.append(f"{len(ident.unidentifiable)} parameter(s) not identifiable from these data, fixed at "
+                             f"their initial values: {', '.join(ident.unidentifiable)}")
+                free = newfree
+        elif ident.unidentifiable:
+            unprior = [n for n in ident.unidentifiable
+                       if not np.isfinite(spec.prior_sd[spec.x_names.index(n)])]
+            if unprior:
+                raise IdentifiabilityError(f"not identifiable from these data and without a prior: "
+                                           f"{', '.join(unprior)}; fix them (--fix) or widen the prior to them")
+            warns.append(f"{len(ident.unidentifiable)} parameter(s) set by their prior alone (the data do not "
+                         f"determine them): {', '.join(ident.unidentifiable)}")
+        return free, ident, warns
+
+    def _load(self, spec):
+        if spec.residual is not self.residual:
+            raise ValueError("this solver was built for another residual function; build a new LeastSquaresSolver")
+        key = (id(spec.rows["q"]), id(spec.rows["y"]), id(spec.rows["w"]))
+        if getattr(self, "_key", None) != key:
+            self.evaluator.set_data(spec.rows["q"], spec.rows["y"], spec.rows["w"])
+            self._key = key
+
+    # -- solve -------------------------------------------------------------------------------------------
+    def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None) -> Result:
+        self._load(spec)
+        warns: list[str] = []
+        free = np.asarray(spec.free, bool)
+        ident = None
+        if check:
+            free, ident, warns = self.check_identifiability(spec, tol=tol, preference=preference)
+        prob = _Problem(self.evaluator, spec, free)
+        z0 = np.asarray(spec.x0, float)[free]
+        t0 = time.perf_counter()
+        n = int(free.sum())
+        build = 0.0
+        if n == 0:
+            z, status, iters, ok = z0, "nothing to estimate", 0, True
+        elif backend == "ipopt":
+            tb = time.perf_counter()
+            f = _callbacks(prob, n)
+            x = ca.MX.sym("x", n)
+            p = ca.MX.sym("p", 0, 1)
+            nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
+            S = ca.nlpsol("kc_ls", "ipopt", nlp, self.ipopt_options)
+            build = time.perf_counter() - tb
+            t0 = time.perf_counter()
+            sol = S(x0=z0)
+            st = S.stats()
+            z, status, iters = np.asarray(sol["x"]).ravel(), st["return_status"], st["iter_count"]
+            ok = status in IPOPT_OK
+        elif backend == "scipy":
+            z, status, iters, ok = _scipy_lm(self, prob, z0)
+        elif backend == "gn":
+            z, status, iters, ok = _gauss_newton(prob, z0)
+        else:
+            raise ValueError(f"unknown backend '{backend}'; use ipopt, scipy or gn")
+        solve_s = time.perf_counter() - t0
+        return self._result(spec, prob, z, free, status, iters, ok, backend, build, solve_s, ident, warns)
+
+    def _result(self, spec, prob, z, free, status, iters, ok, backend, build, solve_s, ident, warns):
+        x = prob.full(z)
+        f, g, H = prob.fgh(z)
+        if not np.all(np.isfinite(x)) or not np.isfinite(f):
+            ok, status = False, status + " (non-finite estimate)"
+        r, _ = self.evaluator.residuals_and_jacobian(x)
+        w = np.asarray(spec.rows["w"])
+        m = int(np.count_nonzero(w))
+        nfree = int(free.sum())
+        has_prior = spec.prior_sd is not None and np.any(prob.prec[free] > 0)
+        rss = float(np.sum(r ** 2))
+        sigma2 = rss / max(m - nfree, 1)
+        cov, std = None, np.full(len(x), np.nan)
+        if nfree:
+            try:
+                Hinv = np.linalg.inv(H)
+                cov = Hinv if has_prior else sigma2 * Hinv
+                std[free] = np.sqrt(np.clip(np.diag(cov), 0, None))
+            except np.linalg.LinAlgError:
+                warns = warns + ["the Hessian is singular at the solution: no standard errors"]
+        comp = {}
+        for k, nm in enumerate(spec.residual_names):
+            wk = w[:, k] != 0
+            comp[nm] = float(np.sqrt(np.mean(r[wk, k] ** 2))) if wk.any() else float("nan")
+        unid = ident.unidentifiable if ident is not None else ()
+        fixed = tuple(n for n in unid if not free[spec.x_names.index(n)])
+        return Result(problem=spec.problem, solver=backend, names=tuple(spec.x_names), units=tuple(spec.units),
+                      x=x, x0=np.asarray(spec.x0, float), free=free, success=bool(ok), status=status,
+                      iterations=int(iters), build_s=self.build_s + build, solve_s=solve_s, objective=float(f),
+                      std=std, covariance=cov, sigma2=sigma2, rank=ident.rank if ident else nfree,
+                      unidentifiable=tuple(unid), fixed_by_diagnostic=fixed, warnings=tuple(warns),
+                      residual_rms=comp, n_rows=spec.n_rows)
+
+
+def _gauss_newton(prob, z0, max_iter=100, tol=1e-12):
+    """Levenberg-Marquardt-damped Gauss-Newton on (f, g, H): the plain reference loop."""
+    z, lam = np.asarray(z0, float).copy(), 1e-6
+    f, g, H = prob.fgh(z)
+    for it in range(1, max_iter + 1):
+        D = np.diag(np.maximum(np.diag(H), 1e-12))
+        while True:
+            try:
+                step = -np.linalg.solve(H + lam * D, g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            fn, gn, Hn = prob.fgh(z + step)
+            if fn <= f or lam > 1e12:
+                break
+            lam *= 10
+        if fn > f:
+            return z, "no descent", it, False
+        z, lam = z + step, max(lam / 10, 1e-12)
+        conv = abs(f - fn) <= tol * max(f, 1e-300) or np.linalg.norm(step) <= 1e-12 * (1 + np.linalg.norm(z))
+        f, g, H = fn, gn, Hn
+        if conv:
+            return z, "converged", it, True
+    return z, "max_iter", max_iter, False
+
+
+def _scipy_lm(solver, prob, z0):
+    """scipy least_squares(method='lm') on the same compiled residuals and Jacobian (prior as extra rows)."""
+    from scipy.optimize import least_squares
+
+    ev, fr = solver.evaluator, prob.free
+    pr = np.sqrt(prob.prec)[fr]
+    mu = prob.mu[fr]
+
+    def fun(z):
+        r, _ = ev.residuals_and_jacobian(prob.full(z))
+        return np.concatenate([r.ravel(), pr * (z - mu)]) if np.any(pr) else r.ravel()
+
+    def jac(z):
+        _, J = ev.residuals_and_jacobian(prob.full(z))
+        J = J[:, fr]
+        return np.vstack([J, np.diag(pr)]) if np.any(pr) else J
+
+    sol = least_squares(fun, z0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    return sol.x, sol.message, int(sol.nfev), bool(sol.success)
