@@ -1,1 +1,156 @@
-def main(): print('cli ok')
+"""The ``kinecal`` command: a thin layer that parses arguments and calls the library.
+
+    kinecal calibrate [options]       calibrate a robot (default: simulated UR5, see --help)
+    kinecal problems                  list the registered problems and model structures
+    kinecal study NAME [--quick]      run a study (kinecal study --list)
+
+Errors in the input are one line naming the culprit, exit status 2; a failed solve exits with status 3.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+STUDIES = {
+    "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
+    "bench_open_chain": "build and solve times against scipy least_squares at 100, 1000, 10000 poses",
+    "real_data": "both real data sets (UR10, TIAGo): frames only, plain LS, priors; cross-validated",
+}
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="kinecal", description="Robot kinematic calibration on CasADi and Ipopt.")
+    sub = p.add_subparsers(dest="cmd")
+    c = sub.add_parser("calibrate", help="calibrate a robot from simulated or measured data",
+                       description="Calibrate a serial robot. With no arguments: UR5 (example-robot-data), 60 "
+                                   "training + 30 held-out simulated 6D poses, true errors ~1 mm / 0.1 deg on every "
+                                   "placement parameter, noise 0.02 mm / 0.002 deg, seed 0.")
+    c.add_argument("--robot", default="ur5", help="example-robot-data name, URDF file, DH table .csv, or a "
+                                                  "built-in arm (puma7, stanford) [ur5]")
+    c.add_argument("--base-frame", help="frame the chain starts at [robot default, usually universe]")
+    c.add_argument("--tool-frame", help="frame the measured marker is attached to [robot default]")
+    c.add_argument("--model", default="placement", help="model structure: placement|dh|mdh|xdh|poe or a plugin's")
+    c.add_argument("--measure", default="pose", help="pose | position | a list of components like x,y,z,rz")
+    c.add_argument("--data", help="measurement table (CSV or Parquet); without it, data are simulated")
+    c.add_argument("--markers", default="1", help="markers used together, e.g. 1,2,3 (position data) [1]")
+    c.add_argument("--poses", type=int, default=60, help="simulated training poses [60]")
+    c.add_argument("--holdout", type=int, default=30, help="simulated held-out poses [30]")
+    c.add_argument("--error-mm", type=float, default=1.0, help="sd of the simulated parameter errors, lengths [1]")
+    c.add_argument("--error-deg", type=float, default=0.1, help="... and angles [0.1]")
+    c.add_argument("--noise-mm", type=float, default=0.02, help="simulated measurement noise sd, position [0.02]")
+    c.add_argument("--noise-deg", type=float, default=0.002, help="... and rotation [0.002]")
+    c.add_argument("--seed", type=int, default=0, help="random seed [0]")
+    c.add_argument("--cv", type=int, default=0, help="K-fold cross-validation, row i in fold i mod K [off]")
+    c.add_argument("--free", help="parameters to estimate (names or globs, comma separated) [all]")
+    c.add_argument("--fix", help="parameters to hold at nominal, e.g. 'base.*,*.rz'")
+    c.add_argument("--prior", default="default", choices=["default", "auto", "none"],
+                   help="Gaussian prior on the model parameters: auto = width by nested CV (default for measured "
+                        "data), none = plain least squares (default for simulated data)")
+    c.add_argument("--prior-mm", type=float, help="prior sd on lengths [mm] (sets the width, no CV)")
+    c.add_argument("--prior-deg", type=float, help="prior sd on angles [deg]")
+    c.add_argument("--backend", default="ipopt", choices=["ipopt", "scipy", "gn"], help="solver back end [ipopt]")
+    c.add_argument("--plugin", action="append", default=[], help="Python file registering models/problems")
+    c.add_argument("--out", default=None, help="output directory [kinecal-out/calibrate]")
+    pr = sub.add_parser("problems", help="list registered problems and model structures")
+    pr.add_argument("--plugin", action="append", default=[])
+    s = sub.add_parser("study", help="run a study and write DIR/summary.json")
+    s.add_argument("name", nargs="?", help="study name (see --list)")
+    s.add_argument("--list", action="store_true", help="list the studies")
+    s.add_argument("--quick", action="store_true", help="seconds-long version (used by the tests)")
+    s.add_argument("--out", default=None, help="output directory [kinecal-out/NAME]")
+    return p
+
+
+def _known_errors():
+    from kinecal.models import ChainError, ParameterError, UnknownModelError
+    from kinecal.problems import DataError, UnknownProblemError
+    from kinecal.solvers import IdentifiabilityError
+
+    return (ChainError, ParameterError, UnknownModelError, DataError, UnknownProblemError, IdentifiabilityError,
+            FileNotFoundError)
+
+
+def main(argv=None) -> int:
+    import os
+
+    p = _parser()
+    args = p.parse_args(argv)
+    if args.cmd is None:
+        p.print_help()
+        return 0
+    try:
+        if args.cmd == "calibrate":
+            from .calibrate import CalibrateConfig, SolveFailed, run
+
+            cfg = CalibrateConfig(
+                robot=args.robot, base_frame=args.base_frame, tool_frame=args.tool_frame, model=args.model,
+                measure=args.measure, data=args.data, markers=_markers(args.markers), poses=args.poses,
+                holdout=0 if args.data else args.holdout, error_mm=args.error_mm, error_deg=args.error_deg,
+                noise_mm=args.noise_mm, noise_deg=args.noise_deg, seed=args.seed, cv=args.cv, free=args.free,
+                fix=args.fix, prior=args.prior, prior_mm=args.prior_mm, prior_deg=args.prior_deg,
+                backend=args.backend, out=args.out or os.path.join("kinecal-out", "calibrate"),
+                plugin=tuple(args.plugin))
+            try:
+                run(cfg)
+            except SolveFailed as e:
+                print(f"kinecal: error: {e}", file=sys.stderr)
+                return 3
+            print(f"results in {cfg.out}/ (result.json, parameters.csv, residuals.csv, residuals.png)")
+            return 0
+        if args.cmd == "problems":
+            from .calibrate import load_plugin
+
+            for f in args.plugin:
+                load_plugin(f)
+            from kinecal.models import get_model, model_names
+            from kinecal.problems import describe
+
+            print("problems:")
+            for n, d in describe():
+                print(f"  {n:24s} {d}")
+            print("model structures:")
+            for n in model_names():
+                print(f"  {n:24s} {get_model(n).description}")
+            return 0
+        if args.cmd == "study":
+            if args.list or not args.name:
+                for n, d in STUDIES.items():
+                    print(f"  {n:20s} {d}")
+                return 0
+            if args.name not in STUDIES:
+                raise _UsageError(f"unknown study '{args.name}'; studies: {', '.join(STUDIES)}")
+            import importlib
+
+            mod = importlib.import_module(f"kinecal.studies.{args.name}")
+            out = args.out or os.path.join("kinecal-out", args.name)
+            mod.main(out, quick=args.quick)
+            print(f"summary in {out}/summary.json")
+            return 0
+    except _UsageError as e:
+        print(f"kinecal: error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # only the library's own input errors become one line; anything else is a bug
+        if isinstance(e, _known_errors()):
+            msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+            print(f"kinecal: error: {msg}", file=sys.stderr)
+            return 2
+        raise
+    return 0
+
+
+class _UsageError(ValueError):
+    pass
+
+
+def _markers(s):
+    try:
+        m = tuple(int(v) for v in str(s).split(",") if v.strip())
+    except ValueError:
+        raise _UsageError(f"--markers must be a comma list of marker numbers, got '{s}'") from None
+    if not m or min(m) < 1:
+        raise _UsageError(f"--markers must be positive marker numbers, got '{s}'")
+    return m
+
+
+if __name__ == "__main__":
+    sys.exit(main())

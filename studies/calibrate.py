@@ -1,0 +1,356 @@
+"""The main job: calibrate a serial robot from simulated or measured data, with held-out and cross-validated errors.
+
+Method (the default is what did best on the real data sets, see README):
+  1. frames: closed-form registration of the unknown base and tool frames, then a least-squares fit of the frames
+     alone ("frames only");
+  2. noise levels of position and rotation estimated from the training residuals (simulation: the given noise);
+  3. the calibrated model: every parameter free with a Gaussian prior (MAP) whose width is chosen by nested
+     cross-validation inside the training rows (``prior='auto'``), or a given width, or plain least squares with the
+     unidentifiable parameters fixed (``prior=None``).
+Metrics: pos_rms_mm = sqrt(mean_rows |p_est - p_meas|^2) [mm]; rot_rms_deg the same of the angle of R_meas' R_est.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+D2R = np.pi / 180
+PRIOR_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)  # prior sd: s mm on lengths and s mrad on angles
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    robot: str = "ur5"
+    base_frame: str | None = None
+    tool_frame: str | None = None
+    model: str = "placement"
+    measure: str = "pose"
+    data: str | None = None
+    markers: tuple = (1,)
+    poses: int = 60
+    holdout: int = 30
+    error_mm: float = 1.0
+    error_deg: float = 0.1
+    noise_mm: float = 0.02
+    noise_deg: float = 0.002
+    seed: int = 0
+    cv: int = 0
+    free: str | None = None
+    fix: str | None = None
+    prior: str = "default"  # "default" (auto for measured data, none for simulated), "auto", "none", "given"
+    prior_mm: float | None = None
+    prior_deg: float | None = None
+    backend: str = "ipopt"
+    out: str = os.path.join("kinecal-out", "calibrate")
+    plugin: tuple = ()
+
+
+# -------------------------------------------------------------------------------------------------------------
+def errors(chain, x, rows):
+    """Per-row position error [m] and rotation angle [rad] (nan for position data) of parameters x on rows."""
+    from kinecal.models import transforms as tf
+
+    if rows.kind == "pose":
+        T = chain.fk_many(rows.q, x)
+        pos = np.linalg.norm(T[:, :3, 3] - rows.y[:, :3], axis=1)
+        Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
+        rot = np.array([tf.rotation_angle(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
+        return pos, rot
+    P = chain.points_many(rows.q, x)
+    Pm = rows.y.reshape(len(rows), -1, 3)
+    return np.linalg.norm(P - Pm, axis=2).ravel(), np.full(len(rows), np.nan)
+
+
+def rms_metrics(pos, rot):
+    out = {"pos_rms_mm": float(np.sqrt(np.mean(np.square(pos))) * 1e3)}
+    out["rot_rms_deg"] = None if np.all(np.isnan(rot)) else float(np.degrees(np.sqrt(np.nanmean(np.square(rot)))))
+    return out
+
+
+class Calibrator:
+    """Fits for one chain and measurement kind, sharing one built solver across folds, priors and data sets."""
+
+    def __init__(self, chain, kind, cfg: CalibrateConfig, log=print):
+        from kinecal.problems import OpenChainOptions
+
+        self.chain, self.kind, self.cfg, self.log = chain, kind, cfg, log
+        self.frame_names = [n for n in chain.params.names if n.split(".")[0] == "base" or n.startswith("tool")]
+        self.base_opts = OpenChainOptions(free=cfg.free, fix=cfg.fix)
+        self._solver = None
+
+    def solver(self, spec):
+        from kinecal.solvers import LeastSquaresSolver
+
+        if self._solver is None:
+            self._solver = LeastSquaresSolver(spec)
+        return self._solver
+
+    def spec(self, rows, **kw):
+        from kinecal.problems import open_chain_ls
+
+        return open_chain_ls(self.chain, rows, replace(self.base_opts, **kw))
+
+    def fit_frames(self, rows, sig_m, sig_r, backend=None):
+        from kinecal.problems import register_frames
+
+        x0 = register_frames(self.chain, rows)
+        spec = self.spec(rows, free=self.frame_names, fix=None, x0=x0, sigma_pos_m=sig_m, sigma_rot_rad=sig_r)
+        return self.solver(spec).solve(spec, backend=backend or self.cfg.backend)
+
+    def noise_levels(self, res, rows):
+        """sd of a position and of a rotation component from a fit's residuals (dof-corrected)."""
+        pos, rot = errors(self.chain, res.x, rows)
+        dof = max(1.0 - res.free.sum() / max(1, rows.mask.sum()), 0.2)
+        sm = float(np.sqrt(np.mean(pos ** 2) / 3 / dof))
+        sr = float(np.sqrt(np.nanmean(rot ** 2) / 3 / dof)) if rows.kind == "pose" else 1.0
+        return max(sm, 1e-6), max(sr, 1e-7)
+
+    def frames_and_noise(self, rows, sig=None, backend=None):
+        """Frames-only fit and the noise levels (estimated from its residuals when `sig` is None)."""
+        if sig is None:
+            fr = self.fit_frames(rows, 1e-3, 1e-3, backend)
+            sig = self.noise_levels(fr, rows)
+        return self.fit_frames(rows, *sig, backend), sig
+
+    def fit(self, rows, prior_scale=None, sig=None, frames=None, backend=None, check=True):
+        """Frames, then the calibrated model. prior_scale: None (plain LS), s (prior sd s mm and s mrad) or a
+        tuple (sd [m], sd [rad]). `frames` = (frames-only Result, noise levels) when already computed."""
+        fr, (sig_m, sig_r) = frames if frames is not None else self.frames_and_noise(rows, sig, backend)
+        x0 = fr.estimates
+        kw = dict(x0=x0, sigma_pos_m=sig_m, sigma_rot_rad=sig_r)
+        if prior_scale is not None:
+            sm, sr = prior_scale if isinstance(prior_scale, tuple) else (prior_scale * 1e-3, prior_scale * 1e-3)
+            kw.update(prior_sd_m=sm, prior_sd_rad=sr)
+        spec = self.spec(rows, **kw)
+        res = self.solver(spec).solve(spec, backend=backend or self.cfg.backend, check=check)
+        return fr, res, (sig_m, sig_r)
+
+    def choose_prior(self, rows, sig, k=5):
+        """Prior width by K-fold cross-validation inside `rows` (held-out position + rotation error, each
+        normalised by its noise level)."""
+        n = len(rows)
+        k = min(k, n)
+        idx = np.arange(n)
+        scores = {}
+        scores = {s: 0.0 for s in PRIOR_GRID}
+        for f in range(k):
+            tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
+            frames = self.frames_and_noise(tr, sig, backend="gn")
+            for s in PRIOR_GRID:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
+                _, res, _ = self.fit(tr, s, frames=frames, backend="gn", check=False)
+                pos, rot = errors(self.chain, res.x, va)
+                scores[s] += np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / sig[1] ** 2
+                                                               if rows.kind == "pose" else 0)
+        best = min(scores, key=scores.get)
+        return best, scores
+
+
+# -------------------------------------------------------------------------------------------------------------
+def load_data(cfg: CalibrateConfig, chain, log=print):
+    """(train rows, held-out rows or None, truth or None, simulation info)."""
+    from kinecal.problems import simulate, to_arrays
+    from kinecal.problems.measurements import DataError, parse_measure
+
+    kind, _ = parse_measure(cfg.measure, chain.markers)
+    if cfg.data:
+        import pandas as pd
+
+        if not os.path.exists(cfg.data):
+            raise DataError(f"data file not found: {cfg.data}")
+        df = pd.read_parquet(cfg.data) if cfg.data.endswith(".parquet") else pd.read_csv(cfg.data, comment="#")
+        rows = to_arrays(df, chain, cfg.measure, cfg.markers, warn=log)
+        return rows, None, None
+    rng = np.random.default_rng(cfg.seed)
+    Q = simulate.random_configurations(chain, cfg.poses + cfg.holdout, rng)
+    truth = simulate.perturbed_parameters(chain, cfg.error_mm * 1e-3, cfg.error_deg * D2R, rng)
+    rows = simulate.measure(chain, Q, truth, kind, cfg.noise_mm * 1e-3, cfg.noise_deg * D2R, rng)
+    if cfg.measure not in ("pose", "position"):
+        _, mask = parse_measure(cfg.measure, chain.markers)
+        rows = replace(rows, mask=np.tile(mask.astype(float), (len(rows), 1)))
+    idx = np.arange(len(rows))
+    return rows.subset(idx[: cfg.poses]), (rows.subset(idx[cfg.poses:]) if cfg.holdout else None), truth
+
+
+def _prior_mode(cfg):
+    if cfg.prior_mm is not None or cfg.prior_deg is not None:
+        return "given"
+    if cfg.prior == "default":
+        return "auto" if cfg.data else "none"
+    return cfg.prior
+
+
+def run(cfg: CalibrateConfig, log=print) -> dict:
+    """Run one calibration job; writes result.json, parameters.csv, residuals.csv and a figure to cfg.out."""
+    from kinecal.models import load_robot
+
+    t_start = time.perf_counter()
+    for plug in cfg.plugin:
+        load_plugin(plug)
+    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers)
+    train, hold, truth = load_data(cfg, chain, log)
+    kind = train.kind
+    cal = Calibrator(chain, kind, cfg, log)
+    sim_sig = None if cfg.data else (max(cfg.noise_mm * 1e-3, 1e-6), max(cfg.noise_deg * D2R, 1e-7))
+    mode = _prior_mode(cfg)
+
+    def prior_for(rows, sig):
+        if mode == "given":
+            # sd on lengths [m] and angles [rad]; one flag alone sets both (1 mm <-> 1 mrad)
+            sm = cfg.prior_mm * 1e-3 if cfg.prior_mm is not None else np.radians(cfg.prior_deg)
+            sr = np.radians(cfg.prior_deg) if cfg.prior_deg is not None else cfg.prior_mm * 1e-3
+            return (float(sm), float(sr)), None
+        if mode == "auto":
+            if sig is None:
+                sig = cal.frames_and_noise(rows)[1]
+            s, scores = cal.choose_prior(rows, sig)
+            return s, scores
+        return None, None
+
+    log(f"kinecal calibrate: {chain!r}, {len(train)} training rows"
+        + (f", {len(hold)} held-out" if hold is not None else "") + f", {kind} data, prior: {mode}")
+    prior_s, prior_scores = prior_for(train, sim_sig)
+    fr, res, sig = cal.fit(train, prior_s, sim_sig)
+    for w in res.warnings:
+        log("warning: " + w)
+    metrics = {"train": rms_metrics(*errors(chain, res.x, train)),
+               "train_frames_only": rms_metrics(*errors(chain, fr.x, train))}
+    if hold is not None:
+        metrics["nominal"] = rms_metrics(*errors(chain, fr.x, hold))
+        metrics["holdout"] = rms_metrics(*errors(chain, res.x, hold))
+    else:
+        metrics["nominal"], metrics["holdout"] = None, None
+    cv = None
+    if cfg.cv:
+        cv = cross_validate(cal, train, cfg.cv, mode, sim_sig, prior_for, log)
+        metrics["cv"] = {"frames_only": cv["frames_only"], "calibrated": cv["calibrated"]}
+    else:
+        metrics["cv"] = None
+    total_s = time.perf_counter() - t_start
+    summary = {
+        "problem": "open_chain_ls", "robot": cfg.robot, "model": cfg.model, "measure": cfg.measure,
+        "base_frame": chain.skeleton.base_frame, "tool_frame": chain.skeleton.tool_frame,
+        "success": bool(res.success and fr.success), "status": res.status, "iterations": res.iterations,
+        "build_s": res.build_s, "solve_s": res.solve_s, "total_s": total_s,
+        "n_poses_train": len(train), "n_poses_holdout": 0 if hold is None else len(hold),
+        "n_params": len(res.names), "n_params_free": int(res.free.sum()), "rank": res.rank,
+        "unidentifiable": list(res.unidentifiable), "fixed_by_diagnostic": list(res.fixed_by_diagnostic),
+        "prior": {"mode": mode, **_prior_json(prior_s),
+                  "cv_scores": None if prior_scores is None else {str(k): v for k, v in prior_scores.items()}},
+        "noise_estimate": {"pos_mm": sig[0] * 1e3, "rot_deg": float(np.degrees(sig[1])) if kind == "pose" else None},
+        "metrics": metrics, "warnings": list(res.warnings),
+        "parameters": [{"name": n, "unit": u, "nominal": float(nom), "estimate": float(e),
+                        "std": None if not np.isfinite(s) else float(s),
+                        **({"truth": float(truth[k])} if truth is not None else {})}
+                       for k, (n, u, nom, e, s) in enumerate(zip(res.names, res.units, chain.params.nominal, res.x,
+                                                                  res.std))],
+        "cv_folds": None if cv is None else cv["folds"],
+    }
+    if not summary["success"]:
+        raise SolveFailed(f"the solve did not converge ({res.status}); nothing written as a result", summary)
+    write_outputs(cfg, chain, summary, res, fr, train, hold, cv)
+    print_table(summary, log)
+    return summary
+
+
+def _prior_json(s):
+    if s is None:
+        return {"sd_mm": None, "sd_deg": None}
+    sm, sr = s if isinstance(s, tuple) else (s * 1e-3, s * 1e-3)
+    return {"sd_mm": sm * 1e3, "sd_deg": float(np.degrees(sr))}
+
+
+class SolveFailed(RuntimeError):
+    def __init__(self, msg, summary=None):
+        super().__init__(msg)
+        self.summary = summary
+
+
+def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
+    """K-fold CV, row i in fold i mod K; every fold's choices (prior width included) from its training rows."""
+    n = len(rows)
+    if k < 2 or k > n:
+        from kinecal.problems import DataError
+
+        raise DataError(f"--cv {k}: need 2 <= K <= {n} (the number of rows)")
+    idx = np.arange(n)
+    pos_f, rot_f, pos_c, rot_c, folds = [], [], [], [], []
+    for f in range(k):
+        tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
+        s, _ = prior_for(tr, sim_sig)
+        fr, res, _ = cal.fit(tr, s, sim_sig)
+        p1, r1 = errors(cal.chain, fr.x, va)
+        p2, r2 = errors(cal.chain, res.x, va)
+        pos_f.append(p1), rot_f.append(r1), pos_c.append(p2), rot_c.append(r2)
+        folds.append({"fold": f, "rows": [int(i) for i in idx[idx % k == f]], "prior": _prior_json(s),
+                      "frames_only": rms_metrics(p1, r1), "calibrated": rms_metrics(p2, r2),
+                      "success": bool(res.success and fr.success)})
+        log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
+            f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {s})")
+    cat = np.concatenate
+    return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
+            "folds": folds, "per_row_pos_mm": (cat(pos_c) * 1e3).tolist()}
+
+
+def load_plugin(path):
+    """Import a user's Python file (it registers models or problems as a side effect)."""
+    import importlib.util
+
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"plugin file not found: {path}")
+    name = "kinecal_plugin_" + os.path.splitext(os.path.basename(path))[0]
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def write_outputs(cfg, chain, summary, res, fr, train, hold, cv):
+    import pandas as pd
+
+    os.makedirs(cfg.out, exist_ok=True)
+    with open(os.path.join(cfg.out, "result.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    pd.DataFrame(summary["parameters"]).to_csv(os.path.join(cfg.out, "parameters.csv"), index=False)
+    sets = [("train", train)] + ([("holdout", hold)] if hold is not None else [])
+    tabs = []
+    for name, rows in sets:
+        p0, r0 = errors(chain, fr.x, rows)
+        p1, r1 = errors(chain, res.x, rows)
+        K = len(p0) // len(rows)
+        tabs.append(pd.DataFrame({"set": name, "row": np.repeat(rows.index, K),
+                                  "marker": np.tile(chain.markers, len(rows)) if K > 1 else chain.markers[0],
+                                  "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
+                                  "rot_deg_frames_only": np.repeat(np.degrees(r0), 1) if K == 1 else np.nan,
+                                  "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.nan}))
+    df = pd.concat(tabs, ignore_index=True)
+    df.to_csv(os.path.join(cfg.out, "residuals.csv"), index=False)
+    from .style import residual_figure
+
+    residual_figure(df, os.path.join(cfg.out, "residuals"),
+                    f"{summary['robot']} ({summary['model']} model, {summary['measure']} data): "
+                    f"per-row error before/after calibration")
+
+
+def print_table(s, log=print):
+    m = s["metrics"]
+    rot = s["measure"] == "pose"
+    log(f"{'':24s}{'pos RMS [mm]':>14s}" + (f"{'rot RMS [deg]':>15s}" if rot else ""))
+
+    def line(label, d):
+        if d is None:
+            return
+        log(f"{label:24s}{d['pos_rms_mm']:14.4f}" + (f"{d['rot_rms_deg']:15.5f}" if rot and d['rot_rms_deg'] is not None else ""))
+
+    line("nominal (held-out)", m["nominal"])
+    line("frames only (train)", m["train_frames_only"])
+    line("calibrated (train)", m["train"])
+    line("calibrated (held-out)", m["holdout"])
+    if m["cv"]:
+        line("cv frames only", m["cv"]["frames_only"])
+        line("cv calibrated", m["cv"]["calibrated"])
+    log(f"parameters: {s['n_params']} ({s['n_params_free']} free, rank {s['rank']}); "
+        f"build {s['build_s']:.2f} s, solve {s['solve_s']:.3f} s, total {s['total_s']:.2f} s")

@@ -1,0 +1,44 @@
+"""One figure style for every study: headless, labelled axes with units, PNG and PDF side by side."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as p
+
+    p.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9,
+                       "axes.titlesize": 9, "legend.fontsize": 8})
+    return p
+
+
+def save(fig, stem):
+    """Write stem.png and stem.pdf; returns the two paths."""
+    fig.tight_layout()
+    fig.savefig(stem + ".png")
+    fig.savefig(stem + ".pdf")
+    import matplotlib.pyplot as p
+
+    p.close(fig)
+    return [stem + ".png", stem + ".pdf"]
+
+
+def residual_figure(df, stem, title):
+    """Per-row position (and rotation) errors, frames only vs calibrated, training and held-out rows."""
+    p = plt()
+    has_rot = df["rot_deg_calibrated"].notna().any()
+    fig, axes = p.subplots(1, 2 if has_rot else 1, figsize=(9 if has_rot else 5.5, 3.4), squeeze=False)
+    for ax, (q, unit) in zip(axes[0], [("pos", "mm"), ("rot", "deg")][: 2 if has_rot else 1]):
+        x = np.arange(len(df))
+        ax.bar(x - 0.2, df[f"{q}_{unit}_frames_only"], 0.4, label="frames only", color="#bbbbbb")
+        ax.bar(x + 0.2, df[f"{q}_{unit}_calibrated"], 0.4, label="calibrated", color="#1f77b4")
+        if (df["set"] == "holdout").any():
+            ax.axvline(np.flatnonzero(df["set"] == "holdout")[0] - 0.5, color="k", lw=0.8, ls="--")
+        ax.set_xlabel("measurement row (train | held-out)")
+        ax.set_ylabel(f"{'position' if q == 'pos' else 'rotation'} error [{unit}]")
+        ax.legend()
+    fig.suptitle(title)
+    return save(fig, stem)
