@@ -68,13 +68,21 @@ def residual_names(kind, markers):
     return tuple(f"{c}{m}" for m in markers for c in "xyz")
 
 
+_ABSENT_CACHE: dict = {}
+
+
 def structurally_absent(chain, kind) -> list[str]:
     """Parameters that the residual does not depend on at all (e.g. tool rotation for position data)."""
     f = residual_function(chain, kind)
+    hit = _ABSENT_CACHE.get(id(f))
+    if hit is not None and hit[0] is f:
+        return list(hit[1])
     x = ca.SX.sym("x", len(chain.params))
     r = f(x, ca.SX.sym("q", chain.n_joints), ca.SX.sym("y", f.size1_in(2)), ca.SX.sym("w", f.size1_in(3)))
     J = ca.jacobian(r, x)
-    return [n for k, n in enumerate(chain.params.names) if J[:, k].nnz() == 0]
+    out = [n for k, n in enumerate(chain.params.names) if J[:, k].nnz() == 0]
+    _ABSENT_CACHE[id(f)] = (f, out)
+    return out
 
 
 def weights(rows: Rows, opts: OpenChainOptions) -> np.ndarray:
