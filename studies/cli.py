@@ -14,7 +14,6 @@ import sys
 STUDIES = {
     "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
     "bench_open_chain": "build and solve times against scipy least_squares at 100, 1000, 10000 poses",
-    "real_data": "both real data sets (UR10, TIAGo): frames only, plain LS, priors; cross-validated",
 }
 
 
