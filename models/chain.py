@@ -6,6 +6,12 @@ where Base and Tool are placement transforms Trans(x, y, z) RPY(rx, ry, rz) (unk
 flange-to-measured-frame transforms, estimated with the kinematics) and F is the structure's forward kinematics
 from the chain's base frame to its tool (flange) frame. Further measured points of the same rigid body (markers
 2, 3, ...) have blocks ``tool2.*``, ``tool3.*``. The symbolic forward kinematics is a CasADi Function built once.
+
+Joint compliance under gravity (optional, chains from pinocchio models with inertias): for each compliant joint
+i, the joint actually sits at q_i + k_i tau_i(q), where tau_i is the gravity torque [N m] (force [N] for a
+prismatic joint) of the nominal model at the commanded q (pinocchio's generalized gravity) and k_i the compliance
+``<joint>.k`` [rad/(N m) or m/N]. tau is a per-row input computed once from the data, so the NLP stays a least
+squares in the parameters.
 """
 from __future__ import annotations
 
@@ -13,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from . import transforms as tf
-from .params import ParamVector
+from .params import Param, ParamVector
 from .skeleton import Skeleton
 from .structures import get_model, placement_params, placement_transform
 
@@ -26,7 +32,7 @@ class Chain:
     """A serial chain ready to calibrate. ``params`` is the full named vector; ``fk(q, p)`` evaluates it."""
 
     def __init__(self, skeleton: Skeleton, model: str = "placement", markers=(1,), base_nominal=None,
-                 tool_nominal=None, name: str = ""):
+                 tool_nominal=None, name: str = "", pin_model=None, compliance=()):
         self.skeleton = skeleton
         self.model = model
         self.name = name or skeleton.source
@@ -36,6 +42,17 @@ class Chain:
         self.structure = get_model(model)(skeleton)
         params = placement_params("base", base_nominal if base_nominal is not None else np.zeros(6))
         params += list(self.structure.params)
+        self.pin_model = pin_model
+        names = skeleton.joint_names
+        for j in compliance:
+            if j not in names:
+                raise ValueError(f"compliance: '{j}' is not a joint of the chain ({', '.join(names)})")
+        if compliance and pin_model is None:
+            raise ValueError("joint compliance needs a chain built from a pinocchio model (URDF or robot name)")
+        self.compliant = tuple(names.index(j) for j in names if j in compliance)
+        for i in self.compliant:
+            jt = skeleton.joints[i]
+            params.append(Param(f"{jt.name}.k", 0.0, "rad/(N m)" if jt.kind == "R" else "m/N"))
         for k, m in enumerate(self.markers):
             nom = tool_nominal if (k == 0 and tool_nominal is not None) else np.zeros(6)
             params += placement_params(marker_block(m), nom)
@@ -43,19 +60,31 @@ class Chain:
         self._build()
 
     # -- symbolic ----------------------------------------------------------------------------------
+    @property
+    def n_inputs(self) -> int:
+        """Per-row inputs of the symbolic kinematics: the joints, then one gravity torque per compliant joint."""
+        return self.n_joints + len(self.compliant)
+
     def symbolic_fk(self, q, p, marker: int | None = None):
-        """T_world_marker as an expression of the symbols (or values) q (n) and p (len(params))."""
+        """T_world_marker as an expression of the symbols (or values) q (n_inputs: joints, then gravity torques
+        of the compliant joints) and p (len(params))."""
         idx = {n: i for i, n in enumerate(self.params.names)}
 
         def P(name):
             return p[idx[name]]
+
+        if self.compliant:
+            qe = [q[i] for i in range(self.n_joints)]
+            for c, i in enumerate(self.compliant):
+                qe[i] = qe[i] + P(self.skeleton.joints[i].name + ".k") * q[self.n_joints + c]
+            q = qe
 
         m = self.markers[0] if marker is None else marker
         T = tf.mul(placement_transform(P, "base"), self.structure.fk(q, P), placement_transform(P, marker_block(m)))
         return T
 
     def _build(self):
-        q = ca.SX.sym("q", self.n_joints)
+        q = ca.SX.sym("q", self.n_inputs)
         p = ca.SX.sym("p", len(self.params))
         self._fk = ca.Function("fk", [q, p], [self.symbolic_fk(q, p)], ["q", "p"], ["T"])
         pts = [self.symbolic_fk(q, p, m)[:3, 3] for m in self.markers]
@@ -77,23 +106,46 @@ class Chain:
             return self.params.vector(p)
         return p
 
+    def gravity_torques(self, Q) -> np.ndarray:
+        """Gravity torques [N m] (forces [N]) of the compliant joints at each row of Q (N x n), nominal model."""
+        Q = np.atleast_2d(np.asarray(Q, float))
+        if not self.compliant:
+            return np.zeros((len(Q), 0))
+        import pinocchio as pin
+
+        from .robots import pinocchio_configuration
+
+        pm = self.pin_model
+        d = pm.createData()
+        out = np.zeros((len(Q), len(self.compliant)))
+        for r, q in enumerate(Q):
+            g = pin.computeGeneralizedGravity(pm, d, pinocchio_configuration(pm, self, q))
+            for c, i in enumerate(self.compliant):
+                out[r, c] = g[pm.joints[self.skeleton.joints[i].pin_index].idx_v]
+        return out
+
+    def inputs(self, Q) -> np.ndarray:
+        """Per-row inputs of the symbolic kinematics: Q with the gravity torques appended (N x n_inputs)."""
+        Q = np.atleast_2d(np.asarray(Q, float))
+        return np.hstack([Q, self.gravity_torques(Q)]) if self.compliant else Q
+
     def fk(self, q, p=None):
         """T_world_marker1 (4x4 numpy array for numeric input, CasADi expression for symbolic)."""
         p = self._p(p)
         if tf.is_symbolic(q, p):
             return self._fk(q, p)
-        return np.asarray(self._fk(np.asarray(q, float), np.asarray(p, float)))
+        return np.asarray(self._fk(self.inputs(q)[0], np.asarray(p, float)))
 
     def fk_many(self, Q, p=None) -> np.ndarray:
         """Poses for each row of Q (N x n): array N x 4 x 4."""
-        Q = np.atleast_2d(np.asarray(Q, float))
+        Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
         out = np.asarray(self._fk.map(len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
         return out.reshape(4, len(Q), 4).transpose(1, 0, 2)
 
     def points_many(self, Q, p=None) -> np.ndarray:
         """Marker positions for each row of Q: array N x K x 3 (K markers)."""
-        Q = np.atleast_2d(np.asarray(Q, float))
+        Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
         K = len(self.markers)
         out = np.asarray(self._points.map(len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
@@ -103,7 +155,8 @@ class Chain:
         """The same robot with another model structure (frames and markers kept)."""
         b = [self.params[f"base.{c}"].nominal for c in ("x", "y", "z", "rx", "ry", "rz")]
         t = [self.params[f"{marker_block(self.markers[0])}.{c}"].nominal for c in ("x", "y", "z", "rx", "ry", "rz")]
-        return Chain(self.skeleton, model, self.markers, b, t, self.name)
+        return Chain(self.skeleton, model, self.markers, b, t, self.name, self.pin_model,
+                     [self.skeleton.joints[i].name for i in self.compliant])
 
     def __repr__(self):
         return (f"Chain({self.name!r}, {self.skeleton.base_frame} -> {self.skeleton.tool_frame}, "

@@ -12,6 +12,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 
+UNITS = ("m", "rad", "1", "rad/(N m)", "m/N")
+
+
 class ParameterError(ValueError):
     """A parameter name, value or selection that does not fit the model."""
 
@@ -33,8 +36,8 @@ class ParamVector:
         for p in params:
             if p.name in seen:
                 raise ParameterError(f"duplicate parameter name '{p.name}'")
-            if p.unit not in ("m", "rad", "1"):
-                raise ParameterError(f"parameter '{p.name}' has unit '{p.unit}'; expected m, rad or 1")
+            if p.unit not in UNITS:
+                raise ParameterError(f"parameter '{p.name}' has unit '{p.unit}'; expected one of {', '.join(UNITS)}")
             seen.add(p.name)
         self._params = params
         self._index = {p.name: i for i, p in enumerate(params)}

@@ -114,9 +114,11 @@ def load_pinocchio_model(spec):
 
 
 def load_robot(spec: str = "ur5", base_frame: str | None = None, tool_frame: str | None = None,
-               model: str = "placement", markers=(1,)) -> Chain:
+               model: str = "placement", markers=(1,), compliance=()) -> Chain:
     """A Chain for `spec` (see the module docstring)."""
     spec = str(spec)
+    if compliance and (spec in BUILTIN_DH or spec.endswith(".csv")):
+        raise ChainError("joint compliance needs a URDF or robot model with inertias, not a DH table")
     if spec in BUILTIN_DH:
         return _dh_chain(BUILTIN_DH[spec], spec, model, markers)
     if spec.endswith(".csv"):
@@ -131,7 +133,7 @@ def load_robot(spec: str = "ur5", base_frame: str | None = None, tool_frame: str
     if tool_frame is None:
         tool_frame = dt or pm.frames[len(pm.frames) - 1].name
     sk = skeleton_from_pinocchio(pm, base_frame, tool_frame, source=name)
-    return Chain(sk, model, markers, name=name)
+    return Chain(sk, model, markers, name=name, pin_model=pm, compliance=tuple(compliance))
 
 
 def pinocchio_configuration(pm, chain: Chain, q):

@@ -25,8 +25,8 @@ from .spec import NlpSpec
 class OpenChainOptions:
     free: tuple | str | None = None  # names or globs to free (default: every parameter)
     fix: tuple | str | None = None  # names or globs to fix
-    sigma_pos_m: float = 1e-3  # measurement sd of a position component [m]
-    sigma_rot_rad: float = 1e-3  # measurement sd of a rotation component [rad]
+    sigma_pos_m: float | tuple = 1e-3  # measurement sd of a position component [m] (or one per x, y, z)
+    sigma_rot_rad: float | tuple = 1e-3  # ... of a rotation component [rad] (or one per axis of the measured frame)
     length_m: float | None = None  # normalising length l (002 eq 28): overrides the two sigmas' ratio
     prior_sd_m: float | None = None  # Gaussian prior on the structure's length parameters [m]
     prior_sd_rad: float | None = None  # and on its angle parameters [rad]
@@ -43,7 +43,7 @@ def residual_function(chain, kind: str) -> ca.Function:
     hit = _RESIDUAL_CACHE.get(key)
     if hit is not None and hit[0] is chain:
         return hit[1]
-    n, npar, K = chain.n_joints, len(chain.params), len(chain.markers)
+    n, npar, K = chain.n_inputs, len(chain.params), len(chain.markers)
     x = ca.SX.sym("x", npar)
     q = ca.SX.sym("q", n)
     if kind == "pose":
@@ -78,7 +78,7 @@ def structurally_absent(chain, kind) -> list[str]:
     if hit is not None and hit[0] is f:
         return list(hit[1])
     x = ca.SX.sym("x", len(chain.params))
-    r = f(x, ca.SX.sym("q", chain.n_joints), ca.SX.sym("y", f.size1_in(2)), ca.SX.sym("w", f.size1_in(3)))
+    r = f(x, ca.SX.sym("q", chain.n_inputs), ca.SX.sym("y", f.size1_in(2)), ca.SX.sym("w", f.size1_in(3)))
     J = ca.jacobian(r, x)
     out = [n for k, n in enumerate(chain.params.names) if J[:, k].nnz() == 0]
     _ABSENT_CACHE[id(f)] = (f, out)
@@ -90,7 +90,8 @@ def weights(rows: Rows, opts: OpenChainOptions) -> np.ndarray:
         if opts.length_m is not None:
             base = np.array([1, 1, 1, opts.length_m, opts.length_m, opts.length_m]) / opts.length_m
         else:
-            base = np.array([1 / opts.sigma_pos_m] * 3 + [1 / opts.sigma_rot_rad] * 3)
+            base = np.concatenate([1 / np.broadcast_to(np.asarray(opts.sigma_pos_m, float), 3),
+                                   1 / np.broadcast_to(np.asarray(opts.sigma_rot_rad, float), 3)])
     else:
         base = np.full(rows.mask.shape[1], 1 / (opts.length_m or opts.sigma_pos_m))
     return rows.mask * base
@@ -127,7 +128,7 @@ def open_chain_ls(chain, rows: Rows, options: OpenChainOptions | None = None) ->
         x0=x0,
         free=free,
         residual=residual_function(chain, rows.kind),
-        rows={"q": rows.q, "y": rows.y, "w": weights(rows, opts)},
+        rows={"q": chain.inputs(rows.q), "y": rows.y, "w": weights(rows, opts)},
         residual_names=residual_names(rows.kind, chain.markers),
         prior_mean=None if sd is None else pv.nominal,
         prior_sd=sd,

@@ -126,6 +126,19 @@ class LeastSquaresEvaluator:
         self._last_x, self._last = x.copy(), (f, g, H)
         return self._last
 
+    def jacobian_r(self, x) -> np.ndarray:
+        """The triangular factor R (nx x nx) of the stacked Jacobian J = Q R, by QR of each chunk's Jacobian and
+        a final QR of the stacked factors: J'J = R'R, and rank, column norms and base-parameter selection are
+        the same on R as on J, at a memory cost independent of the number of rows."""
+        x = np.asarray(x, float).ravel()
+        F = self._map("rj", self._C)
+        Rs = []
+        for Q, Y, W in self._data:
+            _, J = F(x, Q, Y, W)
+            Jc = np.asarray(J).reshape(self.nr, self._C, self.nx).transpose(1, 0, 2).reshape(-1, self.nx)
+            Rs.append(np.linalg.qr(Jc, mode="r"))
+        return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
+
     def residuals_and_jacobian(self, x):
         """Residuals (N x nr) and the stacked Jacobian (N*nr x nx), rows in data order."""
         x = np.asarray(x, float).ravel()

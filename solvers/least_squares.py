@@ -162,7 +162,8 @@ class LeastSquaresSolver:
         """(free mask to use, Identifiability of the free columns, warnings) at the initial guess."""
         from .diagnostics import DEFAULT_PREFERENCE
 
-        _, J = self.jacobian(spec)
+        self._load(spec)
+        J = self.evaluator.jacobian_r(spec.x0)  # R of J = QR: same rank and base set, n x n whatever the rows
         free = np.asarray(spec.free, bool)
         names = [n for n, f in zip(spec.x_names, free) if f]
         ident = identifiability(J[:, free], names, tol=tol, preference=preference or DEFAULT_PREFERENCE)
@@ -220,7 +221,11 @@ class LeastSquaresSolver:
             x = ca.MX.sym("x", n)
             p = ca.MX.sym("p", 0, 1)
             nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
-            S = ca.nlpsol("kc_ls", "ipopt", nlp, self.ipopt_options)
+            opts = dict(self.ipopt_options)
+            # f is a sum over rows: scaled by 1/rows, Ipopt's tolerances hold per row, and the rounding noise of a
+            # sum over 10^4 rows no longer keeps it iterating past the solution
+            opts.setdefault("ipopt.obj_scaling_factor", 1.0 / max(1, spec.n_rows))
+            S = ca.nlpsol("kc_ls", "ipopt", nlp, opts)
             build = time.perf_counter() - tb
             t0 = time.perf_counter()
             sol = S(x0=z0)

@@ -102,12 +102,21 @@ class Calibrator:
         return self.solver(spec).solve(spec, backend=backend or self.cfg.backend)
 
     def noise_levels(self, res, rows):
-        """sd of a position and of a rotation component from a fit's residuals (dof-corrected)."""
-        pos, rot = errors(self.chain, res.x, rows)
+        """Noise sd from a fit's residuals (dof-corrected): one for the position components [m] and, for pose
+        data, one per rotation axis of the measured frame [rad] (a camera sees rotation about its optical axis
+        better than about the other two: weighting each axis by its own noise level helped on the UR10 data)."""
+        from kinecal.models import transforms as tf
+
         dof = max(1.0 - res.free.sum() / max(1, rows.mask.sum()), 0.2)
-        sm = float(np.sqrt(np.mean(pos ** 2) / 3 / dof))
-        sr = float(np.sqrt(np.nanmean(rot ** 2) / 3 / dof)) if rows.kind == "pose" else 1.0
-        return max(sm, 1e-6), max(sr, 1e-7)
+        pos, _ = errors(self.chain, res.x, rows)
+        sm = max(float(np.sqrt(np.mean(pos ** 2) / 3 / dof)), 1e-6)
+        if rows.kind != "pose":
+            return sm, 1.0
+        T = self.chain.fk_many(rows.q, res.x)
+        Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
+        rv = np.array([tf.rotation_log(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
+        sr = np.maximum(np.sqrt(np.mean(rv ** 2, axis=0) / dof), 1e-7)
+        return sm, tuple(float(v) for v in sr)
 
     def frames_and_noise(self, rows, sig=None, backend=None):
         """Frames-only fit and the noise levels (estimated from its residuals when `sig` is None)."""
@@ -143,7 +152,7 @@ class Calibrator:
             for s in PRIOR_GRID:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
                 _, res, _ = self.fit(tr, s, frames=frames, backend="gn", check=False)
                 pos, rot = errors(self.chain, res.x, va)
-                scores[s] += np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / sig[1] ** 2
+                scores[s] += np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / np.mean(np.square(sig[1]))
                                                                if rows.kind == "pose" else 0)
         best = min(scores, key=scores.get)
         return best, scores
@@ -240,7 +249,8 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
         "unidentifiable": list(res.unidentifiable), "fixed_by_diagnostic": list(res.fixed_by_diagnostic),
         "prior": {"mode": mode, **_prior_json(prior_s),
                   "cv_scores": None if prior_scores is None else {str(k): v for k, v in prior_scores.items()}},
-        "noise_estimate": {"pos_mm": sig[0] * 1e3, "rot_deg": float(np.degrees(sig[1])) if kind == "pose" else None},
+        "noise_estimate": {"pos_mm": sig[0] * 1e3,
+                           "rot_deg_per_axis": np.degrees(np.broadcast_to(sig[1], 3)).tolist() if kind == "pose" else None},
         "metrics": metrics, "warnings": list(res.warnings),
         "parameters": [{"name": n, "unit": u, "nominal": float(nom), "estimate": float(e),
                         "std": None if not np.isfinite(s) else float(s),

@@ -22,7 +22,7 @@ def test_tiago_beats_frames_only_and_figaroh(tmp_path):
     assert cv["calibrated"]["pos_rms_mm"] < 3.99  # FIGAROH's best on these folds
 
 
-def test_ur10_calibrates_better_than_frames_only(tmp_path):
+def test_ur10_beats_frames_only_and_figaroh(tmp_path):
     r = _run(tmp_path, ["--robot", f"{REAL}/ur10/ur10_robot.urdf", "--data", f"{REAL}/ur10/ur10_handeye_23.csv",
                         "--base-frame", "universe", "--tool-frame", "wrist_3_link", "--measure", "pose"])
     cv = r["metrics"]["cv"]
@@ -30,4 +30,4 @@ def test_ur10_calibrates_better_than_frames_only(tmp_path):
     assert cv["calibrated"]["rot_rms_deg"] < cv["frames_only"]["rot_rms_deg"]
     # frames only matches FIGAROH's frames-only fit (4.49 mm / 0.573 deg) or better
     assert cv["frames_only"]["pos_rms_mm"] < 4.5 and cv["frames_only"]["rot_rms_deg"] < 0.6
-    assert cv["calibrated"]["pos_rms_mm"] < 4.35  # within 4% of FIGAROH's 4.20 (kinecal measured 4.27)
+    assert cv["calibrated"]["pos_rms_mm"] < 4.20 and cv["calibrated"]["rot_rms_deg"] < 0.433  # FIGAROH's best

@@ -1,0 +1,202 @@
+"""Benchmark: open-chain pose calibration of a UR5 (placement model, 48 parameters) with 100 / 1000 / 10000 poses.
+
+Compared on the same compiled residual and Jacobian, the same data and the same free set (identifiability checked
+once, untimed, then ``check=False``):
+  * kinecal: Ipopt with the Gauss-Newton Hessian from the chunked evaluator (default backend);
+  * scipy:   ``scipy.optimize.least_squares(method="lm")`` on the stacked residuals / Jacobian;
+  * gn:      the plain damped Gauss-Newton loop on (f, J'r, J'J).
+Times are best of k repeats of ``res.solve_s`` (solve only). Build = ``LeastSquaresSolver(spec)`` (code generation +
+gcc, or loading the cached shared library): "cold" once per run with an empty $KINECAL_CACHE and no in-memory cache,
+"warm" per N with the disk cache filled and the in-memory cache cleared. Total = spec + warm build + identifiability
+check + kinecal solve. Peak memory: tracemalloc peak of Python/numpy allocations during one extra (untimed) kinecal
+solve, and the process max RSS at the end of each N.
+
+    python -m kinecal.studies.bench_open_chain     # writes kinecal-out/bench_open_chain/{summary.json,bench.csv,bench.png,bench.pdf}
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import tempfile
+import time
+import tracemalloc
+
+import numpy as np
+
+SIGMA_POS_M = 2e-5
+SIGMA_ROT_RAD = np.radians(0.002)
+AGREE_TOL = 1e-6  # max |x_kinecal - x_scipy| over all parameters [m or rad]
+
+
+def _problem(chain, N, seed):
+    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+
+    rng = np.random.default_rng(seed)
+    Q = simulate.random_configurations(chain, N, rng)
+    truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(chain, Q, truth, "pose", SIGMA_POS_M, SIGMA_ROT_RAD, rng)
+    t0 = time.perf_counter()
+    spec = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=SIGMA_POS_M, sigma_rot_rad=SIGMA_ROT_RAD))
+    return spec, truth, time.perf_counter() - t0
+
+
+def _build(spec):
+    from kinecal.solvers import LeastSquaresSolver
+    from kinecal.solvers import evaluator as _ev
+
+    _ev._COMPILED.clear()
+    t0 = time.perf_counter()
+    solver = LeastSquaresSolver(spec)
+    return solver, time.perf_counter() - t0
+
+
+def _best(solver, spec, backend, repeats):
+    """Best-of-`repeats` solve time; returns (best_s, last result, evaluator passes of the last solve)."""
+    best, res, passes = np.inf, None, 0
+    for _ in range(repeats):
+        n0 = solver.evaluator.n_evals
+        solver.evaluator._last_x = None  # no evaluation cached from a previous solve
+        res = solver.solve(spec, backend=backend, check=False)
+        passes = solver.evaluator.n_evals - n0
+        best = min(best, res.solve_s)
+    return best, res, passes
+
+
+def _peak_mb(solver, spec):
+    solver.evaluator._last_x = None
+    tracemalloc.start()
+    try:
+        solver.solve(spec, check=False)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return peak / 2 ** 20
+
+
+def _maxrss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+
+
+def _figure(df, out_dir):
+    from kinecal.studies.style import plt, save
+
+    fig = plt().figure(figsize=(6.5, 4.2))
+    ax = fig.add_subplot(111)
+    for col, label, m in [("kinecal_s", "kinecal (Ipopt, GN Hessian)", "o-"), ("scipy_s", "scipy least_squares (lm)", "s-"),
+                          ("gn_s", "plain Gauss-Newton", "^-"), ("build_warm_s", "build, warm cache", "x--"),
+                          ("total_s", "kinecal total (spec+build+check+solve)", "d:")]:
+        ax.loglog(df["poses"], df[col], m, label=label)
+    ax.axhline(df["build_cold_s"].dropna().iloc[0], color="k", lw=0.8, ls="--", label="build, cold cache (once)")
+    ax.set_xlabel("number of measured poses N [-]")
+    ax.set_ylabel("wall time [s]")
+    ax.set_title("UR5 placement model (48 params), pose calibration: time vs number of poses\n"
+                 "kinecal Ipopt vs scipy LM vs plain GN (same compiled residual/Jacobian, best of repeats)")
+    ax.legend()
+    return save(fig, os.path.join(out_dir, "bench"))
+
+
+def main(out_dir, quick=False):
+    import pandas as pd
+
+    from kinecal.models import load_robot
+
+    os.makedirs(out_dir, exist_ok=True)
+    Ns = (100, 1000) if quick else (100, 1000, 10000)
+    chain = load_robot("ur5", model="placement")
+
+    old_cache = os.environ.get("KINECAL_CACHE")
+    cold_dir = tempfile.mkdtemp(prefix="kinecal-bench-cache-")
+    os.environ["KINECAL_CACHE"] = cold_dir
+    rows, cold_s = [], None
+    try:
+        for N in Ns:
+            reps = 1 if quick else 3
+            spec, truth, spec_s = _problem(chain, N, seed=N)
+            if cold_s is None:  # empty disk cache, empty memory cache: generate C code and compile
+                _, cold_s = _build(spec)
+            solver, warm_s = _build(spec)  # disk cache hit, memory cache cleared
+            t0 = time.perf_counter()
+            free, _ident, _warns = solver.check_identifiability(spec)
+            check_s = time.perf_counter() - t0
+            spec2 = spec.with_free(free)
+
+            k_s, k_res, k_passes = _best(solver, spec2, "ipopt", reps)
+            g_s, g_res, g_passes = _best(solver, spec2, "gn", reps)
+            s_reps = reps if (N < 10000 or quick) else 2
+            s_s, s_res, _ = _best(solver, spec2, "scipy", s_reps)
+            peak = _peak_mb(solver, spec2)
+
+            dx = float(np.max(np.abs(k_res.x - s_res.x)))
+            fr = k_res.free
+            err_true = float(np.max(np.abs(k_res.x[fr] - truth[fr]))) if len(truth) == len(k_res.x) else float("nan")
+            rows.append(dict(
+                poses=N, n_free=int(free.sum()), kinecal_s=k_s, scipy_s=s_s, gn_s=g_s,
+                speedup_vs_scipy=s_s / k_s, build_cold_s=cold_s if N == Ns[0] else np.nan, build_warm_s=warm_s,
+                spec_s=spec_s, check_s=check_s, total_s=spec_s + warm_s + check_s + k_s,
+                kinecal_iter=k_res.iterations, scipy_nfev=s_res.iterations, gn_iter=g_res.iterations,
+                kinecal_passes=k_passes, gn_passes=g_passes,
+                kinecal_ok=k_res.success, scipy_ok=s_res.success, gn_ok=g_res.success,
+                kinecal_status=k_res.status, max_abs_dx_vs_scipy=dx,
+                max_abs_dx_gn_vs_scipy=float(np.max(np.abs(g_res.x - s_res.x))),
+                max_abs_err_vs_truth=err_true, peak_mem_mb=peak, maxrss_mb=_maxrss_mb(),
+                repeats=reps, scipy_repeats=s_reps))
+    finally:
+        if old_cache is None:
+            os.environ.pop("KINECAL_CACHE", None)
+        else:
+            os.environ["KINECAL_CACHE"] = old_cache
+
+    df = pd.DataFrame(rows)
+    df.to_csv(os.path.join(out_dir, "bench.csv"), index=False)
+    by = {int(r.poses): r for r in df.itertuples()}
+
+    def col(c):
+        return {str(N): float(getattr(by[N], c)) for N in Ns}
+
+    def ratio(c, a, b):
+        return float(getattr(by[b], c) / getattr(by[a], c))
+
+    growth = {}
+    for a, b in zip(Ns[:-1], Ns[1:]):
+        growth[f"solve_{a}_to_{b}"] = ratio("kinecal_s", a, b)
+        growth[f"build_{a}_to_{b}"] = ratio("build_warm_s", a, b)
+        growth[f"total_{a}_to_{b}"] = ratio("total_s", a, b)
+        growth[f"scipy_{a}_to_{b}"] = ratio("scipy_s", a, b)
+    big, (ga, gb) = Ns[-1], (Ns[-2], Ns[-1])
+    agree = bool(all(r.kinecal_ok and r.scipy_ok and r.max_abs_dx_vs_scipy <= AGREE_TOL for r in df.itertuples()))
+    summary = {
+        "poses": list(Ns), "quick": bool(quick),
+        "speedup_vs_scipy": col("speedup_vs_scipy"),
+        "build_s": {str(N): {"cold": float(cold_s) if N == Ns[0] else None, "warm": float(by[N].build_warm_s)} for N in Ns},
+        "build_cold_s": float(cold_s),
+        "solve_s": col("kinecal_s"), "scipy_s": col("scipy_s"), "gn_s": col("gn_s"), "total_s": col("total_s"),
+        "iterations": {str(N): {"kinecal": int(by[N].kinecal_iter), "scipy_nfev": int(by[N].scipy_nfev),
+                                "gn": int(by[N].gn_iter)} for N in Ns},
+        "peak_mem_mb": col("peak_mem_mb"), "maxrss_mb": col("maxrss_mb"),
+        "max_abs_dx_vs_scipy": col("max_abs_dx_vs_scipy"),
+        "growth": growth,
+        "targets": {
+            # in quick mode (no N=10000) the speedup and growth targets are evaluated at the largest N measured
+            "speedup_at_10000_ge_3": bool(by[big].speedup_vs_scipy >= 3),
+            "never_slower_at_100": bool(by[Ns[0]].kinecal_s <= by[Ns[0]].scipy_s),
+            "linear_growth_le_12x": bool(ratio("kinecal_s", ga, gb) <= 1.2 * gb / ga),
+            "evaluated_at": {"speedup": big, "growth": f"{ga}_to_{gb}"},
+        },
+        "estimates_agree": agree, "agree_tol": AGREE_TOL,
+        "all_succeeded": bool(df[["kinecal_ok", "scipy_ok", "gn_ok"]].all().all()),
+    }
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    _figure(df, out_dir)
+
+    show = df[["poses", "kinecal_s", "scipy_s", "gn_s", "speedup_vs_scipy", "build_warm_s", "total_s",
+               "kinecal_iter", "scipy_nfev", "gn_iter", "peak_mem_mb", "max_abs_dx_vs_scipy"]]
+    print(f"build cold (codegen + gcc, once): {cold_s:.2f} s")
+    print(show.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    print("targets:", summary["targets"], "| estimates agree:", agree)
+    return summary
+
+
+if __name__ == "__main__":
+    main("kinecal-out/bench_open_chain")
