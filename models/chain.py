@@ -20,7 +20,7 @@ import numpy as np
 
 from . import transforms as tf
 from .params import Param, ParamVector
-from .skeleton import Skeleton
+from .skeleton import ChainError, Skeleton
 from .structures import get_model, placement_params, placement_transform
 
 
@@ -46,9 +46,9 @@ class Chain:
         names = skeleton.joint_names
         for j in compliance:
             if j not in names:
-                raise ValueError(f"compliance: '{j}' is not a joint of the chain ({', '.join(names)})")
+                raise ChainError(f"compliance: '{j}' is not a joint of the chain ({', '.join(names)})")
         if compliance and pin_model is None:
-            raise ValueError("joint compliance needs a chain built from a pinocchio model (URDF or robot name)")
+            raise ChainError("joint compliance needs a chain built from a pinocchio model (URDF or robot name)")
         self.compliant = tuple(names.index(j) for j in names if j in compliance)
         for i in self.compliant:
             jt = skeleton.joints[i]

@@ -47,6 +47,7 @@ class CalibrateConfig:
     backend: str = "ipopt"
     out: str = os.path.join("kinecal-out", "calibrate")
     plugin: tuple = ()
+    compliance: tuple = ()  # joints with a gravity compliance parameter <joint>.k
 
 
 # -------------------------------------------------------------------------------------------------------------
@@ -199,7 +200,7 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
     t_start = time.perf_counter()
     for plug in cfg.plugin:
         load_plugin(plug)
-    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers)
+    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
     train, hold, truth = load_data(cfg, chain, log)
     kind = train.kind
     cal = Calibrator(chain, kind, cfg, log)
@@ -341,8 +342,8 @@ def write_outputs(cfg, chain, summary, res, fr, train, hold, cv):
     from .style import residual_figure
 
     residual_figure(df, os.path.join(cfg.out, "residuals"),
-                    f"{summary['robot']} ({summary['model']} model, {summary['measure']} data): "
-                    f"per-row error before/after calibration")
+                    f"{os.path.basename(summary['robot'])} ({summary['model']} model, {summary['measure']} data, "
+                    f"{len(train)} training rows): per-row error, frames only vs calibrated")
 
 
 def print_table(s, log=print):

@@ -47,6 +47,9 @@ def _parser():
                         "data), none = plain least squares (default for simulated data)")
     c.add_argument("--prior-mm", type=float, help="prior sd on lengths [mm] (sets the width, no CV)")
     c.add_argument("--prior-deg", type=float, help="prior sd on angles [deg]")
+    c.add_argument("--compliance", default="", help="joints that bend under gravity: adds <joint>.k [rad/(N m)], "
+                                                    "with gravity torques from the URDF inertias (e.g. "
+                                                    "shoulder_lift_joint,elbow_joint)")
     c.add_argument("--backend", default="ipopt", choices=["ipopt", "scipy", "gn"], help="solver back end [ipopt]")
     c.add_argument("--plugin", action="append", default=[], help="Python file registering models/problems")
     c.add_argument("--out", default=None, help="output directory [kinecal-out/calibrate]")
@@ -88,7 +91,7 @@ def main(argv=None) -> int:
                 noise_mm=args.noise_mm, noise_deg=args.noise_deg, seed=args.seed, cv=args.cv, free=args.free,
                 fix=args.fix, prior=args.prior, prior_mm=args.prior_mm, prior_deg=args.prior_deg,
                 backend=args.backend, out=args.out or os.path.join("kinecal-out", "calibrate"),
-                plugin=tuple(args.plugin))
+                plugin=tuple(args.plugin), compliance=tuple(j for j in args.compliance.split(",") if j))
             try:
                 run(cfg)
             except SolveFailed as e:

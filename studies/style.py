@@ -33,11 +33,13 @@ def residual_figure(df, stem, title):
     fig, axes = p.subplots(1, 2 if has_rot else 1, figsize=(9 if has_rot else 5.5, 3.4), squeeze=False)
     for ax, (q, unit) in zip(axes[0], [("pos", "mm"), ("rot", "deg")][: 2 if has_rot else 1]):
         x = np.arange(len(df))
-        ax.bar(x - 0.2, df[f"{q}_{unit}_frames_only"], 0.4, label="frames only", color="#bbbbbb")
-        ax.bar(x + 0.2, df[f"{q}_{unit}_calibrated"], 0.4, label="calibrated", color="#1f77b4")
+        # markers, not bars: a few hundred rows stay readable and cheap to draw
+        ax.plot(x, df[f"{q}_{unit}_frames_only"], "o", ms=3.5, label="frames only", color="#999999")
+        ax.plot(x, df[f"{q}_{unit}_calibrated"], "s", ms=3.5, label="calibrated", color="#1f77b4")
+        ax.set_ylim(bottom=0)
         if (df["set"] == "holdout").any():
             ax.axvline(np.flatnonzero(df["set"] == "holdout")[0] - 0.5, color="k", lw=0.8, ls="--")
-        ax.set_xlabel("measurement row (train | held-out)")
+        ax.set_xlabel("measurement row" + (" (training | held-out)" if (df["set"] == "holdout").any() else ""))
         ax.set_ylabel(f"{'position' if q == 'pos' else 'rotation'} error [{unit}]")
         ax.legend()
     fig.suptitle(title)

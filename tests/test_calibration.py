@@ -105,3 +105,27 @@ def test_map_covariance_is_the_posterior(rng):
     assert unseen
     # a redundant pair shares information, but the posterior sd can never exceed the prior sd
     assert np.all(res.std[res.free] <= 2e-3 * (1 + 1e-9))
+
+
+def test_joint_compliance_under_gravity_is_recovered(rng):
+    """A UR5 whose shoulder and elbow bend under their gravity torques: the compliance block finds k."""
+    chain = load_robot("ur5", compliance=("shoulder_lift_joint", "elbow_joint"))
+    assert chain.n_inputs == 8 and "elbow_joint.k" in chain.params
+    Q = simulate.random_configurations(chain, 40, rng)
+    tau = chain.gravity_torques(Q)
+    assert np.std(tau[:, 0]) > 10  # N m: the shoulder carries the arm
+    truth = chain.params.vector({"shoulder_lift_joint.k": 2e-5, "elbow_joint.k": -1e-5, "elbow_joint.z": 1e-3})
+    # the compliant robot is the plain one at q + k tau: the block's numeric twin
+    plain = load_robot("ur5")
+    p_plain = plain.params.vector({"elbow_joint.z": 1e-3})
+    Qd = Q.copy()
+    Qd[:, 1] += 2e-5 * tau[:, 0]
+    Qd[:, 2] += -1e-5 * tau[:, 1]
+    assert np.abs(chain.fk_many(Q, truth) - plain.fk_many(Qd, p_plain)).max() < 1e-13
+    rows = simulate.measure(chain, Q, truth, "pose", 0, 0, rng)
+    spec = open_chain_ls(chain, rows, OpenChainOptions(free="*.k,elbow_joint.z", sigma_pos_m=1e-4,
+                                                       sigma_rot_rad=1e-4))
+    res = LeastSquaresSolver(spec).solve(spec)
+    assert res.success
+    assert abs(res.estimates["shoulder_lift_joint.k"] - 2e-5) < 1e-12
+    assert abs(res.estimates["elbow_joint.k"] + 1e-5) < 1e-12

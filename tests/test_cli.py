@@ -115,3 +115,35 @@ def test_console_script_and_module_entry_points(tmp_path):
     r = subprocess.run([sys.executable, "-m", "kinecal.studies.cli", "calibrate", "--robot", "nosuchbot"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "unknown robot" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_dh_table_csv_robot(tmp_path, capsys):
+    from kinecal.models.robots import STANFORD_DH
+
+    pd.DataFrame(STANFORD_DH, columns=["joint", "type", "theta_deg", "d", "a", "alpha_deg"]).to_csv(
+        tmp_path / "stanford.csv", index=False)
+    code, out, err = run(["calibrate", "--robot", str(tmp_path / "stanford.csv"), "--model", "mdh", "--noise-mm", "0",
+                          "--noise-deg", "0", "--out", str(tmp_path / "o")], capsys)
+    assert code == 0, err
+    r = json.load(open(tmp_path / "o" / "result.json"))
+    assert r["rank"] == 4 * 5 + 2 * 1 + 6 and r["metrics"]["holdout"]["pos_rms_mm"] < 1e-6
+    bad = pd.DataFrame(STANFORD_DH, columns=["joint", "type", "theta_deg", "d", "a", "alpha_deg"])
+    bad.loc[2, "type"] = "X"
+    bad.to_csv(tmp_path / "bad.csv", index=False)
+    code, out, err = run(["calibrate", "--robot", str(tmp_path / "bad.csv")], capsys)
+    assert code == 2 and "row 3 (joint3): type must be R or P" in err
+
+
+def test_a_failed_solve_is_reported_not_dressed_up(rng):
+    from kinecal.models import load_robot
+    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+    from kinecal.solvers import LeastSquaresSolver, SolveError
+
+    chain = load_robot("ur5")
+    truth = simulate.perturbed_parameters(chain, 0.05, 0.2, rng)
+    rows = simulate.measure(chain, simulate.random_configurations(chain, 30, rng), truth, "pose")
+    spec = open_chain_ls(chain, rows, OpenChainOptions())
+    res = LeastSquaresSolver(spec, ipopt_options={"ipopt.max_iter": 1}).solve(spec)
+    assert not res.success and "Maximum_Iterations" in res.status
+    with pytest.raises(SolveError, match="did not converge"):
+        res.raise_on_failure()
