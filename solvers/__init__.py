@@ -2,7 +2,8 @@
 from .diagnostics import IdentifiabilityError, Identifiability, identifiability, null_space_combinations
 from .evaluator import LeastSquaresEvaluator, compiled
 from .least_squares import LeastSquaresSolver
+from .nlp import NlpSolver
 from .result import Result, SolveError
 
 __all__ = ["IdentifiabilityError", "Identifiability", "identifiability", "null_space_combinations",
-           "LeastSquaresEvaluator", "compiled", "LeastSquaresSolver", "Result", "SolveError"]
+           "LeastSquaresEvaluator", "compiled", "LeastSquaresSolver", "NlpSolver", "Result", "SolveError"]
