@@ -48,7 +48,15 @@ STANFORD_DH = [
     ("joint6", "R", 0.0, 0.263, 0.0, 0.0),
 ]
 
-BUILTIN_DH = {"puma7": PUMA7_DH, "stanford": STANFORD_DH}
+# 002 figs 10-12: "a three revolute joint manipulator" (its dimensions are not legible): a generic 3R arm
+# with no parallel or intersecting consecutive axes, so that no special case of sec 2.4 applies.
+ARM3R_DH = [
+    ("joint1", "R", 0.0, 0.4, 0.1, 90.0),
+    ("joint2", "R", 0.0, 0.05, 0.35, 45.0),
+    ("joint3", "R", 0.0, 0.03, 0.3, 0.0),
+]
+
+BUILTIN_DH = {"puma7": PUMA7_DH, "stanford": STANFORD_DH, "arm3r": ARM3R_DH}
 
 
 def _dh_chain(table, name, model, markers, limits=None):

@@ -90,5 +90,28 @@ def null_space_combinations(J, names, tol: float = 1e-8, max_terms: int = 6) -> 
         v = v / np.abs(v).max()
         terms = [(abs(c), c, names[i]) for i, c in enumerate(v) if abs(c) > 1e-6]
         terms.sort(reverse=True)
-        out.append(" ".join(f"{'+' if c > 0 else '-'} {abs(c):.3g}*{n}" for _, c, n in terms[:max_terms]).lstrip("+ "))
+        txt = " ".join(f"{'+' if c > 0 else '-'} {'' if abs(abs(c) - 1) < 1e-3 else f'{abs(c):.3g}*'}{n}"
+                       for _, c, n in terms[:max_terms])
+        out.append(txt[2:] if txt.startswith("+ ") else txt)
     return out
+
+
+def frozen_joints(Q, joint_names, min_range_rad: float = 1e-3) -> list[tuple[str, float]]:
+    """Joints whose range over the data is below `min_range_rad` (rad, or m for prismatic): 002 sec 2.4 - a joint
+    that is never moved loses the parameters just before it (they merge with the next link's)."""
+    Q = np.atleast_2d(np.asarray(Q, float))
+    rng = Q.max(axis=0) - Q.min(axis=0)
+    return [(n, float(r)) for n, r in zip(joint_names, rng) if r < min_range_rad]
+
+
+def confounded_with(J, names, target: str, identifiable=None, limit: int = 3) -> list[str]:
+    """The identifiable parameters that absorb `target`: its column of J written as a combination of theirs
+    (least squares on column-scaled J), the largest contributions first."""
+    J = np.asarray(J, float)
+    names = list(names)
+    norms = np.linalg.norm(J, axis=0)
+    Js = J / np.where(norms > 0, norms, 1.0)
+    base = [names.index(n) for n in (identifiable if identifiable is not None else names) if n != target]
+    c = np.linalg.lstsq(Js[:, base], Js[:, names.index(target)], rcond=None)[0]
+    order = np.argsort(-np.abs(c))
+    return [names[base[i]] for i in order[:limit] if abs(c[i]) > 1e-3]

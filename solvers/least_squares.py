@@ -180,7 +180,7 @@ class LeastSquaresSolver:
                 for n in ident.unidentifiable:
                     newfree[spec.x_names.index(n)] = False
                 warns.append(f"{len(ident.unidentifiable)} parameter(s) not identifiable from these data, fixed at "
-                             f"their initial values: {', '.join(ident.unidentifiable)}")
+                             f"their initial values: {_with_confounders(J[:, spec.free], names, ident)}")
                 free = newfree
         elif ident.unidentifiable:
             unprior = [n for n in ident.unidentifiable
@@ -189,7 +189,7 @@ class LeastSquaresSolver:
                 raise IdentifiabilityError(f"not identifiable from these data and without a prior: "
                                            f"{', '.join(unprior)}; fix them (--fix) or widen the prior to them")
             warns.append(f"{len(ident.unidentifiable)} parameter(s) set by their prior alone (the data do not "
-                         f"determine them): {', '.join(ident.unidentifiable)}")
+                         f"determine them): {_with_confounders(J[:, spec.free], names, ident)}")
         return free, ident, warns
 
     def _load(self, spec):
@@ -273,6 +273,20 @@ class LeastSquaresSolver:
                       std=std, covariance=cov, sigma2=sigma2, rank=ident.rank if ident else nfree,
                       unidentifiable=tuple(unid), fixed_by_diagnostic=fixed, warnings=tuple(warns),
                       residual_rms=comp, n_rows=spec.n_rows)
+
+
+def _with_confounders(J, names, ident, limit=3):
+    """'a (with b, c), d (unobserved)': each redundant parameter and what it is confounded with."""
+    from .diagnostics import confounded_with
+
+    out = []
+    for n in ident.unidentifiable:
+        if n in ident.zero_columns:
+            out.append(f"{n} (not seen by the data)")
+            continue
+        c = confounded_with(J, names, n, ident.identifiable, limit)
+        out.append(f"{n} (with {', '.join(c)})" if c else n)
+    return "; ".join(out)
 
 
 def _gauss_newton(prob, z0, max_iter=100, tol=1e-12):

@@ -13,6 +13,7 @@ import sys
 
 STUDIES = {
     "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
+    "model_study": "model structures x robots x measurements: rank against N = 4R + 2P + 6 (002 section 2.4)",
     "bench_open_chain": "build and solve times against scipy least_squares at 100, 1000, 10000 poses",
 }
 
@@ -53,6 +54,17 @@ def _parser():
     c.add_argument("--backend", default="ipopt", choices=["ipopt", "scipy", "gn"], help="solver back end [ipopt]")
     c.add_argument("--plugin", action="append", default=[], help="Python file registering models/problems")
     c.add_argument("--out", default=None, help="output directory [kinecal-out/calibrate]")
+    i = sub.add_parser("identify", help="identifiability table of one chain: rank, N = 4R + 2P + 6, redundant "
+                                        "parameters and what absorbs them")
+    i.add_argument("--robot", default="ur5")
+    i.add_argument("--base-frame")
+    i.add_argument("--tool-frame")
+    i.add_argument("--model", default="placement")
+    i.add_argument("--measure", default="pose", choices=["pose", "position"])
+    i.add_argument("--poses", type=int, default=60, help="random joint sets within the limits [60]")
+    i.add_argument("--data", help="take the joint sets from a measurement table instead")
+    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--plugin", action="append", default=[])
     pr = sub.add_parser("problems", help="list registered problems and model structures")
     pr.add_argument("--plugin", action="append", default=[])
     s = sub.add_parser("study", help="run a study and write DIR/summary.json")
@@ -99,6 +111,15 @@ def main(argv=None) -> int:
                 return 3
             print(f"results in {cfg.out}/ (result.json, parameters.csv, residuals.csv, residuals.png)")
             return 0
+        if args.cmd == "identify":
+            from .calibrate import load_plugin
+            from .model_study import identify_report
+
+            for f in args.plugin:
+                load_plugin(f)
+            identify_report(args.robot, args.base_frame, args.tool_frame, args.model, args.measure, args.poses,
+                            args.seed, args.data)
+            return 0
         if args.cmd == "problems":
             from .calibrate import load_plugin
 
@@ -128,6 +149,8 @@ def main(argv=None) -> int:
             mod.main(out, quick=args.quick)
             print(f"summary in {out}/summary.json")
             return 0
+    except BrokenPipeError:  # output piped into head & co.
+        return 0
     except _UsageError as e:
         print(f"kinecal: error: {e}", file=sys.stderr)
         return 2
