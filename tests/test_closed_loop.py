@@ -1,0 +1,172 @@
+"""Closed-loop calibration (issue 4): the mechanism model, the three enforcements, the five-bar of 002 section 2.3."""
+import warnings
+
+import numpy as np
+import pytest
+
+from kinecal.models.closed import LoopClosureError, Mechanism, MechanismError
+from kinecal.problems.closed_loop import (ClosedLoopOptions, ClosureReductionWarning, Eliminate, Lagrange, Penalty,
+                                          branch_seeds, branch_signs, closed_loop, parse_enforce, summarize)
+from kinecal.solvers import NlpSolver
+from kinecal.studies import five_bar as fb
+
+
+def _solve(mech, data, enforce, theta0, **kw):
+    spec = closed_loop(mech, data, ClosedLoopOptions(enforce=enforce, free=fb.FREE, theta0=theta0, **kw))
+    res = NlpSolver(spec, expand=spec.meta["expand"]).solve(spec)
+    return spec, res, summarize(spec, res)
+
+
+@pytest.fixture(scope="module")
+def mech():
+    return fb.five_bar()
+
+
+@pytest.fixture(scope="module")
+def noise_free(mech):
+    """The table's joint values, tips computed by closing the loop at the reading (no rounding): consistent data."""
+    d = fb.table_data()
+    truth = mech.params.nominal
+    A = branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])
+    _, meas, _ = mech.functions()
+    y = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, d["q"])])
+    return {"q": d["q"], "y": y}
+
+
+@pytest.fixture(scope="module")
+def table_lagrange(mech):
+    return _solve(mech, fb.table_data(), Lagrange(), fb.perturbed_start(mech))
+
+
+def test_five_bar_reading_reproduces_the_table(mech):
+    d = fb.table_data()
+    truth = mech.params.nominal
+    A = branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])
+    _, meas, _ = mech.functions()
+    pred = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, d["q"])])
+    assert np.max(np.abs(pred - d["y"])) < 1e-3  # the table is rounded to 3-4 decimals
+    # the closed loops really are closed, checked on the numeric twin of the closure
+    assert max(np.max(np.abs(mech.closure(q, a, truth))) for q, a in zip(d["q"], A)) < 1e-10
+    br = branch_signs(mech, truth, d["q"], A, [0, 1, 2])
+    assert sorted(np.flatnonzero(br != br[0]) + 1) == list(fb.OTHER_BRANCH_ROWS)
+
+
+def test_five_bar_calibration_from_the_perturbed_start(mech, table_lagrange):
+    spec, res, s = table_lagrange
+    assert res.success
+    assert s["rms_residual"] < 3.4e-4  # at least as good as the reading itself (3.38e-4)
+    assert s["closure_violation"] < 1e-10
+    assert s["rows_on_other_branch"] == []
+    truth = mech.params.nominal
+    for n in mech.params.match(fb.FREE):
+        assert abs(s["theta"][n] - truth[mech.params.index(n)]) < 1e-2, n  # rounding of the table, not the start
+    assert len(res.multipliers) == 45 and "five_bar[10].rz" in res.multipliers
+
+
+def test_noise_free_three_formulations_agree_with_zero_multipliers(mech, noise_free):
+    theta0 = fb.perturbed_start(mech)
+    truth = mech.params.nominal
+    free = mech.params.match(fb.FREE)
+    est = {}
+    for enf in (Lagrange(), Penalty(1e4), Eliminate()):
+        spec, res, s = _solve(mech, noise_free, enf, theta0)
+        assert res.success, (enf, res.status)
+        est[enf.label] = np.array([s["theta"][n] for n in free])
+        if isinstance(enf, Lagrange):
+            assert s["max_abs_multiplier"] < 1e-8
+    t = np.array([truth[mech.params.index(n)] for n in free])
+    for k, v in est.items():
+        assert np.max(np.abs(v - t)) < 1e-8, k
+    assert np.max(np.abs(est["lagrange"] - est["eliminate"])) < 1e-8
+
+
+def test_penalty_approaches_lagrange_as_the_weight_grows(mech, table_lagrange):
+    _, _, s_l = table_lagrange
+    free = mech.params.match(fb.FREE)
+    lag = np.array([s_l["theta"][n] for n in free])
+    theta0 = np.array([s_l["theta"][n] for n in mech.params.names])  # warm start: the trend, not the valley
+    dist, viol = [], []
+    for w in (1e0, 1e2, 1e4):
+        _, res, s = _solve(mech, fb.table_data(), Penalty(w), theta0)
+        assert res.success, (w, res.status)
+        dist.append(np.max(np.abs(np.array([s["theta"][n] for n in free]) - lag)))
+        viol.append(s["closure_violation"])
+    assert dist[0] > dist[1] > dist[2] and dist[2] < 0.1 * dist[0]
+    assert viol[0] > viol[1] > viol[2]
+
+
+def test_lagrange_multipliers_satisfy_stationarity(table_lagrange):
+    spec, res, s = table_lagrange
+    lam = np.array([res.multipliers[n] for n in spec.g_names])
+    assert np.max(np.abs(lam)) > 1e-4  # rounded data: nonzero multipliers, so the check means something
+    free = np.flatnonzero(spec.free)
+    x = res.x.copy()
+
+    def f(v):
+        return float(spec.f(v, spec.p))
+
+    def g(v):
+        return np.asarray(spec.g(v, spec.p)).ravel()
+
+    # central differences: an independent twin of the AD derivatives Ipopt used
+    grad_L = np.zeros(len(free))
+    for i, j in enumerate(free):
+        h = 1e-6 * max(1.0, abs(x[j]))
+        e = np.zeros_like(x)
+        e[j] = h
+        grad_L[i] = (f(x + e) - f(x - e)) / (2 * h) + lam @ (g(x + e) - g(x - e)) / (2 * h)
+    assert np.max(np.abs(grad_L)) < 1e-6
+    assert np.max(np.abs(g(x))) < 1e-10
+
+
+def test_redundant_closure_equations_are_reduced(mech, table_lagrange):
+    with pytest.warns(ClosureReductionWarning, match="z, rx, ry"):
+        spec6, res6, s6 = _solve(fb.five_bar(planar=False), fb.table_data(), Lagrange(), fb.perturbed_start(mech))
+    assert res6.success and len(spec6.g_names) == 45
+    th = table_lagrange[2]["theta"]
+    assert max(abs(s6["theta"][n] - th[n]) for n in th) < 1e-8
+
+
+def test_loop_that_cannot_close_names_the_loop(mech):
+    short = mech.with_nominal({"link2.length": 0.5, "link3.length": 0.5})  # the two circles never meet
+    with pytest.raises(LoopClosureError, match="loop 'five_bar' cannot close"):
+        closed_loop(short, fb.table_data(), ClosedLoopOptions(enforce=Lagrange(), free=fb.FREE, n_starts=4))
+
+
+def test_bad_descriptions_name_the_culprit(mech):
+    d = mech.to_dict()
+    d["joint"][3]["parent"] = "link9"
+    with pytest.raises(MechanismError, match="joint 'a1': unknown parent body 'link9'"):
+        Mechanism.from_dict(d)
+    d = mech.to_dict()
+    d["loop"][0]["b"] = "nowhere"
+    with pytest.raises(MechanismError, match="loop 'five_bar': unknown frame 'nowhere'"):
+        Mechanism.from_dict(d)
+    d = mech.to_dict()
+    d["joint"][2]["origin"] = [["rz", "q1.offst"]]
+    with pytest.raises(MechanismError, match="unknown parameter 'q1.offst'"):
+        Mechanism.from_dict(d)
+    with pytest.raises(MechanismError, match="unknown joint 'q7'"):
+        mech.joint("q7")
+    with pytest.raises(ValueError, match="penalty weight 'x'"):
+        parse_enforce("penalty:x")
+
+
+def test_toml_round_trip(mech, tmp_path, rng):
+    path = tmp_path / "five_bar.toml"
+    mech.to_toml(str(path))
+    back = Mechanism.from_toml(str(path))
+    assert back.params.names == mech.params.names
+    assert np.array_equal(back.params.nominal, mech.params.nominal)
+    assert back.measured_names == mech.measured_names and back.passive_names == mech.passive_names
+    for _ in range(3):
+        qm, qa = rng.uniform(-3, 3, 3), rng.uniform(-3, 3, 3)
+        P = mech.params.nominal + rng.normal(0, 0.05, len(mech.params))
+        np.testing.assert_allclose(back.closure(qm, qa, P), mech.closure(qm, qa, P), atol=1e-14)
+        np.testing.assert_allclose(back.measure(qm, qa, P), mech.measure(qm, qa, P), atol=1e-14)
+    # an independent twin: the reading's matrices of SEED-NOTES, written out by hand
+    from kinecal.models import transforms as tf
+    qm, qa = np.array([0.3, 1.2, 3.6]), np.array([-0.9, -1.5, 0.7])
+    T_o = tf.mul(tf.tz(1), tf.rz(qm[0] + np.pi), tf.rx(-np.pi / 2), tf.tx(4.5), tf.rz(np.pi), tf.rz(qm[1]), tf.tx(4),
+                 tf.rz(qa[0]), tf.tx(3), tf.tx(6))
+    np.testing.assert_allclose(back.measure(qm, qa, back.params.nominal), T_o[:3, 3], atol=1e-12)
