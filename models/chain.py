@@ -12,6 +12,11 @@ i, the joint actually sits at q_i + k_i tau_i(q), where tau_i is the gravity tor
 prismatic joint) of the nominal model at the commanded q (pinocchio's generalized gravity) and k_i the compliance
 ``<joint>.k`` [rad/(N m) or m/N]. tau is a per-row input computed once from the data, so the NLP stays a least
 squares in the parameters.
+
+Joint-level models (optional, 003 eq 1-2, models.joint_models): for each modelled joint the controller's value q_i
+becomes theta_i = scale_i q_i + offset_i [+ ecc_sin_i sin(f_i q_i) + ecc_cos_i cos(f_i q_i)] before the joint
+moves (and before the compliance term k_i tau_i is added). Parameters ``<joint>.scale``, ``<joint>.offset``,
+``<joint>.ecc_sin``, ``<joint>.ecc_cos``, ``<joint>.ecc_freq``; at their nominal values theta_i = q_i.
 """
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from . import transforms as tf
+from .joint_models import parse_joint_models
 from .params import Param, ParamVector
 from .skeleton import ChainError, Skeleton
 from .structures import get_model, placement_params, placement_transform
@@ -32,7 +38,7 @@ class Chain:
     """A serial chain ready to calibrate. ``params`` is the full named vector; ``fk(q, p)`` evaluates it."""
 
     def __init__(self, skeleton: Skeleton, model: str = "placement", markers=(1,), base_nominal=None,
-                 tool_nominal=None, name: str = "", pin_model=None, compliance=()):
+                 tool_nominal=None, name: str = "", pin_model=None, compliance=(), joint_models=()):
         self.skeleton = skeleton
         self.model = model
         self.name = name or skeleton.source
@@ -53,6 +59,9 @@ class Chain:
         for i in self.compliant:
             jt = skeleton.joints[i]
             params.append(Param(f"{jt.name}.k", 0.0, "rad/(N m)" if jt.kind == "R" else "m/N"))
+        self.joint_models = parse_joint_models(joint_models, names)
+        for jm in self.joint_models:
+            params += jm.params(skeleton.joints[names.index(jm.joint)].kind)
         for k, m in enumerate(self.markers):
             nom = tool_nominal if (k == 0 and tool_nominal is not None) else np.zeros(6)
             params += placement_params(marker_block(m), nom)
@@ -73,8 +82,12 @@ class Chain:
         def P(name):
             return p[idx[name]]
 
-        if self.compliant:
+        if self.compliant or self.joint_models:
             qe = [q[i] for i in range(self.n_joints)]
+            names = self.joint_names
+            for jm in self.joint_models:
+                i = names.index(jm.joint)
+                qe[i] = jm.apply(qe[i], P)
             for c, i in enumerate(self.compliant):
                 qe[i] = qe[i] + P(self.skeleton.joints[i].name + ".k") * q[self.n_joints + c]
             q = qe
@@ -156,7 +169,14 @@ class Chain:
         b = [self.params[f"base.{c}"].nominal for c in ("x", "y", "z", "rx", "ry", "rz")]
         t = [self.params[f"{marker_block(self.markers[0])}.{c}"].nominal for c in ("x", "y", "z", "rx", "ry", "rz")]
         return Chain(self.skeleton, model, self.markers, b, t, self.name, self.pin_model,
-                     [self.skeleton.joints[i].name for i in self.compliant])
+                     [self.skeleton.joints[i].name for i in self.compliant], self.joint_models)
+
+    def with_joint_models(self, joint_models) -> "Chain":
+        """The same robot and structure with joint-level models (see models.joint_models) on the given joints."""
+        b = [self.params[f"base.{c}"].nominal for c in ("x", "y", "z", "rx", "ry", "rz")]
+        t = [self.params[f"{marker_block(self.markers[0])}.{c}"].nominal for c in ("x", "y", "z", "rx", "ry", "rz")]
+        return Chain(self.skeleton, self.model, self.markers, b, t, self.name, self.pin_model,
+                     [self.skeleton.joints[i].name for i in self.compliant], joint_models)
 
     def __repr__(self):
         return (f"Chain({self.name!r}, {self.skeleton.base_frame} -> {self.skeleton.tool_frame}, "
