@@ -1,0 +1,299 @@
+"""Study: pose-set design. Random, greedy, DETMAX-exchange and NLP-optimised pose sets on a UR5 and the 7-joint arm.
+
+Both robots with the DH model and one measured point off the last axis (position data, noise 0.02 mm per
+component). The identifiable parameters (the base set of a 300-pose random reference) are estimated; the rest stay
+nominal. For each N from the smallest that identifies them up to 100 and each method:
+  - the criteria of the design (D, E, A, condition number, O1..O5 on the column-scaled Jacobian, fixed scales);
+  - the predicted (Cramer-Rao) held-out RMS: sqrt(mean over 200 fixed test poses of trace(G_t C G_t')), C the CRB of
+    the parameters (solvers/observability.py);
+  - the Monte Carlo held-out RMS: per draw a true robot (nominal + 1 mm / 1 mrad on the identifiable parameters),
+    noisy measurements at the design, a Gauss-Newton calibration, and the position error of the calibrated model
+    against the true robot (noise-free) at the test poses; the RMS over draws and test poses. For 'random' each
+    draw uses a new random set, and the prediction is the RMS of the draws' predictions (same average);
+  - the time to design.
+Checks: Monte Carlo / predicted within 0.9-1.15; NLP predicted RMS >= 30% below random at equal N; the 20-pose NLP
+design beats random 60-pose sets. Writes summary.json, pose_design.csv, heldout_rms.{png,pdf}, observability.{png,pdf}.
+
+    python -m kinecal.studies.pose_design [OUT_DIR]        kinecal study pose_design [--quick]
+    kinecal design --robot ur5 --model dh --poses 20 --method nlp --out DIR      (add_arguments / run)
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+TOOL_POINT = [0.05, 0.03, 0.1, 0.0, 0.0, 0.0]  # the measured point, off the last axis [m, rad]
+NOISE_M = 2e-5  # 0.02 mm per component
+TRUE_SD_M, TRUE_SD_RAD = 1e-3, 1e-3  # the true robot's errors on the identifiable parameters
+ROBOTS = (("ur5", "dh", "UR5"), ("puma7", "dh", "7-joint arm"))
+METHODS = ("random", "greedy", "exchange", "nlp")
+RATIO_RANGE = (0.9, 1.15)
+
+
+def chain_for(robot, model, tool=TOOL_POINT):
+    from kinecal.models import Chain, load_robot
+
+    c0 = load_robot(robot, model=model)
+    if tool is None:
+        return c0
+    return Chain(c0.skeleton, model, (1,), None, list(tool), c0.name, c0.pin_model)
+
+
+class MonteCarlo:
+    """Calibrations of simulated true robots from noisy position data at a design; held-out error at Q_test."""
+
+    def __init__(self, ctx, Q_test, noise_m=NOISE_M, compile=True):
+        from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+        from kinecal.solvers import LeastSquaresSolver
+
+        self.ctx, self.Q_test, self.noise_m = ctx, Q_test, noise_m
+        self.opts = OpenChainOptions(sigma_pos_m=noise_m, free=tuple(ctx.names))
+        self._open, self._sim = open_chain_ls, simulate
+        rows = simulate.measure(ctx.chain, Q_test[:ctx.min_poses + 2], ctx.x_nominal, "position")
+        # compiled residuals pay off over hundreds of draws; quick runs skip the ~1 s compilation
+        self.solver = LeastSquaresSolver(open_chain_ls(ctx.chain, rows, self.opts), compile=compile)
+        self.failed = 0
+
+    def draw(self, Q, rng) -> float:
+        """Mean squared held-out position error [m^2] of one calibration."""
+        ch = self.ctx.chain
+        x_true = self._sim.perturbed_parameters(ch, TRUE_SD_M, TRUE_SD_RAD, rng, self.ctx.names)
+        rows = self._sim.measure(ch, Q, x_true, "position", noise_m=self.noise_m, rng=rng)
+        res = self.solver.solve(self._open(ch, rows, self.opts), backend="gn", check=False)
+        if not res.success:
+            self.failed += 1
+        e = self.ctx.positions(self.Q_test, res.x) - self.ctx.positions(self.Q_test, x_true)
+        return float(np.mean(np.sum(e * e, axis=1)))
+
+
+def run_robot(robot, model, label, ns, designed_ns, draws, n_test, starts, seed, log=print):
+    from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+
+    chain = chain_for(robot, model)
+    ctx = PoseDesign(chain, PoseDesignOptions(seed=seed))
+    Q_test = ctx.random(n_test, np.random.default_rng(seed + 1000))
+    mc = MonteCarlo(ctx, Q_test, compile=draws >= 100)
+    rows, designs = [], {}
+    ns = sorted({ctx.min_poses if n == "min" else int(n) for n in ns})
+    designed_ns = sorted({ctx.min_poses if n == "min" else int(n) for n in designed_ns})
+    for N in ns:
+        for method in METHODS:
+            if method != "random" and N not in designed_ns:
+                continue
+            rng = np.random.default_rng(seed + 7919 * N + METHODS.index(method))
+            mse, pred2, crit, design_s = [], [], [], 0.0
+            Q = None
+            if method != "random":
+                Q, design_s = ctx.design(method, N, rng, starts=starts)
+                designs[(method, N)] = Q
+            t0 = time.perf_counter()
+            for d in range(draws):
+                Qd = ctx.random(N, rng) if method == "random" else Q
+                if method == "random" or d == 0:
+                    pr = ctx.predicted_rms(Qd, Q_test, NOISE_M)
+                    c = ctx.criteria(Qd)
+                pred2.append(pr ** 2)
+                crit.append(c.as_dict())
+                mse.append(mc.draw(Qd, rng))
+            mc_s = time.perf_counter() - t0
+            if method == "random":
+                design_s = 0.0  # a random set costs nothing to design
+            pred = float(np.sqrt(np.mean(pred2)))
+            mcr = float(np.sqrt(np.mean(mse)))
+            med = {k: float(np.median([c[k] for c in crit])) for k in crit[0] if k not in ("n_poses", "n_params")}
+            row = {"robot": robot, "label": label, "model": model, "method": method, "N": N, "m": ctx.m,
+                   "predicted_rms_mm": pred * 1e3, "monte_carlo_rms_mm": mcr * 1e3, "ratio_mc_pred": mcr / pred,
+                   "design_s": design_s, "monte_carlo_s": mc_s, "draws": draws, **med}
+            rows.append(row)
+            log(f"{label:12s} N={N:3d} {method:8s} pred {pred * 1e3:.4f} mm  MC {mcr * 1e3:.4f} mm  "
+                f"ratio {mcr / pred:.3f}  logdet {med['log_det']:.1f}  cond {med['condition_number']:.1f}  "
+                f"design {design_s:.2f} s")
+    return rows, {"identifiable": list(ctx.names), "m": ctx.m, "min_poses": ctx.min_poses,
+                  "failed_calibrations": mc.failed}
+
+
+def _figures(df, out_dir):
+    from .style import plt, save
+
+    p = plt()
+    labels = list(dict.fromkeys(df["label"]))
+    colors = {"random": "#999999", "greedy": "#2ca02c", "exchange": "#ff7f0e", "nlp": "#1f77b4"}
+    fig, axes = p.subplots(1, len(labels), figsize=(5 * len(labels), 3.6), squeeze=False)
+    for ax, lab in zip(axes[0], labels):
+        d = df[df["label"] == lab]
+        for m in METHODS:
+            dm = d[d["method"] == m].sort_values("N")
+            if dm.empty:
+                continue
+            ax.plot(dm["N"], dm["predicted_rms_mm"], "-", color=colors[m], label=f"{m} (Cramer-Rao)")
+            ax.plot(dm["N"], dm["monte_carlo_rms_mm"], "o", color=colors[m], ms=4, mfc="none",
+                    label=f"{m} (Monte Carlo)")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("number of measured poses N")
+        ax.set_ylabel("held-out position RMS [mm]")
+        ax.set_title(f"{lab}, DH, position, noise 0.02 mm: held-out RMS after calibration")
+        ax.legend(ncol=2)
+    paths = save(fig, os.path.join(out_dir, "heldout_rms"))
+    idx = ["O1", "O2", "O3", "O4", "O5"]
+    fig, axes = p.subplots(len(labels), 5, figsize=(16, 3.0 * len(labels)), squeeze=False)
+    for r, lab in enumerate(labels):
+        d = df[df["label"] == lab]
+        for c, o in enumerate(idx):
+            ax = axes[r][c]
+            for m in METHODS:
+                dm = d[d["method"] == m].sort_values("N")
+                if not dm.empty:
+                    ax.plot(dm["N"], dm[o], "o-", color=colors[m], ms=3, label=m)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("number of measured poses N")
+            ax.set_ylabel(f"{o} (column-scaled, dimensionless)")
+            ax.set_title(f"{lab}: {o} against N")
+            if c == 0:
+                ax.legend()
+    paths += save(fig, os.path.join(out_dir, "observability"))
+    return paths
+
+
+def _checks(df):
+    out = {"ratio_range": list(RATIO_RANGE), "ratios_outside": [], "nlp_vs_random": [], "nlp20_vs_random60": []}
+    for _, r in df.iterrows():
+        if not RATIO_RANGE[0] <= r["ratio_mc_pred"] <= RATIO_RANGE[1]:
+            out["ratios_outside"].append({"robot": r["robot"], "method": r["method"], "N": int(r["N"]),
+                                          "ratio": float(r["ratio_mc_pred"])})
+    for robot in dict.fromkeys(df["robot"]):
+        d = df[df["robot"] == robot]
+        for N in sorted(set(d[d["method"] == "nlp"]["N"])):
+            rn = d[(d["method"] == "nlp") & (d["N"] == N)].iloc[0]
+            rr = d[(d["method"] == "random") & (d["N"] == N)].iloc[0]
+            red = 1 - rn["predicted_rms_mm"] / rr["predicted_rms_mm"]
+            out["nlp_vs_random"].append({"robot": robot, "N": int(N), "reduction_predicted": float(red),
+                                         "reduction_monte_carlo": float(1 - rn["monte_carlo_rms_mm"]
+                                                                        / rr["monte_carlo_rms_mm"]),
+                                         "meets_30pct": bool(red >= 0.3)})
+        a, b = d[(d["method"] == "nlp") & (d["N"] == 20)], d[(d["method"] == "random") & (d["N"] == 60)]
+        if len(a) and len(b):
+            out["nlp20_vs_random60"].append({"robot": robot, "nlp20_predicted_mm": float(a.iloc[0]["predicted_rms_mm"]),
+                                             "random60_predicted_mm": float(b.iloc[0]["predicted_rms_mm"]),
+                                             "nlp20_mc_mm": float(a.iloc[0]["monte_carlo_rms_mm"]),
+                                             "random60_mc_mm": float(b.iloc[0]["monte_carlo_rms_mm"]),
+                                             "nlp20_beats": bool(a.iloc[0]["predicted_rms_mm"]
+                                                                 < b.iloc[0]["predicted_rms_mm"])})
+    out["all_ratios_within"] = not out["ratios_outside"]
+    return out
+
+
+def main(out_dir, quick=False, seed=0):
+    import pandas as pd
+
+    os.makedirs(out_dir, exist_ok=True)
+    t0 = time.perf_counter()
+    if quick:
+        ns, designed, draws, n_test, starts = [20, 60], [20], 15, 60, 1
+    else:
+        ns, designed, draws, n_test, starts = ["min", 12, 20, 30, 60, 100], ["min", 12, 20, 30, 60, 100], 200, 200, 4
+    rows, info = [], {}
+    for robot, model, label in ROBOTS:
+        r, i = run_robot(robot, model, label, ns, designed, draws, n_test, starts, seed)
+        rows += r
+        info[robot] = i
+    df = pd.DataFrame(rows)
+    df.to_csv(os.path.join(out_dir, "pose_design.csv"), index=False)
+    figures = _figures(df, out_dir)
+    checks = _checks(df)
+    results = {}
+    for _, r in df.iterrows():
+        results.setdefault(r["robot"], {}).setdefault(r["method"], {})[str(int(r["N"]))] = {
+            "predicted_rms_mm": float(r["predicted_rms_mm"]), "monte_carlo_rms_mm": float(r["monte_carlo_rms_mm"]),
+            "design_s": float(r["design_s"]), "ratio_mc_pred": float(r["ratio_mc_pred"]),
+            **{k: float(r[k]) for k in ("log_det", "min_singular", "trace_inverse", "condition_number",
+                                         "O1", "O2", "O3", "O4", "O5")}}
+    summary = {"study": "pose_design", "quick": quick, "noise_mm": NOISE_M * 1e3, "draws": draws, "test_poses": n_test,
+               "nlp_starts": starts, "true_sd_mm": TRUE_SD_M * 1e3, "true_sd_mrad": TRUE_SD_RAD * 1e3,
+               "robots": info, "results": results, "checks": checks, "figures": figures,
+               "elapsed_s": time.perf_counter() - t0}
+    with open(os.path.join(out_dir, "summary.json"), "w") as fh:
+        json.dump(summary, fh, indent=1, default=float)
+    print(df[["label", "method", "N", "predicted_rms_mm", "monte_carlo_rms_mm", "ratio_mc_pred", "log_det",
+              "condition_number", "design_s"]].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    print(json.dumps(checks, indent=1))
+    return summary
+
+
+# -- CLI: kinecal design ------------------------------------------------------------------------------------------
+def add_arguments(parser):
+    parser.add_argument("--robot", default="ur5", help="example-robot-data name, URDF path, DH .csv, puma7, ...")
+    parser.add_argument("--model", default="dh", help="model structure (dh, mdh, placement, poe, ...)")
+    parser.add_argument("--poses", type=int, required=True, help="number of poses N to measure")
+    parser.add_argument("--method", choices=METHODS, default="nlp")
+    parser.add_argument("--out", required=True, help="output folder: poses.csv and design.json")
+    parser.add_argument("--noise-mm", type=float, default=0.02, help="measurement noise sd per component [mm]")
+    parser.add_argument("--tool-mm", default=None,
+                        help="measured point in the flange frame 'x,y,z' [mm] (default: the robot's tool frame)")
+    parser.add_argument("--criterion", choices=("D", "A"), default="D")
+    parser.add_argument("--starts", type=int, default=4, help="NLP starts")
+    parser.add_argument("--candidates", type=int, default=None, help="candidate poses for greedy/exchange (20 N)")
+    parser.add_argument("--workspace-lo-mm", default=None, help="workspace box lower corner 'x,y,z' [mm]")
+    parser.add_argument("--workspace-hi-mm", default=None, help="workspace box upper corner 'x,y,z' [mm]")
+    parser.add_argument("--test-poses", type=int, default=200, help="random test poses for the predicted RMS")
+    parser.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def _mm3(s, what):
+    from kinecal.problems.pose_design import PoseDesignError
+
+    if s is None:
+        return None
+    try:
+        v = [float(t) / 1e3 for t in s.split(",")]
+    except ValueError:
+        raise PoseDesignError(f"{what}: expected 'x,y,z' in mm, got '{s}'") from None
+    if len(v) != 3:
+        raise PoseDesignError(f"{what}: expected 3 values 'x,y,z' in mm, got {len(v)}")
+    return tuple(v)
+
+
+def run(args) -> int:
+    import pandas as pd
+
+    from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+
+    tool = _mm3(args.tool_mm, "--tool-mm")
+    chain = chain_for(args.robot, args.model, None if tool is None else list(tool) + [0.0, 0.0, 0.0])
+    ctx = PoseDesign(chain, PoseDesignOptions(criterion=args.criterion, seed=args.seed,
+                                              workspace_lo_m=_mm3(args.workspace_lo_mm, "--workspace-lo-mm"),
+                                              workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm")))
+    rng = np.random.default_rng(args.seed)
+    cand = ctx.random(args.candidates, rng) if args.candidates else None
+    Q, design_s = ctx.design(args.method, args.poses, rng, candidates=cand, starts=args.starts)
+    ctx.check(Q, f"the {args.method} design")
+    Q_test = ctx.random(args.test_poses, np.random.default_rng(args.seed + 1000))
+    pred = ctx.predicted_rms(Q, Q_test, args.noise_mm / 1e3)
+    crit = ctx.criteria(Q)
+    os.makedirs(args.out, exist_ok=True)
+    df = pd.DataFrame(Q, columns=chain.joint_names)
+    df.insert(0, "pose", np.arange(len(Q)))
+    csv = os.path.join(args.out, "poses.csv")
+    df.to_csv(csv, index=False, float_format="%.9f")
+    info = {"robot": args.robot, "model": args.model, "method": args.method, "criterion": args.criterion,
+            "n_poses": len(Q), "joint_units": ["m" if j.kind == "P" else "rad" for j in chain.skeleton.joints],
+            "noise_mm": args.noise_mm, "predicted_rms_mm": pred * 1e3, "test_poses": args.test_poses,
+            "design_s": design_s, "identifiable": list(ctx.names), "criteria": crit.as_dict(), "poses_csv": csv}
+    with open(os.path.join(args.out, "design.json"), "w") as fh:
+        json.dump(info, fh, indent=1)
+    print(f"{args.method} design of {len(Q)} poses for {args.robot} ({args.model}, {ctx.m} identifiable "
+          f"parameters) in {design_s:.2f} s: {csv}")
+    print(f"predicted held-out position RMS {pred * 1e3:.4f} mm at noise {args.noise_mm} mm "
+          f"(Cramer-Rao, {args.test_poses} random test poses); log det {crit.log_det:.2f}, "
+          f"condition number {crit.condition_number:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "kinecal-out/pose_design")

@@ -1,0 +1,184 @@
+"""Pose-set design: observability criteria, Cramer-Rao predictions, NLP and discrete designs, rank checks, studies."""
+import argparse
+import json
+import os
+
+import numpy as np
+import pytest
+
+from kinecal.problems.pose_design import (PoseDesign, PoseDesignError, PoseDesignOptions, RankDeficientDesignError,
+                                          pose_design)
+from kinecal.solvers.observability import (ObservabilityError, criteria, parameter_covariance, position_crb,
+                                           predicted_rms)
+from kinecal.studies import pose_design as study
+
+
+@pytest.fixture(scope="module")
+def ur5():
+    return PoseDesign(study.chain_for("ur5", "dh"), PoseDesignOptions(n_reference=200))
+
+
+# -- criteria: invariances and independent twins -------------------------------------------------------------------
+def _J(rng, poses=15, m=8):
+    return rng.normal(size=(poses, 3, m)) * rng.uniform(0.1, 10, size=m)  # columns of different scales
+
+
+def test_criteria_match_independent_matrix_formulas(rng):
+    J = _J(rng)
+    c = np.sqrt(np.mean(J.reshape(-1, J.shape[2]) ** 2, axis=0))
+    M = (J.reshape(-1, J.shape[2]) / c).T @ (J.reshape(-1, J.shape[2]) / c)
+    cr = criteria(J)
+    lam = np.linalg.eigvalsh(M)  # eigenvalues of M = squared singular values
+    assert cr.log_det == pytest.approx(np.linalg.slogdet(M)[1], rel=1e-10)
+    assert cr.trace_inverse == pytest.approx(np.trace(np.linalg.inv(M)), rel=1e-9)
+    assert cr.min_singular == pytest.approx(np.sqrt(lam[0]), rel=1e-9)
+    assert cr.O1 == pytest.approx(np.linalg.det(M) ** (1 / (2 * len(c))) / np.sqrt(15), rel=1e-9)
+
+
+def test_O2_is_scale_invariant_and_O3_O4_O5_E_scale_linearly(rng):
+    J = _J(rng)
+    s = np.ones(J.shape[2])  # a fixed scale: multiplying J by k multiplies every singular value by k
+    a, b = criteria(J, scale=s), criteria(3.0 * J, scale=s)
+    assert b.O2 == pytest.approx(a.O2, rel=1e-12) and b.condition_number == pytest.approx(a.condition_number)
+    for name in ("O3", "O4", "O5", "min_singular", "O1"):
+        assert getattr(b, name) == pytest.approx(3.0 * getattr(a, name), rel=1e-10), name
+    assert b.log_det == pytest.approx(a.log_det + 2 * J.shape[2] * np.log(3.0))
+
+
+def test_O1_is_invariant_to_repeating_the_pose_set_and_own_scaling_to_units(rng):
+    J = _J(rng)
+    s = np.ones(J.shape[2])
+    twice = np.concatenate([J, J])
+    assert criteria(twice, scale=s).O1 == pytest.approx(criteria(J, scale=s).O1, rel=1e-12)
+    D = np.diag(rng.uniform(1e-3, 1e3, J.shape[2]))  # parameter units (mm vs m, rad vs deg)
+    a, b = criteria(J), criteria(J @ D)  # scale=None: each design scaled by its own column RMS
+    assert b.as_dict() == pytest.approx(a.as_dict(), rel=1e-8)
+
+
+def test_adding_a_pose_never_loses_information(rng):
+    J = _J(rng)
+    s = np.ones(J.shape[2])
+    for _ in range(5):
+        a = criteria(J, scale=s)
+        J = np.concatenate([J, rng.normal(size=(1, 3, J.shape[2]))])
+        b = criteria(J, scale=s)
+        assert b.log_det > a.log_det and b.trace_inverse < a.trace_inverse and b.min_singular >= a.min_singular
+
+
+def test_rank_deficient_criteria_and_bad_inputs(rng):
+    J = _J(rng)
+    J[:, :, 3] = 2.0 * J[:, :, 1]
+    cr = criteria(J, scale=np.ones(J.shape[2]))
+    assert cr.log_det == -np.inf and cr.O2 == 0.0 and cr.condition_number == np.inf
+    with pytest.raises(ObservabilityError, match="singular"):
+        parameter_covariance(J.reshape(-1, J.shape[2]), 1e-5)
+    J[2, 1, 0] = np.nan
+    with pytest.raises(ObservabilityError, match="row 7, column 0"):
+        criteria(J)
+
+
+def test_cramer_rao_bound_matches_a_linear_monte_carlo(rng):
+    J = rng.normal(size=(40, 5))
+    G = rng.normal(size=(30, 3, 5))
+    sigma, x = 0.01, rng.normal(size=5)
+    est = np.array([np.linalg.lstsq(J, J @ x + sigma * rng.normal(size=40), rcond=None)[0] for _ in range(4000)])
+    emp = np.cov((est - x).T)
+    C = parameter_covariance(J, sigma)
+    assert np.allclose(np.diag(emp), np.diag(C), rtol=0.08)
+    err2 = np.mean([np.mean(np.sum(np.einsum("tij,j->ti", G, e) ** 2, axis=1)) for e in est - x])
+    assert np.sqrt(err2) == pytest.approx(predicted_rms(J, G, sigma), rel=0.04)
+    assert np.mean(position_crb(G, C)) == pytest.approx(np.sum(C * np.einsum("tij,tik->jk", G, G)) / 30, rel=1e-10)
+
+
+def test_predicted_heldout_rms_matches_monte_carlo_calibrations(ur5):
+    Q = ur5.random(12, np.random.default_rng(3))
+    Q_test = ur5.random(60, np.random.default_rng(4))
+    mc = study.MonteCarlo(ur5, Q_test, compile=False)
+    rng = np.random.default_rng(5)
+    mcr = np.sqrt(np.mean([mc.draw(Q, rng) for _ in range(40)]))
+    assert mc.failed == 0
+    assert mcr / ur5.predicted_rms(Q, Q_test, study.NOISE_M) == pytest.approx(1.0, abs=0.2)
+
+
+# -- designs --------------------------------------------------------------------------------------------------------
+def test_nlp_improves_log_det_over_its_start_and_respects_the_limits(ur5):
+    Q0 = ur5.random(10, np.random.default_rng(11))
+    Q, results = ur5.nlp(10, starts=1, Q0=Q0)
+    assert results[0].success, results[0].status
+    assert ur5.log_det(Q) > ur5.log_det(Q0) + 1.0
+    assert np.all(Q >= ur5.lower - 1e-9) and np.all(Q <= ur5.upper + 1e-9)
+
+
+def test_nlp_keeps_the_tool_inside_a_workspace_box():
+    ctx = PoseDesign(study.chain_for("ur5", "dh"), PoseDesignOptions(n_reference=200, workspace_lo_m=(-1, -1, 0.2),
+                                                                     workspace_hi_m=(1, 1, 0.6)))
+    Q0 = ctx.random(10, np.random.default_rng(2))
+    assert np.all(ctx.positions(Q0)[:, 2] >= 0.2)  # random starts are drawn inside the box
+    Q, res = ctx.nlp(10, starts=1, Q0=Q0)
+    P = ctx.positions(Q)
+    assert np.all(P[:, 2] >= 0.2 - 1e-6) and np.all(P[:, 2] <= 0.6 + 1e-6)
+    assert ctx.log_det(Q) > ctx.log_det(Q0)
+
+
+def test_greedy_and_exchange_are_never_worse_than_their_start(ur5):
+    rng = np.random.default_rng(8)
+    C = ur5.random(300, rng)
+    g = ur5.greedy(C, 12)
+    assert len(set(g)) == 12
+    random_sets = [rng.choice(300, 12, replace=False) for _ in range(20)]
+    assert ur5.log_det(C[g]) > max(ur5.log_det(C[s]) for s in random_sets)
+    for start in [g, random_sets[0]]:
+        e = ur5.exchange(C, start=start)
+        assert len(set(e)) == 12 and ur5.log_det(C[e]) >= ur5.log_det(C[start]) - 1e-9
+    assert ur5.log_det(C[ur5.exchange(C, start=random_sets[0])]) > ur5.log_det(C[random_sets[0]]) + 1.0
+
+
+def test_rank_deficient_designs_are_named_before_optimising(ur5):
+    Q = ur5.random(20, np.random.default_rng(1))
+    Q[:, 2] = 0.4  # the elbow never moves: the link parameters just before it merge with the next
+    with pytest.raises(RankDeficientDesignError, match="elbow_joint") as err:
+        pose_design(ur5.chain, Q, ur5.options, context=ur5)
+    assert err.value.unidentifiable and "joints never moved: elbow_joint" in str(err.value)
+    with pytest.raises(RankDeficientDesignError, match=f"at least {ur5.min_poses} poses"):
+        ur5.check(Q[:3])
+    with pytest.raises(RankDeficientDesignError, match="shoulder_pan_joint.theta"):
+        PoseDesign(ur5.chain, PoseDesignOptions(free=("base.*", "shoulder_pan_joint.theta"), n_reference=50))
+    with pytest.raises(PoseDesignError, match="configurations must be N x 6"):
+        ur5.criteria(np.zeros((4, 5)))
+    with pytest.raises(PoseDesignError, match="unknown design method 'sobol'"):
+        ur5.design("sobol", 12, np.random.default_rng(0))
+
+
+# -- studies and CLI ------------------------------------------------------------------------------------------------
+def test_design_command_writes_poses_and_prediction(tmp_path, capsys):
+    p = study.add_arguments(argparse.ArgumentParser())
+    args = p.parse_args(["--robot", "ur5", "--model", "dh", "--poses", "12", "--method", "exchange",
+                         "--out", str(tmp_path), "--tool-mm", "50,30,100", "--test-poses", "50"])
+    assert study.run(args) == 0
+    import pandas as pd
+
+    df = pd.read_csv(tmp_path / "poses.csv")
+    info = json.loads((tmp_path / "design.json").read_text())
+    assert list(df.columns[1:]) == ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint",
+                                    "wrist_2_joint", "wrist_3_joint"] and len(df) == 12
+    assert 0 < info["predicted_rms_mm"] < 1 and "predicted held-out position RMS" in capsys.readouterr().out
+
+
+def test_quick_pose_design_study(tmp_path):
+    s = study.main(str(tmp_path), quick=True)
+    for robot in ("ur5", "puma7"):
+        for method in ("random", "greedy", "exchange", "nlp"):
+            r = s["results"][robot][method]["20"]
+            assert set(r) >= {"predicted_rms_mm", "monte_carlo_rms_mm", "design_s"}
+            assert 0.7 < r["monte_carlo_rms_mm"] / r["predicted_rms_mm"] < 1.4  # 15 draws
+        assert s["results"][robot]["nlp"]["20"]["predicted_rms_mm"] < s["results"][robot]["random"]["20"]["predicted_rms_mm"]
+    assert os.path.exists(tmp_path / "heldout_rms.png") and os.path.exists(tmp_path / "observability.pdf")
+
+
+def test_quick_conditioning_study(tmp_path):
+    from kinecal.studies import conditioning
+
+    s = conditioning.main(str(tmp_path), quick=True)
+    shrink = [r for r in s["rows"] if r["family"] == "shrink"]
+    assert shrink[-1]["condition_number"] > 100 * shrink[0]["condition_number"]  # 1 mrad spread vs 1 rad
+    assert os.path.exists(tmp_path / "conditioning.png")
