@@ -82,6 +82,10 @@ def read_dh_csv(path):
                 return n
         raise ChainError(f"{path}: DH table needs a column {' or '.join(names)} (has {', '.join(df.columns)})")
 
+    extra = [c for c in ("beta", "beta_deg", "g", "g_m", "gamma", "gamma_deg") if c in cols]
+    if extra:
+        raise ChainError(f"{path}: column(s) {', '.join(extra)}: a DH table robot is read as plain DH (theta, d, a, "
+                         f"alpha); an MDH / extended-DH table cannot be loaded as a robot description (yet)")
     jc, tc = col("joint"), col("type")
     th, d, a, al = col("theta_deg", "theta"), col("d", "d_m"), col("a", "a_m"), col("alpha_deg", "alpha")
     table, limits = [], []

@@ -218,11 +218,15 @@ def pose_error(T_meas, T_est):
 
 
 def rpy_from_matrix(R):
-    """Inverse of ``rpy`` (ROS convention), numeric; pitch in [-pi/2, pi/2]."""
+    """Inverse of ``rpy`` (ROS/URDF convention), numeric; pitch in [-pi/2, pi/2]. Accurate to rounding even at
+    pitch = +-pi/2 (common in URDF origins): roll is solved last from Rx(roll) = Ry(pitch)' Rz(yaw)' R, so it absorbs
+    the error of an ill-conditioned yaw."""
     R = np.asarray(R, float)
-    pitch = np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0]))
-    roll = np.arctan2(R[2, 1], R[2, 2])
-    yaw = np.arctan2(R[1, 0], R[0, 0])
+    c = np.hypot(R[0, 0], R[1, 0])
+    pitch = np.arctan2(-R[2, 0], c)
+    yaw = np.arctan2(R[1, 0], R[0, 0]) if c > 1e-300 else 0.0
+    M = (ry(pitch)[:3, :3].T @ rz(yaw)[:3, :3].T) @ R
+    roll = np.arctan2(M[2, 1] - M[1, 2], M[1, 1] + M[2, 2])
     return np.array([roll, pitch, yaw])
 
 

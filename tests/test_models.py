@@ -111,3 +111,11 @@ def test_transforms_agree_numeric_and_symbolic(rng):
     assert np.abs(np.asarray(g(a)).ravel() - pin.log3(R)).max() < 1e-12
     small = np.array([1e-9, -2e-9, 3e-9])
     assert np.abs(np.asarray(g(small)).ravel() - pin.log3(tf.rpy(*small)[:3, :3])).max() < 1e-15
+
+
+def test_rpy_from_matrix_is_exact_near_gimbal_lock(rng):
+    for pitch in (np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-9, 0.3):
+        for _ in range(5):
+            r, y = rng.uniform(-3, 3, 2)
+            R = tf.rx(0.1)[:3, :3] @ tf.rx(-0.1)[:3, :3] @ tf.rpy(r, pitch, y)[:3, :3]
+            assert np.abs(tf.rpy(*tf.rpy_from_matrix(R))[:3, :3] - R).max() < 1e-14
