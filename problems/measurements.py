@@ -1,17 +1,22 @@
 """Measurement tables: pandas DataFrames with joint columns (named as in the URDF) and measured quantities.
 
-Columns (metres, radians):
+Columns (metres, radians unless said otherwise):
   joints          one column per joint of the base-to-tool path, named as the joint
   pose / marker 1 ``x,y,z`` + ``roll,pitch,yaw``  or  ``x1,y1,z1`` + ``phix1,phiy1,phiz1``
-                  (orientation: ROS fixed-axis RPY, R = Rz(yaw) Ry(pitch) Rx(roll))
+                  (orientation: ROS fixed-axis RPY, R = Rz(yaw) Ry(pitch) Rx(roll)), or a unit quaternion
+                  ``qw,qx,qy,qz`` (``qw1,...``), or a rotation vector ``rvx,rvy,rvz`` (``rvx1,...``) [rad]
   further markers ``x2,y2,z2``, ``x3,y3,z3``, ... (positions of other points of the same rigid body)
+Units: a column suffix ``_mm``, ``_m``, ``_deg`` or ``_rad`` (``x_mm``, ``elbow_joint_deg``), or a header comment
+``# units: length=mm angle=deg`` for the columns without a suffix; values are converted to metres and radians on
+load (``read_table``).
 
 ``to_arrays`` validates a table (missing or non-numeric columns, NaN/inf, rotations, joint limits) and returns the
 row arrays a problem puts into its NlpSpec. Every error names the column and the row.
 """
 from __future__ import annotations
 
-import warnings
+import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,10 +72,146 @@ class Rows:
         return Rows(self.q[idx], self.y[idx], self.kind, self.mask[idx], self.index[idx])
 
 
+_LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2, "in": 0.0254}
+_ANGLE = {"deg": np.pi / 180, "rad": 1.0}
+_ANGLE_COLS = re.compile(r"^(roll|pitch|yaw|phi[xyz]\d*|rv[xyz]\d*)$")
+_LENGTH_COLS = re.compile(r"^[xyz]\d*$")
+
+
+def read_table(path: str) -> pd.DataFrame:
+    """A measurement table from CSV or Parquet, with units converted to metres and radians.
+
+    Errors (DataError) name the file and what is wrong with it: unreadable or empty, duplicated columns, an unknown
+    unit. Joint columns with an angle suffix are converted; a header unit comment applies to measured columns."""
+    if not os.path.exists(path):
+        raise DataError(f"data file not found: {path}")
+    header_units = {}
+    try:
+        if path.endswith(".parquet"):
+            df = pd.read_parquet(path)
+        else:
+            with open(path, "rb") as f:
+                head = f.read(4096)
+            if b"\x00" in head:
+                raise DataError(f"{path}: not a text CSV file (binary content); use .parquet for Parquet files")
+            text_head = head.decode("utf-8", errors="replace")
+            for line in text_head.splitlines():
+                if not line.startswith("#"):
+                    break
+                m = re.match(r"#\s*units\s*:\s*(.*)", line, re.I)
+                if m:
+                    for kv in m.group(1).replace(",", " ").split():
+                        if "=" not in kv:
+                            raise DataError(f"{path}: units comment '{line.strip()}': expected length=mm angle=deg")
+                        k, v = kv.split("=", 1)
+                        header_units[k.strip().lower()] = v.strip().lower()
+            with open(path, encoding="utf-8") as f:
+                first = next((ln for ln in f if not ln.startswith("#")), "")
+            cols = [c.strip() for c in first.rstrip("\n").split(",")]
+            dup = sorted({c for c in cols if cols.count(c) > 1 and c})
+            if dup:
+                raise DataError(f"{path}: duplicated column(s) {', '.join(dup)}")
+            df = pd.read_csv(path, comment="#")
+    except DataError:
+        raise
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a UTF-8 text CSV file") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError, OSError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DataError(f"{path}: cannot be read as a measurement table ({msg})") from None
+    except Exception as e:  # pyarrow raises its own error types for corrupt files
+        if type(e).__module__.startswith(("pyarrow", "fastparquet")):
+            raise DataError(f"{path}: not a readable Parquet file ({type(e).__name__})") from None
+        raise
+    if df.shape[1] == 0 or len(df) == 0:
+        raise DataError(f"{path}: the table is empty")
+    return normalise_units(df, header_units, path)
+
+
+def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.DataFrame:
+    """Column suffixes (_mm, _deg, ...) and header units converted away: metres and radians, plain names."""
+    header_units = header_units or {}
+    lu = header_units.get("length", "m")
+    au = header_units.get("angle", "rad")
+    if lu not in _LENGTH or au not in _ANGLE:
+        raise DataError(f"{source}: unknown unit in the header (length={lu}, angle={au}); "
+                        f"lengths: {', '.join(_LENGTH)}; angles: {', '.join(_ANGLE)}")
+    out = {}
+    for c in df.columns:
+        name, factor = str(c), None
+        m = re.match(r"^(.*)_(mm|m|cm|deg|rad)$", name)
+        if m and not name.endswith("_arm") and m.group(1):
+            name, unit = m.group(1), m.group(2)
+            factor = _LENGTH.get(unit, _ANGLE.get(unit))
+        elif _LENGTH_COLS.match(name):
+            factor = _LENGTH[lu]
+        elif _ANGLE_COLS.match(name):
+            factor = _ANGLE[au]
+        if name in out:
+            raise DataError(f"{source}: column '{c}' duplicates '{name}' after unit conversion")
+        col = df[c]
+        if factor not in (None, 1.0):
+            col = pd.to_numeric(col, errors="coerce").where(col.notna()) * factor
+            bad = col.isna() & df[c].notna()
+            if bad.any():
+                i = int(np.flatnonzero(bad.to_numpy())[0])
+                raise DataError(f"column '{c}' is not numeric (row {i + 1}: {df[c].iloc[i]!r})")
+        out[name] = col
+    return pd.DataFrame(out, index=df.index)
+
+
+def write_table(df: pd.DataFrame, path: str):
+    """CSV or Parquet by extension, written atomically."""
+    tmp = path + ".tmp"
+    if path.endswith(".parquet"):
+        df.to_parquet(tmp, index=False)
+    else:
+        df.to_csv(tmp, index=False)
+    os.replace(tmp, path)
+
+
 def _marker_columns(df, m):
+    """(position columns, orientation columns) of marker m; marker 1 takes plain or '1'-suffixed names."""
     if m == 1 and all(c in df.columns for c in ("x", "y", "z")):
-        return ["x", "y", "z"], ["roll", "pitch", "yaw"]
-    return [f"x{m}", f"y{m}", f"z{m}"], [f"phix{m}", f"phiy{m}", f"phiz{m}"]
+        pos = ["x", "y", "z"]
+    else:
+        pos = [f"x{m}", f"y{m}", f"z{m}"]
+    suffixes = ("", "1") if m == 1 else (str(m),)
+    candidates = ([["roll", "pitch", "yaw"]] if m == 1 else []) + [
+        names for sfx in suffixes for names in ([f"phix{sfx}", f"phiy{sfx}", f"phiz{sfx}"] if sfx else None,
+                                                [f"q{c}{sfx}" for c in "wxyz"], [f"rv{c}{sfx}" for c in "xyz"])
+        if names]
+    for rot in candidates:
+        if all(c in df.columns for c in rot):
+            return pos, rot
+    return pos, (["phix1", "phiy1", "phiz1"] if m == 1 and pos[0] == "x1" else
+                 ["roll", "pitch", "yaw"] if m == 1 else [f"phix{m}", f"phiy{m}", f"phiz{m}"])
+
+
+def _rotations(df, cols):
+    """Rotation matrices (N x 3 x 3) from rpy, quaternion or rotation-vector columns; a non-rotation is an error."""
+    vals = np.column_stack([_numeric(df, c) for c in cols])
+    if len(cols) == 4:  # quaternion (w, x, y, z)
+        nrm = np.linalg.norm(vals, axis=1)
+        bad = np.flatnonzero(np.abs(nrm - 1) > 1e-3)
+        if bad.size:
+            raise DataError(f"row {bad[0] + 1}: quaternion ({', '.join(cols)}) has norm {nrm[bad[0]]:.4g}, "
+                            f"not a rotation (norm 1)")
+        w, x, y, z = (vals / nrm[:, None]).T
+        return np.stack([np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                                   [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                                   [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+                         for w, x, y, z in zip(w, x, y, z)]) if len(vals) else np.zeros((0, 3, 3))
+    if cols[0].startswith("rv"):
+        out = []
+        for v in vals:
+            a = np.linalg.norm(v)
+            out.append(np.eye(3) if a < 1e-15 else tf.axis_angle(v / a, a)[:3, :3])
+        return np.stack(out)
+    return np.stack([tf.rpy(*a)[:3, :3] for a in vals])
+
+
+PLAUSIBLE = 1e4  # |value| above this (metres, radians) is a unit or data error, not a measurement
 
 
 def _numeric(df, col):
@@ -85,6 +226,11 @@ def _numeric(df, col):
         rows = np.flatnonzero(nonfinite)[:5] + 1
         raise DataError(f"column '{col}' has NaN, missing or infinite values (rows {', '.join(map(str, rows))}"
                         f"{' ...' if nonfinite.sum() > 5 else ''}); drop or fix those rows")
+    huge = np.abs(v) > PLAUSIBLE
+    if huge.any():
+        i = int(np.flatnonzero(huge)[0])
+        raise DataError(f"column '{col}' row {i + 1}: {v[i]:.4g} is not a plausible value in metres or radians "
+                        f"(wrong units? give them as a suffix, e.g. '{col}_mm')")
     return v
 
 
@@ -112,9 +258,8 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
         P = np.column_stack([_numeric(df, c) for c in pc])
         used |= set(pc)
         if kind == "pose":
-            ang = np.column_stack([_numeric(df, c) for c in rc])
+            Rs = _rotations(df, rc)
             used |= set(rc)
-            Rs = np.stack([tf.rpy(*a)[:3, :3] for a in ang])
             ys.append(np.column_stack([P, Rs.transpose(0, 2, 1).reshape(len(df), 9)]))
         else:
             ys.append(P)
@@ -128,10 +273,9 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
              f"{', '.join(map(str, rows))}")
     # columns not used: joints off the path and further markers are named on one line, anything else warned
     other_joints = [c for c in df.columns if c not in used and (c.endswith("_joint") or c.startswith("joint"))]
-    marker_cols = [c for c in df.columns if c not in used and c[:-1] in ("x", "y", "z", "phix", "phiy", "phiz")
-                   and c[-1].isdigit()]
+    marker_cols = [c for c in df.columns if c not in used and re.match(r"^(x|y|z|phi[xyz]|q[wxyz]|rv[xyz])\d+$", c)]
     rest = [c for c in df.columns if c not in used and c not in other_joints and c not in marker_cols
-            and c not in ("roll", "pitch", "yaw")]
+            and c not in ("roll", "pitch", "yaw", "qw", "qx", "qy", "qz", "rvx", "rvy", "rvz")]
     if other_joints or marker_cols:
         warn("ignored columns (joints off the path, other markers): " + ", ".join(other_joints + marker_cols))
     if rest:
