@@ -71,7 +71,9 @@ class LeastSquaresEvaluator:
         r = residual(x, q, y, w)
         J = ca.jacobian(r, x)
         self.nx, self.nr = nx, r.numel()
-        g = ca.Function("kc_lsq_row", [x, q, y, w], [0.5 * ca.dot(r, r), ca.mtimes(J.T, r), ca.densify(ca.mtimes(J.T, J))])
+        # dense outputs: the zero-copy buffers below write nonzeros only
+        g = ca.Function("kc_lsq_row", [x, q, y, w], [ca.densify(0.5 * ca.dot(r, r)), ca.densify(ca.mtimes(J.T, r)),
+                                                     ca.densify(ca.mtimes(J.T, J))])
         rj = ca.Function("kc_rj_row", [x, q, y, w], [r, ca.densify(J)])
         self.row_fun, info1 = compiled(g, compile)
         self.rj_fun, info2 = compiled(rj, compile)
@@ -109,19 +111,36 @@ class LeastSquaresEvaluator:
                       for k in range(n_chunks)]
         self._C, self._N = C, N
         self._last_x = None
+        # zero-copy evaluation: CasADi reads the chunk arrays and writes (f, J'r, J'J) in place. A (rows x k)
+        # C-ordered array is the column-major (k x rows) matrix CasADi expects.
+        F = self._map("lsq", C)
+        assert all(F.sparsity_out(i).is_dense() for i in range(3)) and all(
+            F.sparsity_in(i).is_dense() for i in range(4)), "buffer evaluation needs dense inputs and outputs"
+        self._xbuf = np.zeros(self.nx)
+        self._bufs = []
+        for k in range(n_chunks):
+            args = [np.ascontiguousarray(a[k * C:(k + 1) * C]) for a in (qp, yp, wp)]
+            outs = [np.zeros(1), np.zeros(self.nx), np.zeros((self.nx, self.nx))]
+            buf, ev = F.buffer()
+            buf.set_arg(0, memoryview(self._xbuf))
+            for i, a in enumerate(args):
+                buf.set_arg(i + 1, memoryview(a))
+            for i, o in enumerate(outs):
+                buf.set_res(i, memoryview(o))
+            self._bufs.append((buf, ev, args, outs))
 
     def evaluate(self, x):
         """(f, J'r, J'J) at x (all parameters); cached for repeated calls at the same x."""
         x = np.asarray(x, float).ravel()
         if self._last_x is not None and np.array_equal(x, self._last_x):
             return self._last
-        F = self._map("lsq", self._C)
+        self._xbuf[:] = x
         f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
-        for Q, Y, W in self._data:
-            a, b, c = F(x, Q, Y, W)
-            f += float(a)
-            g += np.asarray(b).ravel()
-            H += np.asarray(c)
+        for _, ev, _, (a, b, c) in self._bufs:
+            ev()
+            f += a[0]
+            g += b
+            H += c
         self.n_evals += 1
         self._last_x, self._last = x.copy(), (f, g, H)
         return self._last

@@ -195,13 +195,20 @@ class LeastSquaresSolver:
     def _load(self, spec):
         if spec.residual is not self.residual:
             raise ValueError("this solver was built for another residual function; build a new LeastSquaresSolver")
-        key = (id(spec.rows["q"]), id(spec.rows["y"]), id(spec.rows["w"]))
-        if getattr(self, "_key", None) != key:
-            self.evaluator.set_data(spec.rows["q"], spec.rows["y"], spec.rows["w"])
-            self._key = key
+        # the loaded arrays are kept referenced and compared by identity (an id alone can be reused by a new array
+        # once the old one is freed, which would silently evaluate stale data)
+        arrays = (spec.rows["q"], spec.rows["y"], spec.rows["w"])
+        loaded = getattr(self, "_loaded", None)
+        if loaded is None or any(a is not b for a, b in zip(arrays, loaded)):
+            self.evaluator.set_data(*arrays)
+            self._loaded = arrays
 
     # -- solve -------------------------------------------------------------------------------------------
-    def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None) -> Result:
+    def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None,
+              stats: bool = True) -> Result:
+        """Solve `spec` (same residual Function, any data). check: identifiability first (fixing what the data
+        cannot determine, unless a prior covers it); stats=False skips the residual statistics and covariance
+        (inner loops of cross-validation)."""
         self._load(spec)
         warns: list[str] = []
         free = np.asarray(spec.free, bool)
@@ -239,13 +246,20 @@ class LeastSquaresSolver:
         else:
             raise ValueError(f"unknown backend '{backend}'; use ipopt, scipy or gn")
         solve_s = time.perf_counter() - t0
-        return self._result(spec, prob, z, free, status, iters, ok, backend, build, solve_s, ident, warns)
+        return self._result(spec, prob, z, free, status, iters, ok, backend, build, solve_s, ident, warns, stats)
 
-    def _result(self, spec, prob, z, free, status, iters, ok, backend, build, solve_s, ident, warns):
+    def _result(self, spec, prob, z, free, status, iters, ok, backend, build, solve_s, ident, warns, stats=True):
         x = prob.full(z)
         f, g, H = prob.fgh(z)
         if not np.all(np.isfinite(x)) or not np.isfinite(f):
             ok, status = False, status + " (non-finite estimate)"
+        if not stats:
+            return Result(problem=spec.problem, solver=backend, names=tuple(spec.x_names), units=tuple(spec.units),
+                          x=x, x0=np.asarray(spec.x0, float), free=free, success=bool(ok), status=status,
+                          iterations=int(iters), build_s=self.build_s + build, solve_s=solve_s, objective=float(f),
+                          rank=ident.rank if ident else int(free.sum()),
+                          unidentifiable=tuple(ident.unidentifiable) if ident else (), warnings=tuple(warns),
+                          n_rows=spec.n_rows)
         r, _ = self.evaluator.residuals_and_jacobian(x)
         w = np.asarray(spec.rows["w"])
         m = int(np.count_nonzero(w))
@@ -289,7 +303,7 @@ def _with_confounders(J, names, ident, limit=3):
     return "; ".join(out)
 
 
-def _gauss_newton(prob, z0, max_iter=100, tol=1e-12):
+def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
     """Levenberg-Marquardt-damped Gauss-Newton on (f, g, H): the plain reference loop."""
     z, lam = np.asarray(z0, float).copy(), 1e-6
     f, g, H = prob.fgh(z)
@@ -308,6 +322,8 @@ def _gauss_newton(prob, z0, max_iter=100, tol=1e-12):
         if fn > f:
             return z, "no descent", it, False
         z, lam = z + step, max(lam / 10, 1e-12)
+        # converged when the decrease is at rounding level (relative 1e-10; a noise-free fit keeps iterating
+        # quadratically until its step is at machine precision)
         conv = abs(f - fn) <= tol * max(f, 1e-300) or np.linalg.norm(step) <= 1e-12 * (1 + np.linalg.norm(z))
         f, g, H = fn, gn, Hn
         if conv:

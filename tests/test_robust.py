@@ -1,0 +1,75 @@
+"""Robust losses: the reweighting converges to a stationary point of sum rho(s_i); outliers are found."""
+import numpy as np
+import pytest
+
+from kinecal.models import Chain, load_robot
+from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+from kinecal.solvers import LeastSquaresSolver, LossError, parse_loss, solve_robust
+from kinecal.solvers.robust import row_norms
+
+
+def _case(rng, n_out=6):
+    c0 = load_robot("ur5")
+    chain = Chain(c0.skeleton, "placement", (1,), None, [0.05, 0.03, 0.1, 0, 0, 0], "ur5")
+    Q = simulate.random_configurations(chain, 60, rng)
+    truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(chain, Q, truth, "position", 2e-5, 0, rng)
+    bad = rng.choice(60, n_out, replace=False)
+    rows.y[bad] += 0.02
+    spec = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=2e-5))
+    solver = LeastSquaresSolver(spec)
+    free, _, _ = solver.check_identifiability(spec)
+    return chain, solver, spec.with_free(free), truth, set(bad.tolist())
+
+
+@pytest.mark.parametrize("name", ["huber", "cauchy:3"])
+def test_reweighting_reaches_a_stationary_point_of_the_robust_objective(name, rng):
+    chain, solver, spec, truth, bad = _case(rng)
+    loss = parse_loss(name)
+    res, w = solve_robust(solver, spec, loss, backend="gn", check=False, tol=1e-10, max_rounds=200)
+    flagged = set(np.flatnonzero(w < 0.5).tolist())
+    assert res.success and bad <= flagged and len(flagged - bad) <= 2  # a clean row past C sd now and then
+
+    def objective(z):
+        x = res.x.copy()
+        x[res.free] = z
+        r, _ = solver.jacobian(spec, x)
+        s = row_norms(r, spec.rows["w"])
+        c = loss.constant(3)
+        if loss.kind == "huber":
+            return np.sum(np.where(s <= c, 0.5 * s ** 2, c * s - 0.5 * c ** 2))
+        return np.sum(0.5 * c ** 2 * np.log1p((s / c) ** 2))
+
+    z = res.x[res.free]
+    h = 1e-7
+    grad = np.array([(objective(z + h * e) - objective(z - h * e)) / (2 * h) for e in np.eye(len(z))])
+    r, J = solver.jacobian(spec, res.x)
+    scale = np.abs(J[:, res.free]).sum(axis=0) * np.abs(r).max()  # gradient size of a unit mistake
+    assert np.all(np.abs(grad) < 1e-5 * scale)
+
+
+def test_l2_is_ruined_by_outliers_and_robust_losses_are_not(rng):
+    chain, solver, spec, truth, bad = _case(rng)
+    Qt = simulate.random_configurations(chain, 100, rng)
+    P = chain.points_many(Qt, truth)
+    err = {}
+    for name in ("l2", "huber", "cauchy", "trim:6"):
+        res, _ = solve_robust(solver, spec, parse_loss(name), backend="gn", check=False)
+        err[name] = np.sqrt(np.mean(np.sum((chain.points_many(Qt, res.x) - P) ** 2, axis=2)))
+    assert err["l2"] > 1e-3  # millimetres off
+    assert max(err["huber"], err["cauchy"], err["trim:6"]) < 5e-5  # at the noise level
+
+
+@pytest.mark.parametrize("text,msg", [("huber:x", "must be a number"), ("cauchy:-1", "must be positive"),
+                                      ("trim", "needs a row count"), ("tukey", "unknown loss 'tukey'")])
+def test_bad_loss_names(text, msg):
+    with pytest.raises(LossError, match=msg):
+        parse_loss(text)
+
+
+def test_robustness_study_quick(tmp_path):
+    from kinecal.studies import robustness
+
+    s = robustness.main(str(tmp_path), quick=True)
+    assert s["claims"]["huber"]["within_20pct"] and s["claims"]["cauchy"]["within_20pct"]
+    assert not s["claims"]["l2"]["within_20pct"]
