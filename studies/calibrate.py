@@ -48,6 +48,10 @@ class CalibrateConfig:
     out: str = os.path.join("kinecal-out", "calibrate")
     plugin: tuple = ()
     compliance: tuple = ()  # joints with a gravity compliance parameter <joint>.k
+    loss: str = "default"  # l2 | huber[:C] | cauchy[:C] | trim:K (C in noise sd); default: cauchy for measured data
+    export_urdf: str | None = None  # calibrated URDF out
+    export_dh: str | None = None  # calibrated DH table out
+    verbose: bool = False  # Ipopt's own log
 
 
 # -------------------------------------------------------------------------------------------------------------
@@ -80,15 +84,31 @@ class Calibrator:
 
         self.chain, self.kind, self.cfg, self.log = chain, kind, cfg, log
         self.frame_names = [n for n in chain.params.names if n.split(".")[0] == "base" or n.startswith("tool")]
+        from kinecal.solvers import parse_loss
+
         self.base_opts = OpenChainOptions(free=cfg.free, fix=cfg.fix)
+        self.loss = parse_loss(("cauchy" if cfg.data else "l2") if cfg.loss == "default" else cfg.loss)
+        self.row_weights = None  # of the last robust fit
         self._solver = None
 
     def solver(self, spec):
         from kinecal.solvers import LeastSquaresSolver
 
         if self._solver is None:
-            self._solver = LeastSquaresSolver(spec)
+            opts = {"ipopt.print_level": 5} if self.cfg.verbose else None
+            self._solver = LeastSquaresSolver(spec, ipopt_options=opts)
         return self._solver
+
+    def _solve(self, spec, backend=None, check=True, omega0=None, tol=1e-3, stats=True):
+        from kinecal.solvers import solve_robust
+
+        backend = backend or self.cfg.backend
+        if self.loss.kind == "l2":
+            self.row_weights = None
+            return self.solver(spec).solve(spec, backend=backend, check=check, stats=stats)
+        res, self.row_weights = solve_robust(self.solver(spec), spec, self.loss, backend=backend, check=check,
+                                             omega0=omega0, tol=tol, stats=stats)
+        return res
 
     def spec(self, rows, **kw):
         from kinecal.problems import open_chain_ls
@@ -100,6 +120,8 @@ class Calibrator:
 
         x0 = register_frames(self.chain, rows)
         spec = self.spec(rows, free=self.frame_names, fix=None, x0=x0, sigma_pos_m=sig_m, sigma_rot_rad=sig_r)
+        # plain least squares even with a robust loss: it is the reference and the start of the calibrated fit
+        # (which frees the frames again); the noise levels taken from it are median-based for robust losses
         return self.solver(spec).solve(spec, backend=backend or self.cfg.backend)
 
     def noise_levels(self, res, rows):
@@ -110,13 +132,18 @@ class Calibrator:
 
         dof = max(1.0 - res.free.sum() / max(1, rows.mask.sum()), 0.2)
         pos, _ = errors(self.chain, res.x, rows)
-        sm = max(float(np.sqrt(np.mean(pos ** 2) / 3 / dof)), 1e-6)
+        robust = self.loss.kind != "l2"
+        # robust losses: scale from medians (outliers must not inflate it); |e| of 3-D normal noise has median
+        # 1.538 sd, one normal component 0.6745 sd
+        sm = float(np.median(pos) / 1.538 / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(pos ** 2) / 3 / dof))
+        sm = max(sm, 1e-6)
         if rows.kind != "pose":
             return sm, 1.0
         T = self.chain.fk_many(rows.q, res.x)
         Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
         rv = np.array([tf.rotation_log(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
-        sr = np.maximum(np.sqrt(np.mean(rv ** 2, axis=0) / dof), 1e-7)
+        sr = (np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)) if robust else np.sqrt(np.mean(rv ** 2, axis=0) / dof)
+        sr = np.maximum(sr, 1e-7)
         return sm, tuple(float(v) for v in sr)
 
     def frames_and_noise(self, rows, sig=None, backend=None):
@@ -126,7 +153,8 @@ class Calibrator:
             sig = self.noise_levels(fr, rows)
         return self.fit_frames(rows, *sig, backend), sig
 
-    def fit(self, rows, prior_scale=None, sig=None, frames=None, backend=None, check=True):
+    def fit(self, rows, prior_scale=None, sig=None, frames=None, backend=None, check=True, omega0=None, tol=1e-3,
+            stats=True):
         """Frames, then the calibrated model. prior_scale: None (plain LS), s (prior sd s mm and s mrad) or a
         tuple (sd [m], sd [rad]). `frames` = (frames-only Result, noise levels) when already computed."""
         fr, (sig_m, sig_r) = frames if frames is not None else self.frames_and_noise(rows, sig, backend)
@@ -136,7 +164,7 @@ class Calibrator:
             sm, sr = prior_scale if isinstance(prior_scale, tuple) else (prior_scale * 1e-3, prior_scale * 1e-3)
             kw.update(prior_sd_m=sm, prior_sd_rad=sr)
         spec = self.spec(rows, **kw)
-        res = self.solver(spec).solve(spec, backend=backend or self.cfg.backend, check=check)
+        res = self._solve(spec, backend, check, omega0, tol, stats)
         return fr, res, (sig_m, sig_r)
 
     def choose_prior(self, rows, sig, k=5):
@@ -150,8 +178,12 @@ class Calibrator:
         for f in range(k):
             tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
             frames = self.frames_and_noise(tr, sig, backend="gn")
+            omega = None
             for s in PRIOR_GRID:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
-                _, res, _ = self.fit(tr, s, frames=frames, backend="gn", check=False)
+                # robust losses: each width starts from the previous width's row weights
+                _, res, _ = self.fit(tr, s, frames=frames, backend="gn", check=False, omega0=omega, tol=1e-2,
+                                     stats=False)
+                omega = self.row_weights
                 pos, rot = errors(self.chain, res.x, va)
                 scores[s] += np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / np.mean(np.square(sig[1]))
                                                                if rows.kind == "pose" else 0)
@@ -163,16 +195,13 @@ class Calibrator:
 def load_data(cfg: CalibrateConfig, chain, log=print):
     """(train rows, held-out rows or None, truth or None, simulation info)."""
     from kinecal.problems import simulate, to_arrays
-    from kinecal.problems.measurements import DataError, parse_measure
+    from kinecal.problems.measurements import parse_measure
 
     kind, _ = parse_measure(cfg.measure, chain.markers)
     if cfg.data:
-        import pandas as pd
+        from kinecal.problems.measurements import read_table
 
-        if not os.path.exists(cfg.data):
-            raise DataError(f"data file not found: {cfg.data}")
-        df = pd.read_parquet(cfg.data) if cfg.data.endswith(".parquet") else pd.read_csv(cfg.data, comment="#")
-        rows = to_arrays(df, chain, cfg.measure, cfg.markers, warn=log)
+        rows = to_arrays(read_table(cfg.data), chain, cfg.measure, cfg.markers, warn=log)
         return rows, None, None
     rng = np.random.default_rng(cfg.seed)
     Q = simulate.random_configurations(chain, cfg.poses + cfg.holdout, rng)
@@ -224,6 +253,11 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
         + (f", {len(hold)} held-out" if hold is not None else "") + f", {kind} data, prior: {mode}")
     prior_s, prior_scores = prior_for(train, sim_sig)
     fr, res, sig = cal.fit(train, prior_s, sim_sig)
+    outliers = [] if cal.row_weights is None else [
+        {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(cal.row_weights) if w < 0.5]
+    if outliers:
+        log(f"{len(outliers)} row(s) down-weighted by the {cal.loss} loss: "
+            + ", ".join(f"{o['row']} ({o['weight']:.2g})" for o in outliers))
     for w in res.warnings:
         log("warning: " + w)
     metrics = {"train": rms_metrics(*errors(chain, res.x, train)),
@@ -252,7 +286,7 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
                   "cv_scores": None if prior_scores is None else {str(k): v for k, v in prior_scores.items()}},
         "noise_estimate": {"pos_mm": sig[0] * 1e3,
                            "rot_deg_per_axis": np.degrees(np.broadcast_to(sig[1], 3)).tolist() if kind == "pose" else None},
-        "metrics": metrics, "warnings": list(res.warnings),
+        "metrics": metrics, "warnings": list(res.warnings), "loss": str(cal.loss), "outliers": outliers,
         "parameters": [{"name": n, "unit": u, "nominal": float(nom), "estimate": float(e),
                         "std": None if not np.isfinite(s) else float(s),
                         **({"truth": float(truth[k])} if truth is not None else {})}
@@ -262,6 +296,10 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
     }
     if not summary["success"]:
         raise SolveFailed(f"the solve did not converge ({res.status}); nothing written as a result", summary)
+    if cfg.export_urdf or cfg.export_dh:
+        from kinecal.models.urdf_export import export_results
+
+        summary["exports"] = export_results(chain, res.x, cfg.robot, cfg.export_urdf, cfg.export_dh, log=log)
     write_outputs(cfg, chain, summary, res, fr, train, hold, cv)
     print_table(summary, log)
     return summary
@@ -319,31 +357,63 @@ def load_plugin(path):
     return mod
 
 
+def _atomic(path, write):
+    """write(tmp_path) then rename: a reader never sees a half-written file."""
+    tmp = path + ".tmp"
+    write(tmp)
+    os.replace(tmp, path)
+
+
 def write_outputs(cfg, chain, summary, res, fr, train, hold, cv):
+    """result.json (written last, so its presence means success), parameters.csv, covariance.csv,
+    residuals.csv (per row and marker: error sizes, the measured point and the calibrated error vector) and the
+    residual figure; every file written atomically."""
     import pandas as pd
 
     os.makedirs(cfg.out, exist_ok=True)
-    with open(os.path.join(cfg.out, "result.json"), "w") as f:
-        json.dump(summary, f, indent=1)
-    pd.DataFrame(summary["parameters"]).to_csv(os.path.join(cfg.out, "parameters.csv"), index=False)
+    stale = os.path.join(cfg.out, "result.json")
+    if os.path.exists(stale):
+        os.remove(stale)  # a failed rerun must not leave the previous success behind
+    _atomic(os.path.join(cfg.out, "parameters.csv"),
+            lambda t: pd.DataFrame(summary["parameters"]).to_csv(t, index=False))
+    if res.covariance is not None:
+        names = [n for n, f in zip(res.names, res.free) if f]
+        _atomic(os.path.join(cfg.out, "covariance.csv"),
+                lambda t: pd.DataFrame(res.covariance, index=names, columns=names).to_csv(t))
     sets = [("train", train)] + ([("holdout", hold)] if hold is not None else [])
     tabs = []
     for name, rows in sets:
         p0, r0 = errors(chain, fr.x, rows)
         p1, r1 = errors(chain, res.x, rows)
         K = len(p0) // len(rows)
+        if rows.kind == "pose":
+            meas = rows.y[:, None, :3]
+            est = chain.fk_many(rows.q, res.x)[:, None, :3, 3]
+        else:
+            meas = rows.y.reshape(len(rows), K, 3)
+            est = chain.points_many(rows.q, res.x)
+        d = (est - meas).reshape(-1, 3) * 1e3
+        m = meas.reshape(-1, 3) * 1e3
         tabs.append(pd.DataFrame({"set": name, "row": np.repeat(rows.index, K),
                                   "marker": np.tile(chain.markers, len(rows)) if K > 1 else chain.markers[0],
                                   "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
-                                  "rot_deg_frames_only": np.repeat(np.degrees(r0), 1) if K == 1 else np.nan,
-                                  "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.nan}))
+                                  "rot_deg_frames_only": np.degrees(r0) if K == 1 else np.nan,
+                                  "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.nan,
+                                  "x_mm": m[:, 0], "y_mm": m[:, 1], "z_mm": m[:, 2],
+                                  "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]}))
     df = pd.concat(tabs, ignore_index=True)
-    df.to_csv(os.path.join(cfg.out, "residuals.csv"), index=False)
+    _atomic(os.path.join(cfg.out, "residuals.csv"), lambda t: df.to_csv(t, index=False))
     from .style import residual_figure
 
     residual_figure(df, os.path.join(cfg.out, "residuals"),
                     f"{os.path.basename(summary['robot'])} ({summary['model']} model, {summary['measure']} data, "
                     f"{len(train)} training rows): per-row error, frames only vs calibrated")
+
+    def dump(t):
+        with open(t, "w") as f:
+            json.dump(summary, f, indent=1)
+
+    _atomic(os.path.join(cfg.out, "result.json"), dump)
 
 
 def print_table(s, log=print):

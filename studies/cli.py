@@ -12,6 +12,14 @@ import argparse
 import sys
 
 STUDIES = {
+    "five_bar": "the five-bar arm of 002 fig 3: its 15 measured rows, Lagrange / penalty / eliminate",
+    "closed_loop_formulations": "Lagrange vs penalty weights vs elimination on a planar and a spatial loop",
+    "single_point": "single-point sensor + orientation fixture (002 sec 2.5): tables 1-3, least squares, design",
+    "conjoint_rotation": "003: axes 5-6 non-perpendicularity and 4-6 non-coaxiality compensated by other joints",
+    "compensation_maps": "polynomial joint compensation maps on a UR5 with extended-DH errors",
+    "pose_design": "pose-set design: random / greedy / exchange / NLP, predicted vs Monte Carlo accuracy",
+    "conditioning": "pose sets shrinking around one configuration and approaching a singularity",
+    "robustness": "outliers: L2 vs Huber vs Cauchy vs trimming, simulated and the real TIAGo file",
     "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
     "model_study": "model structures x robots x measurements: rank against N = 4R + 2P + 6 (002 section 2.4)",
     "bench_open_chain": "build and solve times against scipy least_squares at 100, 1000, 10000 poses",
@@ -51,8 +59,18 @@ def _parser():
     c.add_argument("--compliance", default="", help="joints that bend under gravity: adds <joint>.k [rad/(N m)], "
                                                     "with gravity torques from the URDF inertias (e.g. "
                                                     "shoulder_lift_joint,elbow_joint)")
+    c.add_argument("--loss", default="default", help="l2 | huber[:C] | cauchy[:C] | trim:K - robust losses, C in noise "
+                                                     "sd, K rows (or a fraction) trimmed; the outliers are reported "
+                                                     "[cauchy for measured data, l2 for simulated]")
+    c.add_argument("--verbose", action="store_true", help="show Ipopt's own log")
     c.add_argument("--backend", default="ipopt", choices=["ipopt", "scipy", "gn"], help="solver back end [ipopt]")
     c.add_argument("--plugin", action="append", default=[], help="Python file registering models/problems")
+    c.add_argument("--mechanism", help="closed-loop mechanism (TOML, see kinecal.models.closed): calibrate it "
+                                       "from --data with the loop enforced by --enforce")
+    c.add_argument("--enforce", default="lagrange", help="closed loops: lagrange | penalty:WEIGHT | eliminate")
+    from kinecal.models.urdf_export import add_export_arguments
+
+    add_export_arguments(c)
     c.add_argument("--out", default=None, help="output directory [kinecal-out/calibrate]")
     i = sub.add_parser("identify", help="identifiability table of one chain: rank, N = 4R + 2P + 6, redundant "
                                         "parameters and what absorbs them")
@@ -65,6 +83,16 @@ def _parser():
     i.add_argument("--data", help="take the joint sets from a measurement table instead")
     i.add_argument("--seed", type=int, default=0)
     i.add_argument("--plugin", action="append", default=[])
+    cv = sub.add_parser("convert", help="convert a measurement table between CSV and Parquet (units to m, rad)")
+    cv.add_argument("input", help="CSV or Parquet file")
+    cv.add_argument("output", help="CSV or Parquet file (by extension)")
+    from . import compensation_maps, pose_design, report
+
+    compensation_maps.add_arguments(sub.add_parser(
+        "compensate", help="joint commands that make the calibrated robot reach the nominal poses"))
+    pose_design.add_arguments(sub.add_parser(
+        "design", help="choose the poses to measure (NLP, greedy, exchange) and predict the accuracy"))
+    report.add_arguments(sub.add_parser("report", help="self-contained HTML report of a calibration result"))
     pr = sub.add_parser("problems", help="list registered problems and model structures")
     pr.add_argument("--plugin", action="append", default=[])
     s = sub.add_parser("study", help="run a study and write DIR/summary.json")
@@ -75,13 +103,12 @@ def _parser():
     return p
 
 
-def _known_errors():
-    from kinecal.models import ChainError, ParameterError, UnknownModelError
-    from kinecal.problems import DataError, UnknownProblemError
-    from kinecal.solvers import IdentifiabilityError
-
-    return (ChainError, ParameterError, UnknownModelError, DataError, UnknownProblemError, IdentifiabilityError,
-            FileNotFoundError)
+def _is_input_error(e) -> bool:
+    """kinecal's own input errors (every one a ValueError or KeyError subclass defined in kinecal, with a message
+    that names the culprit) and missing files become one line; anything else is a bug and keeps its traceback."""
+    if isinstance(e, FileNotFoundError):
+        return True
+    return isinstance(e, (ValueError, KeyError)) and type(e).__module__.startswith("kinecal.")
 
 
 def main(argv=None) -> int:
@@ -93,6 +120,21 @@ def main(argv=None) -> int:
         p.print_help()
         return 0
     try:
+        if args.cmd == "calibrate" and args.mechanism:
+            from types import SimpleNamespace
+
+            from .five_bar import run as closed_run
+
+            if not args.data:
+                raise _UsageError("--mechanism needs --data (the measured joints and tip of every row)")
+            return closed_run(SimpleNamespace(mechanism=args.mechanism, data=args.data, enforce=args.enforce,
+                                              free=args.free, fix=args.fix,
+                                              out=args.out or os.path.join("kinecal-out", "calibrate_closed")))
+        if args.cmd in ("compensate", "design", "report"):
+            import importlib
+
+            mod = {"compensate": "compensation_maps", "design": "pose_design", "report": "report"}[args.cmd]
+            return importlib.import_module(f"kinecal.studies.{mod}").run(args)
         if args.cmd == "calibrate":
             from .calibrate import CalibrateConfig, SolveFailed, run
 
@@ -103,7 +145,7 @@ def main(argv=None) -> int:
                 noise_mm=args.noise_mm, noise_deg=args.noise_deg, seed=args.seed, cv=args.cv, free=args.free,
                 fix=args.fix, prior=args.prior, prior_mm=args.prior_mm, prior_deg=args.prior_deg,
                 backend=args.backend, out=args.out or os.path.join("kinecal-out", "calibrate"),
-                plugin=tuple(args.plugin), compliance=tuple(j for j in args.compliance.split(",") if j))
+                plugin=tuple(args.plugin), export_urdf=args.export_urdf, export_dh=args.export_dh, loss=args.loss, verbose=args.verbose, compliance=tuple(j for j in args.compliance.split(",") if j))
             try:
                 run(cfg)
             except SolveFailed as e:
@@ -119,6 +161,13 @@ def main(argv=None) -> int:
                 load_plugin(f)
             identify_report(args.robot, args.base_frame, args.tool_frame, args.model, args.measure, args.poses,
                             args.seed, args.data)
+            return 0
+        if args.cmd == "convert":
+            from kinecal.problems import read_table, write_table
+
+            df = read_table(args.input)
+            write_table(df, args.output)
+            print(f"{args.input} -> {args.output}: {len(df)} rows, {df.shape[1]} columns (metres, radians)")
             return 0
         if args.cmd == "problems":
             from .calibrate import load_plugin
@@ -155,7 +204,7 @@ def main(argv=None) -> int:
         print(f"kinecal: error: {e}", file=sys.stderr)
         return 2
     except Exception as e:  # only the library's own input errors become one line; anything else is a bug
-        if isinstance(e, _known_errors()):
+        if _is_input_error(e):
             msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
             print(f"kinecal: error: {msg}", file=sys.stderr)
             return 2

@@ -1,0 +1,642 @@
+"""`kinecal report DIR`: one self-contained HTML page from a result directory of `kinecal calibrate --out DIR`.
+
+Input files: result.json (metrics, parameters with std and truth, identifiability, prior, noise estimate, CV folds),
+residuals.csv (per measurement row and marker: position error [mm] and rotation angle [deg], frames-only fit and
+calibrated model, training and held-out sets) and, when present, residuals.png (the per-row figure of calibrate).
+Optional inputs, used when present and reported as missing otherwise (nothing is made up in their place):
+  covariance.csv        square table over the free parameters (index and header = parameter names, SI units)
+                        -> correlation coefficients rho_ij = C_ij / sqrt(C_ii C_jj), pairs with |rho| > 0.95 flagged;
+  residuals.csv columns x_mm, y_mm, z_mm (measured point in the base frame) and dx_mm, dy_mm, dz_mm (calibrated
+                        prediction minus measurement) -> 3D plot of the residual vectors over the workspace.
+
+Predicted accuracy (linearised least squares, measurement noise sd sigma per component, r identifiable
+parameters, m scalar observations in the training set, a new pose drawn like the training poses):
+  E|e_pos|^2 = 3 sigma_pos^2 (1 + r/m)     -> predicted held-out position RMS [mm],
+  E theta^2  = sum_axes sigma_rot,k^2 (1 + r/m) -> predicted held-out rotation RMS [deg];
+the training residuals shrink by (1 - r/m) instead. The term r/m is the mean parameter-uncertainty contribution
+(trace of the hat matrix over m); with a prior (MAP) the effective count is below r, so this is an upper bound.
+Achieved accuracy is what the held-out rows and the cross-validation folds measured.
+
+The page embeds every figure as a base64 PNG and its CSS inline: no external resource, no script.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+REQUIRED_FILES = ("result.json", "parameters.csv", "residuals.csv")
+RESIDUAL_COLUMNS = ("set", "row", "marker", "pos_mm_frames_only", "pos_mm_calibrated", "rot_deg_frames_only",
+                    "rot_deg_calibrated")
+VECTOR_COLUMNS = ("x_mm", "y_mm", "z_mm", "dx_mm", "dy_mm", "dz_mm")
+RESULT_KEYS = ("metrics", "parameters", "measure", "n_poses_train")
+CORRELATION_FLAG = 0.95  # |rho| above this: the pair is hard to separate with these data
+
+
+class ReportError(ValueError):
+    """The directory is not a (complete, readable) result directory of `kinecal calibrate`."""
+
+
+# ------------------------------------------------------------------------------------------------ loading
+def load_result_dir(result_dir):
+    """(result dict, residuals DataFrame, covariance DataFrame or None) of a result directory; ReportError
+    naming the missing or unreadable file otherwise."""
+    import pandas as pd
+
+    if not os.path.isdir(result_dir):
+        raise ReportError(f"not a result directory: {result_dir} does not exist or is not a directory "
+                          f"(expected the --out directory of `kinecal calibrate`)")
+    for name in REQUIRED_FILES:
+        if not os.path.isfile(os.path.join(result_dir, name)):
+            raise ReportError(f"not a result directory: {os.path.join(result_dir, name)} is missing "
+                              f"(`kinecal calibrate --out DIR` writes {', '.join(REQUIRED_FILES)})")
+    path = os.path.join(result_dir, "result.json")
+    try:
+        with open(path) as f:
+            result = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ReportError(f"{path}: not readable as JSON ({e})") from None
+    if not isinstance(result, dict):
+        raise ReportError(f"{path}: expected a JSON object, got {type(result).__name__}")
+    missing = [k for k in RESULT_KEYS if k not in result]
+    if missing:
+        raise ReportError(f"{path}: missing key(s) {', '.join(missing)}; not a result of `kinecal calibrate`")
+    if not isinstance(result["parameters"], list) or not all(isinstance(p, dict) and "name" in p and "estimate" in p
+                                                            for p in result["parameters"]):
+        raise ReportError(f"{path}: 'parameters' must be a list of objects with 'name' and 'estimate'")
+    path = os.path.join(result_dir, "residuals.csv")
+    try:
+        res = pd.read_csv(path)
+    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as e:
+        raise ReportError(f"{path}: not readable as CSV ({e})") from None
+    missing = [c for c in RESIDUAL_COLUMNS if c not in res.columns]
+    if missing:
+        raise ReportError(f"{path}: missing column(s) {', '.join(missing)}")
+    for c in RESIDUAL_COLUMNS[3:]:
+        if not pd.api.types.is_numeric_dtype(res[c]):
+            raise ReportError(f"{path}: column {c} is not numeric")
+    cov = None
+    path = os.path.join(result_dir, "covariance.csv")
+    if os.path.isfile(path):
+        try:
+            cov = pd.read_csv(path, index_col=0)
+        except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as e:
+            raise ReportError(f"{path}: not readable as CSV ({e})") from None
+        if list(cov.index) != list(cov.columns) or not all(pd.api.types.is_numeric_dtype(cov[c]) for c in cov):
+            raise ReportError(f"{path}: expected a square numeric table with the same parameter names as "
+                              f"index and header")
+    return result, res, cov
+
+
+# ------------------------------------------------------------------------------------------------ numbers
+def error_statistics(res):
+    """Per (set, fit): number of points and RMS / mean / median / 95th percentile / max of the position error
+    [mm] and the rotation angle [deg] (None for position data). RMS = sqrt(mean e^2) as in result.json."""
+    out = []
+    for set_name in ("train", "holdout"):
+        d = res[res["set"] == set_name]
+        if d.empty:
+            continue
+        for fit in ("frames_only", "calibrated"):
+            row = {"set": set_name, "fit": fit, "n": int(len(d))}
+            for q, unit in (("pos", "mm"), ("rot", "deg")):
+                v = d[f"{q}_{unit}_{fit}"].to_numpy(float)
+                v = v[np.isfinite(v)]
+                if len(v) == 0:
+                    row[q] = None
+                    continue
+                row[q] = {"rms": float(np.sqrt(np.mean(v ** 2))), "mean": float(np.mean(v)),
+                          "median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+            out.append(row)
+    return out
+
+
+def observations_per_row(result, res):
+    """Scalar observations one training row contributes: 6 for a pose, 3 per marker for positions, the mask
+    count for partial measures (e.g. 'position:xy'), when it can be read from the measure string."""
+    measure = str(result.get("measure", "pose"))
+    markers = max(1, int(res.loc[res["set"] == "train", "marker"].nunique()))
+    if measure == "pose":
+        return 6
+    if measure == "position":
+        return 3 * markers
+    if ":" in measure:  # partial: the components after the colon
+        comps = measure.split(":", 1)[1]
+        return max(1, len([c for c in comps if c.isalpha()])) * markers
+    return None
+
+
+def predicted_accuracy(result, res):
+    """Predicted train / held-out RMS from the noise estimate and the rank (see the module docstring);
+    None entries where result.json lacks what the prediction needs."""
+    noise = result.get("noise_estimate") or {}
+    rank = result.get("rank")
+    n_train = result.get("n_poses_train")
+    per_row = observations_per_row(result, res)
+    out = {"pos_floor_mm": None, "pos_train_mm": None, "pos_new_mm": None,
+           "rot_floor_deg": None, "rot_train_deg": None, "rot_new_deg": None, "r": rank, "m": None}
+    if not rank or not n_train or not per_row:
+        return out
+    m = int(n_train) * per_row
+    out["m"] = m
+    shrink, grow = math.sqrt(max(1 - rank / m, 0.0)), math.sqrt(1 + rank / m)
+    if noise.get("pos_mm") is not None:
+        floor = math.sqrt(3) * float(noise["pos_mm"])
+        out.update(pos_floor_mm=floor, pos_train_mm=floor * shrink, pos_new_mm=floor * grow)
+    if noise.get("rot_deg_per_axis"):
+        floor = math.sqrt(float(np.sum(np.square(noise["rot_deg_per_axis"]))))
+        out.update(rot_floor_deg=floor, rot_train_deg=floor * shrink, rot_new_deg=floor * grow)
+    return out
+
+
+def correlations(cov, flag=CORRELATION_FLAG):
+    """(correlation DataFrame, [(name_i, name_j, rho)] with |rho| > flag, sorted by |rho| descending)."""
+    C = cov.to_numpy(float)
+    d = np.sqrt(np.clip(np.diag(C), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = C / np.outer(d, d)
+    names = list(cov.index)
+    pairs = [(names[i], names[j], float(R[i, j])) for i in range(len(names)) for j in range(i + 1, len(names))
+             if np.isfinite(R[i, j]) and abs(R[i, j]) > flag]
+    pairs.sort(key=lambda t: -abs(t[2]))
+    import pandas as pd
+
+    return pd.DataFrame(R, index=names, columns=names), pairs
+
+
+def partners_of_unidentifiable(warnings):
+    """{parameter: [unidentifiable parameters it moves with]} parsed from calibrate's warnings, which list each
+    unidentifiable parameter as 'name (with a, b, c)'."""
+    import re
+
+    out = {}
+    for w in warnings:
+        for name, group in re.findall(r"([\w.]+) \(with ([^)]*)\)", w):
+            for partner in (g.strip() for g in group.split(",")):
+                out.setdefault(partner, []).append(name)
+    return out
+
+
+def display_scale(unit):
+    """(factor, display unit): lengths in mm, angles in deg, everything else as stored."""
+    return {"m": (1e3, "mm"), "rad": (180 / math.pi, "deg")}.get(unit, (1.0, unit or ""))
+
+
+# ------------------------------------------------------------------------------------------------ figures
+def _png(fig):
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=100)
+    import matplotlib.pyplot as p
+
+    p.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def histogram_figure(res, title):
+    """Histograms of the position error [mm] (and rotation angle [deg]) per set, frames only vs calibrated, on
+    log-spaced bins (calibrated and frames-only errors differ by orders of magnitude on simulated data)."""
+    from kinecal.studies.style import plt
+
+    p = plt()
+    quantities = [("pos", "mm", "position error")]
+    if res["rot_deg_calibrated"].notna().any():
+        quantities.append(("rot", "deg", "rotation error"))
+    sets = [s for s in ("train", "holdout") if (res["set"] == s).any()]
+    fig, axes = p.subplots(len(sets), len(quantities), figsize=(5.2 * len(quantities), 2.9 * len(sets)),
+                           squeeze=False)
+    for i, set_name in enumerate(sets):
+        d = res[res["set"] == set_name]
+        for j, (q, unit, label) in enumerate(quantities):
+            ax = axes[i][j]
+            a = d[f"{q}_{unit}_frames_only"].to_numpy(float)
+            b = d[f"{q}_{unit}_calibrated"].to_numpy(float)
+            both = np.concatenate([a, b])
+            both = both[np.isfinite(both) & (both > 0)]
+            if len(both) == 0:
+                ax.text(0.5, 0.5, "no finite errors", ha="center", transform=ax.transAxes)
+                continue
+            lo, hi = both.min(), both.max()
+            log = hi > 20 * lo  # log bins only when the errors span orders of magnitude (simulated data)
+            bins = np.geomspace(lo * 0.9, hi * 1.1, 30) if log else np.linspace(0, hi * 1.05, 25)
+            ax.hist(a[np.isfinite(a)], bins=bins, alpha=0.6, color="#999999", label="frames only")
+            ax.hist(b[np.isfinite(b)], bins=bins, alpha=0.7, color="#1f77b4", label="calibrated")
+            if log:
+                ax.set_xscale("log")
+            ax.set_xlabel(f"{label} per {'point' if q == 'pos' else 'pose'} [{unit}]" + (" (log scale)" if log else ""))
+            ax.set_ylabel("count")
+            ax.set_title(f"{'training' if set_name == 'train' else 'held-out'} rows ({len(d)})")
+            ax.legend()
+    fig.suptitle(title)
+    return _png(fig)
+
+
+def vector_figure(res, title):
+    """3D quiver of the calibrated residual vectors at the measured points [mm]; arrows scaled so that the
+    largest is 15% of the workspace extent (the scale factor is printed in the title)."""
+    from kinecal.studies.style import plt
+
+    p = plt()
+    fig = p.figure(figsize=(7.5, 6.0))
+    ax = fig.add_subplot(projection="3d")
+    P = res[["x_mm", "y_mm", "z_mm"]].to_numpy(float)
+    V = res[["dx_mm", "dy_mm", "dz_mm"]].to_numpy(float)
+    ok = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(V), axis=1)
+    P, V, sets = P[ok], V[ok], res["set"].to_numpy()[ok]
+    extent = float(np.max(np.ptp(P, axis=0))) if len(P) > 1 else 1.0
+    vmax = float(np.max(np.linalg.norm(V, axis=1))) if len(V) else 1.0
+    scale = 0.15 * extent / vmax if vmax > 0 else 1.0
+    for s, color in (("train", "#1f77b4"), ("holdout", "#d62728")):
+        k = sets == s
+        if not k.any():
+            continue
+        ax.scatter(*P[k].T, s=8, color=color, label=f"{'training' if s == 'train' else 'held-out'} points")
+        ax.quiver(*P[k].T, *(V[k] * scale).T, color=color, arrow_length_ratio=0.25, linewidth=0.9)
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_zlabel("z [mm]")
+    ax.legend(loc="upper left")
+    ax.set_title(f"{title}\narrows: calibrated minus measured, magnified x{scale:.3g} (longest {vmax:.3g} mm)")
+    return _png(fig)
+
+
+def parameter_figure(params):
+    """Estimate minus nominal with 2-sigma bars (and truth minus nominal when simulated), lengths [mm] and
+    angles [deg] on separate axes."""
+    from kinecal.studies.style import plt
+
+    p = plt()
+    frames = ("base.", "tool.")
+    joint = [q for q in params if not q["name"].startswith(frames)]
+    params = joint or params  # the frames are registration, often far larger: in the table, not on this scale
+    groups = [(u, [q for q in params if q.get("unit") == u]) for u in ("m", "rad")]
+    groups = [(u, g) for u, g in groups if g]
+    if not groups:
+        return None
+    fig, axes = p.subplots(len(groups), 1, figsize=(11, 2.8 * len(groups)), squeeze=False)
+    for ax, (unit, g) in zip(axes[:, 0], groups):
+        f, du = display_scale(unit)
+        x = np.arange(len(g))
+        dev = np.array([(q["estimate"] - q["nominal"]) * f for q in g])
+        sd = np.array([np.nan if q.get("std") is None else 2 * q["std"] * f for q in g])
+        ax.errorbar(x, dev, yerr=np.nan_to_num(sd), fmt="s", ms=3.5, color="#1f77b4", ecolor="#1f77b4",
+                    elinewidth=0.8, capsize=2, label="estimate - nominal (bars: 2 std)")
+        if all("truth" in q for q in g):
+            ax.plot(x, [(q["truth"] - q["nominal"]) * f for q in g], "x", color="#d62728", ms=5,
+                    label="truth - nominal")
+        ax.set_xticks(x)
+        ax.set_xticklabels([q["name"] for q in g], rotation=90, fontsize=6.5)
+        ax.set_ylabel(f"deviation [{du}]")
+        ax.set_title(f"{'length' if unit == 'm' else 'angle'} parameters of the joints: identified deviation "
+                     f"from nominal{' (base and tool frames: see the table)' if joint else ''}")
+        ax.legend(fontsize=7)
+    return _png(fig)
+
+
+# ------------------------------------------------------------------------------------------------ HTML
+CSS = """
+body{font-family:DejaVu Sans,Helvetica,Arial,sans-serif;font-size:13px;color:#222;margin:0;background:#fff}
+main{max-width:1150px;margin:0 auto;padding:16px 24px 40px}
+h1{font-size:21px;margin:8px 0 4px}h2{font-size:16px;margin:26px 0 8px;border-bottom:2px solid #1f77b4;
+padding-bottom:3px}h3{font-size:13.5px;margin:14px 0 6px}
+p.meta{color:#555;margin:2px 0 10px}
+table{border-collapse:collapse;margin:6px 0 10px;font-size:12px}
+th,td{border:1px solid #ccc;padding:3px 7px;text-align:right;white-space:nowrap}
+th{background:#eef3f8}td.l,th.l{text-align:left}td.w{white-space:normal;min-width:150px;max-width:240px}
+tr:nth-child(even) td{background:#fafafa}
+tr.fixed td{color:#888}tr.flag td{background:#fff3d6}
+.note{background:#fff8e1;border-left:4px solid #e0a800;padding:6px 10px;margin:8px 0}
+.ok{background:#e9f6ec;border-left:4px solid #2e9e44;padding:6px 10px;margin:8px 0}
+.bad{background:#fdecea;border-left:4px solid #d62728;padding:6px 10px;margin:8px 0}
+figure{margin:10px 0}figure img{max-width:100%;height:auto;border:1px solid #ddd}
+figcaption{color:#555;font-size:12px;margin-top:3px}
+ul.warn li{margin:3px 0}
+code{font-size:12px}
+"""
+
+
+def _e(v):
+    return html.escape(str(v))
+
+
+def _f(v, digits=4):
+    """A number for a table cell: '-' for missing, `digits` significant digits, scientific outside 1e-4..1e5."""
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    v = float(v)
+    if v == 0:
+        return "0"
+    if abs(v) >= 1e5 or abs(v) < 1e-4:
+        return f"{v:.{digits - 1}e}"
+    return f"{v:.{max(0, digits - 1 - math.floor(math.log10(abs(v))))}f}"
+
+
+def _table(headers, rows, table_id=None, row_classes=None, left=1, text_last=False):
+    """HTML table; the first `left` columns (and the last one if `text_last`) left-aligned, numbers right;
+    cells are escaped here."""
+    tid = f' id="{table_id}"' if table_id else ""
+    n = len(headers)
+    is_text = [i < left or (text_last and i == n - 1) for i in range(n)]
+    out = [f"<table{tid}><thead><tr>"]
+    cls = ['l w' if text_last and i == n - 1 else 'l' for i in range(n)]  # w: a free-text column that wraps
+    out += [f'<th class="{cls[i]}">{_e(h)}</th>' if is_text[i] else f"<th>{_e(h)}</th>" for i, h in enumerate(headers)]
+    out.append("</tr></thead><tbody>")
+    for k, r in enumerate(rows):
+        rcls = f' class="{row_classes[k]}"' if row_classes and row_classes[k] else ""
+        out.append(f"<tr{rcls}>" + "".join(f'<td class="{cls[i]}">{_e(c)}</td>' if i < n and is_text[i] else
+                                          f"<td>{_e(c)}</td>" for i, c in enumerate(r)) + "</tr>")
+    out.append("</tbody></table>")
+    return "".join(out)
+
+
+def _figure(b64, caption, fig_id):
+    return (f'<figure id="{fig_id}"><img alt="{_e(caption)}" src="data:image/png;base64,{b64}">'
+            f"<figcaption>{_e(caption)}</figcaption></figure>")
+
+
+def _metric(m, key):
+    return None if not m else m.get(key)
+
+
+def render_html(result_dir, result, res, cov):
+    """The report page as a string."""
+    s = result
+    m = s["metrics"]
+    pose = s["measure"] == "pose" or res["rot_deg_calibrated"].notna().any()
+    robot = os.path.basename(str(s.get("robot", "?")))
+    title = f"kinecal calibration report: {robot}, {s.get('model', '?')} model, {s['measure']} data"
+    parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{_e(title)}</title>"
+             f"<style>{CSS}</style></head><body><main>", f"<h1>{_e(title)}</h1>"]
+    prior = s.get("prior") or {}
+    prior_txt = prior.get("mode", "?")
+    if prior.get("sd_mm") is not None:
+        prior_txt += f" (sd {_f(prior['sd_mm'], 3)} mm on lengths, {_f(prior['sd_deg'], 3)} deg on angles)"
+    noise = s.get("noise_estimate") or {}
+    noise_txt = "-" if noise.get("pos_mm") is None else f"{_f(noise['pos_mm'], 3)} mm per position component"
+    if noise.get("rot_deg_per_axis"):
+        noise_txt += ", " + " / ".join(_f(v, 3) for v in noise["rot_deg_per_axis"]) + " deg about x / y / z"
+    simulated = all("truth" in q for q in s["parameters"]) and bool(s["parameters"])
+    parts.append(
+        f'<p class="meta">result directory <code>{_e(os.path.abspath(result_dir))}</code>; frames '
+        f"{_e(s.get('base_frame', '?'))} &rarr; {_e(s.get('tool_frame', '?'))}; "
+        f"{s['n_poses_train']} training rows, {s.get('n_poses_holdout', 0)} held-out; "
+        f"{'simulated data (truth known)' if simulated else 'measured data'}; prior: {_e(prior_txt)}; "
+        f"noise estimate: {_e(noise_txt)}; solver status {_e(s.get('status', '?'))} after "
+        f"{_e(s.get('iterations', '?'))} iterations, total {_f(s.get('total_s'), 3)} s.</p>")
+    if s.get("loss") not in (None, "l2"):
+        outliers = s.get("outliers") or []
+        parts.append(f"<p>Robust loss <code>{_e(s['loss'])}</code>: {len(outliers)} training row(s) down-weighted "
+                     "below 0.5.</p>")
+        if outliers:
+            parts.append(_table(["row", "weight"], [[o.get("row"), _f(o.get("weight"), 3)] for o in outliers],
+                                "outlier-table", left=0))
+    if s.get("success") is False:
+        parts.append('<p class="bad">The solve did not succeed: the numbers below are not a calibration.</p>')
+
+    # ---- error statistics
+    parts.append('<h2 id="errors">Error statistics: before, after, held-out, cross-validated</h2>')
+    rows = []
+    for label, key, where in (("nominal kinematics, frames fitted", "nominal", "held-out"),
+                              ("frames only", "train_frames_only", "training"),
+                              ("calibrated", "train", "training"),
+                              ("calibrated", "holdout", "held-out")):
+        d = m.get(key)
+        if d:
+            rows.append([label, where] + [_f(d.get("pos_rms_mm"))] + ([_f(d.get("rot_rms_deg"))] if pose else []))
+    if m.get("cv"):
+        k = len(s.get("cv_folds") or [])
+        for label, key in (("frames only", "frames_only"), ("calibrated", "calibrated")):
+            d = m["cv"][key]
+            rows.append([label, f"{k}-fold cross-validation"] + [_f(d.get("pos_rms_mm"))]
+                        + ([_f(d.get("rot_rms_deg"))] if pose else []))
+    parts.append("<h3>RMS from result.json</h3>")
+    parts.append(_table(["fit", "evaluated on", "position RMS [mm]"] + (["rotation RMS [deg]"] if pose else []),
+                        rows, "error-table", left=2))
+    if not m.get("holdout") and not m.get("cv"):
+        parts.append('<p class="note">No held-out rows and no cross-validation: only training errors, which '
+                     "flatter the calibrated model. Run with <code>--cv K</code> (or simulated held-out rows).</p>")
+    stats = error_statistics(res)
+    srows = []
+    for r in stats:
+        for q, unit in (("pos", "mm"), ("rot", "deg")):
+            d = r[q]
+            if d is None:
+                continue
+            srows.append([f"{'position' if q == 'pos' else 'rotation'} [{unit}]",
+                          {"train": "training", "holdout": "held-out"}[r["set"]],
+                          r["fit"].replace("_", " "), r["n"], _f(d["rms"]), _f(d["mean"]), _f(d["median"]),
+                          _f(d["p95"]), _f(d["max"])])
+    parts.append("<h3>Distribution per point, from residuals.csv</h3>")
+    parts.append(_table(["error", "rows", "fit", "points", "RMS", "mean", "median", "95th pct", "max"], srows,
+                        "error-stats", left=3))
+    folds = s.get("cv_folds") or []
+    if folds:
+        frows = [[f["fold"] + 1, len(f.get("rows", [])),
+                  _f((f.get("prior") or {}).get("sd_mm"), 3), _f(f["frames_only"]["pos_rms_mm"]),
+                  _f(f["calibrated"]["pos_rms_mm"])]
+                 + ([_f(f["frames_only"].get("rot_rms_deg")), _f(f["calibrated"].get("rot_rms_deg"))] if pose else [])
+                 + ["yes" if f.get("success") else "NO"] for f in folds]
+        parts.append("<h3>Cross-validation folds (validation rows of each fold)</h3>")
+        parts.append(_table(["fold", "rows", "prior sd [mm]", "pos RMS frames only [mm]", "pos RMS calibrated [mm]"]
+                            + (["rot RMS frames only [deg]", "rot RMS calibrated [deg]"] if pose else [])
+                            + ["converged"], frows, "cv-folds"))
+
+    # ---- predicted vs achieved
+    parts.append('<h2 id="accuracy">Predicted vs achieved accuracy</h2>')
+    pred = predicted_accuracy(s, res)
+    if pred["m"] is None or pred["pos_floor_mm"] is None:
+        parts.append('<p class="note">No prediction: result.json lacks the noise estimate or the rank.</p>')
+    else:
+        arows = [["position RMS [mm]", _f(pred["pos_floor_mm"]), _f(pred["pos_train_mm"]),
+                  _f(_metric(m, "train") and m["train"]["pos_rms_mm"]), _f(pred["pos_new_mm"]),
+                  _f(_metric(m.get("holdout"), "pos_rms_mm")), _f(_metric((m.get("cv") or {}).get("calibrated"),
+                                                                          "pos_rms_mm"))]]
+        if pose and pred["rot_floor_deg"] is not None:
+            arows.append(["rotation RMS [deg]", _f(pred["rot_floor_deg"]), _f(pred["rot_train_deg"]),
+                          _f(m["train"].get("rot_rms_deg")), _f(pred["rot_new_deg"]),
+                          _f(_metric(m.get("holdout"), "rot_rms_deg")),
+                          _f(_metric((m.get("cv") or {}).get("calibrated"), "rot_rms_deg"))])
+        parts.append(_table(["quantity", "noise floor", "predicted training", "achieved training",
+                             "predicted new poses", "achieved held-out", "achieved cross-validation"], arows,
+                            "accuracy-table"))
+        basis = ("the simulation's given noise" if simulated else
+                 "the noise estimated from the frames-only residuals (model errors included)")
+        parts.append(f"<p>Predicted from {_e(basis)}, rank r = {pred['r']} and m = {pred['m']} scalar training "
+                     f"observations: noise floor sqrt(3)&middot;&sigma;<sub>pos</sub> (rotation: "
+                     f"sqrt(&Sigma;&sigma;<sub>k</sub><sup>2</sup>)), training &times; sqrt(1 &minus; r/m), new "
+                     f"poses &times; sqrt(1 + r/m) (linearised least squares; an upper bound on the "
+                     f"parameter-uncertainty term when a prior is used).</p>")
+        achieved = _metric(m.get("holdout"), "pos_rms_mm") or _metric((m.get("cv") or {}).get("calibrated"),
+                                                                      "pos_rms_mm")
+        if achieved is not None:
+            ratio = achieved / pred["pos_new_mm"]
+            if ratio > 1.5:
+                cls, verdict = "note", ("unexplained error remains: model error, outliers or a noise level set "
+                                        "too low")
+            elif simulated:
+                cls, verdict = "ok", "consistent with the simulated noise: the model explains the data down to it"
+            elif ratio >= 0.75:
+                cls, verdict = "ok", ("consistent with the noise estimate (which, taken from the frames-only "
+                                      "residuals, includes model error: compare the frames-only CV error too)")
+            else:
+                cls, verdict = "ok", ("below the prediction: the noise estimate comes from the frames-only "
+                                      "residuals and so includes the model errors that the calibration removed")
+            parts.append(f'<p class="{cls}" id="accuracy-verdict">achieved / predicted position RMS on new poses: '
+                         f"{ratio:.2f} ({'held-out rows' if m.get('holdout') else 'cross-validation'}) &mdash; "
+                         f"{_e(verdict)}.</p>")
+
+    # ---- identifiability
+    parts.append('<h2 id="identifiability">Identifiability</h2>')
+    unid = list(s.get("unidentifiable") or [])
+    fixed = list(s.get("fixed_by_diagnostic") or [])
+    parts.append(_table(["parameters", "free", "rank", "unidentifiable", "fixed by the diagnostic", "prior"],
+                        [[s.get("n_params", len(s["parameters"])), s.get("n_params_free", "-"), s.get("rank", "-"),
+                          len(unid), len(fixed), prior.get("mode", "-")]], "ident-table", left=0))
+    if unid:
+        parts.append(f"<p>Not identifiable from these data ({len(unid)}): " + ", ".join(
+            f"<code>{_e(n)}</code>" for n in unid) + ".</p>")
+    else:
+        parts.append('<p class="ok">Every free parameter is identifiable from these data.</p>')
+    warnings = list(s.get("warnings") or [])
+    if warnings:
+        parts.append("<h3>Warnings</h3><ul class=\"warn\">" + "".join(f"<li>{_e(w)}</li>" for w in warnings)
+                     + "</ul>")
+    scores = prior.get("cv_scores")
+    if scores:
+        best = min(scores, key=scores.get)
+        parts.append("<h3>Prior width chosen by inner cross-validation</h3>")
+        parts.append(_table(["prior sd [mm | mrad]", "CV score (normalised squared error)"],
+                            [[k + (" (chosen)" if k == best else ""), _f(v)] for k, v in scores.items()],
+                            "prior-scores"))
+
+    # ---- parameters
+    parts.append('<h2 id="parameters">Parameters</h2>')
+    corr_pairs, flagged = [], set()
+    if cov is not None:
+        _, corr_pairs = correlations(cov)
+        flagged = {n for a, b, _ in corr_pairs for n in (a, b)}
+    has_truth = simulated
+    prow, pcls = [], []
+    fixed_set, unid_set = set(fixed), set(unid)
+    partners = partners_of_unidentifiable(warnings)
+    for q in s["parameters"]:
+        f, du = display_scale(q.get("unit", ""))
+        std = q.get("std")
+        status = []
+        if q["name"] in fixed_set:
+            status.append("fixed (unidentifiable)")
+        elif q["name"] in unid_set:
+            status.append("prior only")
+        if q["name"] in partners:
+            absorbed = partners[q["name"]]
+            more = f" +{len(absorbed) - 2}" if len(absorbed) > 2 else ""
+            status.append("absorbs " + ", ".join(absorbed[:2]) + more)
+        if q["name"] in flagged:
+            status.append("correlated")
+        r = [q["name"], du, _f(q.get("nominal", 0) * f), _f(q["estimate"] * f),
+             _f((q["estimate"] - q.get("nominal", 0)) * f), _f(None if std is None else std * f)]
+        if has_truth:
+            err = q["estimate"] - q["truth"]
+            r += [_f(q["truth"] * f), _f(err * f), "-" if not std else f"{abs(err) / std:.2f}"]
+        prow.append(r + ["; ".join(status)])
+        pcls.append("fixed" if q["name"] in fixed_set else ("flag" if q["name"] in flagged else ""))
+    headers = ["name", "unit", "nominal", "estimate", "estimate - nominal", "std"]
+    if has_truth:
+        headers += ["truth", "estimate - truth", "|error| / std"]
+    parts.append(_table(headers + ["status"], prow, "param-table", pcls, left=2, text_last=True))
+    parts.append("<p>Lengths in mm, angles in deg (stored in m and rad). std: the standard error of the estimate "
+                 "from the fit's covariance ('-' where the parameter was fixed; equal to the prior sd where the data "
+                 "do not determine it). 'absorbs X': X is not identifiable and moves together with this parameter "
+                 "(from the warnings), so this estimate carries X's error too"
+                 + ("; that is why estimate - truth can be many std for such parameters while the predicted poses "
+                    "are right (see the held-out errors)" if has_truth else "") + ".</p>")
+    if cov is None:
+        parts.append('<p class="note" id="corr-note">Correlations not available: this result directory has no '
+                     "<code>covariance.csv</code> (result.json holds only the standard errors), so no correlation "
+                     "between parameters is computed or flagged here.</p>")
+    elif corr_pairs:
+        parts.append(f"<h3>Strongly correlated pairs (|&rho;| &gt; {CORRELATION_FLAG})</h3>")
+        parts.append(_table(["parameter", "parameter", "correlation"],
+                            [[a, b, f"{r:+.4f}"] for a, b, r in corr_pairs[:40]], "corr-table", left=2))
+        if len(corr_pairs) > 40:
+            parts.append(f"<p>... and {len(corr_pairs) - 40} more pairs.</p>")
+    else:
+        parts.append(f'<p class="ok" id="corr-note">No pair of free parameters correlated beyond '
+                     f"|&rho;| = {CORRELATION_FLAG}.</p>")
+    pf = parameter_figure(s["parameters"])
+    if pf:
+        parts.append(_figure(pf, "Identified deviation from nominal per parameter with 2-std bars"
+                             + (" and the simulated truth" if has_truth else ""), "fig-params"))
+
+    # ---- figures
+    parts.append('<h2 id="figures">Residuals</h2>')
+    parts.append(_figure(histogram_figure(res, f"{robot}: error per measurement, frames only vs calibrated"),
+                         "Histograms of the per-point errors, frames-only fit vs calibrated model, "
+                         + ("training and held-out rows" if (res["set"] == "holdout").any() else "training rows"),
+                         "fig-hist"))
+    if all(c in res.columns for c in VECTOR_COLUMNS) and res[list(VECTOR_COLUMNS)].notna().all(axis=1).any():
+        parts.append(_figure(vector_figure(res, f"{robot}: residual vectors over the workspace"),
+                             "Calibrated residual vectors at the measured points (base frame)", "fig-3d"))
+    else:
+        parts.append('<p class="note" id="no-3d">No 3D plot of the residual vectors: residuals.csv holds the '
+                     "error magnitudes only, not the measured positions or the error components (columns "
+                     f"{', '.join(VECTOR_COLUMNS)}), and nothing is plotted in their place.</p>")
+    png = os.path.join(result_dir, "residuals.png")
+    if os.path.isfile(png):
+        with open(png, "rb") as f:
+            parts.append(_figure(base64.b64encode(f.read()).decode("ascii"),
+                                 "Per-row errors as written by kinecal calibrate (residuals.png)", "fig-rows"))
+    parts.append("</main></body></html>\n")
+    return "".join(parts)
+
+
+def write_report(result_dir, out_html=None):
+    """Write the report of `result_dir` to out_html (default result_dir/report.html) atomically; returns its path."""
+    result, res, cov = load_result_dir(result_dir)
+    out_html = out_html or os.path.join(result_dir, "report.html")
+    page = render_html(result_dir, result, res, cov)
+    folder = os.path.dirname(os.path.abspath(out_html))
+    if not os.path.isdir(folder):
+        raise ReportError(f"output folder does not exist: {folder}")
+    fd, tmp = tempfile.mkstemp(prefix=".report-", suffix=".html.tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(page)
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a report is for reading
+        os.replace(tmp, out_html)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return out_html
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def add_arguments(parser):
+    parser.add_argument("dir", help="result directory written by `kinecal calibrate --out DIR`")
+    parser.add_argument("--out", default=None, help="HTML file to write [DIR/report.html]")
+
+
+def run(args) -> int:
+    try:
+        path = write_report(args.dir, args.out)
+    except ReportError as e:
+        print(f"kinecal: error: {e}", file=sys.stderr)
+        return 2
+    print(f"report in {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="kinecal report", description="HTML report of a calibration result")
+    add_arguments(ap)
+    sys.exit(run(ap.parse_args()))

@@ -1,0 +1,243 @@
+"""`kinecal report DIR`: the HTML page of a calibration result, checked against the result it reports and rendered
+by a real headless browser (Debian's chromium; installed with apt-get when missing, skipped only if that fails)."""
+import base64
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from argparse import Namespace
+from html.parser import HTMLParser
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kinecal.studies import report
+from kinecal.studies.cli import main
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def result_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("calib")
+    assert main(["calibrate", "--poses", "20", "--holdout", "10", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def report_path(result_dir):
+    return report.write_report(str(result_dir))
+
+
+@pytest.fixture(scope="module")
+def chromium():
+    path = CHROMIUM if os.path.exists(CHROMIUM) else shutil.which("chromium")
+    if path:
+        return path
+    if not hasattr(os, "geteuid") or os.geteuid() != 0:
+        pytest.skip("chromium is not installed at /usr/bin/chromium and we are not root, so the test cannot "
+                    "`apt-get install chromium`: the headless-browser checks of the report are skipped")
+    try:
+        proc = subprocess.run("apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y chromium",
+                              shell=True, capture_output=True, text=True, timeout=1200)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        pytest.skip(f"installing chromium with apt-get failed ({e}): headless-browser checks skipped")
+    if proc.returncode != 0 or not os.path.exists(CHROMIUM):
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        pytest.skip(f"`apt-get install -y chromium` failed (exit {proc.returncode}: {' | '.join(tail)}): "
+                    f"headless-browser checks skipped")
+    return CHROMIUM
+
+
+def browse(chromium, *args):
+    """Run headless chromium with a fresh profile; returns the completed process (stdout = --dump-dom output)."""
+    with tempfile.TemporaryDirectory(prefix="kinecal-chromium-") as profile:
+        return subprocess.run([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args],
+                              capture_output=True, text=True, timeout=60)
+
+
+class Dom(HTMLParser):
+    """Tables (by id: number of body rows and their cell texts), images (src) and external references."""
+
+    def __init__(self):
+        super().__init__()
+        self.tables, self.images, self.external, self.ids = {}, [], [], set()
+        self._table, self._row, self._cell = None, None, None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if "id" in a:
+            self.ids.add(a["id"])
+        for k in ("src", "href"):
+            if k in a and not str(a[k]).startswith(("data:", "#")):
+                self.external.append(a[k])
+        if tag == "table":
+            self._table = a.get("id", f"table{len(self.tables)}")
+            self.tables[self._table] = []
+        elif tag == "tr" and self._table is not None:
+            self._row = []
+        elif tag in ("td", "th") and self._row is not None:
+            self._cell = []
+        elif tag == "img":
+            self.images.append(a.get("src", ""))
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell.append(data)
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th") and self._cell is not None:
+            self._row.append("".join(self._cell).strip())
+            self._cell = None
+        elif tag == "tr" and self._row is not None:
+            self.tables[self._table].append(self._row)
+            self._row = None
+        elif tag == "table":
+            self._table = None
+
+
+def parse(text):
+    d = Dom()
+    d.feed(text)
+    return d
+
+
+# ------------------------------------------------------------------------------------------------ browser
+def test_browser_dom_has_the_tables_and_embedded_figures(result_dir, report_path, chromium):
+    proc = browse(chromium, "--dump-dom", "file://" + os.path.abspath(report_path))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    dom = parse(proc.stdout)
+    r = json.load(open(result_dir / "result.json"))
+    # parameter table: header + one row per parameter, in result.json's order
+    params = dom.tables["param-table"]
+    assert params[0][:4] == ["name", "unit", "nominal", "estimate"]
+    assert [row[0] for row in params[1:]] == [p["name"] for p in r["parameters"]]
+    # error table: frames-only and calibrated, training and held-out
+    labels = [(row[0], row[1]) for row in dom.tables["error-table"][1:]]
+    assert ("calibrated", "held-out") in labels and ("frames only", "training") in labels
+    assert "accuracy-table" in dom.tables and "ident-table" in dom.tables
+    # figures: histograms, parameter plot, calibrate's per-row figure; all inline PNGs that decode
+    assert len(dom.images) >= 3
+    for src in dom.images:
+        assert src.startswith("data:image/png;base64,")
+        assert base64.b64decode(src.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    assert dom.external == []  # self-contained: nothing fetched from anywhere
+    # calibrate writes the residual vectors and the covariance: the 3D plot and the correlation check are there
+    assert "fig-3d" in dom.ids and "no-3d" not in dom.ids
+    assert "corr-note" in dom.ids or "corr-table" in dom.tables
+
+
+def test_browser_screenshot_is_not_blank(report_path, tmp_path, chromium):
+    from matplotlib.image import imread
+
+    png = tmp_path / "shot.png"
+    proc = browse(chromium, f"--screenshot={png}", "--window-size=1200,2000",
+                  "file://" + os.path.abspath(report_path))
+    assert png.exists(), proc.stderr[-2000:]
+    img = imread(str(png))[..., :3]
+    assert img.shape[:2] == (2000, 1200)
+    non_white = np.mean(np.any(img < 0.94, axis=2))
+    assert non_white > 0.05, f"only {non_white:.1%} of the screenshot is not white"
+    assert img.std() > 0.05
+    # keep it for a human to look at
+    shutil.copy(png, os.path.join(os.path.dirname(report_path), "report_screenshot.png"))
+
+
+# ------------------------------------------------------------------------------------------------ content
+def test_statistics_from_residuals_agree_with_result_metrics(result_dir):
+    """residuals.csv (per-row errors) and result.json (RMS computed by calibrate) are two records of one fit."""
+    r, res, _ = report.load_result_dir(str(result_dir))
+    stats = {(s["set"], s["fit"]): s for s in report.error_statistics(res)}
+    m = r["metrics"]
+    for key, metric in ((("train", "calibrated"), m["train"]), (("train", "frames_only"), m["train_frames_only"]),
+                        (("holdout", "calibrated"), m["holdout"]), (("holdout", "frames_only"), m["nominal"])):
+        assert stats[key]["pos"]["rms"] == pytest.approx(metric["pos_rms_mm"], rel=1e-9)
+        assert stats[key]["rot"]["rms"] == pytest.approx(metric["rot_rms_deg"], rel=1e-9)
+        assert stats[key]["pos"]["median"] <= stats[key]["pos"]["p95"] <= stats[key]["pos"]["max"]
+    assert stats[("train", "calibrated")]["n"] == r["n_poses_train"]
+
+
+def test_predicted_accuracy_matches_held_out_on_simulated_data(result_dir):
+    """Simulated data with the true noise and a correct model: the held-out RMS is what the noise predicts."""
+    r, res, _ = report.load_result_dir(str(result_dir))
+    pred = report.predicted_accuracy(r, res)
+    assert pred["m"] == 6 * r["n_poses_train"] and pred["r"] == r["rank"]
+    assert 0.7 < r["metrics"]["holdout"]["pos_rms_mm"] / pred["pos_new_mm"] < 1.4
+    assert 0.7 < r["metrics"]["holdout"]["rot_rms_deg"] / pred["rot_new_deg"] < 1.4
+    assert pred["pos_train_mm"] < pred["pos_floor_mm"] < pred["pos_new_mm"]
+
+
+def test_correlated_pair_is_flagged_when_a_covariance_is_given(result_dir, tmp_path):
+    """Covariance (J'J)^-1 of a design with two nearly collinear columns: exactly that pair is flagged."""
+    d = tmp_path / "with_cov"
+    shutil.copytree(result_dir, d)
+    r = json.load(open(d / "result.json"))
+    names = [p["name"] for p in r["parameters"] if p["std"] is not None][:4]
+    J = np.random.default_rng(3).normal(size=(200, 4))
+    J[:, 3] = J[:, 2] + 0.01 * J[:, 3]
+    pd.DataFrame(np.linalg.inv(J.T @ J), index=names, columns=names).to_csv(d / "covariance.csv")
+    _, pairs = report.correlations(pd.read_csv(d / "covariance.csv", index_col=0))
+    assert [(a, b) for a, b, _ in pairs] == [(names[2], names[3])] and pairs[0][2] < -0.95
+    dom = parse(open(report.write_report(str(d))).read())
+    assert dom.tables["corr-table"][1][:2] == [names[2], names[3]]
+    flagged = {row[0] for row in dom.tables["param-table"][1:] if "correlated" in row[-1]}
+    assert flagged == {names[2], names[3]}
+
+
+def test_residual_vectors_give_the_3d_plot(result_dir, tmp_path):
+    """Residual vectors recomputed from the chain (same simulation, estimates from result.json); their norms
+    must equal residuals.csv's errors, and with them in residuals.csv the page has the 3D figure."""
+    from kinecal.models import load_robot
+    from kinecal.studies.calibrate import CalibrateConfig, load_data
+
+    r = json.load(open(result_dir / "result.json"))
+    cfg = CalibrateConfig(poses=20, holdout=10)
+    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
+    train, hold, _ = load_data(cfg, chain, log=lambda *a: None)
+    x = np.array([p["estimate"] for p in r["parameters"]])
+    cols = []
+    for rows in (train, hold):
+        T = chain.fk_many(rows.q, x)
+        cols.append(np.hstack([rows.y[:, :3] * 1e3, (T[:, :3, 3] - rows.y[:, :3]) * 1e3]))
+    V = np.vstack(cols)
+    d = tmp_path / "with_vectors"
+    shutil.copytree(result_dir, d)
+    res = pd.read_csv(d / "residuals.csv")
+    np.testing.assert_allclose(np.linalg.norm(V[:, 3:], axis=1), res["pos_mm_calibrated"], rtol=1e-6)
+    for k, c in enumerate(report.VECTOR_COLUMNS):
+        res[c] = V[:, k]
+    res.to_csv(d / "residuals.csv", index=False)
+    dom = parse(open(report.write_report(str(d), str(tmp_path / "r.html"))).read())
+    assert "fig-3d" in dom.ids and "no-3d" not in dom.ids
+
+
+# ------------------------------------------------------------------------------------------------ bad input
+def test_not_a_result_directory_is_a_clear_error(result_dir, tmp_path, capsys):
+    with pytest.raises(report.ReportError, match="result.json"):
+        report.write_report(str(tmp_path))
+    with pytest.raises(report.ReportError, match="does not exist"):
+        report.write_report(str(tmp_path / "nowhere"))
+    d = tmp_path / "partial"
+    shutil.copytree(result_dir, d)
+    os.remove(d / "residuals.csv")
+    if (d / "report.html").exists():  # the module's report of result_dir
+        os.remove(d / "report.html")
+    with pytest.raises(report.ReportError, match="residuals.csv is missing"):
+        report.write_report(str(d))
+    shutil.copy(result_dir / "residuals.csv", d / "residuals.csv")
+    (d / "result.json").write_text('{"metrics": ')
+    with pytest.raises(report.ReportError, match="result.json: not readable as JSON"):
+        report.write_report(str(d))
+    (d / "result.json").write_text('{"metrics": {}}')
+    with pytest.raises(report.ReportError, match="missing key"):
+        report.write_report(str(d))
+    assert not (d / "report.html").exists() and not any(p.name.startswith(".report-") for p in d.iterdir())
+    assert issubclass(report.ReportError, ValueError)
+    # the command: one line on stderr, exit code 2
+    assert report.run(Namespace(dir=str(tmp_path), out=None)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "result.json" in err
