@@ -16,38 +16,27 @@ import numpy as np
 
 from . import transforms as tf
 from .params import Param
+from .registry import Registry, UnknownNameError
 from .skeleton import Skeleton, dh_matrix
 
-_MODELS: dict[str, type] = {}
+class UnknownModelError(UnknownNameError):
+    pass
 
 
-class UnknownModelError(KeyError):
-    def __str__(self):
-        return self.args[0]
+_MODELS = Registry("model structure", UnknownModelError, attribute="model_name")
 
 
 def register_model(name: str):
     """Class decorator: register a model structure under `name` (a duplicate name is an error)."""
-
-    def deco(cls):
-        if name in _MODELS and _MODELS[name] is not cls:
-            raise ValueError(f"model structure '{name}' is already registered ({_MODELS[name].__module__})")
-        cls.model_name = name
-        _MODELS[name] = cls
-        return cls
-
-    return deco
+    return _MODELS.register(name)
 
 
 def get_model(name: str) -> type:
-    try:
-        return _MODELS[name]
-    except KeyError:
-        raise UnknownModelError(f"unknown model structure '{name}'; registered: {', '.join(sorted(_MODELS))}") from None
+    return _MODELS.get(name)
 
 
 def model_names() -> list[str]:
-    return sorted(_MODELS)
+    return _MODELS.names()
 
 
 class Structure:

@@ -95,6 +95,7 @@ def solve_robust(solver, spec, loss: Loss, backend="ipopt", max_rounds: int = 30
     res = first = solver.solve(cur, backend="gn", **kw)
     if not res.success:
         return solver.solve(spec, backend=backend, **kw), np.ones(N)
+    cur = replace(cur, free=first.free)  # later rounds keep the free set the identifiability check chose
     for _ in range(max_rounds):
         r, _ = solver.jacobian(spec, res.x)  # residuals with the original weights (noise sd units)
         s = row_norms(r, w0)
