@@ -7,7 +7,7 @@ from .open_chain_ls import OpenChainOptions, open_chain_ls, residual_function
 from .frames import register_frames
 from . import simulate
 # every problem module registers itself on import: `kinecal problems` lists them all
-from . import closed_loop, inverse_compensation, pose_design, single_point  # noqa: E402,F401
+from . import closed_loop, inverse_compensation, perturbation_evaluation, pose_design, single_point  # noqa: E402,F401
 
 __all__ = ["register", "get_problem", "problem_names", "describe", "UnknownProblemError", "NlpSpec", "DataError",
            "Rows", "to_arrays", "rows_from_arrays", "frame_from_rows", "parse_measure", "read_table", "write_table",

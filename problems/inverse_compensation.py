@@ -20,10 +20,25 @@ form gives the closest reachable pose and its residual (``compensate`` does that
 ``order``: 'exact' (the default: e as above), 1 or 2: e replaced by its Taylor expansion in q about q_cmd at the
 real parameters, e(q_cmd) + J dq (+ 0.5 dq' H_k dq), which is 000 section 4's first-order reverse
 transformation [J_real] dq + f = 0 (and a second-order joint-space series); 000's own second-order series in the
-parameter errors (eq 4.6-4.9) is issue 6's to add here as another ``order`` value, not as a copy of this problem.
+parameter errors (eq 4.6-4.9) are the orders 'series1' and 'series2':
+
+    e(q_cmd + dq, p_real) ~ f + J_r dq [+ 1/2 dq' H_r,k dq]                                (000 eq 4.6, 4.7)
+    f = e(q_cmd, p_nom) + E dp [+ 1/2 dp' E_k dp],   dp = p_real - p_nom                  (000 eq 4.8)
+
+with J_r, H_r the joint Jacobian and Hessians of the real robot at q_cmd (000: "the correction terms refer to the
+real robot") and E, E_k the parameter Jacobian and Hessians of the ideal robot (the source terms "refer to the ideal
+robot"); 'series1' keeps the terms in [] out, 'series2' keeps them (second order in the errors). The problem
+solves the truncated equation e_series(q) = 0 with the NLP; ``series_correction`` gives 000's closed-form series
+inversion of the same equation (eq 4.9, reconstructed: the OCR lost it),
+
+    dq1 = -J_r^-1 f,   dq2 = -J_r^-1 (f + 1/2 dq1' H_r dq1)                     (square J_r: 6 joints, pose target)
+
+which agrees with the NLP solution of 'series2' to third order in the errors. With joint-offset errors only the
+exact order gives dq = -dp_offsets (000 eq 4.10) to solver precision.
 
 Data enter as the NLP parameter vector p = [T_t (12: position, then R column by column), q_cmd (n), q_prev (n),
-w_s (1), p_real (len(params))], so one built solver serves every target, trajectory and calibration.
+w_s (1), p_real (len(params)), p_nom (len(params))], so one built solver serves every target, trajectory and
+calibration (p_nom is read by the series orders only).
 """
 from __future__ import annotations
 
@@ -37,7 +52,7 @@ from .measurements import DataError
 from .registry import register
 from .spec import NlpSpec
 
-ORDERS = ("exact", 1, 2)
+ORDERS = ("exact", 1, 2, "series1", "series2")
 
 
 class CompensationError(ValueError):
@@ -50,7 +65,7 @@ class CompensationOptions:
     directions: tuple | None = None  # k x 3 position error directions to cancel (target 'position')
     joints: tuple | str | None = None  # compensating joints (default every joint); the others keep the command
     formulation: str = "constraint"  # 'constraint' or 'least_squares'
-    order: str | int = "exact"  # 'exact', 1 or 2 (see the module docstring)
+    order: str | int = "exact"  # 'exact', 1, 2, 'series1' or 'series2' (see the module docstring)
     limits: tuple | None = None  # (lower, upper) per joint, default the skeleton's limits
     residual_scale_m: float = 1e-3  # s of the least-squares form: position [m] (rotation: s / 1 m [rad])
     regularisation: float = 1e-8  # eps of the least-squares form
@@ -78,11 +93,11 @@ class CompensationData:
 
 
 def _order(order):
-    if order in ("exact", 1, 2):
+    if order in ORDERS:
         return order
     if isinstance(order, str) and order.strip() in ("1", "2"):
         return int(order)
-    raise CompensationError(f"order={order!r}: expected one of 'exact', 1, 2")
+    raise CompensationError(f"order={order!r}: expected one of 'exact', 1, 2, 'series1', 'series2'")
 
 
 def compensating_mask(chain, joints) -> np.ndarray:
@@ -125,17 +140,14 @@ def _functions(chain, opts, free):
         return hit[1]
     n, npar = chain.n_joints, len(chain.params)
     x = ca.SX.sym("q", n)
-    p = ca.SX.sym("p", 12 + 2 * n + 1 + npar)
-    Tt = ca.vertcat(ca.horzcat(ca.reshape(p[3:12], 3, 3), p[0:3]), ca.DM([[0, 0, 0, 1]]))
-    q_cmd, q_prev, w_s, p_real = p[12:12 + n], p[12 + n:12 + 2 * n], p[12 + 2 * n], p[13 + 2 * n:]
-    T = chain.symbolic_fk(x, p_real)
-    if opts.target == "pose":
-        e = tf.pose_error(Tt, T)
-    elif opts.target == "position":
-        e = ca.mtimes(ca.DM(_directions(opts)), T[:3, 3] - Tt[:3, 3])
-    else:
-        raise CompensationError(f"target '{opts.target}': expected 'pose' or 'position'")
-    if order != "exact":
+    p = ca.SX.sym("p", 12 + 2 * n + 1 + 2 * npar)
+    Tt = _target_matrix(p[0:12])
+    q_cmd, q_prev, w_s = p[12:12 + n], p[12 + n:12 + 2 * n], p[12 + 2 * n]
+    p_real, p_nom = p[13 + 2 * n:13 + 2 * n + npar], p[13 + 2 * n + npar:]
+    e = _target_residual(chain, opts, Tt, x, p_real)
+    if order in ("series1", "series2"):
+        e = _series_function(chain, opts, order)(x, p[0:12], q_cmd, p_real, p_nom)
+    elif order != "exact":
         # Taylor expansion of e in q about the command, at the real parameters (000 section 4 for order 1)
         dq = x - q_cmd
         J = ca.jacobian(e, x)
@@ -163,11 +175,104 @@ def _functions(chain, opts, free):
     return out
 
 
-def parameter_vector(T_target, q_cmd, q_prev, w_smooth, p_real) -> np.ndarray:
+def _target_matrix(t12):
+    return ca.vertcat(ca.horzcat(ca.reshape(t12[3:12], 3, 3), t12[0:3]), ca.DM([[0, 0, 0, 1]]))
+
+
+def _target_residual(chain, opts, Tt, q, p_real):
+    T = chain.symbolic_fk(q, p_real)
+    if opts.target == "pose":
+        return tf.pose_error(Tt, T)
+    if opts.target == "position":
+        return ca.mtimes(ca.DM(_directions(opts)), T[:3, 3] - Tt[:3, 3])
+    raise CompensationError(f"target '{opts.target}': expected 'pose' or 'position'")
+
+
+_SERIES_CACHE: dict = {}
+
+
+def _series_terms(chain, opts, order):
+    """Function (q_cmd, t12, p_real, p_nom) -> (f, J_r, H_r) of 000 eqs 4.6-4.8 (H_r stacked k x n x n as
+    (k n) x n; zero for 'series1'), the source term f expanded in dp = p_real - p_nom about the ideal robot."""
+    key = (id(chain), opts.target, None if opts.directions is None else tuple(np.ravel(opts.directions)), order)
+    hit = _SERIES_CACHE.get(key)
+    if hit is not None and hit[0] is chain:
+        return hit[1]
+    n, npar = chain.n_joints, len(chain.params)
+    qs, ts, pr, pn = (ca.SX.sym("q", n), ca.SX.sym("t", 12), ca.SX.sym("pr", npar), ca.SX.sym("pn", npar))
+    e = _target_residual(chain, opts, _target_matrix(ts), qs, pr)
+    m = e.shape[0]
+    dp = pr - pn
+    at_nom = lambda expr: ca.substitute(expr, pr, pn)  # noqa: E731  (the ideal robot: source terms, eq 4.8)
+    E = ca.jacobian(e, pr)
+    f = at_nom(e) + ca.mtimes(at_nom(E), dp)
+    J = ca.jacobian(e, qs)
+    H = ca.DM.zeros(m * n, n)
+    if order == "series2":
+        f = f + 0.5 * ca.vertcat(*[ca.mtimes([dp.T, at_nom(ca.hessian(e[k], pr)[0]), dp]) for k in range(m)])
+        H = ca.vertcat(*[ca.hessian(e[k], qs)[0] for k in range(m)])
+    out = ca.Function("series_terms", [qs, ts, pr, pn], [f, J, H], ["q_cmd", "t", "p_real", "p_nom"],
+                      ["f", "J_r", "H_r"])
+    _SERIES_CACHE[key] = (chain, out)
+    return out
+
+
+def _series_function(chain, opts, order):
+    """e_series(q, t12, q_cmd, p_real, p_nom) = f + J_r dq (+ 1/2 dq' H_r,k dq), dq = q - q_cmd (eq 4.6)."""
+    n = chain.n_joints
+    terms = _series_terms(chain, opts, order)
+    q, t, qc, pr, pn = (ca.SX.sym("q", n), ca.SX.sym("t", 12), ca.SX.sym("qc", n),
+                        ca.SX.sym("pr", terms.size1_in(2)), ca.SX.sym("pn", terms.size1_in(3)))
+    f, J, H = terms(qc, t, pr, pn)
+    dq = q - qc
+    e = f + ca.mtimes(J, dq)
+    if order == "series2":
+        m = f.shape[0]
+        e = e + 0.5 * ca.vertcat(*[ca.mtimes([dq.T, H[k * n:(k + 1) * n, :], dq]) for k in range(m)])
+    return ca.Function("e_series", [q, t, qc, pr, pn], [e])
+
+
+def series_correction(chain, data: "CompensationData", options: "CompensationOptions | None" = None) -> np.ndarray:
+    """000 eq 4.9: closed-form series inversion of eq 4.6, N x n joint corrections dq (rad, m) for order
+    'series1' (dq = -J_r^-1 f) or 'series2' (dq = -J_r^-1 (f + 1/2 dq1' H_r dq1), dq1 = -J_r^-1 f).
+
+    Needs a square system: every joint compensating and as many residual components as joints (pose target on
+    a 6-joint arm)."""
+    opts = options or CompensationOptions(order="series2")
+    order = _order(opts.order)
+    if order not in ("series1", "series2"):
+        raise CompensationError(f"series_correction: order={order!r}, expected 'series1' or 'series2'")
+    n = chain.n_joints
+    if opts.joints is not None and not compensating_mask(chain, opts.joints).all():
+        raise CompensationError("series_correction: every joint must compensate (eq 4.9 inverts the square J_r)")
+    Q = np.atleast_2d(np.asarray(data.q_cmd, float))
+    if Q.shape[1] != n:
+        raise DataError(f"q_cmd: expected N x {n} joint commands, got shape {Q.shape}")
+    T = data.resolved_targets(chain)
+    p_real = np.asarray(data.p_real, float)
+    p_nom = chain.params.nominal if data.p_nominal is None else np.asarray(data.p_nominal, float)
+    terms = _series_terms(chain, opts, order)
+    out = np.zeros_like(Q)
+    for i, q in enumerate(Q):
+        t12 = np.concatenate([T[i, :3, 3], T[i, :3, :3].T.ravel()])
+        f, J, H = (np.asarray(v) for v in terms(q, t12, p_real, p_nom))
+        if J.shape[0] != n:
+            raise CompensationError(f"series_correction: {J.shape[0]} residual components for {n} joints: J_r is "
+                                    "not square (use the NLP orders)")
+        f = f.ravel()
+        dq = -np.linalg.solve(J, f)
+        if order == "series2":
+            Hk = H.reshape(J.shape[0], n, n)
+            dq = -np.linalg.solve(J, f + 0.5 * np.einsum("kij,i,j->k", Hk, dq, dq))
+        out[i] = dq
+    return out
+
+
+def parameter_vector(T_target, q_cmd, q_prev, w_smooth, p_real, p_nominal) -> np.ndarray:
     """The NLP parameter vector p of one target (layout in the module docstring)."""
     T = np.asarray(T_target, float)
     return np.concatenate([T[:3, 3], T[:3, :3].T.ravel(), np.ravel(q_cmd), np.ravel(q_prev), [float(w_smooth)],
-                           np.ravel(p_real)])
+                           np.ravel(p_real), np.ravel(p_nominal)])
 
 
 @register("inverse_compensation")
@@ -188,6 +293,7 @@ def inverse_compensation(chain, data: CompensationData, options: CompensationOpt
     f, g, e = _functions(chain, opts, free)
     lo, hi = chain.skeleton.limits if opts.limits is None else np.asarray(opts.limits, float)
     T = data.resolved_targets(chain)
+    p_nom = chain.params.nominal if data.p_nominal is None else np.asarray(data.p_nominal, float)
     m = e.size1_out(0)
     names = residual_names(opts)
     return NlpSpec(
@@ -195,10 +301,11 @@ def inverse_compensation(chain, data: CompensationData, options: CompensationOpt
         x_names=tuple(chain.joint_names),
         units=tuple("rad" if j.kind == "R" else "m" for j in chain.skeleton.joints),
         x0=Q[0].copy(), free=free, lbx=np.asarray(lo, float), ubx=np.asarray(hi, float),
-        f=f, g=g, p=parameter_vector(T[0], Q[0], Q[0], 0.0, p_real),
+        f=f, g=g, p=parameter_vector(T[0], Q[0], Q[0], 0.0, p_real, p_nom),
         lbg=None if g is None else np.zeros(m), ubg=None if g is None else np.zeros(m),
         g_names=() if g is None else tuple(f"target[{c}]" for c in names),
-        meta={"residual": e, "targets": T, "q_cmd": Q, "p_real": p_real, "options": opts, "chain": chain.name},
+        meta={"residual": e, "targets": T, "q_cmd": Q, "p_real": p_real, "p_nominal": p_nom, "options": opts,
+              "chain": chain.name},
     )
 
 
@@ -240,7 +347,7 @@ def compensate(chain, data: CompensationData, options: CompensationOptions | Non
     solver_options = {"ipopt.tol": 1e-12, "ipopt.bound_relax_factor": 0.0, **(solver_options or {})}
     solver = NlpSolver(spec, ipopt_options=solver_options)
     ls_solver, ls_spec = None, None
-    T, Q, p_real = spec.meta["targets"], spec.meta["q_cmd"], spec.meta["p_real"]
+    T, Q, p_real, p_nom = spec.meta["targets"], spec.meta["q_cmd"], spec.meta["p_real"], spec.meta["p_nominal"]
     N, n = Q.shape
     e_exact = _functions(chain, replace(opts, order="exact", formulation="least_squares"), spec.free)[2]
     out_q = np.zeros((N, n))
@@ -252,7 +359,7 @@ def compensate(chain, data: CompensationData, options: CompensationOptions | Non
         q_prev = Q[i] if prev is None else prev
         x0 = Q[i] if (prev is None or not trajectory) else prev + (Q[i] - Q[i - 1])
         x0 = np.where(spec.free, np.clip(x0, spec.lbx, spec.ubx), Q[i])
-        p = parameter_vector(T[i], Q[i], q_prev, smooth if trajectory else 0.0, p_real)
+        p = parameter_vector(T[i], Q[i], q_prev, smooth if trajectory else 0.0, p_real, p_nom)
         sp = replace(spec, p=p, x0=x0)
         r = solver.solve(sp) if opts.formulation == "constraint" else None
         ok = r is not None and r.success
@@ -278,7 +385,7 @@ def compensate(chain, data: CompensationData, options: CompensationOptions | Non
     T0 = chain.fk_many(Q, p_real)
     pos, rot = _pose_errors(Tr, T)
     pos0, rot0 = _pose_errors(T0, T)
-    res_rows = np.array([np.asarray(e_exact(out_q[i], parameter_vector(T[i], Q[i], Q[i], 0.0, p_real))).ravel()
+    res_rows = np.array([np.asarray(e_exact(out_q[i], parameter_vector(T[i], Q[i], Q[i], 0.0, p_real, p_nom))).ravel()
                          for i in range(N)])
     return Compensation(q=out_q, reachable=reach, status=tuple(status), pos_err_m=pos, rot_err_rad=rot,
                         residual=res_rows, uncompensated_pos_err_m=pos0, uncompensated_rot_err_rad=rot0,

@@ -19,6 +19,7 @@ STUDIES = {
     "compensation_maps": "polynomial joint compensation maps on a UR5 with extended-DH errors",
     "pose_design": "pose-set design: random / greedy / exchange / NLP, predicted vs Monte Carlo accuracy",
     "conditioning": "pose sets shrinking around one configuration and approaching a singularity",
+    "perturbation_orders": "000: first/second-order expansions, series inversion, compensation orders (slopes 2, 3)",
     "robustness": "outliers: L2 vs Huber vs Cauchy vs trimming, simulated and the real TIAGo file",
     "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
     "model_study": "model structures x robots x measurements: rank against N = 4R + 2P + 6 (002 section 2.4)",
