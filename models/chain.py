@@ -44,7 +44,7 @@ class Chain:
         self.name = name or skeleton.source
         self.markers = tuple(int(m) for m in markers)
         if not self.markers or len(set(self.markers)) != len(self.markers) or min(self.markers) < 1:
-            raise ValueError(f"markers must be distinct positive integers, got {markers}")
+            raise ChainError(f"markers must be distinct positive integers, got {markers}")
         self.structure = get_model(model)(skeleton)
         params = placement_params("base", base_nominal if base_nominal is not None else np.zeros(6))
         params += list(self.structure.params)

@@ -157,7 +157,12 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
                 i = int(np.flatnonzero(bad.to_numpy())[0])
                 raise DataError(f"column '{c}' is not numeric (row {i + 1}: {df[c].iloc[i]!r})")
         out[name] = col
-    return pd.DataFrame(out, index=df.index)
+    res = pd.DataFrame(out, index=df.index)
+    # joint columns are only known with the chain: to_arrays applies these to the unsuffixed ones
+    res.attrs["joint_units"] = {"angle": _ANGLE[au], "length": _LENGTH[lu],
+                                "suffixed": sorted(str(c) for c in df.columns if re.match(r"^.*_(mm|m|cm|deg|rad)$",
+                                                                                          str(c)))}
+    return res
 
 
 def write_table(df: pd.DataFrame, path: str):
@@ -248,6 +253,12 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
         raise DataError(f"missing joint column(s) {', '.join(missing)} (the base-to-tool path of "
                         f"{chain.name} needs {', '.join(joints)})")
     q = np.column_stack([_numeric(df, j) for j in joints])
+    ju = df.attrs.get("joint_units")
+    if ju:  # header units (# units: length=mm angle=deg) on joint columns without a suffix
+        suffixed = {re.sub(r"_(mm|m|cm|deg|rad)$", "", c) for c in ju["suffixed"]}
+        for k, jt in enumerate(chain.skeleton.joints):
+            if jt.name not in suffixed:
+                q[:, k] *= ju["angle"] if jt.kind == "R" else ju["length"]
     used = set(joints)
     ys = []
     for m in markers:

@@ -93,7 +93,8 @@ def weights(rows: Rows, opts: OpenChainOptions) -> np.ndarray:
             base = np.concatenate([1 / np.broadcast_to(np.asarray(opts.sigma_pos_m, float), 3),
                                    1 / np.broadcast_to(np.asarray(opts.sigma_rot_rad, float), 3)])
     else:
-        base = np.full(rows.mask.shape[1], 1 / (opts.length_m or opts.sigma_pos_m))
+        sp = np.broadcast_to(np.asarray(opts.length_m or opts.sigma_pos_m, float), 3)
+        base = np.tile(1 / sp, rows.mask.shape[1] // 3)
     return rows.mask * base
 
 

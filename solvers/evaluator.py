@@ -119,7 +119,9 @@ class LeastSquaresEvaluator:
         self._xbuf = np.zeros(self.nx)
         self._bufs = []
         for k in range(n_chunks):
-            args = [np.ascontiguousarray(a[k * C:(k + 1) * C]) for a in (qp, yp, wp)]
+            # copies: the buffers must never alias the caller's arrays (an in-place change of the data would
+            # reach evaluate() but not the other evaluations)
+            args = [np.array(a[k * C:(k + 1) * C], dtype=float, order="C", copy=True) for a in (qp, yp, wp)]
             outs = [np.zeros(1), np.zeros(self.nx), np.zeros((self.nx, self.nx))]
             buf, ev = F.buffer()
             buf.set_arg(0, memoryview(self._xbuf))

@@ -32,8 +32,11 @@ class _Problem:
         self.x_full = np.asarray(spec.x0, float).copy()
         if spec.prior_sd is not None:
             sd = np.asarray(spec.prior_sd, float)
+            bad = [n for n, v in zip(spec.x_names, sd) if not v > 0]
+            if bad:
+                raise ValueError(f"prior sd must be positive (inf for no prior): {', '.join(bad[:5])}")
             self.prec = np.where(np.isfinite(sd), 1.0 / np.where(np.isfinite(sd), sd, 1.0) ** 2, 0.0)
-            self.mu = np.asarray(spec.prior_mean, float)
+            self.mu = self.x_full.copy() if spec.prior_mean is None else np.asarray(spec.prior_mean, float)
         else:
             self.prec, self.mu = np.zeros(len(self.x_full)), self.x_full.copy()
 
@@ -46,7 +49,7 @@ class _Problem:
         x = self.full(z)
         f, g, H = self.ev.evaluate(x)
         d = x - self.mu
-        f = f + 0.5 * np.sum(self.prec * d * d)
+        f = f + 0.5 * np.sum(np.where(self.prec > 0, self.prec * d * d, 0.0))
         g = g + self.prec * d
         H = H + np.diag(self.prec)
         fr = self.free
@@ -199,9 +202,11 @@ class LeastSquaresSolver:
         # once the old one is freed, which would silently evaluate stale data)
         arrays = (spec.rows["q"], spec.rows["y"], spec.rows["w"])
         loaded = getattr(self, "_loaded", None)
-        if loaded is None or any(a is not b for a, b in zip(arrays, loaded)):
+        if loaded is None or any(a is not b for a, b in zip(arrays, loaded[0])) or any(
+                not np.array_equal(a, c) for a, c in zip(arrays, loaded[1])):
             self.evaluator.set_data(*arrays)
-            self._loaded = arrays
+            # contents are compared too: an array changed in place is new data
+            self._loaded = (arrays, tuple(np.array(a, copy=True) for a in arrays))
 
     # -- solve -------------------------------------------------------------------------------------------
     def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None,
@@ -319,7 +324,7 @@ def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
             if fn <= f or lam > 1e12:
                 break
             lam *= 10
-        if fn > f:
+        if not fn <= f:  # NaN included
             return z, "no descent", it, False
         z, lam = z + step, max(lam / 10, 1e-12)
         # converged when the decrease is at rounding level (relative 1e-10; a noise-free fit keeps iterating

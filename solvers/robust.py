@@ -62,7 +62,7 @@ def parse_loss(text: str) -> Loss:
             c = float(arg) if arg else None
         except ValueError:
             raise LossError(f"--loss {text}: the constant after ':' must be a number (in noise sd)") from None
-        if c is not None and not c > 0:
+        if c is not None and not (c > 0 and np.isfinite(c)):
             raise LossError(f"--loss {text}: the constant must be positive")
         return Loss(kind, c)
     if kind == "trim":
@@ -70,8 +70,8 @@ def parse_loss(text: str) -> Loss:
             k = float(arg)
         except ValueError:
             raise LossError(f"--loss {text}: trim needs a row count or fraction, e.g. trim:3 or trim:0.1") from None
-        if k <= 0:
-            raise LossError(f"--loss {text}: trim count must be positive")
+        if not np.isfinite(k) or k <= 0:
+            raise LossError(f"--loss {text}: trim count must be a positive finite number")
         return Loss("trim", k)
     raise LossError(f"unknown loss '{text}': use l2, huber[:C], cauchy[:C] or trim:K")
 
@@ -93,8 +93,11 @@ def solve_robust(solver, spec, loss: Loss, backend="ipopt", max_rounds: int = 30
     cur = replace(spec, rows={**spec.rows, "w": w0 * np.sqrt(omega)[:, None]})
     # the reweighting rounds run the plain Gauss-Newton loop; the requested back end makes the final solve
     res = first = solver.solve(cur, backend="gn", **kw)
-    if not res.success:
-        return solver.solve(spec, backend=backend, **kw), np.ones(N)
+    if not res.success:  # never a silent fall-back to least squares: the Result says so
+        res = solver.solve(spec, backend=backend, **kw)
+        return replace(res, warnings=res.warnings + (f"robust loss {loss} abandoned: its first reweighted solve "
+                                                     f"failed ({first.status}); this is the plain least-squares fit",)
+                       ), np.ones(N)
     cur = replace(cur, free=first.free)  # later rounds keep the free set the identifiability check chose
     for _ in range(max_rounds):
         r, _ = solver.jacobian(spec, res.x)  # residuals with the original weights (noise sd units)
@@ -117,5 +120,6 @@ def solve_robust(solver, spec, loss: Loss, backend="ipopt", max_rounds: int = 30
         res = solver.solve(replace(cur, x0=res.x), backend=backend, check=False, stats=kw.get("stats", True))
     # the identifiability verdict is the first solve's (later rounds keep its free set)
     res = replace(res, rank=first.rank, unidentifiable=first.unidentifiable,
-                  fixed_by_diagnostic=first.fixed_by_diagnostic, warnings=first.warnings)
+                  fixed_by_diagnostic=first.fixed_by_diagnostic,
+                  warnings=first.warnings + tuple(w for w in res.warnings if w not in first.warnings))
     return res, omega

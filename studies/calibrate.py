@@ -59,15 +59,21 @@ def errors(chain, x, rows):
     """Per-row position error [m] and rotation angle [rad] (nan for position data) of parameters x on rows."""
     from kinecal.models import transforms as tf
 
+    m = rows.mask != 0
     if rows.kind == "pose":
         T = chain.fk_many(rows.q, x)
-        pos = np.linalg.norm(T[:, :3, 3] - rows.y[:, :3], axis=1)
+        pos = np.linalg.norm((T[:, :3, 3] - rows.y[:, :3]) * m[:, :3], axis=1)
         Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
-        rot = np.array([tf.rotation_angle(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
+        if m[:, 3:].all():
+            rot = np.array([tf.rotation_angle(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
+        elif m[:, 3:].any():  # partial rotation: the measured components of the rotation vector
+            rot = np.array([np.linalg.norm(tf.rotation_log(Rm[i].T @ T[i, :3, :3]) * m[i, 3:]) for i in range(len(T))])
+        else:
+            rot = np.full(len(T), np.nan)
         return pos, rot
     P = chain.points_many(rows.q, x)
     Pm = rows.y.reshape(len(rows), -1, 3)
-    return np.linalg.norm(P - Pm, axis=2).ravel(), np.full(len(rows), np.nan)
+    return np.linalg.norm((P - Pm) * m.reshape(len(rows), -1, 3), axis=2).ravel(), np.full(len(rows), np.nan)
 
 
 def rms_metrics(pos, rot):
@@ -119,7 +125,10 @@ class Calibrator:
         from kinecal.problems import register_frames
 
         x0 = register_frames(self.chain, rows)
-        spec = self.spec(rows, free=self.frame_names, fix=None, x0=x0, sigma_pos_m=sig_m, sigma_rot_rad=sig_r)
+        fixed = set(self.chain.params.match(self.cfg.fix)) if self.cfg.fix else set()
+        x0 = {k: v for k, v in x0.items() if k not in fixed}  # a frame parameter the user fixed keeps its nominal
+        spec = self.spec(rows, free=self.frame_names, fix=self.cfg.fix, x0=x0, sigma_pos_m=sig_m,
+                         sigma_rot_rad=sig_r)
         # plain least squares even with a robust loss: it is the reference and the start of the calibrated fit
         # (which frees the frames again); the noise levels taken from it are median-based for robust losses
         return self.solver(spec).solve(spec, backend=backend or self.cfg.backend)
@@ -132,16 +141,20 @@ class Calibrator:
 
         dof = max(1.0 - res.free.sum() / max(1, rows.mask.sum()), 0.2)
         pos, _ = errors(self.chain, res.x, rows)
+        n_pos = max(1.0, float(np.mean(np.count_nonzero(rows.mask[:, :3], axis=1))))  # measured position axes
         robust = self.loss.kind != "l2"
         # robust losses: scale from medians (outliers must not inflate it); |e| of 3-D normal noise has median
         # 1.538 sd, one normal component 0.6745 sd
-        sm = float(np.median(pos) / 1.538 / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(pos ** 2) / 3 / dof))
+        med = {1: 0.6745, 2: 1.1774, 3: 1.5382}.get(int(round(n_pos)), 1.5382)  # median of a chi with n dof
+        sm = float(np.median(pos) / med / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(pos ** 2) / n_pos / dof))
         sm = max(sm, 1e-6)
         if rows.kind != "pose":
             return sm, 1.0
         T = self.chain.fk_many(rows.q, res.x)
         Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
         rv = np.array([tf.rotation_log(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
+        if not rows.mask[:, 3:].any():
+            return sm, 1.0
         sr = (np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)) if robust else np.sqrt(np.mean(rv ** 2, axis=0) / dof)
         sr = np.maximum(sr, 1e-7)
         return sm, tuple(float(v) for v in sr)
@@ -227,6 +240,9 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
     from kinecal.models import load_robot
 
     t_start = time.perf_counter()
+    for stale in ("result.json", "covariance.csv"):  # a failed or different rerun must not leave them behind
+        if os.path.exists(os.path.join(cfg.out, stale)):
+            os.remove(os.path.join(cfg.out, stale))
     for plug in cfg.plugin:
         load_plugin(plug)
     chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
@@ -371,9 +387,6 @@ def write_outputs(cfg, chain, summary, res, fr, train, hold, cv):
     import pandas as pd
 
     os.makedirs(cfg.out, exist_ok=True)
-    stale = os.path.join(cfg.out, "result.json")
-    if os.path.exists(stale):
-        os.remove(stale)  # a failed rerun must not leave the previous success behind
     _atomic(os.path.join(cfg.out, "parameters.csv"),
             lambda t: pd.DataFrame(summary["parameters"]).to_csv(t, index=False))
     if res.covariance is not None:

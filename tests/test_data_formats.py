@@ -50,6 +50,15 @@ def test_units_quaternions_and_rotation_vectors_give_the_same_rows(tmp_path, ur1
         hdr.to_csv(f, index=False)
     rows = to_arrays(read_table(str(tmp_path / "h.csv")), ur10, "pose", warn=lambda *a: None)
     assert np.abs(rows.y - ref.y).max() < 1e-12
+    # ... and angle=deg reaches the joint columns too (those without a suffix)
+    deg = df.copy()
+    for c in ("phix1", "phiy1", "phiz1", *ur10.joint_names):
+        deg[c] = np.degrees(deg[c])
+    with open(tmp_path / "d.csv", "w") as f:
+        f.write("# units: length=m angle=deg\n")
+        deg.to_csv(f, index=False)
+    rows = to_arrays(read_table(str(tmp_path / "d.csv")), ur10, "pose", warn=lambda *a: None)
+    assert np.abs(rows.y - ref.y).max() < 1e-12 and np.abs(rows.q - ref.q).max() < 1e-12
 
 
 def test_a_quaternion_that_is_not_a_rotation_is_named(tmp_path, ur10):

@@ -1,0 +1,287 @@
+"""Monte Carlo of open-chain calibration of a UR5 (DH model): 6D pose vs position-only measurements.
+
+Each draw d (random stream from SeedSequence([seed, d]), so every executor gives the same numbers):
+  1. true robot = nominal DH parameters + N(0, 1 mm) on lengths, N(0, 0.1 deg) on angles (every parameter);
+  2. n_poses training configurations uniform within the joint limits, n_holdout held-out ones;
+  3. the same training configurations measured twice: as 6D poses (noise 0.02 mm / 0.002 deg per component)
+     and as flange positions only (0.02 mm);
+  4. each data set calibrated with kinecal.solvers.LeastSquaresSolver (Ipopt, Gauss-Newton Hessian), with the
+     identifiability check of that draw's data (parameters the data cannot determine are fixed at nominal);
+  5. held-out flange position error |p(q, x_est) - p(q, x_true)| [mm] and rotation error [deg] on the held-out
+     configurations, and the same for the uncalibrated nominal model.
+
+Every worker builds the chain and the two solvers (compiled residual and Jacobian) once, from the problem
+description in the task (``worker_cached``), and re-solves them for all its draws.
+
+The full run (1000 draws) also benchmarks the executors on the same 1000 draws: wall time serial vs processes
+(2 workers) vs dask LocalCluster (2 worker processes on 127.0.0.1), the speedups, the overhead fractions, and
+whether the three tables are identical.
+
+    python -m kinecal.studies.mc_open_chain [out_dir] [--executor SPEC] [--quick] [--no-benchmark]
+
+writes summary.json, mc_open_chain_draws.csv, the figure mc_open_chain.png/pdf and out_dir/chunks/ (resume).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from kinecal.studies.executor import add_executor_argument, clear_worker_cache, make_executor, worker_cached
+
+D2R = np.pi / 180
+SEED = 20240610
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What a worker builds once (the worker cache key): robot, model structure and the simulation design."""
+    robot: str = "ur5"
+    model: str = "dh"
+    n_poses: int = 100
+    n_holdout: int = 50
+    error_mm: float = 1.0
+    error_deg: float = 0.1
+    noise_mm: float = 0.02
+    noise_deg: float = 0.002
+    kinds: tuple = ("pose", "position")
+
+
+@dataclass(frozen=True)
+class Draw:
+    problem: Problem
+    draw: int
+
+
+def _options(problem: Problem):
+    from kinecal.problems import OpenChainOptions
+
+    return OpenChainOptions(sigma_pos_m=problem.noise_mm * 1e-3, sigma_rot_rad=problem.noise_deg * D2R)
+
+
+def build(problem: Problem):
+    """(chain, {kind: LeastSquaresSolver}), built in the worker from the description (no CasADi is pickled).
+    The solvers are built on a noise-free nominal data set; every draw re-solves them with its own data."""
+    from kinecal.models import load_robot
+    from kinecal.problems import open_chain_ls, simulate
+    from kinecal.solvers import LeastSquaresSolver
+
+    chain = load_robot(problem.robot, model=problem.model)
+    rng = np.random.default_rng(0)
+    Q = simulate.random_configurations(chain, problem.n_poses, rng)
+    solvers = {}
+    for kind in problem.kinds:
+        rows = simulate.measure(chain, Q, chain.params.nominal, kind, 0.0, 0.0, rng)
+        solvers[kind] = LeastSquaresSolver(open_chain_ls(chain, rows, _options(problem)))
+    return chain, solvers
+
+
+def _holdout_errors(chain, Qh, x, T_true):
+    from kinecal.models import transforms as tf
+
+    T = chain.fk_many(Qh, x)
+    dp = np.linalg.norm(T[:, :3, 3] - T_true[:, :3, 3], axis=1) * 1e3
+    dr = np.array([float(tf.rotation_angle(Tt[:3, :3].T @ Te[:3, :3])) for Tt, Te in zip(T_true, T)]) / D2R
+    return dp, dr
+
+
+def run_draw(task: Draw, rng) -> list[dict]:
+    """One Monte Carlo draw: one row per measurement kind (see the module docstring)."""
+    from kinecal.problems import open_chain_ls, simulate
+
+    pb = task.problem
+    chain, solvers = worker_cached(pb, build)
+    opts = _options(pb)
+    truth = simulate.perturbed_parameters(chain, pb.error_mm * 1e-3, pb.error_deg * D2R, rng)
+    Q = simulate.random_configurations(chain, pb.n_poses, rng)
+    Qh = simulate.random_configurations(chain, pb.n_holdout, rng)
+    T_true = chain.fk_many(Qh, truth)
+    dp0, dr0 = _holdout_errors(chain, Qh, chain.params.nominal, T_true)
+    out = []
+    for kind in pb.kinds:
+        rows = simulate.measure(chain, Q, truth, kind, pb.noise_mm * 1e-3, pb.noise_deg * D2R, rng)
+        res = solvers[kind].solve(open_chain_ls(chain, rows, opts), stats=False)
+        dp, dr = _holdout_errors(chain, Qh, res.x, T_true)
+        out.append({"draw": task.draw, "kind": kind, "success": bool(res.success), "iterations": int(res.iterations),
+                    "rank": int(res.rank), "n_fixed": len(res.unidentifiable),
+                    "holdout_pos_rms_mm": float(np.sqrt(np.mean(dp ** 2))), "holdout_pos_max_mm": float(dp.max()),
+                    "holdout_rot_rms_deg": float(np.sqrt(np.mean(dr ** 2))),
+                    "nominal_pos_rms_mm": float(np.sqrt(np.mean(dp0 ** 2))),
+                    "nominal_rot_rms_deg": float(np.sqrt(np.mean(dr0 ** 2)))})
+    return out
+
+
+def tasks_for(problem: Problem, n_draws: int) -> list[Draw]:
+    return [Draw(problem, d) for d in range(n_draws)]
+
+
+def study_chunk_size(n_draws: int) -> int:
+    """40 chunks whatever the executor, so a study started on one executor resumes on any other (the chunk
+    files are keyed by chunk size). 1000 draws of ~0.1 s: 25 draws = ~2.5 s per chunk, against a scheduling
+    cost of milliseconds per chunk."""
+    return max(1, n_draws // 40)
+
+
+def run(problem: Problem, n_draws: int, executor="serial", seed: int = SEED, out_dir=None, chunk_size=None):
+    """(table, RunStats) of n_draws draws on `executor` (a spec string, Executor or dask Client)."""
+    chunk_size = chunk_size or study_chunk_size(n_draws)
+    ex = make_executor(executor)
+    try:
+        df = ex.map_chunks(run_draw, tasks_for(problem, n_draws), chunk_size, seed=seed, out_dir=out_dir)
+        return df, ex.last_run
+    finally:
+        if ex is not executor:
+            ex.close()
+
+
+def _same(a, b) -> bool:
+    """Tables equal to the last bit (NaN == NaN)."""
+    import pandas as pd
+
+    try:
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
+        return True
+    except AssertionError:
+        return False
+
+
+def benchmark(problem: Problem, n_draws: int, workers: int = 2, seed: int = SEED, reference=None) -> dict:
+    """Wall time of the same n_draws draws on serial, processes:W and a dask LocalCluster of W processes.
+
+    Each run starts cold (serial: this process's worker cache cleared; processes: a new pool, so the time
+    includes spawning the workers, their imports and their NLP builds; dask: a new cluster whose start is
+    timed separately, workers start with empty caches). Chunk files go to a temporary folder (no resume)."""
+    from kinecal.studies.executor import DaskExecutor, local_dask_cluster
+
+    runs, tables = {}, {}
+    with tempfile.TemporaryDirectory(prefix="kinecal-bench-") as tmp:
+        def timed(name, executor, extra=None):
+            load = os.getloadavg()[0]
+            t0 = time.perf_counter()
+            df, st = run(problem, n_draws, executor, seed, os.path.join(tmp, name))
+            wall = time.perf_counter() - t0
+            tables[name] = df
+            runs[name] = {**st.as_dict(), "wall_s": wall, "map_wall_s": st.wall_s, "loadavg_1min_before": load,
+                          **(extra or {})}
+            runs[name].pop("workers")
+            runs[name]["workers_used"] = len(st.workers)
+
+        clear_worker_cache()
+        timed("serial", "serial")
+        timed("processes", f"processes:{workers}")
+        try:
+            import distributed
+        except ImportError:
+            distributed = None
+        if distributed is not None:
+            t0 = time.perf_counter()
+            cluster = local_dask_cluster(workers)
+            client = distributed.Client(cluster)
+            start_s = time.perf_counter() - t0
+            try:
+                timed("dask", DaskExecutor(client), {"cluster_start_s": start_s})
+            finally:
+                client.close()
+                cluster.close()
+    serial = runs["serial"]["wall_s"]
+    for name, r in runs.items():
+        r["speedup_vs_serial"] = serial / r["wall_s"]
+    ref = reference if reference is not None else tables["serial"]
+    return {
+        "n_draws": n_draws, "workers": workers, "cores_available": os.cpu_count(),
+        "runs": runs,
+        "wall_s": {k: r["wall_s"] for k, r in runs.items()},
+        "speedup_vs_serial": {k: r["speedup_vs_serial"] for k, r in runs.items() if k != "serial"},
+        "identical_tables": {k: _same(ref, t) for k, t in tables.items()},
+        "target_speedup_1_6": bool(all(r["speedup_vs_serial"] >= 1.6 for k, r in runs.items() if k != "serial")),
+        "note": "wall_s is the whole map_chunks call (chunking, worker spawn/imports/NLP builds for processes, "
+                "result assembly, chunk files); dask's cluster start is cluster_start_s, not included",
+    }
+
+
+def _figure(df, out_dir, n_draws, problem):
+    from kinecal.studies.style import plt, save
+
+    fig, ax = plt().subplots(figsize=(6.5, 4.0))
+    for kind in problem.kinds:
+        v = df.loc[df["kind"] == kind, "holdout_pos_rms_mm"] * 1e3
+        ax.hist(v, bins=40, alpha=0.6, label=f"{kind} measurements")
+    ax.set_xlabel("held-out flange position error, RMS over configurations [um]")
+    ax.set_ylabel("draws [-]")
+    ax.set_title(f"UR5 {problem.model.upper()} calibration from {problem.n_poses} poses: 6D pose vs position only\n"
+                 f"{n_draws} Monte Carlo draws (errors 1 mm / 0.1 deg, noise 0.02 mm / 0.002 deg)")
+    ax.legend()
+    return save(fig, os.path.join(out_dir, "mc_open_chain"))
+
+
+def main(out_dir, quick=False, executor="auto", benchmark_executors=None, n_draws=None):
+    """The study (resumable in out_dir/chunks) on `executor`; the full run also benchmarks serial / processes /
+    dask on the same draws (benchmark_executors: default True unless quick)."""
+    os.makedirs(out_dir, exist_ok=True)
+    problem = Problem(n_poses=30, n_holdout=20) if quick else Problem()
+    n = n_draws or (12 if quick else 1000)
+    ex = make_executor(executor)
+    try:
+        t0 = time.perf_counter()
+        df, st = run(problem, n, ex, SEED, out_dir)
+        wall = time.perf_counter() - t0
+        used = ex.describe()
+    finally:
+        if ex is not executor:
+            ex.close()
+    df.to_csv(os.path.join(out_dir, "mc_open_chain_draws.csv"), index=False)
+    by_kind = {}
+    for kind, g in df.groupby("kind"):
+        e = g["holdout_pos_rms_mm"]
+        by_kind[kind] = {"draws": int(len(g)), "success_rate": float(g["success"].mean()),
+                         "holdout_pos_rms_mm": {"mean": float(e.mean()), "sd": float(e.std()),
+                                                "median": float(e.median()), "p95": float(e.quantile(0.95))},
+                         "holdout_rot_rms_deg_mean": float(g["holdout_rot_rms_deg"].mean()),
+                         "nominal_pos_rms_mm_mean": float(g["nominal_pos_rms_mm"].mean()),
+                         "rank_median": float(g["rank"].median()), "n_fixed_median": float(g["n_fixed"].median())}
+    summary = {"problem": asdict(problem), "n_draws": n, "seed": SEED, "executor": used,
+               "run": {**st.as_dict(), "wall_s": wall}, "by_kind": by_kind}
+    summary["run"].pop("workers")
+    do_bench = (not quick) if benchmark_executors is None else bool(benchmark_executors)
+    if do_bench:
+        summary["benchmark"] = benchmark(problem, n, reference=df)
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    _figure(df, out_dir, n, problem)
+
+    print(f"{n} draws on {used}: {wall:.1f} s ({st.chunks_resumed} of {st.n_chunks} chunks resumed)")
+    for kind, s in by_kind.items():
+        h = s["holdout_pos_rms_mm"]
+        print(f"  {kind:9s} held-out pos RMS [mm]: mean {h['mean']:.5f} sd {h['sd']:.5f} p95 {h['p95']:.5f} "
+              f"| nominal {s['nominal_pos_rms_mm_mean']:.3f} | success {s['success_rate']:.3f}")
+    if do_bench:
+        b = summary["benchmark"]
+        for k, r in b["runs"].items():
+            print(f"  {k:9s} {r['wall_s']:7.2f} s  speedup {r['speedup_vs_serial']:.2f}x  overhead "
+                  f"{r['overhead_fraction']:.3f}  scheduling {r['scheduling_overhead_fraction']:.4f}  cpu share "
+                  f"{r['cpu_share']:.2f}  load before {r['loadavg_1min_before']:.1f}  identical "
+                  f"{b['identical_tables'][k]}")
+    return summary
+
+
+def _cli(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m kinecal.studies.mc_open_chain", description=__doc__.split("\n")[0])
+    ap.add_argument("out_dir", nargs="?", default="kinecal-out/mc_open_chain")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--draws", type=int, default=None, help="number of draws [1000; quick: 12]")
+    ap.add_argument("--no-benchmark", action="store_true", help="skip the serial/processes/dask benchmark")
+    add_executor_argument(ap)
+    a = ap.parse_args(argv)
+    main(a.out_dir, quick=a.quick, executor=a.executor, n_draws=a.draws,
+         benchmark_executors=False if a.no_benchmark else None)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

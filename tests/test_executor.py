@@ -1,0 +1,243 @@
+"""studies/executor.py: serial == processes == dask to the last bit, resume, retry of a killed worker's chunk.
+
+The identical-numbers tests run the real Monte Carlo task of studies/mc_open_chain.py (UR5 DH calibration with
+Ipopt) in different processes; the resume / retry tests use cheap tasks below that log every call to a file, so
+the test can count which tasks ran how often. The dask tests start a LocalCluster of 2 worker processes on
+127.0.0.1 (module fixture) and close it."""
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kinecal.studies import executor as exe
+from kinecal.studies import mc_open_chain as mc
+
+TINY = mc.Problem(n_poses=20, n_holdout=5)
+
+
+# ---------------------------------------------------------------------------------------------- task functions
+def _log(log_dir, index):
+    with open(os.path.join(log_dir, "calls.log"), "a") as f:  # O_APPEND: one line per call, any process
+        f.write(f"{index}\n")
+
+
+def _calls(log_dir) -> dict:
+    path = os.path.join(log_dir, "calls.log")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        idx = [int(v) for v in f.read().split()]
+    return {i: idx.count(i) for i in sorted(set(idx))}
+
+
+def logged_task(payload, rng):
+    """payload (log_dir, index): draws from the task's stream; fails while log_dir/fail-<index> exists."""
+    log_dir, index = payload
+    _log(log_dir, index)
+    if os.path.exists(os.path.join(log_dir, f"fail-{index}")):
+        raise ValueError(f"marker fail-{index} present")
+    return {"index": index, "u": float(rng.normal()), "v": float(rng.uniform())}
+
+
+def dying_task(payload, rng):
+    """payload (log_dir, index): the process running task index 5 exits hard the first time (marker file)."""
+    log_dir, index = payload
+    _log(log_dir, index)
+    marker = os.path.join(log_dir, "died-once")
+    if index == 5 and not os.path.exists(marker):
+        open(marker, "w").close()
+        os._exit(3)  # no exception, no cleanup: like a segfault or an OOM kill
+    return {"index": index, "u": float(rng.normal()), "pid": 0}
+
+
+def pid_task(payload, rng):
+    return {"pid": os.getpid(), "u": float(rng.normal())}
+
+
+# ---------------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def dask_client():
+    distributed = pytest.importorskip(
+        "distributed", reason="dask.distributed is not installed: pip install -e '.[dask]' to run the dask tests")
+    cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1",
+                                       dashboard_address=None)
+    client = distributed.Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
+
+
+@pytest.fixture(scope="module")
+def pool():
+    with exe.ProcessExecutor(2) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def serial_reference():
+    exe.clear_worker_cache()
+    with exe.SerialExecutor() as ex:
+        df = ex.map_chunks(mc.run_draw, mc.tasks_for(TINY, 6), 2, seed=7)
+        return df, ex.last_run
+
+
+# ---------------------------------------------------------------------------------------------- seeds / identity
+def test_serial_draws_are_distinct_and_chunking_invariant(serial_reference):
+    df, st = serial_reference
+    assert len(df) == 12 and list(df["task"]) == sorted(df["task"])
+    assert df["success"].all()
+    # each draw its own stream: no two draws give the same error (a shared seed would)
+    pose = df[df["kind"] == "pose"]["holdout_pos_rms_mm"]
+    assert pose.nunique() == 6
+    # the numbers do not depend on the chunk size (seed = (study seed, task index), not the chunk)
+    with exe.SerialExecutor() as ex:
+        df1 = ex.map_chunks(mc.run_draw, mc.tasks_for(TINY, 6), 1, seed=7)
+    pd.testing.assert_frame_equal(df, df1, check_exact=True)
+    # another study seed, other numbers
+    with exe.SerialExecutor() as ex:
+        df2 = ex.map_chunks(mc.run_draw, mc.tasks_for(TINY, 6), 2, seed=8)
+    assert not np.allclose(df["holdout_pos_rms_mm"], df2["holdout_pos_rms_mm"])
+
+
+def test_processes_identical_to_serial_and_build_once_per_worker(serial_reference, pool):
+    ref, _ = serial_reference
+    df = pool.map_chunks(mc.run_draw, mc.tasks_for(TINY, 6), 2, seed=7)
+    pd.testing.assert_frame_equal(ref, df, check_exact=True)
+    st = pool.last_run
+    assert st.chunks_run == 3 and st.chunks_retried == 0
+    # every worker that ran chunks built the problem exactly once; a second study on the same pool rebuilds nothing
+    assert all(w["builds"] == 1 for w in st.workers.values()), st.workers
+    pool.map_chunks(mc.run_draw, mc.tasks_for(TINY, 4), 1, seed=9)
+    assert pool.last_run.builds == 0 and pool.last_run.chunks_run == 4
+
+
+def test_dask_identical_to_serial(serial_reference, dask_client):
+    ref, _ = serial_reference
+    ex = exe.make_executor(dask_client)
+    assert isinstance(ex, exe.DaskExecutor) and ex.n_workers == 2
+    df = ex.map_chunks(mc.run_draw, mc.tasks_for(TINY, 6), 2, seed=7)
+    ex.close()  # does not close a client it was given
+    pd.testing.assert_frame_equal(ref, df, check_exact=True)
+    assert all(w["builds"] <= 1 for w in ex.last_run.workers.values())
+    # the same cluster through its address, as --executor dask://HOST:PORT gives it
+    host_port = dask_client.scheduler.address.replace("tcp://", "")
+    with exe.make_executor(f"dask://{host_port}") as ex2:
+        df2 = ex2.map_chunks(mc.run_draw, mc.tasks_for(TINY, 6), 3, seed=7)
+    pd.testing.assert_frame_equal(ref, df2, check_exact=True)
+    assert dask_client.status == "running"
+
+
+# ---------------------------------------------------------------------------------------------- resume
+def test_resume_skips_finished_chunks(tmp_path):
+    log, out = tmp_path / "log", tmp_path / "out"
+    log.mkdir()
+    tasks = [(str(log), i) for i in range(10)]
+    (log / "fail-5").touch()
+    with exe.SerialExecutor() as ex:
+        with pytest.raises(exe.TaskError, match=r"task 5 \(chunk 2\)"):
+            ex.map_chunks(logged_task, tasks, 2, seed=3, out_dir=str(out))
+        assert ex.last_run.chunks_run == 5
+        assert sorted(os.listdir(out / "chunks")) == ["chunk_00000.parquet", "chunk_00001.parquet", "manifest.json"]
+        (log / "fail-5").unlink()
+        before = _calls(str(log))
+        df = ex.map_chunks(logged_task, tasks, 2, seed=3, out_dir=str(out))
+        st = ex.last_run
+    after = _calls(str(log))
+    ran_again = {i: after[i] - before.get(i, 0) for i in after if after[i] != before.get(i, 0)}
+    assert ran_again == {i: 1 for i in range(4, 10)}  # chunks 0 and 1 (tasks 0-3) were read, not rerun
+    assert (st.chunks_resumed, st.chunks_run) == (2, 3)
+    # the resumed table equals an uninterrupted run, to the last bit
+    fresh = exe.SerialExecutor().map_chunks(logged_task, tasks, 2, seed=3, out_dir=str(tmp_path / "fresh"))
+    pd.testing.assert_frame_equal(df, fresh, check_exact=True)
+    # a third run computes nothing
+    before = _calls(str(log))
+    again = exe.SerialExecutor().map_chunks(logged_task, tasks, 2, seed=3, out_dir=str(out))
+    assert _calls(str(log)) == before
+    pd.testing.assert_frame_equal(df, again, check_exact=True)
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    log = tmp_path / "log"
+    log.mkdir()
+    tasks = [(str(log), i) for i in range(6)]
+    exe.SerialExecutor().map_chunks(logged_task, tasks, 2, seed=3, out_dir=str(tmp_path / "o"))
+    with pytest.raises(exe.ResumeMismatchError, match="chunk_size = 2.*chunk_size = 3"):
+        exe.SerialExecutor().map_chunks(logged_task, tasks, 3, seed=3, out_dir=str(tmp_path / "o"))
+    with pytest.raises(exe.ResumeMismatchError, match="seed"):
+        exe.SerialExecutor().map_chunks(logged_task, tasks, 2, seed=4, out_dir=str(tmp_path / "o"))
+
+
+# ---------------------------------------------------------------------------------------------- dead workers
+def test_killed_worker_loses_only_its_chunk(tmp_path, pool):
+    log = tmp_path / "log"
+    log.mkdir()
+    tasks = [(str(log), i) for i in range(12)]
+    deaths0 = pool.deaths
+    df = pool.map_chunks(dying_task, tasks, 2, seed=5, out_dir=str(tmp_path / "out"))
+    st = pool.last_run
+    assert pool.deaths - deaths0 == 1 and st.chunks_retried == 1
+    # chunk 2 (tasks 4, 5) ran twice; every other task exactly once (the other worker's chunk was not lost)
+    assert _calls(str(log)) == {i: (2 if i in (4, 5) else 1) for i in range(12)}
+    assert len(pool.worker_pids()) == 2  # the dead worker was replaced
+    # same numbers as a serial run in which nobody dies
+    ref = exe.SerialExecutor().map_chunks(dying_task, tasks, 3, seed=5)  # marker exists now: no exit
+    pd.testing.assert_frame_equal(ref, df, check_exact=True)
+
+
+def test_worker_that_always_dies_gives_up(tmp_path):
+    log = tmp_path / "log"
+    log.mkdir()
+    with exe.ProcessExecutor(1) as ex:
+        with pytest.raises(exe.WorkerLostError, match=r"chunk 0 \(tasks 0\.\.0\).*died 2 times \(last exit code 4\)"):
+            ex.map_chunks(_always_dies, [5], 1, retries=1)
+
+
+def _always_dies(payload, rng):
+    os._exit(4)
+
+
+def test_dask_killed_worker_chunk_is_retried(tmp_path, dask_client):
+    log = tmp_path / "log"
+    log.mkdir()
+    tasks = [(str(log), i) for i in range(8)]
+    df = exe.DaskExecutor(dask_client).map_chunks(dying_task, tasks, 2, seed=5)
+    calls = _calls(str(log))
+    assert calls[5] == 2 and calls[4] == 2  # the dead worker's chunk ran again on a live worker
+    ref = exe.SerialExecutor().map_chunks(dying_task, tasks, 2, seed=5)
+    pd.testing.assert_frame_equal(ref, df, check_exact=True)
+
+
+# ---------------------------------------------------------------------------------------------- specs
+@pytest.mark.parametrize("spec, culprit", [("procesess", "unknown executor 'procesess'"),
+                                           ("processes:0", "positive integer, got '0'"),
+                                           ("processes:two", "got 'two'"),
+                                           ("dask://nohostport", "dask://HOST:PORT"),
+                                           ("dask-scheduler-file:/nonexistent/s.json", "/nonexistent/s.json")])
+def test_bad_executor_specs_name_the_culprit(spec, culprit):
+    with pytest.raises(exe.ExecutorError, match=culprit.replace("(", r"\(")):
+        exe.make_executor(spec)
+
+
+def test_task_error_names_task_and_is_not_retried(tmp_path, pool):
+    log = tmp_path / "log"
+    log.mkdir()
+    (log / "fail-3").touch()
+    with pytest.raises(exe.TaskError, match=r"task 3 \(chunk 1\).*marker fail-3 present"):
+        pool.map_chunks(logged_task, [(str(log), i) for i in range(6)], 2)
+    assert _calls(str(log)).get(3) == 1
+
+
+def test_add_executor_argument_and_specs():
+    p = exe.add_executor_argument(argparse.ArgumentParser())
+    assert p.parse_args([]).executor == "auto"
+    assert p.parse_args(["--executor", "processes:3"]).executor == "processes:3"
+    ex = exe.make_executor("processes:3")
+    assert isinstance(ex, exe.ProcessExecutor) and ex.n_workers == 3 and ex.worker_pids() == []  # lazy start
+    assert isinstance(exe.make_executor("serial"), exe.SerialExecutor)
+    assert exe.auto_chunk_size(1000, 2) == 63 and exe.auto_chunk_size(3, 8) == 1
