@@ -1,5 +1,5 @@
 # make demo: create .venv if missing, install kinecal, run the main job (simulated UR5 calibration).
-# make test: create .venv if missing, install kinecal with its test extra, run the whole test suite.
+# make test: create .venv if missing, install kinecal with its test and dask extras, run the whole test suite.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -12,7 +12,7 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q -e '.[test,dask]'
 	touch $(STAMP)
 
 demo: $(STAMP)
