@@ -20,6 +20,7 @@ STUDIES = {
     "pose_design": "pose-set design: random / greedy / exchange / NLP, predicted vs Monte Carlo accuracy",
     "conditioning": "pose sets shrinking around one configuration and approaching a singularity",
     "perturbation_orders": "000: first/second-order expansions, series inversion, compensation orders (slopes 2, 3)",
+    "mc_open_chain": "Monte Carlo of UR5 open-chain calibration, pose vs position; serial / processes / dask benchmark",
     "robustness": "outliers: L2 vs Huber vs Cauchy vs trimming, simulated and the real TIAGo file",
     "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
     "model_study": "model structures x robots x measurements: rank against N = 4R + 2P + 6 (002 section 2.4)",
@@ -101,6 +102,9 @@ def _parser():
     s.add_argument("--list", action="store_true", help="list the studies")
     s.add_argument("--quick", action="store_true", help="seconds-long version (used by the tests)")
     s.add_argument("--out", default=None, help="output directory [kinecal-out/NAME]")
+    from .executor import add_executor_argument
+
+    add_executor_argument(s)
     return p
 
 
@@ -194,9 +198,12 @@ def main(argv=None) -> int:
                 raise _UsageError(f"unknown study '{args.name}'; studies: {', '.join(STUDIES)}")
             import importlib
 
+            import inspect
+
             mod = importlib.import_module(f"kinecal.studies.{args.name}")
             out = args.out or os.path.join("kinecal-out", args.name)
-            mod.main(out, quick=args.quick)
+            kw = {"executor": args.executor} if "executor" in inspect.signature(mod.main).parameters else {}
+            mod.main(out, quick=args.quick, **kw)
             print(f"summary in {out}/summary.json")
             return 0
     except BrokenPipeError:  # output piped into head & co.

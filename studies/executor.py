@@ -38,6 +38,9 @@ Executors: ``make_executor(spec)`` with spec
     a dask.distributed.Client      used as is (and not closed: the caller owns it)
     "auto" | None                  processes when more than one core is free, else serial
 
+The processes executor spawns fresh interpreters: a script that uses it needs the usual
+``if __name__ == "__main__":`` guard (a worker re-imports the main module; without the guard every worker would
+start the study again, die, and the chunk ends in WorkerLostError after its retries).
 Dask workers must import the task function: kinecal must be installed in the workers' environment. Executors
 are context managers (``with make_executor("processes:2") as ex: ...``); ``close()`` stops what they started.
 """
@@ -176,8 +179,9 @@ class RunStats:
       (process start and imports, NLP builds inside tasks excluded, idle tail, scheduling, file output);
     scheduling_overhead_fraction = (idle gaps between consecutive chunks of a worker + in-worker bookkeeping
       outside the tasks) / task_s: the cost of chunked scheduling per unit of work;
-    cpu_share = task_cpu_s / task_s: the share of a core the tasks got (1 on an idle machine; below 1 when
-      other processes compete for the cores, which slows every executor down and says its timings are noisy)."""
+    cpu_share = task_cpu_s / task_s: CPU seconds per task second (1 for a single-threaded task on a free core;
+      below 1 when other processes of this OS compete for the cores; above 1 when BLAS threads spin). Contention
+      from outside the OS (a virtual machine's host) does not show here: the tasks just take longer."""
     executor: str
     n_workers: int
     n_tasks: int

@@ -151,57 +151,69 @@ def _same(a, b) -> bool:
         return False
 
 
-def benchmark(problem: Problem, n_draws: int, workers: int = 2, seed: int = SEED, reference=None) -> dict:
+def benchmark(problem: Problem, n_draws: int, workers: int = 2, seed: int = SEED, reference=None,
+              rounds: int = 2) -> dict:
     """Wall time of the same n_draws draws on serial, processes:W and a dask LocalCluster of W processes.
 
     Each run starts cold (serial: this process's worker cache cleared; processes: a new pool, so the time
     includes spawning the workers, their imports and their NLP builds; dask: a new cluster whose start is
-    timed separately, workers start with empty caches). Chunk files go to a temporary folder (no resume)."""
+    timed separately, workers start with empty caches). Chunk files go to a temporary folder (no resume).
+    The machine is shared: the three executors run interleaved (serial, processes, dask, serial, ...) for
+    `rounds` rounds and each keeps its fastest round (every round's time is reported), so a burst of foreign
+    load does not land on one executor only."""
     from kinecal.studies.executor import DaskExecutor, local_dask_cluster
 
-    runs, tables = {}, {}
+    try:
+        import distributed
+    except ImportError:
+        distributed = None
+    runs, tables, all_rounds = {}, {}, {}
     with tempfile.TemporaryDirectory(prefix="kinecal-bench-") as tmp:
-        def timed(name, executor, extra=None):
+        def timed(name, k, executor, extra=None):
             load = os.getloadavg()[0]
             t0 = time.perf_counter()
-            df, st = run(problem, n_draws, executor, seed, os.path.join(tmp, name))
+            df, st = run(problem, n_draws, executor, seed, os.path.join(tmp, f"{name}-{k}"))
             wall = time.perf_counter() - t0
-            tables[name] = df
-            runs[name] = {**st.as_dict(), "wall_s": wall, "map_wall_s": st.wall_s, "loadavg_1min_before": load,
-                          **(extra or {})}
-            runs[name].pop("workers")
-            runs[name]["workers_used"] = len(st.workers)
+            tables.setdefault(name, []).append(df)
+            rec = {**st.as_dict(), "wall_s": wall, "map_wall_s": st.wall_s, "loadavg_1min_before": load,
+                   **(extra or {})}
+            rec["workers_used"] = len(rec.pop("workers"))
+            all_rounds.setdefault(name, []).append(wall)
+            if name not in runs or wall < runs[name]["wall_s"]:
+                runs[name] = rec
 
-        clear_worker_cache()
-        timed("serial", "serial")
-        timed("processes", f"processes:{workers}")
-        try:
-            import distributed
-        except ImportError:
-            distributed = None
-        if distributed is not None:
-            t0 = time.perf_counter()
-            cluster = local_dask_cluster(workers)
-            client = distributed.Client(cluster)
-            start_s = time.perf_counter() - t0
-            try:
-                timed("dask", DaskExecutor(client), {"cluster_start_s": start_s})
-            finally:
-                client.close()
-                cluster.close()
+        for k in range(rounds):
+            clear_worker_cache()
+            timed("serial", k, "serial")
+            timed("processes", k, f"processes:{workers}")
+            if distributed is not None:
+                t0 = time.perf_counter()
+                cluster = local_dask_cluster(workers)
+                client = distributed.Client(cluster)
+                start_s = time.perf_counter() - t0
+                try:
+                    timed("dask", k, DaskExecutor(client), {"cluster_start_s": start_s})
+                finally:
+                    client.close()
+                    cluster.close()
     serial = runs["serial"]["wall_s"]
     for name, r in runs.items():
         r["speedup_vs_serial"] = serial / r["wall_s"]
-    ref = reference if reference is not None else tables["serial"]
+        r["rounds_wall_s"] = all_rounds[name]
+    ref = reference if reference is not None else tables["serial"][0]
     return {
-        "n_draws": n_draws, "workers": workers, "cores_available": os.cpu_count(),
+        "n_draws": n_draws, "workers": workers, "cores_available": os.cpu_count(), "rounds": rounds,
         "runs": runs,
         "wall_s": {k: r["wall_s"] for k, r in runs.items()},
         "speedup_vs_serial": {k: r["speedup_vs_serial"] for k, r in runs.items() if k != "serial"},
-        "identical_tables": {k: _same(ref, t) for k, t in tables.items()},
+        "overhead_fraction": {k: r["overhead_fraction"] for k, r in runs.items()},
+        "scheduling_overhead_fraction": {k: r["scheduling_overhead_fraction"] for k, r in runs.items()},
+        "identical_tables": {k: all(_same(ref, t) for t in ts) for k, ts in tables.items()},
         "target_speedup_1_6": bool(all(r["speedup_vs_serial"] >= 1.6 for k, r in runs.items() if k != "serial")),
-        "note": "wall_s is the whole map_chunks call (chunking, worker spawn/imports/NLP builds for processes, "
-                "result assembly, chunk files); dask's cluster start is cluster_start_s, not included",
+        "dask_installed": distributed is not None,
+        "note": "wall_s: fastest of the rounds of the whole study run (chunking, for processes the worker spawn, "
+                "imports and NLP builds, result assembly, chunk files); dask's cluster start is cluster_start_s, "
+                "not included. cpu_share > 1 in the serial run: idle BLAS threads spinning on the other core",
     }
 
 
@@ -209,9 +221,10 @@ def _figure(df, out_dir, n_draws, problem):
     from kinecal.studies.style import plt, save
 
     fig, ax = plt().subplots(figsize=(6.5, 4.0))
+    bins = np.linspace(0.0, float(df["holdout_pos_rms_mm"].quantile(0.99)) * 1e3, 60)  # shared bins; 1 % clipped
     for kind in problem.kinds:
         v = df.loc[df["kind"] == kind, "holdout_pos_rms_mm"] * 1e3
-        ax.hist(v, bins=40, alpha=0.6, label=f"{kind} measurements")
+        ax.hist(v, bins=bins, alpha=0.6, label=f"{kind} measurements")
     ax.set_xlabel("held-out flange position error, RMS over configurations [um]")
     ax.set_ylabel("draws [-]")
     ax.set_title(f"UR5 {problem.model.upper()} calibration from {problem.n_poses} poses: 6D pose vs position only\n"

@@ -241,3 +241,31 @@ def test_add_executor_argument_and_specs():
     assert isinstance(ex, exe.ProcessExecutor) and ex.n_workers == 3 and ex.worker_pids() == []  # lazy start
     assert isinstance(exe.make_executor("serial"), exe.SerialExecutor)
     assert exe.auto_chunk_size(1000, 2) == 63 and exe.auto_chunk_size(3, 8) == 1
+
+
+def test_resume_on_another_executor(tmp_path, pool):
+    """Started serially, interrupted, finished on the process pool: the same table as one uninterrupted run."""
+    log, out = tmp_path / "log", tmp_path / "out"
+    log.mkdir()
+    tasks = [(str(log), i) for i in range(8)]
+    (log / "fail-6").touch()
+    with pytest.raises(exe.TaskError, match="task 6"):
+        exe.SerialExecutor().map_chunks(logged_task, tasks, 2, seed=11, out_dir=str(out))
+    (log / "fail-6").unlink()
+    df = pool.map_chunks(logged_task, tasks, 2, seed=11, out_dir=str(out))
+    assert (pool.last_run.chunks_resumed, pool.last_run.chunks_run) == (3, 1)
+    fresh = exe.SerialExecutor().map_chunks(logged_task, tasks, 2, seed=11)
+    pd.testing.assert_frame_equal(df, fresh, check_exact=True)
+
+
+def test_study_quick_writes_summary_and_resumes(tmp_path):
+    s1 = mc.main(str(tmp_path), quick=True, executor="serial")
+    assert s1["run"]["chunks_run"] == s1["run"]["n_chunks"] and "benchmark" not in s1
+    first = pd.read_csv(tmp_path / "mc_open_chain_draws.csv")
+    assert set(first["kind"]) == {"pose", "position"} and first["success"].all()
+    # calibration helps: held-out error far below the uncalibrated model's
+    assert (first["holdout_pos_rms_mm"] < 0.1 * first["nominal_pos_rms_mm"]).all()
+    s2 = mc.main(str(tmp_path), quick=True, executor="serial")
+    assert s2["run"]["chunks_resumed"] == s2["run"]["n_chunks"] and s2["run"]["chunks_run"] == 0
+    pd.testing.assert_frame_equal(first, pd.read_csv(tmp_path / "mc_open_chain_draws.csv"), check_exact=True)
+    assert s1["by_kind"] == s2["by_kind"]
