@@ -22,15 +22,19 @@ def mech():
     return fb.five_bar()
 
 
+def _closed_tips(mech, d):
+    """Passive angles closing each row's loop at the reading (seeded on its own branch) and the tips they give."""
+    truth = mech.params.nominal
+    A = branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])
+    _, meas, _ = mech.functions()
+    return A, np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, d["q"])])
+
+
 @pytest.fixture(scope="module")
 def noise_free(mech):
     """The table's joint values, tips computed by closing the loop at the reading (no rounding): consistent data."""
     d = fb.table_data()
-    truth = mech.params.nominal
-    A = branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])
-    _, meas, _ = mech.functions()
-    y = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, d["q"])])
-    return {"q": d["q"], "y": y}
+    return {"q": d["q"], "y": _closed_tips(mech, d)[1]}
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +45,7 @@ def table_lagrange(mech):
 def test_five_bar_reading_reproduces_the_table(mech):
     d = fb.table_data()
     truth = mech.params.nominal
-    A = branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])
-    _, meas, _ = mech.functions()
-    pred = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, d["q"])])
+    A, pred = _closed_tips(mech, d)
     assert np.max(np.abs(pred - d["y"])) < 1e-3  # the table is rounded to 3-4 decimals
     # the closed loops really are closed, checked on the numeric twin of the closure
     assert max(np.max(np.abs(mech.closure(q, a, truth))) for q, a in zip(d["q"], A)) < 1e-10
