@@ -65,7 +65,7 @@ names the loop that cannot close for a measurement.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np

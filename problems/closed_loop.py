@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from kinecal.models.closed import LoopClosureError, Mechanism, MechanismError
+from kinecal.models.closed import Mechanism, MechanismError
 from .measurements import DataError
 from .registry import register
 from .spec import NlpSpec

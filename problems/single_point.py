@@ -30,7 +30,7 @@ Bad input raises ``FixtureError`` (a ``DataError``) naming the touch or the fixt
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np

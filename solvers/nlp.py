@@ -44,7 +44,7 @@ class NlpSolver:
         np_ = 0 if spec.p is None else int(np.size(spec.p))
         xf = ca.MX.sym("x", int(free.sum()))
         pp = ca.MX.sym("p", np_ + n - int(free.sum()))  # data, then the fixed parameters' values
-        parts, kf, kx = [], 0, 0
+        parts, kf = [], 0
         fixed_idx = np_
         for i in range(n):
             if free[i]:

@@ -395,7 +395,7 @@ def main(out_dir="kinecal-out/conjoint_rotation", quick=False) -> dict:
           f"{s56['nlp_vs_eq8_max_deg']:.2e} deg; eq 7 residual {s56['eq7_residual_max_m']:.1e} m")
     print(f"  poly5 {np.array(s56['poly5_coefficients'])} (rms {s56['poly5_rms_deg']:.2e} deg); eq 8 branch "
           f"{np.array(s56['poly5_coefficients_eq8'])}; eq 16 max deviation {s56['eq16_max_deviation_deg']:.4f} deg")
-    print(f"  TCP off plane rms [um]: " + ", ".join(f"{k} {v:.3g}" for k, v in s56["tcp_off_plane_rms_um"].items()))
+    print("  TCP off plane rms [um]: " + ", ".join(f"{k} {v:.3g}" for k, v in s56["tcp_off_plane_rms_um"].items()))
     print(f"  4-6: coaxiality {s46['coaxiality_before_mm']:.4f} -> {s46['coaxiality_after_mm']:.2e} mm (exact), "
           f"{s46['coaxiality_after_poly7_mm']:.2e} mm (poly 7); no solution past {s46['no_solution_limit_deg']} deg "
           f"(eq 11 domain {s46['closed_form_limit_deg']:.2f} deg)")

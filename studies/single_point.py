@@ -302,7 +302,7 @@ def simulate_combined(seed=0, n_rows=30, touches_per_point=2, spacing_m=0.1, spr
     and touch configurations found by inverse kinematics of the true arm (the touch lands within noise_touch_m of
     X). Returns a dict with chain, truth and CombinedData."""
     from kinecal.models import transforms as tf
-    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+    from kinecal.problems import open_chain_ls, simulate
     from kinecal.solvers import LeastSquaresSolver, identifiability
 
     rng = np.random.default_rng(seed)

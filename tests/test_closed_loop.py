@@ -1,5 +1,4 @@
 """Closed-loop calibration (issue 4): the mechanism model, the three enforcements, the five-bar of 002 section 2.3."""
-import warnings
 
 import numpy as np
 import pytest
