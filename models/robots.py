@@ -113,13 +113,13 @@ def load_pinocchio_model(spec):
             raise ChainError(f"URDF file not found: {spec}")
         try:
             return pin.buildModelFromUrdf(str(spec))
-        except Exception as e:  # pinocchio raises plain RuntimeError/ValueError
+        except (RuntimeError, ValueError) as e:  # pinocchio's parse errors
             raise ChainError(f"cannot load URDF {spec}: {e}") from None
     import example_robot_data as erd
 
     try:
         return erd.load(spec).model
-    except Exception:
+    except ValueError:  # example-robot-data's "not a robot name"; anything else (a broken install) keeps its trace
         known = sorted(set(DEFAULT_FRAMES) | set(BUILTIN_DH))
         raise ChainError(f"unknown robot '{spec}': not a URDF file, a DH .csv, a built-in arm or an "
                          f"example-robot-data name (for example: {', '.join(known)})") from None
