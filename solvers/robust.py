@@ -35,9 +35,9 @@ class Loss:
     def constant(self, m):
         if self.c is not None:
             return np.full(np.shape(m), self.c, float)
-        from scipy.stats import chi2
+        from scipy.special import gammaincinv  # chi2_m quantile q = 2 P^-1(m/2, q); lighter than scipy.stats
 
-        return np.sqrt(chi2.ppf(DEFAULT_QUANTILE[self.kind], np.maximum(m, 1)))
+        return np.sqrt(2.0 * gammaincinv(np.maximum(m, 1) / 2.0, DEFAULT_QUANTILE[self.kind]))
 
     def weights(self, s, m=3):
         s = np.asarray(s, float)
