@@ -129,3 +129,21 @@ def test_joint_compliance_under_gravity_is_recovered(rng):
     assert res.success
     assert abs(res.estimates["shoulder_lift_joint.k"] - 2e-5) < 1e-12
     assert abs(res.estimates["elbow_joint.k"] + 1e-5) < 1e-12
+
+
+@pytest.mark.parametrize("n_rows", [32, 30])  # a whole number of chunks (no padding) and a padded one
+def test_a_built_solver_never_evaluates_stale_data(n_rows, rng):
+    """Data changed in place, or new arrays that may reuse a freed array's id(): every evaluation sees the new data."""
+    chain, solver, ident, truth, rows = _setup("ur5", "placement", "pose", n_rows, rng, (1e-4, 1e-4))
+    spec = open_chain_ls(chain, rows, OpenChainOptions(free=list(ident.identifiable)))
+    solver.solve(spec)
+    y_new = simulate.measure(chain, rows.q, chain.params.nominal, "pose", 0, 0, rng).y
+    spec.rows["y"][:] = y_new  # in place
+    res_inplace = solver.solve(spec)
+    fresh = open_chain_ls(chain, simulate.measure(chain, rows.q, chain.params.nominal, "pose", 0, 0, rng),
+                          OpenChainOptions(free=list(ident.identifiable)))
+    res_fresh = LeastSquaresSolver(fresh).solve(fresh)
+    assert np.abs(res_inplace.x - res_fresh.x).max() < 1e-10
+    f, g, H = solver.evaluator.evaluate(res_inplace.x)
+    r, J = solver.evaluator.residuals_and_jacobian(res_inplace.x)
+    assert abs(f - 0.5 * np.sum(r ** 2)) < 1e-12 * max(1.0, f) and np.abs(g - J.T @ r.ravel()).max() < 1e-6
