@@ -107,6 +107,9 @@ def main(out_dir, quick=False):
     rows, spectra = [], {}
     n_q = 30 if quick else 60
     models = ["complete", "placement", "dh", "mdh"] if quick else MODELS
+    from .progress import Progress
+
+    bar = Progress(len(robots(quick)), "model_study: robots")
     for rb in robots(quick):
         Q = None
         for model in models:
@@ -120,7 +123,8 @@ def main(out_dir, quick=False):
                 if rb[0] == "ur5" and kind == "pose":
                     Rs = R / np.where(np.linalg.norm(R, axis=0) > 0, np.linalg.norm(R, axis=0), 1)
                     spectra[model] = np.linalg.svd(Rs, compute_uv=False)
-        print(f"  {rb[3]}: done", flush=True)
+        bar.step(note=rb[3])
+    bar.close()
     df = pd.DataFrame(rows)
     df.to_csv(os.path.join(out_dir, "model_study.csv"), index=False)
 

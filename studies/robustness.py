@@ -95,6 +95,9 @@ def main(out_dir, quick=False):
     fracs = (0.0, 0.10) if quick else FRACTIONS
     rows_out = []
     solver = free = None
+    from .progress import Progress
+
+    bar = Progress(len(seeds), "robustness: seeds")
     for seed in seeds:
         rng = np.random.default_rng(seed)
         Q = simulate.random_configurations(chain, 60, rng)
@@ -109,7 +112,8 @@ def main(out_dir, quick=False):
         for frac in fracs:
             for loss, r in simulate_case(chain, solver, free, truth, Q, Qtest, frac, rng).items():
                 rows_out.append({"seed": seed, "outlier_fraction": frac, "loss": loss, **r})
-        print(f"  seed {seed}: done", flush=True)
+        bar.step()
+    bar.close()
     df = pd.DataFrame(rows_out)
     df.to_csv(os.path.join(out_dir, "robustness.csv"), index=False)
     table = df.groupby(["outlier_fraction", "loss"])[["holdout_rms_mm", "param_error", "flagged_true",
