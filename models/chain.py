@@ -103,6 +103,18 @@ class Chain:
         pts = [self.symbolic_fk(q, p, m)[:3, 3] for m in self.markers]
         self._points = ca.Function("points", [q, p], [ca.horzcat(*pts)], ["q", "p"], ["P"])
 
+    @property
+    def fingerprint(self) -> str:
+        """A hash of the chain's symbolic kinematics and parameter names: equal for chains of equal structure
+        (caches of functions built from a chain are keyed by it, never by id())."""
+        fp = getattr(self, "_fingerprint", None)
+        if fp is None:
+            from .common import fingerprint
+
+            fp = self._fingerprint = fingerprint(self._fk, self._points, tuple(self.params.names), self.markers,
+                                                 self.n_inputs)
+        return fp
+
     # -- numeric -----------------------------------------------------------------------------------
     @property
     def n_joints(self) -> int:

@@ -9,6 +9,17 @@ class UnknownNameError(KeyError):
         return self.args[0]
 
 
+def _same_definition(a, b) -> bool:
+    """The same definition loaded twice (a plugin file imported again, a notebook cell re-run): same qualified
+    name from the same source file. Re-registering it replaces the old object instead of failing."""
+    import inspect
+
+    try:
+        return a.__qualname__ == b.__qualname__ and inspect.getsourcefile(a) == inspect.getsourcefile(b)
+    except (TypeError, AttributeError):
+        return False
+
+
 class Registry:
     """name -> object, filled by a decorator; a duplicate name is an error, an unknown one lists the known."""
 
@@ -19,7 +30,7 @@ class Registry:
     def register(self, name: str):
         def deco(obj):
             old = self._items.get(name)
-            if old is not None and old is not obj:
+            if old is not None and old is not obj and not _same_definition(old, obj):
                 raise ValueError(f"{self.kind} '{name}' is already registered ({old.__module__})")
             setattr(obj, self.attribute, name)
             self._items[name] = obj

@@ -9,18 +9,80 @@ Each structure is a class registered by name (``@register_model("dh")``); a user
 A structure's ``fk(q, P)`` returns T_base_flange (4x4) where ``P(name)`` gives a parameter's value
 (a float or a CasADi symbol). All structures reproduce the skeleton exactly at their nominal parameters.
 Parameter names are ``<joint>.<component>``, units ``m`` or ``rad``.
+
+A structure also describes its own export (models.urdf_export asks it, never its name): ``joint_offsets(P)``
+gives the constant its parameters add to each joint variable (a URDF has no field for it), ``dh_table(P)`` its
+calibrated DH rows and ``dh_link(kind, q, value, components)`` the link transform those rows stand for (used to
+read a table back). The defaults: no joint offsets, and no DH table (an ExportError naming the structure).
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import NamedTuple
 
 import numpy as np
 
 from . import transforms as tf
+from .common import frozen_array
 from .params import Param
 from .registry import Registry, UnknownNameError
-from .skeleton import Skeleton, dh_matrix
+from .skeleton import ChainError, Skeleton, dh_matrix
+
 
 class UnknownModelError(UnknownNameError):
     pass
+
+
+class ExportError(ChainError):
+    """A chain, result or URDF that cannot be exported as asked (the message names the structure, joint, link or
+    file)."""
+
+
+class JointOffset(NamedTuple):
+    """The constant a structure's parameters add to one joint variable: ``offset`` [rad for a revolute joint, m
+    for a prismatic one], and ``source``, the parameters it comes from (in words, for the export's sidecar)."""
+
+    offset: float
+    source: str
+
+
+@dataclass(frozen=True)
+class DHTable:
+    """A structure's calibrated DH table at q = 0: T_base_flange(q) = pre * A_1(q_1) * ... * A_n(q_n) * post.
+
+    formula: the link transform A_i as text, e.g. "A = Rz(theta) Tz(d) Tx(a) Rx(alpha)";
+    columns: (component, unit) in table order, unit "rad" or "m";
+    rows: one mapping {component: value [rad, m]} per joint, every component of `columns` present (0.0 where
+    the joint has no such parameter);
+    pre, post: the constant 4x4 transforms base -> DH frame 0 and DH frame n -> flange;
+    plain: the table is Paul DH (theta, d, a, alpha in that link order), which plain DH readers understand.
+    A_i is ``dh_link(kind_i, q_i, row_i.__getitem__, components)`` of the structure that wrote it; as in any DH
+    table the joint variable adds to theta (revolute) or d (prismatic)."""
+
+    formula: str
+    columns: tuple
+    rows: tuple
+    pre: np.ndarray
+    post: np.ndarray
+    plain: bool = False
+
+    def __post_init__(self):
+        columns = tuple((str(c), str(u)) for c, u in self.columns)
+        for c, u in columns:
+            if u not in ("rad", "m"):
+                raise ExportError(f"DH table column '{c}' has unit '{u}'; a DH table holds 'rad' or 'm'")
+        names = [c for c, _ in columns]
+        rows = []
+        for k, row in enumerate(self.rows):
+            missing = [c for c in names if c not in row]
+            if missing:
+                raise ExportError(f"DH table row {k + 1} has no value for column '{missing[0]}'")
+            rows.append(MappingProxyType({c: float(row[c]) for c in names}))
+        object.__setattr__(self, "columns", columns)
+        object.__setattr__(self, "rows", tuple(rows))
+        object.__setattr__(self, "pre", frozen_array(self.pre))
+        object.__setattr__(self, "post", frozen_array(self.post))
 
 
 _MODELS = Registry("model structure", UnknownModelError, attribute="model_name")
@@ -40,7 +102,8 @@ def model_names() -> list[str]:
 
 
 class Structure:
-    """Base class. Subclasses set ``self.params`` (list of Param) in ``__init__`` and implement ``fk``."""
+    """Base class. Subclasses set ``self.params`` (list of Param) in ``__init__`` and implement ``fk``; they may
+    describe their export with ``joint_offsets``, ``dh_table`` and ``dh_link``."""
 
     model_name = "?"
     description = ""
@@ -51,6 +114,29 @@ class Structure:
 
     def fk(self, q, P):  # pragma: no cover - interface
         raise NotImplementedError
+
+    def joint_offsets(self, P) -> dict[str, JointOffset]:
+        """{joint name: JointOffset} at the parameter values ``P(name)`` (floats), for the joints where the
+        structure has a joint offset: a constant its parameters add to q_i, which a URDF cannot hold as such.
+        Default: none (a joint missing here has no offset of its own, e.g. when later parameters absorb it)."""
+        return {}
+
+    def dh_table(self, P) -> DHTable:
+        """The calibrated DH table at the parameter values ``P(name)`` (floats). Default: this structure has no
+        DH form (ExportError naming it and the structures that have one)."""
+        raise ExportError(f"the '{self.model_name}' model structure has no DH rows; a DH table needs one that "
+                          f"has ({', '.join(dh_model_names())}); use export_urdf for any structure")
+
+    @classmethod
+    def dh_link(cls, kind: str, qi, value, components):
+        """The link transform A(q_i) (4x4) of one row of this structure's DH table: ``kind`` "R" or "P", q_i
+        [rad, m], ``value(component)`` the row's values [rad, m], ``components`` the components the row has."""
+        raise ExportError(f"the '{cls.model_name}' model structure has no DH rows, so no DH link transform")
+
+
+def dh_model_names() -> list[str]:
+    """The registered structures that give a DH table (those overriding Structure.dh_table)."""
+    return [n for n in model_names() if get_model(n).dh_table is not Structure.dh_table]
 
 
 def placement_transform(P, prefix):
@@ -83,6 +169,21 @@ class Placement(Structure):
         for i, j in enumerate(sk.joints):
             T = tf.mul(T, placement_transform(P, j.name), j.motion(q[i]), sk.constants[i + 1])
         return T
+
+    def joint_offsets(self, P):
+        """The component along the joint axis a of the origin error: for a revolute joint a . log(RPY(rx, ry,
+        rz)) [rad] (the rotation about the axis), for a prismatic one a . (x, y, z) [m]."""
+        out = {}
+        for j in self.skeleton.joints:
+            a = np.asarray(j.axis, float)
+            if j.kind == "R":
+                R = tf.rpy(P(f"{j.name}.rx"), P(f"{j.name}.ry"), P(f"{j.name}.rz"))[:3, :3]
+                out[j.name] = JointOffset(float(tf.rotation_log(R) @ a),
+                                          "placement rotation error along the joint axis")
+            else:
+                t = np.array([P(f"{j.name}.{c}") for c in "xyz"])
+                out[j.name] = JointOffset(float(t @ a), "placement translation error along the joint axis")
+        return out
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -151,9 +252,15 @@ def dh_frames(skeleton: Skeleton, eps=1e-9):
 
 
 class _DHFamily(Structure):
-    """Shared machinery: A_i from the link parameters, joint variable added to theta (R) or d (P)."""
+    """Shared machinery: A_i from the link parameters, joint variable added to theta (R) or d (P).
+
+    Subclasses give ``components`` (parameters per joint, in parameter order), ``dh_formula`` (the link
+    transform as text), ``dh_columns`` ((component, unit) in table order) and ``dh_link``."""
 
     components: tuple = ()
+    dh_formula = ""
+    dh_columns: tuple = (("theta", "rad"), ("d", "m"), ("a", "m"), ("alpha", "rad"))
+    dh_plain = False
 
     def __init__(self, skeleton):
         super().__init__(skeleton)
@@ -168,19 +275,40 @@ class _DHFamily(Structure):
     def components_for(self, parallel):
         return self.components
 
-    def link(self, j, q, P, parallel):  # pragma: no cover - interface
-        raise NotImplementedError
-
     def fk(self, q, P):
         T = self.pre
         for i, j in enumerate(self.skeleton.joints):
-            T = tf.mul(T, self.link(j, q[i], P, self.parallel[i]))
+            A = self.dh_link(j.kind, q[i], _joint_values(P, j.name), self.components_for(self.parallel[i]))
+            T = tf.mul(T, A)
         return tf.mul(T, self.post)
 
     @staticmethod
-    def _joint_vars(j, qi, P):
-        theta, d = P(j.name + ".theta"), P(j.name + ".d")
-        return (theta + qi, d) if j.kind == "R" else (theta, d + qi)
+    def _joint_vars(kind, qi, value):
+        theta, d = value("theta"), value("d")
+        return (theta + qi, d) if kind == "R" else (theta, d + qi)
+
+    def joint_offsets(self, P):
+        """The change of theta (revolute joint) [rad] or d (prismatic) [m] from its nominal value."""
+        nominal = {p.name: p.nominal for p in self.params}
+        out = {}
+        for j in self.skeleton.joints:
+            k = f"{j.name}.{'theta' if j.kind == 'R' else 'd'}"
+            out[j.name] = JointOffset(float(P(k) - nominal[k]), f"change of {k}")
+        return out
+
+    def dh_table(self, P):
+        """The rows are the parameters themselves; a component a joint does not have (mdh's beta where the next
+        axis is not parallel) is 0."""
+        have = {p.name for p in self.params}
+        rows = tuple({c: (P(f"{j.name}.{c}") if f"{j.name}.{c}" in have else 0.0) for c, _ in self.dh_columns}
+                     for j in self.skeleton.joints)
+        return DHTable(formula=self.dh_formula, columns=self.dh_columns, rows=rows, pre=self.pre, post=self.post,
+                       plain=self.dh_plain)
+
+
+def _joint_values(P, joint):
+    """value(component) = P("<joint>.<component>")."""
+    return lambda component: P(f"{joint}.{component}")
 
 
 @register_model("dh")
@@ -189,10 +317,13 @@ class DH(_DHFamily):
 
     description = "Denavit-Hartenberg (Paul): theta, d, a, alpha per joint"
     components = ("theta", "d", "a", "alpha")
+    dh_formula = "A = Rz(theta) Tz(d) Tx(a) Rx(alpha)"
+    dh_plain = True
 
-    def link(self, j, qi, P, parallel):
-        theta, d = self._joint_vars(j, qi, P)
-        return dh_matrix(theta, d, P(j.name + ".a"), P(j.name + ".alpha"))
+    @classmethod
+    def dh_link(cls, kind, qi, value, components):
+        theta, d = cls._joint_vars(kind, qi, value)
+        return dh_matrix(theta, d, value("a"), value("alpha"))
 
 
 @register_model("mdh")
@@ -201,14 +332,17 @@ class MDH(_DHFamily):
     (nominally) parallel, where plain DH is ill-conditioned."""
 
     description = "modified DH (Hayati): DH plus beta about y for parallel consecutive axes"
+    dh_formula = "A = Rz(theta) Tz(d) Tx(a) Rx(alpha) Ry(beta)"
+    dh_columns = _DHFamily.dh_columns + (("beta", "rad"),)
 
     def components_for(self, parallel):
         return ("theta", "d", "a", "alpha", "beta") if parallel else ("theta", "d", "a", "alpha")
 
-    def link(self, j, qi, P, parallel):
-        theta, d = self._joint_vars(j, qi, P)
-        A = dh_matrix(theta, d, P(j.name + ".a"), P(j.name + ".alpha"))
-        return tf.mul(A, tf.ry(P(j.name + ".beta"))) if parallel else A
+    @classmethod
+    def dh_link(cls, kind, qi, value, components):
+        theta, d = cls._joint_vars(kind, qi, value)
+        A = dh_matrix(theta, d, value("a"), value("alpha"))
+        return tf.mul(A, tf.ry(value("beta"))) if "beta" in components else A
 
 
 @register_model("xdh")
@@ -217,11 +351,14 @@ class ExtendedDH(_DHFamily):
 
     description = "extended DH (003 eq 6): d, theta, g, a, alpha, gamma per joint"
     components = ("theta", "d", "g", "a", "alpha", "gamma")
+    dh_formula = "A = Tz(d) Rz(theta) Ty(g) Tx(a) Rx(alpha) Ry(gamma)"
+    dh_columns = _DHFamily.dh_columns + (("g", "m"), ("gamma", "rad"))
 
-    def link(self, j, qi, P, parallel):
-        theta, d = self._joint_vars(j, qi, P)
-        return tf.mul(tf.tz(d), tf.rz(theta), tf.ty(P(j.name + ".g")), tf.tx(P(j.name + ".a")),
-                      tf.rx(P(j.name + ".alpha")), tf.ry(P(j.name + ".gamma")))
+    @classmethod
+    def dh_link(cls, kind, qi, value, components):
+        theta, d = cls._joint_vars(kind, qi, value)
+        return tf.mul(tf.tz(d), tf.rz(theta), tf.ty(value("g")), tf.tx(value("a")), tf.rx(value("alpha")),
+                      tf.ry(value("gamma")))
 
 
 def _perpendicular_basis(w):

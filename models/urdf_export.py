@@ -19,40 +19,39 @@ reproduces T(q) for every q. The estimated base frame becomes a fixed joint from
 
 Joint offsets (a constant added to q) have no field in a URDF; they are folded into the origins (the calibrated
 F_i keep the nominal frame's rotation about the axis, the rest goes into the next origin) and listed separately
-in the returned dict / JSON sidecar where the structure has one: placement: the component along the joint axis
-of the origin's rotation error (rad, or the translation error along the axis in m for a prismatic joint);
-dh, mdh, xdh: the change of theta (revolute) or d (prismatic).
+in the returned dict / JSON sidecar where the structure has one. The structure says what they are
+(``Structure.joint_offsets``): for placement the component along the joint axis of the origin's rotation error
+(rad, or the translation error along the axis in m for a prismatic joint); for dh, mdh, xdh the change of theta
+(revolute) or d (prismatic); a plugged-in structure gives its own.
 
 Everything else in the URDF (inertias, meshes, limits, transmissions, gazebo tags, comments) is kept as it was:
 only the ``<origin>`` of the chain's joints changes, and two links and two fixed joints are added. Written
 atomically (temporary file, checked by loading it with pinocchio, then renamed).
 
-DH export (``export_dh_table``): dh, mdh and xdh results as a calibrated DH table (CSV, lengths in m, angles in
-deg, one row per joint at q = 0) with the world -> DH frame 0 and DH frame n -> measured frame transforms in
-``#`` header lines: T_world_tool(q) = base_T A_1(q_1) ... A_n(q_n) tool_T. A plain-DH table is what
-``models.robots.read_dh_csv`` (``load_robot(path.csv)``) reads; ``read_dh_export`` reads all three back.
+DH export (``export_dh_table``): the result of a structure with DH rows (``Structure.dh_table``: dh, mdh, xdh
+or a plugged-in one) as a calibrated DH table (CSV, lengths in m, angles in deg, one row per joint at q = 0)
+with the world -> DH frame 0 and DH frame n -> measured frame transforms in ``#`` header lines:
+T_world_tool(q) = base_T A_1(q_1) ... A_n(q_n) tool_T, A_i the structure's own link transform
+(``Structure.dh_link``). A plain-DH table is what ``models.robots.read_dh_csv`` (``load_robot(path.csv)``) reads;
+``read_dh_export`` reads any of them back.
 """
 from __future__ import annotations
 
 import json
 import os
 import re
-import tempfile
 import xml.etree.ElementTree as ET
 
 import numpy as np
 
 from . import transforms as tf
-from .skeleton import ChainError
+from .common import atomic_write
+from .structures import ExportError, get_model, placement_transform  # ExportError: defined with the structures
 
 WORLD_LINK = "kinecal_world"
 TOOL_LINK = "kinecal_tool"
-DH_MODELS = ("dh", "mdh", "xdh")
 MOVABLE = ("revolute", "continuous", "prismatic")
-
-
-class ExportError(ChainError):
-    """A chain, result or URDF that cannot be exported as asked (the message names the joint, link or file)."""
+PLAIN_DH = ("theta", "d", "a", "alpha")  # the components of a Paul DH row
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -151,21 +150,9 @@ def _marker_pose(chain, q, x, m):
     return np.asarray(chain.symbolic_fk(np.asarray(q, float), x, m), float)
 
 
-def _write_atomic(path, write, check=None):
-    """Write via `write(file)` into a temporary file next to `path`, run `check(tmp)`, then rename."""
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            write(f)
-        if check is not None:
-            check(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def _value_of(chain, x):
+    """P(name): the value [m, rad] of a named parameter in the (checked) vector x."""
+    return dict(zip(chain.params.names, x)).__getitem__
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -363,29 +350,19 @@ def world_twists(chain, x):
 
 
 def _joint_offsets(chain, x):
-    """{joint: {"offset", "unit", "from"}} for structures with a joint-offset parameter, else None per joint."""
-    names = chain.params.names
-    val = dict(zip(names, x))
-    nom = dict(zip(names, chain.params.nominal))
+    """{joint: {"offset", "unit", "from", "offset_deg" | "offset_mm"}} where the chain's structure has a joint
+    offset (Structure.joint_offsets), None for the other joints."""
+    offsets = chain.structure.joint_offsets(_value_of(chain, x))
+    unknown = set(offsets) - set(chain.joint_names)
+    if unknown:
+        raise ExportError(f"model structure '{chain.model}' gives joint offsets of '{sorted(unknown)[0]}', not a "
+                          f"joint of the chain ({', '.join(chain.joint_names)})")
     out = {}
     for j in chain.skeleton.joints:
-        unit = "rad" if j.kind == "R" else "m"
         entry = None
-        if chain.model == "placement":
-            a = np.asarray(j.axis, float)
-            if j.kind == "R":
-                R = tf.rpy(val[f"{j.name}.rx"], val[f"{j.name}.ry"], val[f"{j.name}.rz"])[:3, :3]
-                entry = {"offset": float(tf.rotation_log(R) @ a), "unit": unit,
-                         "from": "placement rotation error along the joint axis"}
-            else:
-                t = np.array([val[f"{j.name}.{c}"] for c in "xyz"])
-                entry = {"offset": float(t @ a), "unit": unit,
-                         "from": "placement translation error along the joint axis"}
-        elif chain.model in DH_MODELS:
-            c = "theta" if j.kind == "R" else "d"
-            k = f"{j.name}.{c}"
-            entry = {"offset": float(val[k] - nom[k]), "unit": unit, "from": f"change of {k}"}
-        if entry is not None:
+        if j.name in offsets:
+            offset, source = offsets[j.name]
+            entry = {"offset": float(offset), "unit": "rad" if j.kind == "R" else "m", "from": source}
             entry["offset_deg" if j.kind == "R" else "offset_mm"] = entry["offset"] * (
                 180 / np.pi if j.kind == "R" else 1e3)
         out[j.name] = entry
@@ -441,9 +418,7 @@ def export_urdf(chain, x, urdf_in, urdf_out, world_link: str = WORLD_LINK, tool_
         raise ExportError(f"{urdf_in} does not describe the chain's robot: its nominal pose of "
                           f"'{sk.tool_frame}' in '{sk.base_frame}' differs from the chain's")
 
-    idx = {n: i for i, n in enumerate(chain.params.names)}
-    base_T = np.asarray(tf.mul(tf.trans(*[x[idx[f"base.{c}"]] for c in "xyz"]),
-                               tf.rpy(*[x[idx[f"base.{c}"]] for c in ("rx", "ry", "rz")])), float)
+    base_T = np.asarray(placement_transform(_value_of(chain, x), "base"), float)
     T_world_root = base_T @ tf.inv(T_root_base)
     xi = world_twists(chain, x)
 
@@ -522,10 +497,10 @@ def export_urdf(chain, x, urdf_in, urdf_out, world_link: str = WORLD_LINK, tool_
                 raise ExportError(f"exported URDF does not reproduce the calibrated kinematics: max error "
                                   f"{err[0]:.3g} m, {err[1]:.3g} rad (tolerance {tol_m:g} m, {tol_rad:g} rad)")
 
-    _write_atomic(urdf_out, u.write, check)
+    atomic_write(urdf_out, u.write, check=check)
     if sidecar:
         side = sidecar if isinstance(sidecar, str) else os.path.splitext(urdf_out)[0] + ".calibration.json"
-        _write_atomic(side, lambda f: json.dump(report, f, indent=2))
+        atomic_write(side, lambda f: json.dump(report, f, indent=2))
         report["sidecar"] = os.path.abspath(side)
     return report
 
@@ -574,64 +549,61 @@ def configuration_by_name(pm, joint_names, q):
 # ---------------------------------------------------------------------------------------------------------
 # DH table export
 
-_DH_EXTRA = {"dh": [], "mdh": [("beta", "beta_deg")], "xdh": [("g", "g"), ("gamma", "gamma_deg")]}
-_LINK_ORDER = {"dh": "A = Rz(theta) Tz(d) Tx(a) Rx(alpha)",
-               "mdh": "A = Rz(theta) Tz(d) Tx(a) Rx(alpha) Ry(beta)",
-               "xdh": "A = Tz(d) Rz(theta) Ty(g) Tx(a) Rx(alpha) Ry(gamma)"}
+def _dh_column(component, unit):
+    """CSV column of a DH component: angles in degrees (``theta_deg``), lengths in m (``d``)."""
+    return f"{component}_deg" if unit == "rad" else component
 
 
 def export_dh_table(chain, x, path) -> dict:
-    """Write the calibrated DH table of a dh, mdh or xdh result to `path` (CSV; lengths m, angles deg).
+    """Write the calibrated DH table of a result to `path` (CSV; lengths m, angles deg), for a structure with DH
+    rows (``Structure.dh_table``: dh, mdh, xdh or a plugged-in one; any other raises ExportError naming it).
 
-    Rows: ``joint, type, theta_deg, d, a, alpha_deg`` (+ ``beta_deg`` for mdh, + ``g, gamma_deg`` for xdh),
-    ``lower, upper`` (joint limits, rad or m); the joint variable adds to theta (R) or d (P). Header comment
-    lines give ``base_T`` (world -> DH frame 0 = Base(base.*) * pre) and ``tool_T`` (DH frame n -> measured
+    Rows: ``joint, type``, the structure's columns (dh: ``theta_deg, d, a, alpha_deg``; mdh + ``beta_deg``;
+    xdh + ``g, gamma_deg``), ``lower, upper`` (joint limits, rad or m); the joint variable enters as the
+    structure's link transform says (dh family: added to theta (R) or d (P)). Header comment lines give the link
+    transform, ``base_T`` (world -> DH frame 0 = Base(base.*) * pre) and ``tool_T`` (DH frame n -> measured
     frame = post * Tool(tool.*)) as 16 numbers row-major, and as xyz [m] + rpy [deg]. Returns
     {"rows", "base_T", "tool_T", "model"}."""
     import pandas as pd
 
     _check_exportable(chain)
-    if chain.model not in DH_MODELS:
-        raise ExportError(f"a DH table needs a dh, mdh or xdh result, this chain has the '{chain.model}' model "
-                          "(use export_urdf for any model)")
     x = _x_vector(chain, x)
-    st = chain.structure
-    val = dict(zip(chain.params.names, x))
-
-    def block(prefix):
-        return np.asarray(tf.mul(tf.trans(*[val[f"{prefix}.{c}"] for c in "xyz"]),
-                                 tf.rpy(*[val[f"{prefix}.{c}"] for c in ("rx", "ry", "rz")])), float)
+    P = _value_of(chain, x)
+    table = chain.structure.dh_table(P)
+    if len(table.rows) != chain.n_joints:
+        raise ExportError(f"model structure '{chain.model}' gives {len(table.rows)} DH rows for a chain of "
+                          f"{chain.n_joints} joints")
 
     from .chain import marker_block
 
-    base_T = block("base") @ np.asarray(st.pre, float)
-    tool_T = np.asarray(st.post, float) @ block(marker_block(chain.markers[0]))
+    base_T = np.asarray(placement_transform(P, "base"), float) @ np.asarray(table.pre, float)
+    tool_T = np.asarray(table.post, float) @ np.asarray(placement_transform(P, marker_block(chain.markers[0])),
+                                                        float)
     rows = []
-    for j, par in zip(chain.skeleton.joints, st.parallel):
-        r = {"joint": j.name, "type": j.kind, "theta_deg": np.degrees(val[f"{j.name}.theta"]),
-             "d": val[f"{j.name}.d"], "a": val[f"{j.name}.a"], "alpha_deg": np.degrees(val[f"{j.name}.alpha"])}
-        for comp, col in _DH_EXTRA[chain.model]:
-            v = val.get(f"{j.name}.{comp}", 0.0)
-            r[col] = np.degrees(v) if col.endswith("_deg") else v
+    for j, values in zip(chain.skeleton.joints, table.rows):
+        r = {"joint": j.name, "type": j.kind}
+        for comp, unit in table.columns:
+            r[_dh_column(comp, unit)] = np.degrees(values[comp]) if unit == "rad" else values[comp]
         r["lower"], r["upper"] = j.lower, j.upper
         rows.append(r)
     df = pd.DataFrame(rows)
+    extra = [_dh_column(c, u) for c, u in table.columns if c not in PLAIN_DH]
 
     def write(f):
         f.write(f"# kinecal calibrated DH table: model {chain.model}, chain {chain.name} "
                 f"({chain.skeleton.base_frame} -> {chain.skeleton.tool_frame}); lengths m, angles deg\n")
-        f.write(f"# link transform {_LINK_ORDER[chain.model]}; joint variable added to theta (R) or d (P)\n")
+        f.write(f"# link transform {table.formula}; joint variable added to theta (R) or d (P)\n")
         f.write("# T_world_tool(q) = base_T * A_1(q_1) * ... * A_n(q_n) * tool_T\n")
-        if chain.model != "dh":
-            f.write(f"# NOTE: columns {', '.join(c for _, c in _DH_EXTRA[chain.model])} are not plain DH; "
-                    "read with kinecal.models.urdf_export.read_dh_export\n")
+        if not table.plain:
+            what = f"columns {', '.join(extra)} are" if extra else "the link transform is"
+            f.write(f"# NOTE: {what} not plain DH; read with kinecal.models.urdf_export.read_dh_export\n")
         for name, T in (("base", base_T), ("tool", tool_T)):
             f.write(f"# {name}_T = {_fmt(T.ravel())}\n")
             f.write(f"# {name}_xyz_m = {_fmt(T[:3, 3])}\n")
             f.write(f"# {name}_rpy_deg = {_fmt(np.degrees(urdf_rpy(T[:3, :3])))}\n")
         df.to_csv(f, index=False, float_format="%.17g", lineterminator="\n")
 
-    _write_atomic(path, write)
+    atomic_write(path, write)
     return {"rows": rows, "base_T": base_T, "tool_T": tool_T, "model": chain.model}
 
 
@@ -660,24 +632,18 @@ def read_dh_export(path):
 
 
 def dh_table_fk(path, q):
-    """T_world_tool(q) [4x4] from an exported DH table file (any of dh, mdh, xdh)."""
+    """T_world_tool(q) [4x4] from an exported DH table file, with the link transform of the structure named in
+    its header (``Structure.dh_link``; a plugged-in structure must be registered)."""
     model, df, base_T, tool_T = read_dh_export(path)
+    structure = get_model(model)
+    columns = [c for c in df.columns if c not in ("joint", "type", "lower", "upper")]
+    components = tuple(c[:-len("_deg")] if c.endswith("_deg") else c for c in columns)
     T = base_T
     for (_, r), qi in zip(df.iterrows(), q):
-        th, d = np.radians(r["theta_deg"]), float(r["d"])
-        if str(r["type"]).upper() == "R":
-            th = th + qi
-        else:
-            d = d + qi
-        a, al = float(r["a"]), np.radians(r["alpha_deg"])
-        if model == "xdh":
-            A = tf.mul(tf.tz(d), tf.rz(th), tf.ty(float(r["g"])), tf.tx(a), tf.rx(al),
-                       tf.ry(np.radians(r["gamma_deg"])))
-        else:
-            A = tf.mul(tf.rz(th), tf.tz(d), tf.tx(a), tf.rx(al))
-            if model == "mdh":
-                A = A @ tf.ry(np.radians(r["beta_deg"]))
-        T = T @ A
+        row = {comp: (np.radians(r[col]) if col.endswith("_deg") else float(r[col]))
+               for comp, col in zip(components, columns)}
+        kind = "R" if str(r["type"]).upper() == "R" else "P"
+        T = T @ np.asarray(structure.dh_link(kind, qi, row.__getitem__, components), float)
     return T @ tool_T
 
 

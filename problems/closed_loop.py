@@ -15,27 +15,37 @@ per measurement, the passive joints a_k. With r_k = (y(theta, q_k, a_k) - y_k) /
 Redundant closure equations: at the initial guess the Jacobian of each measurement's closure residuals with respect
 to its passive joints is factored (QR with column pivoting of its transpose); components outside the pivoted
 independent set, e.g. z, rx, ry of a planar loop written as spatial, are dropped for every measurement, with a
-``ClosureReductionWarning`` and ``spec.meta['reduction']`` saying which. Eliminate needs the reduced system to be
+``ClosureReductionWarning`` and ``problem.reduction`` saying which. Eliminate needs the reduced system to be
 square (one independent equation per passive joint).
 
 Assembly branches: a closed loop can have several solutions for the passive joints (a five-bar has two). The
 passive initial guesses are chosen per measurement (``branch_seeds``): the loop is closed at the initial parameters
 from the previous row's solution (continuation) and from a fixed set of starts, and the solution whose predicted
 measurement is nearest the measured one is kept. The branch of a solution is the sign of det(dc/da) of the reduced
-square system; ``summarize`` reports every row whose solution ended on another branch than its seed.
+square system; the answer reports every row whose solution ended on another branch than its seed.
+
+The statement is a ``ClosedLoopProblem`` (an NlpProblem with the mechanism, the data and the kept closure
+components as typed fields); ``kinecal.solvers.solve(problem)`` solves it (Ipopt, exact Hessian, SX-expanded
+unless Eliminate: the problem's ``expand`` hint) and ``problem.answer(solution)`` maps the Solution back to a
+``ClosedLoopAnswer``: parameters by name, passive joints per row, residual RMS [m], closure violation, multipliers,
+assembly branches.
 """
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from types import MappingProxyType
 
 import casadi as ca
 import numpy as np
+import scipy.linalg as sla
 
-from kinecal.models.closed import Mechanism, MechanismError
+from kinecal.models.closed import FrameDef, JointDef, LoopDef, MeasurementDef, Mechanism, MechanismError
+from kinecal.models.common import frozen_array, frozen_mapping
+from kinecal.models.params import Param
 from .measurements import DataError
-from .registry import register
-from .spec import NlpSpec
+from .problem import NlpProblem, ProblemError
+from .registry import register, register_example
 
 
 @dataclass(frozen=True)
@@ -137,8 +147,6 @@ def select_closure(mech, theta, Qm, A, tol=1e-8):
     scale = max(1.0, float(np.max(np.abs(J))))
     keep_sets = []
     for Jk in J:
-        import scipy.linalg as sla
-
         _, R, piv = sla.qr(Jk.T, mode="economic", pivoting=True)
         r = int(np.sum(np.abs(np.diag(R)) > tol * scale))
         keep_sets.append(tuple(sorted(piv[:r])))
@@ -210,8 +218,123 @@ def branch_seeds(mech, theta, Qm, Y, keep, strategy="measured", n_starts=12, see
     return A
 
 
+@dataclass(frozen=True)
+class ClosedLoopAnswer:
+    """The domain answer of one closed-loop solve (``ClosedLoopProblem.answer``).
+
+    theta: every parameter by name (fixed ones at their value); passive: (N, n_passive) passive joints [rad or m];
+    rms_residual / max_abs_residual: of y(theta, q_k, a_k) - y_k over every measured component [m];
+    closure_violation: max |c_k| over the kept closure components [m or rad]; max_abs_multiplier: of the closure
+    constraints (Lagrange; None otherwise); branch: sign det(dc/da) per row; rows_on_other_branch: 0-based rows
+    whose branch differs from their seed's."""
+
+    enforce: str
+    success: bool
+    status: str
+    iterations: int
+    objective: float
+    rms_residual: float
+    max_abs_residual: float
+    closure_violation: float
+    max_abs_multiplier: float | None
+    theta: MappingProxyType
+    passive: np.ndarray
+    branch: tuple
+    rows_on_other_branch: tuple
+    solve_s: float
+    build_s: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "theta", frozen_mapping(self.theta))
+        object.__setattr__(self, "passive", frozen_array(self.passive))
+        object.__setattr__(self, "branch", tuple(int(b) for b in self.branch))
+        object.__setattr__(self, "rows_on_other_branch", tuple(int(k) for k in self.rows_on_other_branch))
+
+    def to_dict(self) -> dict:
+        """The answer as plain values (theta a dict, branch and rows lists, passive an array), for JSON."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["theta"] = dict(self.theta)
+        d["branch"], d["rows_on_other_branch"] = list(self.branch), list(self.rows_on_other_branch)
+        return d
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClosedLoopProblem(NlpProblem):
+    """The closed-loop NLP (module docstring) and what maps its solution back.
+
+    x = [theta; a_0; ...; a_{N-1}] (Lagrange, Penalty; a_k the passive joints of row k) or x = theta (Eliminate);
+    p = [vec(Qm') ; vec(Y')] (+ the rootfinder's starts vec(A0') for Eliminate). Fields: the mechanism, the
+    enforcement, the data Qm (N, n_measured) and Y (N, n_y), the measurement sd [m], the passive seeds A0 and
+    their branches, the kept closure component indices ``keep`` (into ``mechanism.closure_names``) and the
+    ``reduction`` message (empty when none was dropped), and CasADi Functions of (x, p): ``residuals`` -> R
+    (n_y, N) in sd units, ``closure`` -> C (n_keep, N) (Lagrange, Penalty), ``rootfinder`` -> A (n_passive, N)
+    (Eliminate)."""
+
+    mechanism: Mechanism
+    enforce: object
+    Qm: np.ndarray
+    Y: np.ndarray
+    sd: float
+    A0: np.ndarray
+    seed_branch: np.ndarray
+    keep: tuple
+    reduction: str = ""
+    theta_names: tuple
+    passive_names: tuple
+    closure_components: tuple  # '<loop>.<component>' of the kept closure equations
+    residuals: object
+    closure: object = None
+    rootfinder: object = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        for k in ("Qm", "Y", "A0"):
+            object.__setattr__(self, k, frozen_array(getattr(self, k)))
+        object.__setattr__(self, "seed_branch", frozen_array(self.seed_branch, int))
+        for k in ("keep", "theta_names", "passive_names", "closure_components"):
+            object.__setattr__(self, k, tuple(getattr(self, k)))
+        # p carries the same rows as Qm and Y (the answer reads those): a with_p / replace that changed one
+        # without the other would map the solution back against other data
+        nq, ny = self.Qm.size, self.Y.size
+        if (self.p is None or self.p.size < nq + ny or not np.array_equal(self.p[:nq], self.Qm.ravel())
+                or not np.array_equal(self.p[nq:nq + ny], self.Y.ravel())):
+            raise ProblemError(f"{self.name}: the data p do not hold the rows Qm {self.Qm.shape} and Y "
+                               f"{self.Y.shape}; restate the problem with closed_loop(mechanism, data) for new data")
+
+    @property
+    def n_theta(self) -> int:
+        return len(self.theta_names)
+
+    def passive_solution(self, x) -> np.ndarray:
+        """(N, n_passive) passive joints at x (Eliminate: closed by the rootfinder at theta)."""
+        N, na = len(self.Qm), len(self.passive_names)
+        if self.rootfinder is not None:
+            return np.asarray(self.rootfinder(x, self.p)).T.reshape(N, na)
+        return np.asarray(x[self.n_theta:], float).reshape(N, na)
+
+    def answer(self, solution) -> ClosedLoopAnswer:
+        """Parameters, passive joints, residual RMS [m], closure violation, multipliers and branches of a solve."""
+        mech = self.mechanism
+        x = solution.x
+        theta = x[:self.n_theta]
+        A = self.passive_solution(x)
+        R = np.asarray(self.residuals(x, self.p)) * self.sd
+        c_all = np.array([mech.closure(qk, ak, theta) for qk, ak in zip(self.Qm, A)])
+        viol = float(np.max(np.abs(c_all[:, list(self.keep)]))) if c_all.size else 0.0
+        br = branch_signs(mech, theta, self.Qm, A, list(self.keep))
+        flipped = np.flatnonzero((br != self.seed_branch) & (self.seed_branch != 0))
+        mult = np.array(list(solution.multipliers.values())) if solution.multipliers else np.zeros(0)
+        return ClosedLoopAnswer(
+            enforce=self.enforce.label, success=bool(solution.success), status=solution.status,
+            iterations=int(solution.iterations), objective=float(solution.objective),
+            rms_residual=float(np.sqrt(np.mean(R ** 2))), max_abs_residual=float(np.max(np.abs(R))),
+            closure_violation=viol, max_abs_multiplier=float(np.max(np.abs(mult))) if mult.size else None,
+            theta={n: float(v) for n, v in zip(self.theta_names, theta)}, passive=A, branch=br,
+            rows_on_other_branch=flipped, solve_s=float(solution.solve_s), build_s=float(solution.build_s))
+
+
 @register("closed_loop")
-def closed_loop(mechanism: Mechanism, data, options: ClosedLoopOptions | None = None) -> NlpSpec:
+def closed_loop(mechanism: Mechanism, data, options: ClosedLoopOptions | None = None) -> ClosedLoopProblem:
     """Closed-loop calibration: Lagrange (constraints), Penalty (weighted closure) or Eliminate (rootfinder)."""
     o = options or ClosedLoopOptions()
     mech = mechanism
@@ -260,9 +383,6 @@ def closed_loop(mechanism: Mechanism, data, options: ClosedLoopOptions | None = 
     Qp = ca.reshape(pm[:Qm.size], len(mech.measured), N)  # column k = row k (row-major ravel)
     Yp = ca.reshape(pm[Qm.size:Qm.size + Y.size], ny, N)
     thx = xs[:n_th]
-    meta = {"mechanism": mech, "enforce": enforce, "keep": keep, "reduction": msg, "theta_names": params.names,
-            "passive_names": mech.passive_names, "A0": A0, "seed_branch": seed_branch, "Qm": Qm, "Y": Y, "sd": o.sd,
-            "closure_component_names": [f"{names[i][0]}.{names[i][1]}" for i in keep], "n_theta": n_th}
     x_names = list(params.names)
     units = list(params.units)
     free = list(params.free_mask)
@@ -270,6 +390,7 @@ def closed_loop(mechanism: Mechanism, data, options: ClosedLoopOptions | None = 
     g = None
     lbg = ubg = None
     g_names = ()
+    closure_fn = rootfinder_fn = None
     if isinstance(enforce, Eliminate):
         if nc != na:
             raise MechanismError(f"Eliminate needs one independent closure equation per passive joint: {nc} "
@@ -285,8 +406,8 @@ def closed_loop(mechanism: Mechanism, data, options: ClosedLoopOptions | None = 
         R = r_row.map(N)(th_rep, A_sol, Qp, Yp)
         fexpr = 0.5 * ca.sumsqr(R)
         p_full = np.concatenate([data_p, A0.ravel()])
-        meta["rootfinder"] = ca.Function("passive", [xs, pm], [A_sol])
-        expand = False
+        rootfinder_fn = ca.Function("passive", [xs, pm], [A_sol])
+        expand = False  # the rootfinder is a call node: it cannot be SX-expanded
     else:
         Ax = ca.reshape(xs[n_th:], na, N)
         th_rep = ca.repmat(thx, 1, N)
@@ -306,42 +427,65 @@ def closed_loop(mechanism: Mechanism, data, options: ClosedLoopOptions | None = 
         free += [True] * (N * na)
         x0 += list(A0.ravel())
         p_full = data_p
-        meta["closure"] = ca.Function("C", [xs, pm], [C])
+        closure_fn = ca.Function("C", [xs, pm], [C])
         expand = True
-    meta["residuals"] = ca.Function("R", [xs, pm], [R])
-    meta["expand"] = expand
     f = ca.Function("f", [xs, pm], [fexpr])
-    return NlpSpec(problem="closed_loop", x_names=tuple(x_names), units=tuple(units), x0=np.asarray(x0, float),
-                   free=np.asarray(free, bool), f=f, g=g, p=p_full, lbg=lbg, ubg=ubg, g_names=g_names, meta=meta)
+    return ClosedLoopProblem(
+        name="closed_loop", x_names=tuple(x_names), units=tuple(units), x0=np.asarray(x0, float),
+        free=np.asarray(free, bool), f=f, g=g, p=p_full, lbg=lbg, ubg=ubg, g_names=g_names, expand=expand,
+        info={"kind": "closed_loop", "mechanism": mech.name, "enforce": enforce.label, "n_rows": N},
+        mechanism=mech, enforce=enforce, Qm=Qm, Y=Y, sd=float(o.sd), A0=A0, seed_branch=seed_branch, keep=keep,
+        reduction=msg, theta_names=params.names, passive_names=mech.passive_names,
+        closure_components=[f"{names[i][0]}.{names[i][1]}" for i in keep],
+        residuals=ca.Function("R", [xs, pm], [R]), closure=closure_fn, rootfinder=rootfinder_fn)
 
 
-def passive_solution(spec, x):
-    """(N, n_passive) passive joints at the solution x (Eliminate: from the rootfinder)."""
-    m = spec.meta
-    N, na = len(m["Qm"]), len(m["passive_names"])
-    if "rootfinder" in m:
-        return np.asarray(m["rootfinder"](x, spec.p)).T.reshape(N, na)
-    return np.asarray(x[m["n_theta"]:], float).reshape(N, na)
+# -- the registered example: a textbook planar five-bar ---------------------------------------------------------------
+def planar_five_bar() -> Mechanism:
+    """Two motors on the ground, q1 at the origin and q2 at (base.d, 0); proximal links 1 (from q1) and 4 (from q2),
+    distal links 2 and 3 meeting at the tip P, all joints about z. Tree: ground -q1- link1 -a1- link2 -a2- link3
+    -a3- link4 -q2- ground_copy; the loop closes ground_copy (turned by 180 deg) with the frame at (base.d, 0), planar
+    (x, y, rot z). With theta2 the world angle of the motor-2 link (from q2 towards its elbow), q2 = -theta2.
+    Lengths [m], offsets [rad]."""
+    params = [Param("q1.offset", 0.0, "rad"), Param("link1.length", 1.0, "m"), Param("link2.length", 1.6, "m"),
+              Param("link3.length", 1.4, "m"), Param("link4.length", 0.9, "m"), Param("q2.offset", 0.0, "rad"),
+              Param("base.d", 0.8, "m")]
+    bodies = ["ground", "link1", "link2", "link3", "link4", "ground_copy"]
+    joints = [JointDef("q1", "revolute", "ground", "link1", "z", True, (("rz", "q1.offset"),)),
+              JointDef("a1", "revolute", "link1", "link2", "z", False, (("tx", "link1.length"),)),
+              JointDef("a2", "revolute", "link2", "link3", "z", False, (("tx", "link2.length"),)),
+              JointDef("a3", "revolute", "link3", "link4", "z", False, (("tx", "link3.length"),)),
+              JointDef("q2", "revolute", "link4", "ground_copy", "z", True,
+                       (("tx", "link4.length"), ("rz", "q2.offset")))]
+    frames = [FrameDef("m2", "ground", (("tx", "base.d"),)), FrameDef("m2_closure", "ground_copy", (("rz", np.pi),)),
+              FrameDef("tip", "link3")]
+    return Mechanism(params, bodies, joints, frames, [LoopDef("five_bar", "m2", "m2_closure", "planar", "xy")],
+                     [MeasurementDef("P", "tip", "position")], root="ground", name="planar_five_bar")
 
 
-def summarize(spec, result) -> dict:
-    """Numbers of one closed-loop solve: parameters, residual RMS [m], closure violation, multipliers, branches."""
-    m = spec.meta
-    mech = m["mechanism"]
-    x = result.x
-    theta = x[:m["n_theta"]]
-    A = passive_solution(spec, x)
-    R = np.asarray(m["residuals"](x, spec.p)) * m["sd"]
-    _, J = _closure_jacobians(mech, theta, m["Qm"], A)
-    c_all = np.array([mech.closure(qk, ak, theta) for qk, ak in zip(m["Qm"], A)])
-    viol = float(np.max(np.abs(c_all[:, m["keep"]]))) if c_all.size else 0.0
-    br = branch_signs(mech, theta, m["Qm"], A, m["keep"])
-    flipped = [int(k) for k in np.flatnonzero((br != m["seed_branch"]) & (m["seed_branch"] != 0))]
-    mult = np.array(list(result.multipliers.values())) if result.multipliers else np.zeros(0)
-    return {"enforce": m["enforce"].label, "success": bool(result.success), "status": result.status,
-            "iterations": int(result.iterations), "objective": float(result.objective),
-            "rms_residual": float(np.sqrt(np.mean(R ** 2))), "max_abs_residual": float(np.max(np.abs(R))),
-            "closure_violation": viol, "max_abs_multiplier": float(np.max(np.abs(mult))) if mult.size else None,
-            "theta": {n: float(v) for n, v in zip(m["theta_names"], theta)}, "passive": A,
-            "branch": br.tolist(), "rows_on_other_branch": flipped, "solve_s": float(result.solve_s),
-            "build_s": float(result.build_s)}
+def planar_five_bar_rows(mech: Mechanism, n: int, rng) -> dict:
+    """n rows of the planar five-bar at its nominal values, motor angles within +-20 deg of 90 deg, the tip on the
+    upper branch (above the elbows), exact: {'q': (n, 2) [rad], 'y': (n, 3) tip positions [m]}."""
+    v = dict(zip(mech.params.names, mech.params.nominal))
+    th1, th2 = np.radians(rng.uniform(70, 110, (2, n)))
+    E1 = v["link1.length"] * np.stack([np.cos(th1 + v["q1.offset"]), np.sin(th1 + v["q1.offset"])], 1)
+    E2 = np.array([v["base.d"], 0.0]) + v["link4.length"] * np.stack([np.cos(th2), np.sin(th2)], 1)
+    # tip: the upper intersection of the circles |P - E1| = link2.length and |P - E2| = link3.length
+    l2, l3 = v["link2.length"], v["link3.length"]
+    e = E2 - E1
+    d = np.linalg.norm(e, axis=1, keepdims=True)
+    along = (l2 ** 2 - l3 ** 2 + d ** 2) / (2 * d)
+    across = np.sqrt(l2 ** 2 - along ** 2)
+    P = E1 + along * e / d + across * np.stack([-e[:, 1], e[:, 0]], 1) / d
+    # q2 reads theta2 through the joint offset: theta2 = -(q2 + q2.offset)
+    q = np.stack([th1, -th2 - v["q2.offset"]], 1)
+    return {"q": q, "y": np.column_stack([P, np.zeros(n)])}
+
+
+@register_example("closed_loop")
+def _example() -> ClosedLoopProblem:
+    """The planar five-bar, 8 exact rows, Lagrange, every parameter free from a start 2 cm / 1 deg off."""
+    mech = planar_five_bar()
+    data = planar_five_bar_rows(mech, 8, np.random.default_rng(0))
+    start = mech.params.nominal + np.array([0.01, 0.02, -0.02, 0.02, -0.01, -0.01, 0.02])
+    return closed_loop(mech, data, ClosedLoopOptions(enforce=Lagrange(), theta0=start))

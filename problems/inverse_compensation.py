@@ -15,7 +15,9 @@ with F the compensating joints, e the residual of the real robot against the tar
 q_prev is the previous point of a trajectory (smoothness term, weight w_s; 0 for single targets). The constraint
 form puts the residual at the solver tolerance wherever the target is reachable and picks, among the solutions,
 the one closest to the command; where Ipopt finds it infeasible the target is unreachable and the least-squares
-form gives the closest reachable pose and its residual (``compensate`` does that and reports it).
+form gives the closest reachable pose and its residual. The loop over the targets (constraint solve, least-squares
+fallback, trajectory warm start) is a method, ``kinecal.solvers.compensation.TargetwiseCompensation``; the problem
+maps its Solution back to a ``Compensation`` (``problem.answer(solution)``).
 
 ``order``: 'exact' (the default: e as above), 1 or 2: e replaced by its Taylor expansion in q about q_cmd at the
 real parameters, e(q_cmd) + J dq (+ 0.5 dq' H_k dq), which is 000 section 4's first-order reverse
@@ -38,7 +40,11 @@ exact order gives dq = -dp_offsets (000 eq 4.10) to solver precision.
 
 Data enter as the NLP parameter vector p = [T_t (12: position, then R column by column), q_cmd (n), q_prev (n),
 w_s (1), p_real (len(params)), p_nom (len(params))], so one built solver serves every target, trajectory and
-calibration (p_nom is read by the series orders only).
+calibration (p_nom is read by the series orders only). The problem's own p and x0 are those of its first target;
+``problem.for_target(i, ...)`` gives the statement of target i.
+
+    problem = inverse_compensation(chain, CompensationData(p_real, Q))
+    answer = problem.answer(solve(problem, TargetwiseCompensation()))       # a Compensation, one row per target
 """
 from __future__ import annotations
 
@@ -48,11 +54,14 @@ import casadi as ca
 import numpy as np
 
 from kinecal.models import transforms as tf
+from kinecal.models.common import BoundedCache, frozen_array
 from .measurements import DataError
-from .registry import register
-from .spec import NlpSpec
+from .metrics import pose_distance
+from .problem import NlpProblem
+from .registry import register, register_example
 
 ORDERS = ("exact", 1, 2, "series1", "series2")
+REACH_TOL = 1e-9  # |e| [m, rad] below which a target counts as reached (exact order)
 
 
 class CompensationError(ValueError):
@@ -127,17 +136,26 @@ def residual_names(opts) -> tuple:
     return tuple(f"d{k}" for k in range(len(_directions(opts))))
 
 
-_FUNCTION_CACHE: dict = {}
+def _directions_key(opts):
+    return None if opts.directions is None else tuple(float(v) for v in np.ravel(opts.directions))
+
+
+def _function_key(opts, free) -> tuple:
+    """Everything besides the chain's structure that shapes f, g and e."""
+    return (opts.target, _directions_key(opts), opts.formulation, _order(opts.order),
+            tuple(bool(v) for v in free), float(opts.residual_scale_m), float(opts.regularisation))
+
+
+_FUNCTION_CACHE = BoundedCache(32)
 
 
 def _functions(chain, opts, free):
-    """f(x, p), g(x, p) (g None for least squares) and e(x, p), built once per chain and options."""
+    """f(x, p), g(x, p) (g None for least squares) and e(x, p), built once per chain structure and options."""
     order = _order(opts.order)
-    key = (id(chain), opts.target, None if opts.directions is None else tuple(np.ravel(opts.directions)),
-           opts.formulation, order, tuple(free), opts.residual_scale_m, opts.regularisation)
+    key = (chain.fingerprint,) + _function_key(opts, free)
     hit = _FUNCTION_CACHE.get(key)
-    if hit is not None and hit[0] is chain:
-        return hit[1]
+    if hit is not None:
+        return hit
     n, npar = chain.n_joints, len(chain.params)
     x = ca.SX.sym("q", n)
     p = ca.SX.sym("p", 12 + 2 * n + 1 + 2 * npar)
@@ -170,9 +188,7 @@ def _functions(chain, opts, free):
         g = None
     else:
         raise CompensationError(f"formulation '{opts.formulation}': expected 'constraint' or 'least_squares'")
-    out = (f, g, ca.Function("e", [x, p], [e]))
-    _FUNCTION_CACHE[key] = (chain, out)
-    return out
+    return _FUNCTION_CACHE.put(key, (f, g, ca.Function("e", [x, p], [e])))
 
 
 def _target_matrix(t12):
@@ -188,16 +204,16 @@ def _target_residual(chain, opts, Tt, q, p_real):
     raise CompensationError(f"target '{opts.target}': expected 'pose' or 'position'")
 
 
-_SERIES_CACHE: dict = {}
+_SERIES_CACHE = BoundedCache(16)
 
 
 def _series_terms(chain, opts, order):
     """Function (q_cmd, t12, p_real, p_nom) -> (f, J_r, H_r) of 000 eqs 4.6-4.8 (H_r stacked k x n x n as
     (k n) x n; zero for 'series1'), the source term f expanded in dp = p_real - p_nom about the ideal robot."""
-    key = (id(chain), opts.target, None if opts.directions is None else tuple(np.ravel(opts.directions)), order)
+    key = (chain.fingerprint, opts.target, _directions_key(opts), order)
     hit = _SERIES_CACHE.get(key)
-    if hit is not None and hit[0] is chain:
-        return hit[1]
+    if hit is not None:
+        return hit
     n, npar = chain.n_joints, len(chain.params)
     qs, ts, pr, pn = (ca.SX.sym("q", n), ca.SX.sym("t", 12), ca.SX.sym("pr", npar), ca.SX.sym("pn", npar))
     e = _target_residual(chain, opts, _target_matrix(ts), qs, pr)
@@ -213,8 +229,7 @@ def _series_terms(chain, opts, order):
         H = ca.vertcat(*[ca.hessian(e[k], qs)[0] for k in range(m)])
     out = ca.Function("series_terms", [qs, ts, pr, pn], [f, J, H], ["q_cmd", "t", "p_real", "p_nom"],
                       ["f", "J_r", "H_r"])
-    _SERIES_CACHE[key] = (chain, out)
-    return out
+    return _SERIES_CACHE.put(key, out)
 
 
 def _series_function(chain, opts, order):
@@ -275,8 +290,112 @@ def parameter_vector(T_target, q_cmd, q_prev, w_smooth, p_real, p_nominal) -> np
                            np.ravel(p_real), np.ravel(p_nominal)])
 
 
+def _problem_fingerprint(chain, opts, free) -> str:
+    """Equal for statements whose f and g are the same graph: a solver built for one serves the other."""
+    return f"inverse_compensation:{chain.fingerprint}:{_function_key(opts, free)!r}"
+
+
+@dataclass(frozen=True, kw_only=True)
+class InverseCompensationProblem(NlpProblem):
+    """The compensation NLP of the module docstring over the joints q (x_names: the chain's joints), stated for
+    its first target (p, x0); ``for_target(i)`` states target i. Domain data, read-only:
+
+        targets        N x 4 x 4 target poses T_t
+        q_cmd          N x n joint commands of the controller [rad, m]
+        p_real         the real robot's parameters; p_nominal: the controller's (read by the series orders)
+        options        the CompensationOptions it was built with
+        residual       e(q, p) of the chosen order; exact_residual: e(q, p) of the exact kinematics (order 'exact')
+        residual_names the components of e ('x'..'rz' for a pose target, 'd0'.. for directions)
+        chain          the chain (exact kinematics for ``answer``; its structure built f, g)
+    """
+
+    targets: np.ndarray
+    q_cmd: np.ndarray
+    p_real: np.ndarray
+    p_nominal: np.ndarray
+    options: CompensationOptions
+    residual: object
+    exact_residual: object
+    residual_names: tuple = ()
+    chain: object = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        super().__post_init__()
+        for k in ("targets", "q_cmd", "p_real", "p_nominal"):
+            object.__setattr__(self, k, frozen_array(getattr(self, k)))
+        object.__setattr__(self, "residual_names", tuple(self.residual_names))
+        N, n = self.q_cmd.shape
+        if self.targets.shape != (N, 4, 4) or n != len(self.x0):
+            raise CompensationError(f"{self.name}: {self.targets.shape} targets and {self.q_cmd.shape} commands for "
+                                    f"{len(self.x0)} joints: expected N x 4 x 4 and N x {len(self.x0)}")
+
+    @property
+    def n_targets(self) -> int:
+        return len(self.q_cmd)
+
+    @property
+    def order(self):
+        """The expansion order of e: 'exact', 1, 2, 'series1' or 'series2'."""
+        return _order(self.options.order)
+
+    def target_parameters(self, i: int, q_prev=None, smooth: float = 0.0) -> np.ndarray:
+        """The NLP parameter vector p of target i (q_prev default its command; smooth: w_s)."""
+        q_prev = self.q_cmd[i] if q_prev is None else q_prev
+        return parameter_vector(self.targets[i], self.q_cmd[i], q_prev, smooth, self.p_real, self.p_nominal)
+
+    def for_target(self, i: int, x0=None, q_prev=None, smooth: float = 0.0) -> "InverseCompensationProblem":
+        """The statement of target i: p of target i, start x0 (default its command; the compensating joints clipped
+        into their bounds, the others at the command, which they keep)."""
+        x0 = self.q_cmd[i] if x0 is None else np.asarray(x0, float)
+        lo = -np.inf if self.lbx is None else self.lbx
+        hi = np.inf if self.ubx is None else self.ubx
+        x0 = np.where(self.free, np.clip(x0, lo, hi), self.q_cmd[i])
+        return replace(self, p=self.target_parameters(i, q_prev, smooth), x0=x0)
+
+    def least_squares_form(self) -> "InverseCompensationProblem":
+        """The same statement in the least-squares formulation (the closest reachable pose where e = 0 has no
+        solution): same data, bounds and start."""
+        if self.options.formulation == "least_squares":
+            return self
+        opts = replace(self.options, formulation="least_squares")
+        f, _, e = _functions(self.chain, opts, self.free)
+        return replace(self, f=f, g=None, lbg=None, ubg=None, g_names=(), options=opts, residual=e,
+                       fingerprint=_problem_fingerprint(self.chain, opts, self.free))
+
+    def exact_error(self, i: int, q) -> np.ndarray:
+        """e(q) of target i with the exact kinematics of the real robot [m, rad], whatever the order."""
+        return np.asarray(self.exact_residual(q, self.target_parameters(i))).ravel()
+
+    def answer(self, solution) -> "Compensation":
+        """The Compensation of a Solution: of ``TargetwiseCompensation`` (x: the N x n compensated joints stacked
+        row by row, per-target status in ``extra``), or of a plain NLP solve of a single-target problem."""
+        N, n = self.q_cmd.shape
+        x = np.asarray(solution.x, float)
+        if x.size != N * n:
+            raise CompensationError(f"{self.name}: a Solution of {x.size} values for {N} targets x {n} joints: "
+                                    "solve every target with kinecal.solvers.compensation.TargetwiseCompensation()")
+        Q = x.reshape(N, n)
+        extra = solution.extra
+        if "reachable" in extra:
+            reachable = np.array(extra["reachable"], bool)
+            status, iterations = tuple(extra["status"]), np.array(extra["iterations"], int)
+        else:  # one target solved as a plain NLP: reached when solved and (exact order) its residual vanishes
+            exact = self.order == "exact"
+            reachable = np.array([bool(solution.success) and (not exact or np.linalg.norm(self.exact_error(0, Q[0]))
+                                                              <= REACH_TOL)])
+            status, iterations = (solution.status,), np.array([solution.iterations])
+        pos, rot = pose_distance(self.chain.fk_many(Q, self.p_real), self.targets)
+        pos0, rot0 = pose_distance(self.chain.fk_many(self.q_cmd, self.p_real), self.targets)
+        residual = np.array([self.exact_error(i, Q[i]) for i in range(N)])
+        return Compensation(q=Q.copy(), reachable=reachable, status=status, pos_err_m=pos, rot_err_rad=rot,
+                            residual=residual, uncompensated_pos_err_m=pos0, uncompensated_rot_err_rad=rot0,
+                            iterations=iterations, build_s=float(solution.build_s), solve_s=float(solution.solve_s),
+                            options=self.options, residual_names=self.residual_names)
+
+
 @register("inverse_compensation")
-def inverse_compensation(chain, data: CompensationData, options: CompensationOptions | None = None) -> NlpSpec:
+def inverse_compensation(chain, data: CompensationData,
+                         options: CompensationOptions | None = None) -> InverseCompensationProblem:
     """Joint commands that make the real (calibrated) robot reach the nominal model's pose or position."""
     opts = options or CompensationOptions()
     if chain.compliant:
@@ -291,30 +410,49 @@ def inverse_compensation(chain, data: CompensationData, options: CompensationOpt
         raise DataError(f"p_real: expected {len(chain.params)} parameter values, got shape {p_real.shape}")
     free = compensating_mask(chain, opts.joints)
     f, g, e = _functions(chain, opts, free)
+    # the exact kinematics judge every order's result (reachability, reported residuals)
+    e_exact = _functions(chain, replace(opts, order="exact", formulation="least_squares"), free)[2]
     lo, hi = chain.skeleton.limits if opts.limits is None else np.asarray(opts.limits, float)
     T = data.resolved_targets(chain)
     p_nom = chain.params.nominal if data.p_nominal is None else np.asarray(data.p_nominal, float)
     m = e.size1_out(0)
     names = residual_names(opts)
-    return NlpSpec(
-        problem="inverse_compensation",
+    return InverseCompensationProblem(
+        name="inverse_compensation",
         x_names=tuple(chain.joint_names),
         units=tuple("rad" if j.kind == "R" else "m" for j in chain.skeleton.joints),
-        x0=Q[0].copy(), free=free, lbx=np.asarray(lo, float), ubx=np.asarray(hi, float),
+        x0=Q[0], free=free, lbx=np.asarray(lo, float), ubx=np.asarray(hi, float),
         f=f, g=g, p=parameter_vector(T[0], Q[0], Q[0], 0.0, p_real, p_nom),
         lbg=None if g is None else np.zeros(m), ubg=None if g is None else np.zeros(m),
         g_names=() if g is None else tuple(f"target[{c}]" for c in names),
-        meta={"residual": e, "targets": T, "q_cmd": Q, "p_real": p_real, "p_nominal": p_nom, "options": opts,
-              "chain": chain.name},
+        fingerprint=_problem_fingerprint(chain, opts, free),
+        info={"chain": chain.name, "model": chain.model, "target": opts.target, "order": _order(opts.order),
+              "formulation": opts.formulation, "n_rows": len(Q)},
+        targets=T, q_cmd=Q, p_real=p_real, p_nominal=p_nom, options=opts, residual=e, exact_residual=e_exact,
+        residual_names=names, chain=chain,
     )
+
+
+@register_example("inverse_compensation")
+def _example():
+    """UR5 (model 'xdh') with simulated g/gamma errors (sd 1 mm, 1 mrad): the pose of one command."""
+    from kinecal.models import load_robot
+
+    from . import simulate
+
+    chain = load_robot("ur5", model="xdh")
+    p_real = simulate.perturbed_parameters(chain, 1e-3, 1e-3, np.random.default_rng(0),
+                                           chain.params.match("*.g,*.gamma"))
+    return inverse_compensation(chain, CompensationData(p_real, np.array([[0.3, -1.2, 1.4, -1.0, 1.2, 0.4]])))
 
 
 # -------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Compensation:
     """Compensated commands (N x n), per row: reachable (bool), solver status, residual position [m] and rotation
-    [rad] of the real robot at q against the target (exact kinematics, whatever the order), the residual vector
-    of the chosen target kind, and the predicted residual without compensation (q = q_cmd)."""
+    [rad] of the real robot at q against the target (exact kinematics, whatever the order; problems.metrics'
+    pose_distance), the residual vector of the chosen target kind (components ``residual_names``), and the
+    predicted residual without compensation (q = q_cmd)."""
 
     q: np.ndarray
     reachable: np.ndarray
@@ -327,73 +465,5 @@ class Compensation:
     iterations: np.ndarray
     build_s: float = 0.0
     solve_s: float = 0.0
-    meta: dict = field(default_factory=dict)
-
-
-def compensate(chain, data: CompensationData, options: CompensationOptions | None = None, trajectory=False,
-               smooth: float = 0.0, reach_tol: float = 1e-9, solver_options: dict | None = None) -> Compensation:
-    """Solve inverse_compensation for every row of data.q_cmd with one built solver (re-solved with p = target).
-
-    trajectory=True warm-starts each point from the previous solution (shifted by the command's increment) and
-    adds the smoothness term with weight ``smooth``. A row is reachable when its constraint solve succeeds with
-    |e| <= reach_tol [m, rad] (exact kinematics, for the exact order); otherwise the least-squares form is solved
-    from the same start and the row is reachable when its residual is within reach_tol, else reported with
-    reachable False and the closest pose found. Ipopt's tol defaults to 1e-12 here (``solver_options``)."""
-    from kinecal.solvers import NlpSolver
-
-    opts = options or CompensationOptions()
-    spec = inverse_compensation(chain, data, opts)
-    # joint limits are hard: no bound relaxation (Ipopt relaxes by 1e-8 by default)
-    solver_options = {"ipopt.tol": 1e-12, "ipopt.bound_relax_factor": 0.0, **(solver_options or {})}
-    solver = NlpSolver(spec, ipopt_options=solver_options)
-    ls_solver, ls_spec = None, None
-    T, Q, p_real, p_nom = spec.meta["targets"], spec.meta["q_cmd"], spec.meta["p_real"], spec.meta["p_nominal"]
-    N, n = Q.shape
-    e_exact = _functions(chain, replace(opts, order="exact", formulation="least_squares"), spec.free)[2]
-    out_q = np.zeros((N, n))
-    reach = np.zeros(N, bool)
-    status, iters, res_rows = [], np.zeros(N, int), []
-    solve_s = 0.0
-    prev = None
-    for i in range(N):
-        q_prev = Q[i] if prev is None else prev
-        x0 = Q[i] if (prev is None or not trajectory) else prev + (Q[i] - Q[i - 1])
-        x0 = np.where(spec.free, np.clip(x0, spec.lbx, spec.ubx), Q[i])
-        p = parameter_vector(T[i], Q[i], q_prev, smooth if trajectory else 0.0, p_real, p_nom)
-        sp = replace(spec, p=p, x0=x0)
-        r = solver.solve(sp) if opts.formulation == "constraint" else None
-        ok = r is not None and r.success
-        if ok:
-            err = np.asarray(e_exact(r.x, p)).ravel()
-            ok = np.linalg.norm(err) <= reach_tol if opts.order == "exact" else True
-        if r is None or not ok:
-            if ls_solver is None:
-                ls_spec = inverse_compensation(chain, data, replace(opts, formulation="least_squares"))
-                ls_solver = NlpSolver(ls_spec, ipopt_options=solver_options)
-            r2 = ls_solver.solve(replace(ls_spec, p=p, x0=x0))
-            solve_s += r2.solve_s
-            err = np.asarray(e_exact(r2.x, p)).ravel()
-            # reachable when the least-squares form drives the residual to zero (order 'exact': exact kinematics)
-            ok = bool(r2.success and (opts.order != "exact" or np.linalg.norm(err) <= reach_tol))
-            r = r2
-        solve_s += r.solve_s
-        out_q[i], reach[i] = r.x, ok
-        status.append(r.status)
-        iters[i] = r.iterations
-        prev = r.x
-    Tr = chain.fk_many(out_q, p_real)
-    T0 = chain.fk_many(Q, p_real)
-    pos, rot = _pose_errors(Tr, T)
-    pos0, rot0 = _pose_errors(T0, T)
-    res_rows = np.array([np.asarray(e_exact(out_q[i], parameter_vector(T[i], Q[i], Q[i], 0.0, p_real, p_nom))).ravel()
-                         for i in range(N)])
-    return Compensation(q=out_q, reachable=reach, status=tuple(status), pos_err_m=pos, rot_err_rad=rot,
-                        residual=res_rows, uncompensated_pos_err_m=pos0, uncompensated_rot_err_rad=rot0,
-                        iterations=iters, build_s=solver.build_s + (ls_solver.build_s if ls_solver else 0.0),
-                        solve_s=solve_s, meta={"options": opts, "residual_names": residual_names(opts)})
-
-
-def _pose_errors(T, T_target):
-    pos = np.linalg.norm(T[:, :3, 3] - T_target[:, :3, 3], axis=1)
-    rot = np.array([tf.rotation_angle(T_target[i, :3, :3].T @ T[i, :3, :3]) for i in range(len(T))])
-    return pos, rot
+    options: CompensationOptions | None = None
+    residual_names: tuple = ()

@@ -11,7 +11,7 @@ Units: a column suffix ``_mm``, ``_m``, ``_deg`` or ``_rad`` (``x_mm``, ``elbow_
 load (``read_table``).
 
 ``to_arrays`` validates a table (missing or non-numeric columns, NaN/inf, rotations, joint limits) and returns the
-row arrays a problem puts into its NlpSpec. Every error names the column and the row.
+row arrays a problem puts into its LeastSquaresProblem. Every error names the column and the row.
 """
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from kinecal.models import transforms as tf
+from kinecal.models.common import atomic_write
 
 
 class DataError(ValueError):
@@ -166,13 +167,11 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
 
 
 def write_table(df: pd.DataFrame, path: str):
-    """CSV or Parquet by extension, written atomically."""
-    tmp = path + ".tmp"
+    """CSV or Parquet by extension, written atomically (a reader never sees half a table)."""
     if path.endswith(".parquet"):
-        df.to_parquet(tmp, index=False)
+        atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False), binary_path=True)
     else:
-        df.to_csv(tmp, index=False)
-    os.replace(tmp, path)
+        atomic_write(path, lambda tmp: df.to_csv(tmp, index=False), binary_path=True)
 
 
 def _marker_columns(df, m):

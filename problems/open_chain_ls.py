@@ -16,9 +16,11 @@ import casadi as ca
 import numpy as np
 
 from kinecal.models import transforms as tf
+from kinecal.models.common import BoundedCache
+from .loss import Loss
 from .measurements import Rows
-from .registry import register
-from .spec import NlpSpec
+from .problem import LeastSquaresProblem
+from .registry import register, register_example
 
 
 @dataclass(frozen=True)
@@ -32,17 +34,18 @@ class OpenChainOptions:
     prior_sd_rad: float | None = None  # and on its angle parameters [rad]
     prior_frames: bool = False  # also put the prior on base/tool blocks (default: frames free)
     x0: dict | None = None  # initial values by name (e.g. registered base and tool frames)
+    loss: Loss = Loss("l2")  # robust loss on each row's residual norm (problems.loss)
 
 
-_RESIDUAL_CACHE: dict = {}
+_RESIDUAL_CACHE = BoundedCache(32)
 
 
 def residual_function(chain, kind: str) -> ca.Function:
-    """The per-row residual Function (x, q, y, w) -> r, built once per chain and measurement kind."""
-    key = (id(chain), kind)
+    """The per-row residual Function (x, q, y, w) -> r, built once per chain structure and measurement kind."""
+    key = (chain.fingerprint, kind)
     hit = _RESIDUAL_CACHE.get(key)
-    if hit is not None and hit[0] is chain:
-        return hit[1]
+    if hit is not None:
+        return hit
     n, npar, K = chain.n_inputs, len(chain.params), len(chain.markers)
     x = ca.SX.sym("x", npar)
     q = ca.SX.sym("q", n)
@@ -58,8 +61,7 @@ def residual_function(chain, kind: str) -> ca.Function:
         pts = [chain.symbolic_fk(q, x, m)[:3, 3] for m in chain.markers]
         r = (ca.vertcat(*pts) - y) * w
     f = ca.Function("residual", [x, q, y, w], [r], ["x", "q", "y", "w"], ["r"])
-    _RESIDUAL_CACHE[key] = (chain, f)
-    return f
+    return _RESIDUAL_CACHE.put(key, f)
 
 
 def residual_names(kind, markers):
@@ -68,21 +70,21 @@ def residual_names(kind, markers):
     return tuple(f"{c}{m}" for m in markers for c in "xyz")
 
 
-_ABSENT_CACHE: dict = {}
+_ABSENT_CACHE = BoundedCache(32)
 
 
 def structurally_absent(chain, kind) -> list[str]:
     """Parameters that the residual does not depend on at all (e.g. tool rotation for position data)."""
+    key = (chain.fingerprint, kind)
+    hit = _ABSENT_CACHE.get(key)
+    if hit is not None:
+        return list(hit)
     f = residual_function(chain, kind)
-    hit = _ABSENT_CACHE.get(id(f))
-    if hit is not None and hit[0] is f:
-        return list(hit[1])
     x = ca.SX.sym("x", len(chain.params))
     r = f(x, ca.SX.sym("q", chain.n_inputs), ca.SX.sym("y", f.size1_in(2)), ca.SX.sym("w", f.size1_in(3)))
     J = ca.jacobian(r, x)
-    out = [n for k, n in enumerate(chain.params.names) if J[:, k].nnz() == 0]
-    _ABSENT_CACHE[id(f)] = (f, out)
-    return out
+    out = tuple(n for k, n in enumerate(chain.params.names) if J[:, k].nnz() == 0)
+    return list(_ABSENT_CACHE.put(key, out))
 
 
 def weights(rows: Rows, opts: OpenChainOptions) -> np.ndarray:
@@ -114,7 +116,7 @@ def prior_sd_vector(chain, opts: OpenChainOptions) -> np.ndarray | None:
 
 
 @register("open_chain_ls")
-def open_chain_ls(chain, rows: Rows, options: OpenChainOptions | None = None) -> NlpSpec:
+def open_chain_ls(chain, rows: Rows, options: OpenChainOptions | None = None) -> LeastSquaresProblem:
     """Least-squares calibration of a serial chain from pose, position or partial measurements."""
     opts = options or OpenChainOptions()
     pv = chain.params.with_free(opts.free, opts.fix)
@@ -122,17 +124,33 @@ def open_chain_ls(chain, rows: Rows, options: OpenChainOptions | None = None) ->
     free = np.array([p.free and p.name not in absent for p in pv])
     x0 = pv.vector(opts.x0)
     sd = prior_sd_vector(chain, opts)
-    return NlpSpec(
-        problem="open_chain_ls",
+    return LeastSquaresProblem(
+        name="open_chain_ls",
         x_names=tuple(pv.names),
         units=tuple(pv.units),
         x0=x0,
         free=free,
         residual=residual_function(chain, rows.kind),
-        rows={"q": chain.inputs(rows.q), "y": rows.y, "w": weights(rows, opts)},
+        fingerprint=f"open_chain_ls:{chain.fingerprint}:{rows.kind}",
+        q=chain.inputs(rows.q), y=rows.y, w=weights(rows, opts),
         residual_names=residual_names(rows.kind, chain.markers),
         prior_mean=None if sd is None else pv.nominal,
         prior_sd=sd,
-        meta={"kind": rows.kind, "structurally_absent": sorted(absent), "chain": chain.name,
-              "model": chain.model},
+        loss=opts.loss,
+        info={"kind": rows.kind, "structurally_absent": sorted(absent), "chain": chain.name, "model": chain.model},
     )
+
+
+@register_example("open_chain_ls")
+def _example():
+    """UR5, placement model, 30 simulated 6D poses (errors ~1 mm / 0.1 deg, noise 0.02 mm / 0.002 deg)."""
+    from kinecal.models import load_robot
+
+    from . import simulate
+
+    chain = load_robot("ur5", model="placement")
+    rng = np.random.default_rng(0)
+    Q = simulate.random_configurations(chain, 30, rng)
+    truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(chain, Q, truth, "pose", 2e-5, np.radians(0.002), rng)
+    return open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=2e-5, sigma_rot_rad=np.radians(0.002)))

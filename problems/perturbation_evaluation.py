@@ -7,34 +7,38 @@ Taylor factor 1/2; models/expansion.py)
     dx^(k) = Kc(q^(k)) dp + 1/2 dp' Lc(q^(k)) dp + O(|dp|^3),       dp = p - p0 on the m error parameters.
 
 Four configurations stack 24 equations for the 24 DH errors of a 6-joint arm (more configurations: the
-overdetermined version, solved in the least-squares sense). Three ways to solve, one problem:
+overdetermined version, solved in the least-squares sense). One problem, three residual models:
 
-    expansion 1:       the residual r = w (Kc dp - dx)                      (linear; ``evaluate`` solves it in closed form)
+    expansion 1:       the residual r = w (Kc dp - dx)                      (linear)
     expansion 2:       r = w (Kc dp + 1/2 dp' Lc dp - dx)                   (quadratic; Newton / Gauss-Newton)
     expansion 'exact': open_chain_ls's exact pose residual on the same free parameters
 
-``evaluate`` adds 000's closed-form series inversion of the quadratic equations (eq 3.7, with the 1/2):
+``perturbation_evaluation`` states it as a least-squares problem (solved by kinecal.solvers.solve; its
+``answer(solution)`` is dp on the error parameters). ``closed_form_estimates`` evaluates 000's closed forms
+without a solver: the linear inversion and the series inversion of the quadratic equations (eq 3.7, with the 1/2)
     dp1 = K^+ dx,   dp2 = K^+ (dx - 1/2 dp1' L dp1),
 with K^+ the inverse (4 poses, square and regular) or pseudo-inverse (more poses) on the identifiable columns.
 
 The 24 DH errors are not all identifiable from pose data on every arm: a prismatic joint's line position and
 parallel axes' offsets cannot be told apart (measured: rank 21 of 24 on the Stanford arm, 22 on a UR5). The
-evaluation then solves for a base set (solvers.diagnostics.identifiability) and keeps the rest at nominal; the
-rank and the condition number of the stacked K are reported.
+evaluation then solves for a base set (problems.identifiability) and keeps the rest at nominal; the rank and the
+condition number of the stacked K are reported.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields
 
 import casadi as ca
 import numpy as np
 
 from kinecal.models import transforms as tf
+from kinecal.models.common import BoundedCache, fingerprint, frozen_array
 from kinecal.models.expansion import Expansion, structure_parameter_names
+from .identifiability import identifiability
 from .measurements import DataError, Rows
 from .open_chain_ls import OpenChainOptions, open_chain_ls, residual_names, weights
-from .registry import register
-from .spec import NlpSpec
+from .problem import LeastSquaresProblem
+from .registry import register, register_example
 
 EXPANSIONS = (1, 2, "exact")
 
@@ -68,25 +72,29 @@ def error_names(chain, errors) -> list[str]:
     return list(names)
 
 
-_CACHE: dict = {}
+def _chain_key(chain) -> tuple:
+    """A chain by value: its structure and its nominal parameters (the expansion point p0)."""
+    return chain.fingerprint, np.asarray(chain.params.nominal, float).tobytes()
+
+
+_EXPANSIONS = BoundedCache(16)
+_RESIDUALS = BoundedCache(32)
 
 
 def expansion_of(chain, names) -> Expansion:
-    key = (id(chain), tuple(names))
-    hit = _CACHE.get(key)
-    if hit is None or hit[0] is not chain:
-        hit = (chain, Expansion(chain, names))
-        _CACHE[key] = hit
-    return hit[1]
+    """The Expansion of `chain` in the parameters `names` (cached by the chain's structure and nominal values:
+    it evaluates K and L at the chain's nominal parameters)."""
+    return _EXPANSIONS.get_or_build((*_chain_key(chain), tuple(names)), lambda: Expansion(chain, names))
 
 
 def truncated_residual(chain, names, order: int) -> ca.Function:
     """Per-row (x, q, y, w) -> w (Kc dp [+ 1/2 dp' Lc dp] - dx), dp = x - p0 on `names` (p0 the chain's nominal,
     built in), dx the Cartesian error of the measured pose y (12: position, R by columns) against T(q, p0)."""
-    key = (id(chain), tuple(names), order, "residual")
-    hit = _CACHE.get(key)
-    if hit is not None and hit[0] is chain:
-        return hit[1]
+    return _RESIDUALS.get_or_build((*_chain_key(chain), tuple(names), order),
+                                   lambda: _truncated_residual(chain, names, order))
+
+
+def _truncated_residual(chain, names, order):
     ex = expansion_of(chain, names)
     n, npar = chain.n_inputs, len(chain.params)
     x, q, y, w = ca.SX.sym("x", npar), ca.SX.sym("q", n), ca.SX.sym("y", 12), ca.SX.sym("w", 6)
@@ -99,14 +107,36 @@ def truncated_residual(chain, names, order: int) -> ca.Function:
         model = model + 0.5 * ca.vertcat(*[ca.mtimes([dp.T, Lc[k::6, :], dp]) for k in range(6)])
     Tm = ca.vertcat(ca.horzcat(ca.reshape(y[3:12], 3, 3), y[0:3]), ca.DM([[0, 0, 0, 1]]))
     dx = tf.pose_error(chain.symbolic_fk(q, p0), Tm)
-    f = ca.Function("residual", [x, q, y, w], [(model - dx) * w], ["x", "q", "y", "w"], ["r"])
-    _CACHE[key] = (chain, f)
-    return f
+    return ca.Function("residual", [x, q, y, w], [(model - dx) * w], ["x", "q", "y", "w"], ["r"])
+
+
+@dataclass(frozen=True, kw_only=True)
+class PerturbationProblem(LeastSquaresProblem):
+    """The error parameters from the six Cartesian errors at each pose (module docstring). expansion: 1, 2 or
+    'exact' (the residual model); error_names: the parameters estimated; nominal: the ideal robot p0 the errors are
+    measured from (every parameter, the expansion point of the truncated models)."""
+
+    expansion: object
+    error_names: tuple
+    nominal: np.ndarray
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "error_names", tuple(self.error_names))
+        object.__setattr__(self, "nominal", frozen_array(self.nominal))
+
+    def answer(self, solution) -> np.ndarray:
+        """dp = p - p0 on error_names [m or rad] (0 for those the solve kept fixed)."""
+        idx = [self.index(n) for n in self.error_names]
+        return np.asarray(solution.x, float)[idx] - self.nominal[idx]
 
 
 @register("perturbation_evaluation")
-def perturbation_evaluation(chain, rows: Rows, options: PerturbationOptions | None = None) -> NlpSpec:
-    """000 section 3: the error parameters from the six Cartesian errors at each measured pose (module docstring)."""
+def perturbation_evaluation(chain, rows: Rows, options: PerturbationOptions | None = None) -> PerturbationProblem:
+    """000 section 3: the error parameters from six Cartesian errors per pose (linear, quadratic or exact model).
+
+    rows: pose measurements; options: the error parameters (default the structure's), the expansion order and
+    the weights. The problem's ``answer(solution)`` is dp = p - p0 on the error parameters (module docstring)."""
     opts = options or PerturbationOptions()
     order = _expansion(opts.expansion)
     if rows.kind != "pose":
@@ -114,11 +144,29 @@ def perturbation_evaluation(chain, rows: Rows, options: PerturbationOptions | No
     names = error_names(chain, opts.errors)
     base = open_chain_ls(chain, rows, OpenChainOptions(free=tuple(names), sigma_pos_m=opts.sigma_pos_m,
                                                        sigma_rot_rad=opts.sigma_rot_rad))
-    meta = {**base.meta, "expansion": order, "error_names": tuple(names), "n_poses": len(rows.q)}
-    if order == "exact":
-        return replace(base, problem="perturbation_evaluation", meta=meta)
-    return replace(base, problem="perturbation_evaluation", residual=truncated_residual(chain, names, order),
-                   residual_names=residual_names("pose", chain.markers), meta=meta)
+    stated = {f.name: getattr(base, f.name) for f in fields(base)}
+    stated.update(name="perturbation_evaluation", info={**base.info, "expansion": order})
+    if order != "exact":
+        # p0 and the error columns are built into the truncated residual: they are part of its structure
+        stated.update(residual=truncated_residual(chain, names, order),
+                      residual_names=residual_names("pose", chain.markers),
+                      fingerprint=f"perturbation_evaluation:{fingerprint(*_chain_key(chain), tuple(names))}:{order}")
+    return PerturbationProblem(**stated, expansion=order, error_names=tuple(names), nominal=chain.params.nominal)
+
+
+@register_example("perturbation_evaluation")
+def _example():
+    """UR5, DH model, 8 noise-free poses of a robot with 0.1 mm / 0.1 mrad DH errors: the linear model (the
+    quadratic one's residual takes half a minute to compile)."""
+    from kinecal.models import load_robot
+
+    from . import simulate
+
+    chain = load_robot("ur5", model="dh")
+    rng = np.random.default_rng(0)
+    Q = simulate.random_configurations(chain, 8, rng)
+    truth = simulate.perturbed_parameters(chain, 1e-4, 1e-4, rng, structure_parameter_names(chain))
+    return perturbation_evaluation(chain, simulate.measure(chain, Q, truth, "pose"), PerturbationOptions(expansion=1))
 
 
 def cartesian_errors(chain, rows: Rows) -> np.ndarray:
@@ -143,16 +191,20 @@ def conditioning(K: np.ndarray) -> dict:
             "cond_scaled": float(ss[0] / ss[-1]) if ss[-1] > 0 else float("inf")}
 
 
-def evaluate(chain, rows: Rows, options: PerturbationOptions | None = None, methods=("linear", "series", "exact"),
-             identifiable=None) -> dict:
-    """Error estimates by each method: {'names', 'identifiable', 'conditioning', method: dp (m,) ...}.
+CLOSED_FORMS = ("linear", "series")
 
-    linear: dp = K^+ dx;  series (eq 3.7): dp = K^+ (dx - 1/2 dp1' L dp1);  newton: Gauss-Newton on the
-    quadratic residual (expansion 2); exact: nonlinear least squares on the exact pose residual. Only the
-    identifiable columns (a base set, or ``identifiable``) are estimated; the others stay 0."""
-    from kinecal.solvers import LeastSquaresSolver, identifiability
 
+def closed_form_estimates(chain, rows: Rows, options: PerturbationOptions | None = None, methods=CLOSED_FORMS,
+                          identifiable=None) -> dict:
+    """000's closed-form error estimates: {'names', 'identifiable', 'conditioning', 'conditioning_all',
+    method: dp (m,) ...} with linear: dp = K^+ dx and series (eq 3.7): dp = K^+ (dx - 1/2 dp1' L dp1), on the
+    weighted stacked K, L, dx. Only the identifiable columns (a base set, or ``identifiable``) are estimated; the
+    others stay 0. The iterative estimates (Gauss-Newton on the quadratic or the exact residual) solve
+    ``perturbation_evaluation`` problems."""
     opts = options or PerturbationOptions()
+    for m in methods:
+        if m not in CLOSED_FORMS:
+            raise PerturbationError(f"closed_form_estimates: method '{m}', expected one of {', '.join(CLOSED_FORMS)}")
     names = error_names(chain, opts.errors)
     ex = expansion_of(chain, names)
     K, L = ex.stacked(rows.q)
@@ -178,15 +230,6 @@ def evaluate(chain, rows: Rows, options: PerturbationOptions | None = None, meth
         out["linear"] = full(series_inversion(Kw, Lw, dxw, order=1, K_pinv=Kp))
     if "series" in methods:
         out["series"] = full(series_inversion(Kw, Lw, dxw, order=2, K_pinv=Kp))
-    for method, order in (("newton", 2), ("exact", "exact")):
-        if method not in methods:
-            continue
-        spec = perturbation_evaluation(chain, rows, replace(opts, errors=tuple(identifiable), expansion=order))
-        res = LeastSquaresSolver(spec, compile=False).solve(spec, backend="gn", check=False)
-        est = res.estimates
-        out[method] = np.array([est[n] - chain.params.nominal[chain.params.index(n)] if n in identifiable else 0.0
-                                for n in names])
-        out[method + "_success"] = bool(res.success)
     return out
 
 
@@ -204,9 +247,7 @@ def series_inversion(K, L, dx, order: int = 2, K_pinv=None) -> np.ndarray:
 
 
 def identifiable_errors(chain, Q, options: PerturbationOptions | None = None) -> tuple:
-    """The base set of error parameters ``evaluate`` estimates at configurations Q (N x n), same weighting."""
-    from kinecal.solvers import identifiability
-
+    """The base set of error parameters the estimates determine at configurations Q (N x n), same weighting."""
     opts = options or PerturbationOptions()
     names = error_names(chain, opts.errors)
     K, _ = expansion_of(chain, names).stacked(Q)

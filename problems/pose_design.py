@@ -13,23 +13,27 @@ and the NLP over the N x n joint values is
     s.t.   lower_j <= q_ij <= upper_j                     (joint limits, shrunk by `margin` of the range)
            box_lo <= p(q_i, x_nominal) <= box_hi          (optional workspace box of the first marker, metres)
 
-solved by Ipopt (limited-memory Hessian) from several starts. The per-pose term is one CasADi Function mapped over
-the N poses, so the graph does not grow with N. The discrete alternatives pick N rows from a candidate set:
-greedy (add the pose that raises log det most) and a DETMAX exchange (add the best candidate, drop the pose whose
-removal costs least, until the drop is the one just added). Before any optimisation a design is checked for rank:
-a rank-deficient start raises RankDeficientDesignError naming the parameters it cannot identify.
+The per-pose term is one CasADi Function mapped over the N poses, so the graph does not grow with N. This module
+states the problem: the design context ``PoseDesign`` (identifiable set and column scales of a reference set,
+Jacobians, limits, box, random designs, the rank check) and the NLP ``pose_design(chain, Q0, options)``, a
+``PoseDesignProblem`` whose ``answer(solution)`` is the designed N x n poses. How it is solved lives in
+kinecal.solvers: Ipopt (limited-memory Hessian, the problem's hint) from one start, ``MultiStart`` from several, or
+the discrete searches over a candidate set ``GreedySelection`` and ``ExchangeSelection`` (DETMAX), all in
+solvers/pose_search.py. A rank-deficient start raises RankDeficientDesignError naming the parameters it cannot
+identify, before any optimisation.
 """
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
 
+from kinecal.models.common import BoundedCache, fingerprint, frozen_array
+from .identifiability import frozen_joints, identifiability
 from .open_chain_ls import residual_function, structurally_absent
-from .registry import register
-from .spec import NlpSpec
+from .problem import NlpProblem
+from .registry import register, register_example
 
 
 class PoseDesignError(ValueError):
@@ -45,7 +49,6 @@ class RankDeficientDesignError(PoseDesignError):
 
 
 CRITERIA = ("D", "A")
-METHODS = ("random", "greedy", "exchange", "nlp")
 
 
 @dataclass(frozen=True)
@@ -64,13 +67,11 @@ class PoseDesignOptions:
 class PoseDesign:
     """The design context of one chain: identifiable parameters, column scales and Jacobian functions.
 
-    ``jacobians(Q)`` -> N x 3K x m (unscaled, metres per parameter unit), ``information(Q)`` -> m x m (scaled),
-    ``criteria(Q)``, ``predicted_rms(Q, Q_test, sigma_m)``, ``check(Q)``; designs: ``random``, ``greedy``,
-    ``exchange``, ``nlp``."""
+    ``jacobians(Q)`` -> N x 3K x m (unscaled, metres per parameter unit), ``scaled(Q)`` (divided by the column
+    scales), ``information(Q)`` -> m x m (scaled), ``log_det(Q)``, ``criterion_value(Q)``, ``check(Q)``,
+    ``random(N, rng)``, ``positions(Q, x)``; ``problem(Q0)`` is the design NLP from the start Q0."""
 
     def __init__(self, chain, options: PoseDesignOptions | None = None):
-        from kinecal.solvers.diagnostics import identifiability
-
         self.chain, self.options = chain, options or PoseDesignOptions()
         if self.options.criterion not in CRITERIA:
             raise PoseDesignError(f"unknown criterion '{self.options.criterion}'; use one of {', '.join(CRITERIA)}")
@@ -79,10 +80,12 @@ class PoseDesign:
                                   f"({chain.n_inputs} inputs for {chain.n_joints} joints: joint compliance?)")
         lo, hi = chain.skeleton.limits
         span = hi - lo
-        self.lower, self.upper = lo + self.options.margin * span, hi - self.options.margin * span
-        self.x_nominal = chain.params.nominal
+        self.lower = frozen_array(lo + self.options.margin * span)
+        self.upper = frozen_array(hi - self.options.margin * span)
+        self.x_nominal = frozen_array(chain.params.nominal)
+        self._maps = BoundedCache(16)  # the per-pose Functions mapped over N poses, by N
         self._build_functions()
-        self._box = self._workspace_box()
+        self.box = self._workspace_box()  # (lo, hi) of the first marker [m], or None
         # reference set: which parameters the measurements can identify, and the fixed column scales
         pv = chain.params.with_free(self.options.free, self.options.fix)
         absent = set(structurally_absent(chain, "position"))
@@ -99,13 +102,14 @@ class PoseDesign:
                 f"position measurements at any of {len(Qref)} random poses: {', '.join(ident.unidentifiable)}",
                 ident.unidentifiable)
         self.names = tuple(n for n in asked if n in set(ident.identifiable))  # in chain order
-        self.index = np.array([chain.params.index(n) for n in self.names])
+        self.index = frozen_array([chain.params.index(n) for n in self.names], int)
         self.m = len(self.names)
         self.rows_per_pose = 3 * len(chain.markers)
         self.min_poses = int(np.ceil(self.m / self.rows_per_pose))
         Jid = self._jac_all(Qref)[:, :, self.index]
-        self.scale = np.sqrt(np.mean(Jid.reshape(-1, self.m) ** 2, axis=0))
-        self._nlp_cache: dict = {}
+        self.scale = frozen_array(np.sqrt(np.mean(Jid.reshape(-1, self.m) ** 2, axis=0)))
+        # what the NLP's Functions are built from (the nominal parameters and the limits are data, not structure)
+        self.fingerprint = fingerprint("pose_design", chain.fingerprint, self.names, self.scale, self.box is not None)
 
     # -- functions ----------------------------------------------------------------------------------------
     def _build_functions(self):
@@ -118,26 +122,24 @@ class PoseDesign:
         r = f(x, q, ca.DM.zeros(ny), ca.DM.ones(ny))
         self._J_full = ca.Function("kc_design_J", [q, x], [ca.densify(ca.jacobian(r, x))], ["q", "x"], ["J"])
         self._pos = ca.Function("kc_design_p", [q, x], [ch.symbolic_fk(q, x)[:3, 3]], ["q", "x"], ["p"])
-        self._maps: dict = {}
 
     def _jac_all(self, Q) -> np.ndarray:
         """N x 3K x n_params Jacobians at the nominal parameters."""
-        Q = self._as_Q(Q)
+        Q = self.as_configurations(Q)
         N = len(Q)
-        key = ("J", N)
-        if key not in self._maps:
-            self._maps[key] = self._J_full.map(N, "serial")
-        out = np.asarray(self._maps[key](Q.T, self.x_nominal))
+        J = self._maps.get_or_build(("J", N), lambda: self._J_full.map(N, "serial"))
+        out = np.asarray(J(Q.T, self.x_nominal))
         nr, npar = self._J_full.size1_out(0), len(self.x_nominal)
         return out.reshape(nr, N, npar).transpose(1, 0, 2)
 
     def positions(self, Q, x=None) -> np.ndarray:
         """N x 3 position of the first marker [m] at Q (nominal parameters unless x)."""
-        Q = self._as_Q(Q)
-        out = self._pos.map(len(Q), "serial")(Q.T, self.x_nominal if x is None else x)
-        return np.asarray(out).T
+        Q = self.as_configurations(Q)
+        pos = self._maps.get_or_build(("p", len(Q)), lambda: self._pos.map(len(Q), "serial"))
+        return np.asarray(pos(Q.T, self.x_nominal if x is None else x)).T
 
-    def _as_Q(self, Q) -> np.ndarray:
+    def as_configurations(self, Q) -> np.ndarray:
+        """Q as an N x n float array of joint values, or PoseDesignError naming what is wrong."""
         Q = np.atleast_2d(np.asarray(Q, float))
         if Q.ndim != 2 or Q.shape[1] != self.chain.n_joints:
             raise PoseDesignError(f"{self.chain.name}: configurations must be N x {self.chain.n_joints} "
@@ -155,7 +157,38 @@ class PoseDesign:
         if np.any(lo >= hi):
             axis = "xyz"[int(np.flatnonzero(lo >= hi)[0])]
             raise PoseDesignError(f"workspace box: lower bound >= upper bound on {axis}")
-        return lo.copy(), hi.copy()
+        return frozen_array(lo), frozen_array(hi)
+
+    def inside_box(self, Q) -> np.ndarray:
+        """Per configuration: is the first marker inside the workspace box (all True without a box)."""
+        Q = self.as_configurations(Q)
+        if self.box is None:
+            return np.ones(len(Q), bool)
+        P = self.positions(Q)
+        return np.all((P >= self.box[0]) & (P <= self.box[1]), axis=1)
+
+    def nlp_functions(self, N: int, criterion: str):
+        """f(x, p) and g(x, p) (None without a box) of the design NLP: x = the N x n joint values row by row,
+        p = the nominal parameters."""
+        return self._maps.get_or_build(("nlp", N, criterion), lambda: self._nlp_functions(N, criterion))
+
+    def _nlp_functions(self, N, criterion):
+        n = self.chain.n_joints
+        q = ca.SX.sym("q", n)
+        x = ca.SX.sym("x", len(self.x_nominal))
+        Js = self._J_full(q, x)[:, self.index.tolist()] @ ca.diag(1.0 / self.scale)
+        info = ca.Function("kc_design_info", [q, x], [Js.T @ Js])
+        total = info.map("kc_design_M", "serial", N, [1], [0])  # x is shared, the N per-pose terms are summed
+        X = ca.MX.sym("x", N * n)
+        P = ca.MX.sym("p", len(self.x_nominal))
+        M = total(ca.reshape(X, n, N), P)
+        f = -ca.log(ca.det(M)) if criterion == "D" else ca.trace(ca.inv(M))
+        F = ca.Function("kc_design_f", [X, P], [f])
+        G = None
+        if self.box is not None:
+            pos = self._pos.map("kc_design_pos", "serial", N, [1], [])
+            G = ca.Function("kc_design_g", [X, P], [ca.vec(pos(ca.reshape(X, n, N), P))])
+        return F, G
 
     # -- criteria -------------------------------------------------------------------------------------------
     def jacobians(self, Q) -> np.ndarray:
@@ -169,27 +202,19 @@ class PoseDesign:
         Js = self.scaled(Q).reshape(-1, self.m)
         return Js.T @ Js
 
-    def criteria(self, Q):
-        from kinecal.solvers.observability import criteria
-
-        Q = self._as_Q(Q)
-        return criteria(self.jacobians(Q), n_poses=len(Q), scale=self.scale)
-
     def log_det(self, Q) -> float:
         sign, ld = np.linalg.slogdet(self.information(Q))
         return float(ld) if sign > 0 else -np.inf
 
-    def predicted_rms(self, Q, Q_test, sigma_m: float) -> float:
-        """Cramer-Rao held-out RMS [m] of the first marker's position over Q_test for noise sigma_m per component."""
-        from kinecal.solvers.observability import predicted_rms
-
-        return predicted_rms(self.jacobians(Q).reshape(-1, self.m), self.jacobians(Q_test)[:, :3, :], sigma_m)
+    def criterion_value(self, Q, criterion: str | None = None) -> float:
+        """The NLP's objective at Q: -log det M ('D') or trace M^-1 ('A'); default: the options' criterion."""
+        if (criterion or self.options.criterion) == "D":
+            return -self.log_det(Q)
+        return float(np.trace(np.linalg.inv(self.information(Q))))
 
     def check(self, Q, what: str = "design"):
         """Raise RankDeficientDesignError (naming the parameters) unless Q identifies all m parameters."""
-        from kinecal.solvers.diagnostics import frozen_joints, identifiability
-
-        Q = self._as_Q(Q)
+        Q = self.as_configurations(Q)
         if len(Q) * self.rows_per_pose < self.m:
             ident = identifiability(self.jacobians(Q).reshape(-1, self.m), self.names, tol=self.options.tol)
             raise RankDeficientDesignError(
@@ -209,186 +234,125 @@ class PoseDesign:
     def random(self, N: int, rng, max_tries: int = 200) -> np.ndarray:
         """N configurations uniform within the (shrunk) limits and inside the workspace box (rejection)."""
         n = self.chain.n_joints
-        if self._box is None:
+        if self.box is None:
             return self.lower + rng.random((N, n)) * (self.upper - self.lower)
         out = np.zeros((0, n))
         for _ in range(max_tries):
             Q = self.lower + rng.random((max(4 * N, 64), n)) * (self.upper - self.lower)
-            P = self.positions(Q)
-            ok = np.all((P >= self._box[0]) & (P <= self._box[1]), axis=1)
-            out = np.vstack([out, Q[ok]])
+            out = np.vstack([out, Q[self.inside_box(Q)]])
             if len(out) >= N:
                 return out[:N]
         raise PoseDesignError(f"only {len(out)} of {N} random configurations fall inside the workspace box")
 
-    def greedy(self, candidates, N: int, ridge: float = 1e-6) -> np.ndarray:
-        """Indices of N distinct candidates chosen one at a time, each maximising log det(M + J_c'J_c) (with a small
-        ridge while M is singular): det(M + J_c'J_c) = det M det(I + J_c M^-1 J_c')."""
-        Jc = self._candidate_jacobians(candidates, N)
-        M = ridge * np.eye(self.m)
-        chosen: list[int] = []
-        avail = np.ones(len(Jc), bool)
-        for _ in range(N):
-            gain = self._add_gain(Jc, np.linalg.inv(M))
-            gain[~avail] = -np.inf
-            k = int(np.argmax(gain))
-            chosen.append(k)
-            avail[k] = False
-            M = M + Jc[k].T @ Jc[k]
-        return np.array(chosen)
-
-    def exchange(self, candidates, N: int | None = None, start=None, rng=None, max_iter: int = 2000) -> np.ndarray:
-        """DETMAX (Mitchell 1974, excursions of one): from `start` (indices into candidates; default the greedy
-        design), add the candidate that raises log det M most, then drop the design pose whose removal lowers it
-        least; stop when the pose dropped is the one just added. log det never decreases."""
-        if start is None:
-            start = self.greedy(candidates, N) if N is not None else None
-            if start is None:
-                raise PoseDesignError("exchange needs N or a start design")
-        design = list(np.asarray(start, int))
-        Jc = self._candidate_jacobians(candidates, len(design))
-        self.check(np.asarray(candidates)[design], "exchange start")
-        M = sum(Jc[k].T @ Jc[k] for k in design)
-        for _ in range(max_iter):
-            avail = np.ones(len(Jc), bool)
-            avail[design] = False
-            gain = self._add_gain(Jc, np.linalg.inv(M))
-            gain[~avail] = -np.inf
-            add = int(np.argmax(gain))
-            M1 = M + Jc[add].T @ Jc[add]
-            cand = design + [add]
-            Minv1 = np.linalg.inv(M1)
-            loss = np.array([np.linalg.slogdet(np.eye(self.rows_per_pose) - Jc[k] @ Minv1 @ Jc[k].T)[1]
-                             for k in cand])  # log det(M1 - J_k'J_k) - log det M1, <= 0
-            drop = int(np.argmax(loss))
-            if drop == len(design) or loss[drop] <= loss[-1] + 1e-12:
-                break  # dropping the pose just added is best: no excursion improves the design
-            M = M1 - Jc[cand[drop]].T @ Jc[cand[drop]]
-            design = cand[:drop] + cand[drop + 1:]
-        return np.array(design)
-
-    def _candidate_jacobians(self, candidates, N):
-        C = self._as_Q(candidates)
+    def candidate_jacobians(self, candidates, N: int | None) -> np.ndarray:
+        """Scaled Jacobians (C x 3K x m) of a candidate set to choose N poses from; every candidate must lie
+        inside the workspace box."""
+        C = self.as_configurations(candidates)
         if N is not None and not 1 <= N <= len(C):
             raise PoseDesignError(f"cannot choose {N} poses from {len(C)} candidates")
-        if self._box is not None:
-            P = self.positions(C)
-            out = ~np.all((P >= self._box[0]) & (P <= self._box[1]), axis=1)
-            if out.any():
-                raise PoseDesignError(f"candidate {int(np.flatnonzero(out)[0])} lies outside the workspace box")
+        out = ~self.inside_box(C)
+        if out.any():
+            raise PoseDesignError(f"candidate {int(np.flatnonzero(out)[0])} lies outside the workspace box")
         return self.scaled(C)
 
-    @staticmethod
-    def _add_gain(Jc, Minv):
-        """log det(I + J_c M^-1 J_c') for every candidate c."""
-        S = np.einsum("cij,jk,clk->cil", Jc, Minv, Jc)
-        return np.linalg.slogdet(np.eye(Jc.shape[1]) + S)[1]
-
-    def nlp(self, N: int, starts: int = 4, rng=None, Q0=None, ipopt_options=None):
-        """The NLP from `starts` starts (Q0 first when given, then random ones): (best Q, list of Results)."""
-        from kinecal.solvers import NlpSolver
-
-        rng = rng if rng is not None else np.random.default_rng(0)
-        inits = ([self._as_Q(Q0)] if Q0 is not None else [])
-        inits += [self.random(N, rng) for _ in range(max(0, starts - len(inits)))]
-        spec = pose_design(self.chain, inits[0], self.options, context=self)
-        key = (N, self.options.criterion)
-        if key not in self._nlp_cache:
-            opts = {"ipopt.max_iter": 300, "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4,
-                    **(ipopt_options or {})}
-            self._nlp_cache[key] = NlpSolver(spec, expand=False, hessian="limited-memory", ipopt_options=opts)
-        solver = self._nlp_cache[key]
-        results, best, best_f = [], None, np.inf
-        for Q in inits:
-            self.check(Q, "start design")
-            res = solver.solve(spec.with_x0(np.clip(Q, self.lower, self.upper).ravel()))
-            results.append(res)
-            Qs = np.clip(res.x.reshape(N, -1), self.lower, self.upper)
-            fval = -self.log_det(Qs) if self.options.criterion == "D" else \
-                float(np.trace(np.linalg.inv(self.information(Qs))))
-            if self._box is not None and res.constraint_violation > 1e-6:
-                continue  # not inside the workspace box
-            if np.isfinite(fval) and fval < best_f:
-                best, best_f = Qs, fval
-        if best is None:
-            raise PoseDesignError(f"no start of the pose-design NLP (N = {N}) ended inside the workspace box: "
-                                  f"statuses {[r.status for r in results]}")
-        return best, results
-
-    def design(self, method: str, N: int, rng, candidates=None, starts: int = 4):
-        """(Q, seconds) of one method: 'random', 'greedy', 'exchange' (candidate set: 20 N random poses unless
-        given) or 'nlp'."""
-        if method not in METHODS:
-            raise PoseDesignError(f"unknown design method '{method}'; use one of {', '.join(METHODS)}")
-        if N < self.min_poses:
-            self.check(self.random(N, rng), f"{N} poses")
-        t0 = time.perf_counter()
-        if method == "random":
-            Q = self.random(N, rng)
-        elif method == "nlp":
-            Q, _ = self.nlp(N, starts=starts, rng=rng)
-        else:
-            C = self.random(max(20 * N, 200), rng) if candidates is None else self._as_Q(candidates)
-            idx = self.greedy(C, N) if method == "greedy" else self.exchange(C, N)
-            Q = C[idx]
-        return Q, time.perf_counter() - t0
+    def problem(self, Q0, criterion: str | None = None, check: bool = True) -> "PoseDesignProblem":
+        """The design NLP over N = len(Q0) poses from the start Q0 (rank-checked first unless check is False)."""
+        opts = self.options if criterion is None else replace(self.options, criterion=criterion)
+        return pose_design(self.chain, Q0, opts, context=self, check=check)
 
 
-def _nlp_functions(ctx: PoseDesign, N: int, criterion: str):
-    """f(x, p) and g(x, p) of the design NLP (x = the N x n joint values row by row, p = nominal parameters)."""
-    key = ("nlp_fun", N, criterion)
-    if key in ctx._maps:
-        return ctx._maps[key]
-    n, m = ctx.chain.n_joints, ctx.m
-    q = ca.SX.sym("q", n)
-    x = ca.SX.sym("x", len(ctx.x_nominal))
-    Js = ctx._J_full(q, x)[:, ctx.index.tolist()] @ ca.diag(1.0 / ctx.scale)
-    info = ca.Function("kc_design_info", [q, x], [Js.T @ Js])
-    total = info.map("kc_design_M", "serial", N, [1], [0])  # x is shared, the N per-pose terms are summed
-    X = ca.MX.sym("x", N * n)
-    P = ca.MX.sym("p", len(ctx.x_nominal))
-    M = total(ca.reshape(X, n, N), P)
-    if criterion == "D":
-        f = -ca.log(ca.det(M))
-    else:
-        f = ca.trace(ca.inv(M))
-    F = ca.Function("kc_design_f", [X, P], [f])
-    G = None
-    if ctx._box is not None:
-        pos = ctx._pos.map("kc_design_pos", "serial", N, [1], [])
-        G = ca.Function("kc_design_g", [X, P], [ca.vec(pos(ca.reshape(X, n, N), P))])
-    ctx._maps[key] = (F, G)
-    return F, G
+@dataclass(frozen=True, kw_only=True)
+class PoseDesignProblem(NlpProblem):
+    """The design NLP (module docstring) over x = the N x n joint values, pose by pose. ``context``: the design
+    context (identifiable set, scales, Jacobians) the searches of solvers/pose_search.py work on."""
+
+    context: PoseDesign
+    n_poses: int
+    criterion: str
+
+    @property
+    def identifiable(self) -> tuple:
+        return self.context.names
+
+    @property
+    def scale(self) -> np.ndarray:
+        return self.context.scale
+
+    def configurations(self, x) -> np.ndarray:
+        """x (N n values, pose by pose) as the N x n configurations."""
+        return np.asarray(x, float).reshape(self.n_poses, self.context.chain.n_joints)
+
+    def with_start(self, Q):
+        """Same NLP from another start design (clipped into the limits)."""
+        Q = self.context.as_configurations(Q)
+        if Q.shape[0] != self.n_poses:
+            raise PoseDesignError(f"a start of {len(Q)} poses for a design of {self.n_poses}")
+        return self.with_x0(np.clip(Q, self.context.lower, self.context.upper).ravel())
+
+    def answer(self, solution) -> np.ndarray:
+        """The designed N x n joint configurations [rad, m for prismatic joints] of a solution (check
+        ``solution.success``: a failed search returns its start)."""
+        return self.configurations(solution.x)
 
 
-_CONTEXTS: dict = {}
+_CONTEXTS = BoundedCache(8)
+
+
+def design_context(chain, options: PoseDesignOptions | None = None) -> PoseDesign:
+    """The PoseDesign of `chain` and `options`, from a bounded cache keyed by the chain's structure, nominal
+    parameters and limits (a context costs a reference set of Jacobians and a rank test)."""
+    opts = options or PoseDesignOptions()
+    lo, hi = chain.skeleton.limits
+    key = (chain.fingerprint, np.asarray(chain.params.nominal, float).tobytes(), np.asarray(lo, float).tobytes(),
+           np.asarray(hi, float).tobytes(), repr(opts))
+    return _CONTEXTS.get_or_build(key, lambda: PoseDesign(chain, opts))
 
 
 @register("pose_design")
-def pose_design(chain, data, options: PoseDesignOptions | None = None, context: PoseDesign | None = None) -> NlpSpec:
-    """Optimal pose set: max log det (or min trace inverse) of the information matrix over N configurations."""
-    opts = options or PoseDesignOptions()
+def pose_design(chain, data, options: PoseDesignOptions | None = None, context: PoseDesign | None = None,
+                check: bool = True) -> PoseDesignProblem:
+    """Optimal pose set: max log det (or min trace inverse) of the information matrix over N configurations.
+
+    data: the start design Q0 (N x n joint values); context: a PoseDesign of the chain (default: the cached one of
+    these options); check: rank-check Q0 first (a search that does not start from Q0, such as the selectors of
+    solvers/pose_search.py, may skip it)."""
+    opts = options or (context.options if context is not None else PoseDesignOptions())
+    if opts.criterion not in CRITERIA:
+        raise PoseDesignError(f"unknown criterion '{opts.criterion}'; use one of {', '.join(CRITERIA)}")
     if context is None:
-        key = (id(chain), opts)
-        hit = _CONTEXTS.get(key)
-        if hit is None or hit.chain is not chain:
-            hit = PoseDesign(chain, opts)
-            _CONTEXTS[key] = hit
-        context = hit
+        context = design_context(chain, opts)
+    elif context.chain.fingerprint != chain.fingerprint:
+        raise PoseDesignError(f"pose_design: the context was built for chain '{context.chain.name}', not for "
+                              f"'{chain.name}' (another structure)")
     ctx = context
-    Q0 = ctx._as_Q(data)
-    ctx.check(Q0, "start design")  # before optimising: a rank-deficient start has log det = -inf
+    Q0 = ctx.as_configurations(data)
+    if check:
+        ctx.check(Q0, "start design")  # before optimising: a rank-deficient start has log det = -inf
     N, n = Q0.shape
-    F, G = _nlp_functions(ctx, N, opts.criterion)
-    lbx, ubx = np.tile(ctx.lower, N), np.tile(ctx.upper, N)
-    x0 = np.clip(Q0, ctx.lower, ctx.upper).ravel()
-    names = tuple(f"pose{i}.{j}" for i in range(N) for j in ctx.chain.joint_names)
-    units = tuple(("m" if k.kind == "P" else "rad") for _ in range(N) for k in ctx.chain.skeleton.joints)
+    F, G = ctx.nlp_functions(N, opts.criterion)
     g_kw = {}
     if G is not None:
-        g_kw = dict(g=G, lbg=np.tile(ctx._box[0], N), ubg=np.tile(ctx._box[1], N),
+        g_kw = dict(g=G, lbg=np.tile(ctx.box[0], N), ubg=np.tile(ctx.box[1], N),
                     g_names=tuple(f"workspace{i}[{c}]" for i in range(N) for c in "xyz"))
-    return NlpSpec(problem="pose_design", x_names=names, units=units, x0=x0, free=np.ones(N * n, bool), f=F,
-                   p=ctx.x_nominal, lbx=lbx, ubx=ubx,
-                   meta={"criterion": opts.criterion, "identifiable": ctx.names, "scale": ctx.scale,
-                         "n_poses": N, "chain": chain.name, "model": chain.model}, **g_kw)
+    return PoseDesignProblem(
+        name="pose_design",
+        x_names=tuple(f"pose{i}.{j}" for i in range(N) for j in chain.joint_names),
+        units=tuple(("m" if k.kind == "P" else "rad") for _ in range(N) for k in chain.skeleton.joints),
+        x0=np.clip(Q0, ctx.lower, ctx.upper).ravel(), free=np.ones(N * n, bool),
+        lbx=np.tile(ctx.lower, N), ubx=np.tile(ctx.upper, N),
+        f=F, p=ctx.x_nominal, expand=False, hessian="limited-memory",  # det/inv of M: an MX graph, L-BFGS
+        fingerprint=f"pose_design:{ctx.fingerprint}:{N}:{opts.criterion}",
+        info={"chain": chain.name, "model": chain.model, "criterion": opts.criterion, "n_poses": N,
+              "n_identifiable": ctx.m},
+        context=ctx, n_poses=N, criterion=opts.criterion, **g_kw)
+
+
+@register_example("pose_design")
+def _example():
+    """UR5, DH model, one point 5-10 cm off the flange: the D-optimal 10-pose set from a random start."""
+    from kinecal.models import Chain, load_robot
+
+    c0 = load_robot("ur5", model="dh")
+    chain = Chain(c0.skeleton, "dh", (1,), None, [0.05, 0.03, 0.1, 0.0, 0.0, 0.0], c0.name, c0.pin_model)
+    ctx = design_context(chain, PoseDesignOptions(n_reference=100))
+    return ctx.problem(ctx.random(10, np.random.default_rng(0)))

@@ -10,35 +10,38 @@ pointer at the unknown world position X:
 Unknowns: X (3) and sT_o (the fixture frame in the sensor frame, a rigid transform). Parameterisation (a proper
 SE(3) chart around an initial guess R0):  sT_o = [Exp(w) R0 | t],  x = (X, t, w)  [length, length, rad].
 
-Formulations
-  * least squares, any number N >= 4 of touches (each point may be touched several times from different approach
-    orientations):  min_x 0.5 sum_i |(wT_s,i sT_o S_k(i) - X) / sigma|^2  (``single_point_fixture``: an NlpSpec with
-    ``f(x, p)`` for ``NlpSolver`` and the same per-touch residual for ``LeastSquaresSolver``);
+Formulations (statements here; how they are solved lives in kinecal.solvers)
+  * ``single_point_fixture``: least squares over any number N >= 4 of touches (each point may be touched several
+    times from different approach orientations):  min_x 0.5 sum_i |(wT_s,i sT_o S_k(i) - X) / sigma|^2.
+    A ``FixtureProblem`` (an NlpProblem with ``f(x, p)``, solved by Ipopt with the exact Hessian by default);
+    ``problem.as_least_squares()`` states the same sum with its per-touch residual (a ``FixtureLeastSquaresProblem``
+    for the least-squares methods). ``problem.answer(solution)`` gives a ``FixtureEstimate`` (X, sT_o, rms);
   * ``linear_estimate``: the closed form used as the initial guess. With sT_F = [M | t'] in the fixture's canonical
     frame F (origin S_a, x towards S_b, xy plane through S_c), each touch is linear in (X, t', columns of M):
     R_i (M S'_k + t') - X = -p_i; for a planar fixture only M's first two columns appear (12 unknowns: four
-    touches determine them exactly), then M is projected onto SO(3);
-  * ``four_touch_root``: the report's exactly determined "zero crossing" solve (002 eq 80-81 as SEED-NOTES reads
-    them): q_i(X) = wT_s,i^-1 X, p = q_a, n = unit(q_b - p), o = unit(q_c - p - X_c n),
-    f(X) = q_d - p - X_d n - Y_d o - Z_d (n x o) = 0 (three equations in X), MINPACK hybrd from X = 0 with at most
-    1000 function evaluations; the last estimate is kept when it does not converge (as the report did); then
-    sT_o = [n, o, n x o, p] F^-1 (only approximately orthonormal, as in the report);
+    touches determine them exactly), then M is projected onto SO(3). Four touches of a non-planar fixture have no
+    closed form (15 unknowns): the problem is then stated without a start (x0 nan, ``info['initial_guess']``
+    says so) and the caller gives one, e.g. from the report's four-touch root solve:
+    ``est = problem.answer(solve(problem, FourTouchRoot())); problem = problem.with_initial_guess(est.X, est.sT_o)``;
+  * the report's exactly determined four-touch "zero crossing" solve is a method on the same problem:
+    ``solve(problem, kinecal.solvers.FourTouchRoot())`` (solvers/root_solve.py);
   * ``single_point_fixture_combined``: the point-sensor open-chain calibration of an arm (position data of the
-    sensor point) and the fixture unknowns in one NLP (see ``combined_fixture``).
+    sensor point) and the fixture unknowns in one NLP (see ``combined_fixture``); its answer a ``CombinedEstimate``.
 
 Bad input raises ``FixtureError`` (a ``DataError``) naming the touch or the fixture point.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
 
 from kinecal.models import transforms as tf
+from kinecal.models.common import BoundedCache, frozen_array
 from .measurements import DataError
-from .registry import register
-from .spec import NlpSpec
+from .problem import LeastSquaresProblem, NlpProblem
+from .registry import register, register_example
 
 
 class FixtureError(DataError):
@@ -229,7 +232,7 @@ def linear_estimate(data: FixtureData):
         A[3 * i:3 * i + 3] = np.hstack(blk)
         b[3 * i:3 * i + 3] = -Ti[:3, 3]
     if A.shape[0] < ncol:
-        return None  # e.g. four touches of a non-planar fixture: use the root solve instead
+        return None  # e.g. four touches of a non-planar fixture: fewer equations than unknowns
     sv = np.linalg.svd(A / np.maximum(np.linalg.norm(A, axis=0), 1e-300), compute_uv=False)
     if sv[-1] < 1e-9 * sv[0]:
         raise FixtureError(f"the {len(T)} touches do not determine X and sT_o (linear system rank deficient, "
@@ -244,57 +247,6 @@ def linear_estimate(data: FixtureData):
     return X, sTF @ rigid_inverse(F)
 
 
-@dataclass(frozen=True)
-class RootResult:
-    """The four-touch root solve: X, sT_o (as the report forms it: not exactly orthonormal), convergence."""
-
-    X: np.ndarray
-    sT_o: np.ndarray
-    converged: bool
-    nfev: int
-    residual_norm: float
-    message: str
-
-
-def four_touch_root(data: FixtureData, max_fev: int = 1000, X0=None) -> RootResult:
-    """The report's exactly determined solve of 002 eq 80-81 (module docstring) with MINPACK hybrd
-    (scipy.optimize.root(method='hybr')), at most `max_fev` function evaluations (the report's "iterated 1000
-    times"), starting from X = 0 (the report); when it does not converge the last estimate is kept."""
-    from scipy.optimize import root
-
-    T, k, S = data.wT_s, np.asarray(data.point_index, int), np.asarray(data.points, float)
-    if len(T) != 4 or len(set(k.tolist())) != 4:
-        raise FixtureError(f"the four-touch solve needs exactly four touches of four different fixture points, got "
-                           f"{len(T)} touch(es) of point(s) {', '.join(f'S{v}' for v in k)}")
-    F, (a, b, c) = canonical_frame(S, k.tolist())
-    d = [v for v in k.tolist() if v not in (a, b, c)][0]
-    Sp = (rigid_inverse(F) @ np.column_stack([S, np.ones(len(S))]).T).T[:, :3]
-    touch = {int(v): i for i, v in enumerate(k)}
-    Tinv = [rigid_inverse(T[touch[v]]) for v in (a, b, c, d)]
-    Xc, (X3, Y3, Z3) = Sp[c][0], Sp[d]
-
-    def frame(X):
-        q = [Ti[:3, :3] @ X + Ti[:3, 3] for Ti in Tinv]  # the pointer in the sensor frame at each touch
-        p = q[0]
-        n = (q[1] - p) / np.linalg.norm(q[1] - p)
-        o = q[2] - p - Xc * n
-        o = o / np.linalg.norm(o)
-        return q, p, n, o
-
-    def fun(X):
-        q, p, n, o = frame(X)
-        return q[3] - p - X3 * n - Y3 * o - Z3 * np.cross(n, o)
-
-    sol = root(fun, np.zeros(3) if X0 is None else np.asarray(X0, float), method="hybr",
-               options={"maxfev": int(max_fev)})
-    X = np.asarray(sol.x, float)
-    _, p, n, o = frame(X)
-    sTF = np.eye(4)
-    sTF[:3, 0], sTF[:3, 1], sTF[:3, 2], sTF[:3, 3] = n, o, np.cross(n, o), p
-    return RootResult(X=X, sT_o=sTF @ rigid_inverse(F), converged=bool(sol.success), nfev=int(sol.nfev),
-                      residual_norm=float(np.linalg.norm(fun(X))), message=str(sol.message))
-
-
 # ---------------------------------------------------------------------------------------------- least squares
 @dataclass(frozen=True)
 class FixtureOptions:
@@ -304,14 +256,16 @@ class FixtureOptions:
     sT_o0: np.ndarray | None = None  # initial guess of sT_o (4x4; its rotation is the chart centre R0)
 
 
-_RESIDUAL: dict = {}
+_TOUCH_FUNCTIONS = BoundedCache(16)  # the per-touch residual, and the objective per number of touches
 
 
 def touch_residual() -> ca.Function:
     """Per-touch residual (x, q, y, w) -> r = w * (wT_s sT_o(x) S - X): q = [R0 (9, column-major), wT_s rotation
     (9, column-major), wT_s translation (3)], y = the touched fixture point S (3), w = weights (3)."""
-    if "f" in _RESIDUAL:
-        return _RESIDUAL["f"]
+    return _TOUCH_FUNCTIONS.get_or_build("residual", _build_touch_residual)
+
+
+def _build_touch_residual() -> ca.Function:
     x = ca.SX.sym("x", 9)
     q = ca.SX.sym("q", 21)
     y = ca.SX.sym("y", 3)
@@ -320,28 +274,26 @@ def touch_residual() -> ca.Function:
     Rs = ca.reshape(q[9:18], 3, 3)
     R = ca.mtimes(exp_so3(x[6:9]), R0)
     r = (ca.mtimes(Rs, ca.mtimes(R, y) + x[3:6]) + q[18:21] - x[0:3]) * w
-    _RESIDUAL["f"] = ca.Function("touch_residual", [x, q, y, w], [r], ["x", "q", "y", "w"], ["r"])
-    return _RESIDUAL["f"]
-
-
-_OBJECTIVE: dict = {}
+    return ca.Function("touch_residual", [x, q, y, w], [r], ["x", "q", "y", "w"], ["r"])
 
 
 def touch_objective(n: int) -> ca.Function:
     """f(x, p) = 0.5 sum_i |r_i|^2 over n touches; p = the n rows [q (21), y (3), w (3)] stacked column-major
     (27 x n). The per-touch residual is mapped, so the graph does not grow with n."""
-    if n in _OBJECTIVE:
-        return _OBJECTIVE[n]
-    r = touch_residual()
-    x = ca.MX.sym("x", 9)
-    p = ca.MX.sym("p", 27 * n)
-    P = ca.reshape(p, 27, n)
-    R = r.map(n)(x, P[0:21, :], P[21:24, :], P[24:27, :])
-    _OBJECTIVE[n] = ca.Function(f"touch_objective_{n}", [x, p], [0.5 * ca.sumsqr(R)], ["x", "p"], ["f"])
-    return _OBJECTIVE[n]
+    def build():
+        r = touch_residual()
+        x = ca.MX.sym("x", 9)
+        p = ca.MX.sym("p", 27 * n)
+        P = ca.reshape(p, 27, n)
+        R = r.map(n)(x, P[0:21, :], P[21:24, :], P[24:27, :])
+        return ca.Function(f"touch_objective_{n}", [x, p], [0.5 * ca.sumsqr(R)], ["x", "p"], ["f"])
+
+    return _TOUCH_FUNCTIONS.get_or_build(("objective", int(n)), build)
 
 
-def touch_rows(data: FixtureData, R0, sigma: float) -> dict:
+def touch_rows(data, R0, sigma: float) -> dict:
+    """The rows of the per-touch residual: q (N x 21), y (N x 3), w (N x 3) (see ``touch_residual``), from the
+    touches of `data` (a FixtureData, or a fixture problem)."""
     T, k, S = data.wT_s, np.asarray(data.point_index, int), np.asarray(data.points, float)
     N = len(T)
     q = np.hstack([np.tile(np.asarray(R0, float).T.reshape(1, 9), (N, 1)),
@@ -349,8 +301,120 @@ def touch_rows(data: FixtureData, R0, sigma: float) -> dict:
     return {"q": q, "y": S[k], "w": np.full((N, 3), 1.0 / sigma)}
 
 
+def _objective_data(rows: dict) -> np.ndarray:
+    """p of ``touch_objective``: the rows [q, y, w] as the columns of a 27 x N matrix, flattened column-major."""
+    return np.column_stack([rows["q"], rows["y"], rows["w"]]).T.ravel(order="F")
+
+
+@dataclass(frozen=True)
+class FixtureEstimate:
+    """The answer of a fixture problem: X, sT_o (4x4; from the four-touch root solve as the report forms it, not
+    exactly orthonormal), the unweighted touch residual rms [length unit] and the Solution it came from."""
+
+    X: np.ndarray
+    sT_o: np.ndarray
+    residual_rms: float
+    solution: object
+
+
+@dataclass(frozen=True, kw_only=True)
+class _FixtureStatement:
+    """What both forms of the fixture problem share: the chart centre R0 and the touches (read-only copies)."""
+
+    R0: np.ndarray  # 3x3 rotation: sT_o = [Exp(w) R0 | t]
+    wT_s: np.ndarray  # N x 4 x 4 calibrated sensor poses
+    point_index: np.ndarray  # N: the fixture point of each touch
+    points: np.ndarray  # M x 3 fixture points [length unit]
+    sigma: float = 1.0  # sd of a touch residual component [length unit]
+
+    def _freeze_touches(self):
+        object.__setattr__(self, "R0", frozen_array(self.R0))
+        object.__setattr__(self, "wT_s", frozen_array(self.wT_s))
+        object.__setattr__(self, "point_index", frozen_array(self.point_index, int))
+        object.__setattr__(self, "points", frozen_array(self.points))
+
+    @property
+    def touches(self) -> FixtureData:
+        return FixtureData(self.wT_s, self.point_index, self.points)
+
+    @property
+    def length_unit(self) -> str:
+        return self.units[0]
+
+    def fixture_pose(self, x):
+        """(X, sT_o) of a parameter vector x = (X, t, w): sT_o = [Exp(w) R0 | t]."""
+        x = np.asarray(x, float)
+        return x[0:3].copy(), homogeneous(exp_so3(x[6:9]) @ self.R0, x[3:6])
+
+    def chart(self, X, sT_o) -> np.ndarray:
+        """x = (X, t, w) of (X, sT_o), the rotation projected on SO(3) first: w = Log(R R0')."""
+        R = project_so3(np.asarray(sT_o, float)[:3, :3])
+        return np.concatenate([np.asarray(X, float), np.asarray(sT_o, float)[:3, 3], tf.rotation_log(R @ self.R0.T)])
+
+    def touch_errors(self, X, sT_o) -> np.ndarray:
+        """wT_s,i sT_o S_k(i) - X per touch (N x 3) [length unit], unweighted."""
+        S = np.column_stack([self.points[self.point_index], np.ones(len(self.point_index))])
+        P = np.einsum("nij,jk,nk->ni", self.wT_s, np.asarray(sT_o, float), S)[:, :3]
+        return P - np.asarray(X, float)
+
+    def answer(self, solution) -> FixtureEstimate:
+        """X, sT_o and the touch residual rms (sqrt of the mean square over the 3N components) of a Solution. A
+        method that forms sT_o itself (the four-touch root solve) returns it in ``solution.extra['sT_o']``."""
+        X, sT_o = self.fixture_pose(solution.x)
+        if "sT_o" in solution.extra:
+            sT_o = np.array(solution.extra["sT_o"], float)
+        rms = float(np.sqrt(np.mean(self.touch_errors(X, sT_o) ** 2)))
+        return FixtureEstimate(X=X, sT_o=sT_o, residual_rms=rms, solution=solution)
+
+    def with_initial_guess(self, X, sT_o):
+        """The same statement started at (X, sT_o): the chart is re-centred on sT_o's rotation (projected on
+        SO(3)), x0 = (X, t, 0). E.g. from the four-touch root solve when no closed form exists."""
+        sT_o = np.asarray(sT_o, float)
+        if sT_o.shape != (4, 4) or not np.isfinite(sT_o).all() or not np.isfinite(X).all():
+            raise FixtureError(f"{self.name}: the initial guess must be a finite X (3) and a finite 4x4 sT_o, got "
+                               f"X = {np.asarray(X)} and sT_o of shape {sT_o.shape}")
+        R0 = project_so3(sT_o[:3, :3])
+        x0 = np.concatenate([np.asarray(X, float), sT_o[:3, 3], np.zeros(3)])
+        return self._recentred(R0, x0, touch_rows(self, R0, self.sigma), {**self.info, "initial_guess": "given"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class FixtureProblem(_FixtureStatement, NlpProblem):
+    """min_x f(x, p) = 0.5 sum_i |(wT_s,i [Exp(w) R0 | t] S_k(i) - X) / sigma|^2, x = (X, t, w) [length, length,
+    rad]; p = the per-touch rows (``touch_objective``). ``answer(solution)``: a FixtureEstimate."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._freeze_touches()
+
+    def as_least_squares(self) -> "FixtureLeastSquaresProblem":
+        """The same sum of squares stated with its per-touch residual (for the least-squares methods)."""
+        rows = touch_rows(self, self.R0, self.sigma)
+        return FixtureLeastSquaresProblem(
+            name=self.name, x_names=self.x_names, units=self.units, x0=self.x0, free=self.free, lbx=self.lbx,
+            ubx=self.ubx, info=self.info, residual=touch_residual(), fingerprint="single_point_fixture:touch_residual",
+            q=rows["q"], y=rows["y"], w=rows["w"], residual_names=("x", "y", "z"), R0=self.R0, wT_s=self.wT_s,
+            point_index=self.point_index, points=self.points, sigma=self.sigma)
+
+    def _recentred(self, R0, x0, rows, info):
+        return replace(self, R0=R0, x0=x0, p=_objective_data(rows), info=info)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FixtureLeastSquaresProblem(_FixtureStatement, LeastSquaresProblem):
+    """The fixture problem as rows of the per-touch residual r = (wT_s [Exp(w) R0 | t] S - X) / sigma
+    (``touch_residual``); the same x, chart and answer as FixtureProblem."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._freeze_touches()
+
+    def _recentred(self, R0, x0, rows, info):
+        return replace(self, R0=R0, x0=x0, q=rows["q"], info=info)
+
+
 @register("single_point_fixture")
-def single_point_fixture(chain, data: FixtureData, options: FixtureOptions | None = None) -> NlpSpec:
+def single_point_fixture(chain, data: FixtureData, options: FixtureOptions | None = None) -> FixtureProblem:
     """Single-point sensor + orientation fixture: X and sT_o from N >= 4 touches by least squares (002 2.5)."""
     if chain is not None:
         raise FixtureError("single_point_fixture takes the calibrated sensor poses wT_s as data (chain=None); for "
@@ -360,55 +424,58 @@ def single_point_fixture(chain, data: FixtureData, options: FixtureOptions | Non
     opts = options or FixtureOptions()
     if opts.sigma <= 0 or not np.isfinite(opts.sigma):
         raise FixtureError(f"sigma must be a positive length, got {opts.sigma}")
+    no_guess = np.full(3, np.nan)
+    guess = "linear closed form"
     if opts.sT_o0 is not None:
         sT0 = check_rigid(opts.sT_o0, "initial guess sT_o0")
-        X0 = np.asarray(opts.X0, float) if opts.X0 is not None else linear_estimate(data)[0]
+        guess = "given"
+        if opts.X0 is not None:
+            X0 = np.asarray(opts.X0, float)
+        else:
+            lin = linear_estimate(data)
+            X0 = lin[0] if lin is not None else no_guess
     else:
         lin = linear_estimate(data)
-        if lin is None:
-            rr = four_touch_root(data)
-            lin = (rr.X, homogeneous(project_so3(rr.sT_o[:3, :3]), rr.sT_o[:3, 3]))
+        if lin is None:  # no closed form (4 touches of a non-planar fixture): the caller supplies the start
+            lin = (no_guess, homogeneous(np.eye(3), no_guess))
+            guess = ("none: four touches of a non-planar fixture have no linear closed form; start from "
+                     "problem.with_initial_guess(X, sT_o), e.g. from the four-touch root solve")
         X0 = np.asarray(opts.X0, float) if opts.X0 is not None else lin[0]
         sT0 = lin[1]
     R0 = sT0[:3, :3]
     rows = touch_rows(data, R0, opts.sigma)
     N = len(data.wT_s)
-    p = np.column_stack([rows["q"], rows["y"], rows["w"]]).T.ravel(order="F")
     u = opts.length_unit
-    return NlpSpec(
-        problem="single_point_fixture", x_names=X_NAMES, units=(u, u, u, u, u, u, "rad", "rad", "rad"),
+    return FixtureProblem(
+        name="single_point_fixture", x_names=X_NAMES, units=(u, u, u, u, u, u, "rad", "rad", "rad"),
         x0=np.concatenate([X0, sT0[:3, 3], np.zeros(3)]), free=np.ones(9, bool),
-        residual=touch_residual(), rows=rows, residual_names=("x", "y", "z"),
-        f=touch_objective(N), p=p,
-        meta={"R0": R0, "n_touches": N, "length_unit": u,
+        f=touch_objective(N), p=_objective_data(rows), fingerprint=f"single_point_fixture:touch_objective:{N}",
+        R0=R0, wT_s=data.wT_s, point_index=data.point_index, points=data.points, sigma=opts.sigma,
+        info={"n_touches": N, "n_rows": N, "length_unit": u, "initial_guess": guess,
               "chart": "sT_o = [Exp(w) R0 | t], x = (X, t, w)"})
 
 
-def fixture_estimate(spec: NlpSpec, x):
-    """(X, sT_o) from a solution vector of a single_point_fixture spec."""
-    x = np.asarray(x, float)
-    return x[0:3].copy(), homogeneous(exp_so3(x[6:9]) @ spec.meta["R0"], x[3:6])
+def _example_touches(rng, S, X, sT_o, k, spread_rad, noise):
+    """wT_s = [R | p] with R a random approach orientation (rotation vector of norm <= spread) and p such that
+    X = wT_s sT_o S_k, plus N(0, noise) on p."""
+    T = []
+    for kk in k:
+        w = rng.normal(size=3)
+        R = exp_so3(w / np.linalg.norm(w) * rng.uniform(0.2, 1.0) * spread_rad)
+        T.append(homogeneous(R, X - R @ (sT_o[:3, :3] @ S[kk] + sT_o[:3, 3]) + rng.normal(size=3) * noise))
+    return np.stack(T)
 
 
-@dataclass(frozen=True)
-class FixtureEstimate:
-    X: np.ndarray
-    sT_o: np.ndarray
-    result: object  # the solver's Result
-    residual_rms: float  # [length unit], unweighted
-
-
-def solve_fixture(data: FixtureData, options: FixtureOptions | None = None, solver=None) -> FixtureEstimate:
-    """Least squares with NlpSolver (pass `solver` to reuse one built for the same number of touches)."""
-    from kinecal.solvers import NlpSolver
-
-    spec = single_point_fixture(None, data, options)
-    solver = solver or NlpSolver(spec)
-    res = solver.solve(spec)
-    X, sT_o = fixture_estimate(spec, res.x)
-    sig = (options or FixtureOptions()).sigma
-    rms = float(np.sqrt(2 * res.objective / (3 * len(data.wT_s)))) * sig
-    return FixtureEstimate(X, sT_o, res, rms)
+@register_example("single_point_fixture")
+def _fixture_example() -> FixtureProblem:
+    """Eight touches (four fixture points 0.1 m apart, each twice, approach orientations within 40 deg), touch
+    noise 0.1 mm [m]."""
+    rng = np.random.default_rng(0)
+    S = 0.1 * np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    sT_o = homogeneous(exp_so3([0.3, -0.2, 0.5]), [0.02, -0.01, 0.08])
+    k = np.arange(8) % 4
+    T = _example_touches(rng, S, np.array([0.6, 0.1, 0.3]), sT_o, k, np.radians(40), 1e-4)
+    return single_point_fixture(None, FixtureData(T, k, S), FixtureOptions(sigma=1e-4))
 
 
 # ---------------------------------------------------------------------------------------------- combined problem
@@ -433,8 +500,38 @@ class CombinedOptions:
     sT_o0: np.ndarray | None = None  # 4x4 initial guess (chart centre)
 
 
+@dataclass(frozen=True)
+class CombinedEstimate:
+    """The answer of the combined problem: the chain parameter vector (every parameter, in chain.params order), X
+    [m], sT_o (4x4) and the Solution it came from."""
+
+    params: np.ndarray
+    X: np.ndarray
+    sT_o: np.ndarray
+    solution: object
+
+
+@dataclass(frozen=True, kw_only=True)
+class CombinedFixtureProblem(NlpProblem):
+    """x = (chain parameters (n_chain), X, t, w) with sT_o = [Exp(w) R0 | t] (see ``combined_fixture``)."""
+
+    R0: np.ndarray  # 3x3 chart centre of sT_o's rotation
+    n_chain: int  # number of chain parameters at the front of x
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "R0", frozen_array(self.R0))
+
+    def answer(self, solution) -> CombinedEstimate:
+        x = np.asarray(solution.x, float)
+        n = self.n_chain
+        return CombinedEstimate(params=x[:n].copy(), X=x[n:n + 3].copy(),
+                                sT_o=homogeneous(exp_so3(x[n + 6:n + 9]) @ self.R0, x[n + 3:n + 6]),
+                                solution=solution)
+
+
 @register("single_point_fixture_combined")
-def combined_fixture(chain, data: CombinedData, options: CombinedOptions | None = None) -> NlpSpec:
+def combined_fixture(chain, data: CombinedData, options: CombinedOptions | None = None) -> CombinedFixtureProblem:
     """Point-sensor arm calibration (position data) and orientation-fixture unknowns X, sT_o in one NLP.
 
     x = (chain parameters, X, t, w);  f = 0.5 sum_j |(P_s(q_j) - y_j) / sigma_pos|^2
@@ -477,10 +574,15 @@ def combined_fixture(chain, data: CombinedData, options: CombinedOptions | None 
     if opts.sT_o0 is None:
         Tn = chain.fk_many(Qt, x0_chain)
         Tn[:, :3, :3] = np.stack([project_so3(R) for R in Tn[:, :3, :3]])
-        X0, sT0 = linear_estimate(FixtureData(Tn, k, S))
+        lin = linear_estimate(FixtureData(Tn, k, S))
+        if lin is None:
+            raise FixtureError(f"{len(Qt)} touches of a non-planar fixture have no linear closed form for the "
+                               f"initial guess: give CombinedOptions(X0=..., sT_o0=...)")
+        X0, sT0 = lin
     else:
+        if opts.X0 is None:
+            raise FixtureError("CombinedOptions: sT_o0 was given without X0; give both initial guesses")
         sT0 = check_rigid(opts.sT_o0, "initial guess sT_o0")
-        X0 = np.asarray(opts.X0, float)
     if opts.X0 is not None:
         X0 = np.asarray(opts.X0, float)
     R0 = sT0[:3, :3]
@@ -506,17 +608,44 @@ def combined_fixture(chain, data: CombinedData, options: CombinedOptions | None 
     data_c = np.column_stack([chain.inputs(rows.q), rows.y])
     data_t = np.column_stack([chain.inputs(Qt), S[k]])
     pdata = np.concatenate([data_c.ravel(), data_t.ravel()])  # row-major rows = column-major (nq+3) x N
-    return NlpSpec(
-        problem="single_point_fixture_combined",
+    return CombinedFixtureProblem(
+        name="single_point_fixture_combined",
         x_names=tuple(pv.names) + X_NAMES, units=tuple(pv.units) + ("m",) * 6 + ("rad",) * 3,
         x0=np.concatenate([x0_chain, X0, sT0[:3, 3], np.zeros(3)]),
-        free=np.concatenate([free_chain, np.ones(9, bool)]), f=fun, p=pdata,
-        meta={"R0": R0, "n_chain": npar, "n_rows": Nc, "n_touches": Nt, "structurally_absent": sorted(absent),
-              "chart": "sT_o = [Exp(w) R0 | t]"})
+        free=np.concatenate([free_chain, np.ones(9, bool)]), f=fun, p=pdata, R0=R0, n_chain=npar,
+        info={"n_rows": Nc, "n_touches": Nt, "structurally_absent": sorted(absent), "chain": chain.name,
+              "model": chain.model, "chart": "sT_o = [Exp(w) R0 | t]"})
 
 
-def combined_estimate(spec: NlpSpec, x):
-    """(chain parameter vector, X, sT_o) from a solution of a single_point_fixture_combined spec."""
-    x = np.asarray(x, float)
-    n = spec.meta["n_chain"]
-    return x[:n].copy(), x[n:n + 3].copy(), homogeneous(exp_so3(x[n + 6:n + 9]) @ spec.meta["R0"], x[n + 3:n + 6])
+@register_example("single_point_fixture_combined")
+def _combined_example() -> CombinedFixtureProblem:
+    """UR5 (DH) with a sensor point 5 cm past the flange: 20 noisy sensor-point positions (0.1 mm) of an arm whose
+    link lengths and tool offset are off by ~1 mm, and 8 touches (four fixture points 0.1 m apart, each twice);
+    the touch configurations are found by inverse kinematics of the true arm."""
+    from scipy.optimize import least_squares
+
+    from kinecal.models import Chain, load_robot
+
+    from . import simulate
+
+    rng = np.random.default_rng(0)
+    dh = load_robot("ur5", model="dh")
+    chain = Chain(dh.skeleton, "dh", (1,), None, (0.0, 0.0, 0.05, 0.0, 0.0, 0.0), dh.name, dh.pin_model)
+    free = ("tool.x", "tool.y", "tool.z", "shoulder_lift_joint.a", "elbow_joint.a")
+    truth = simulate.perturbed_parameters(chain, 1e-3, 0.0, rng, names=free)
+    rows = simulate.measure(chain, simulate.random_configurations(chain, 20, rng), truth, "position", 1e-4, 0, rng)
+    S = 0.1 * np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    sT_o = homogeneous(exp_so3([0.3, -0.2, 0.5]), [0.02, -0.03, 0.06])
+    q_home = np.array([0.3, -1.3, 1.6, -1.9, -1.5, 0.2])
+    T_home = chain.fk(q_home, truth) @ sT_o
+    X = T_home[:3, :3] @ S.mean(0) + T_home[:3, 3]
+    k = np.arange(8) % 4
+    Qt = []
+    for kk in k:  # a pose that brings S_k to X, tilted from home; IK of the true arm (6D, from home)
+        R = T_home[:3, :3] @ exp_so3(rng.normal(size=3) * 0.2)
+        target = homogeneous(R, X - R @ S[kk]) @ rigid_inverse(sT_o)
+        sol = least_squares(lambda q: tf.pose_error(target, chain.fk(q, truth)), q_home, method="lm",
+                            xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        Qt.append(sol.x)
+    return combined_fixture(chain, CombinedData(rows, np.array(Qt), k, S),
+                            CombinedOptions(free=free, sigma_pos=1e-4, sigma_touch=1e-4))

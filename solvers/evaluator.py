@@ -16,7 +16,9 @@ import time
 import casadi as ca
 import numpy as np
 
-_COMPILED: dict = {}
+from kinecal.models.common import BoundedCache
+
+_COMPILED = BoundedCache(64)  # keyed by the hash of a Function's serialised form
 
 
 def cache_dir() -> str:
@@ -31,14 +33,16 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
     if not enable:
         return fun, {"compiled": False, "compile_s": 0.0}
     key = hashlib.sha256(fun.serialize().encode()).hexdigest()[:24]
-    if key in _COMPILED:
-        return _COMPILED[key], {"compiled": True, "compile_s": 0.0, "cache": "memory"}
+    hit = _COMPILED.get(key)
+    if hit is not None:
+        return hit, {"compiled": True, "compile_s": 0.0, "cache": "memory"}
     so = os.path.join(cache_dir(), f"kc_{key}.so")
     t0 = time.perf_counter()
     info = {"compiled": True, "cache": "disk"}
     if not os.path.exists(so):
         info["cache"] = "miss"
-        with tempfile.TemporaryDirectory() as tmp:
+        # built next to the cache (one filesystem: the final rename is atomic and cannot fail across devices)
+        with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
             name = f"kc_{key}"
             cg = ca.CodeGenerator(name + ".c", {"with_header": False})
             cg.add(fun)
@@ -52,7 +56,7 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
             except (OSError, subprocess.SubprocessError):
                 return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "no compiler"}
     ext = ca.external(fun.name(), so)
-    _COMPILED[key] = ext
+    _COMPILED.put(key, ext)
     info["compile_s"] = time.perf_counter() - t0
     return ext, info
 

@@ -1,11 +1,9 @@
-"""Solving sum-of-squares NlpSpecs: Ipopt with a Gauss-Newton Hessian, plus scipy and plain Gauss-Newton references.
+"""The least-squares back end: Ipopt with a Gauss-Newton Hessian, plus scipy and plain Gauss-Newton references.
 
-``LeastSquaresSolver(spec)`` builds the chunked evaluator once (per residual Function, compiled and cached) and
-solves the spec or any spec with the same residual and other data, free sets, priors or starts:
-
-    solver = LeastSquaresSolver(spec)
-    res = solver.solve(spec)                       # Ipopt
-    res2 = solver.solve(spec.with_rows(**other))   # same built solver, new data
+``LeastSquaresBackend(problem)`` builds the chunked evaluator once per residual Function (compiled and cached) and
+solves any LeastSquaresProblem with the same residual and other data, free sets, priors or starts. Users call
+``kinecal.solvers.solve(problem, method)``; the methods (solvers.methods) keep built back ends in a bounded cache
+keyed by the residual's fingerprint.
 
 Ipopt sees an NLP over the free parameters whose objective, gradient J'r and Hessian J'J come from one pass over the
 data (CasADi Callbacks around the evaluator), so building the NLP costs milliseconds whatever the number of rows.
@@ -19,7 +17,7 @@ import numpy as np
 
 from .diagnostics import IdentifiabilityError, identifiability
 from .evaluator import LeastSquaresEvaluator
-from .result import Result
+from .solution import Notice, ParameterNote, Solution
 
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -29,7 +27,7 @@ class _Problem:
 
     def __init__(self, ev: LeastSquaresEvaluator, spec, free):
         self.ev, self.free = ev, np.asarray(free, bool)
-        self.x_full = np.asarray(spec.x0, float).copy()
+        self.x_full = np.array(spec.x0, float)
         if spec.prior_sd is not None:
             sd = np.asarray(spec.prior_sd, float)
             bad = [n for n, v in zip(spec.x_names, sd) if not v > 0]
@@ -146,15 +144,17 @@ DEFAULT_IPOPT = {
 }
 
 
-class LeastSquaresSolver:
-    """Build once per residual Function; ``solve(spec)`` with backend 'ipopt' (default), 'scipy' or 'gn'."""
+METHOD_NAMES = {"ipopt": "ipopt-gn", "scipy": "scipy-lm", "gn": "gn"}
 
-    def __init__(self, spec, compile: bool = True, chunk: int = 512, ipopt_options: dict | None = None):
+
+class LeastSquaresBackend:
+    """Built once per residual Function; ``solve(problem, backend)`` with backend 'ipopt', 'scipy' or 'gn'."""
+
+    def __init__(self, problem, compile: bool = True, chunk: int = 512):
         t0 = time.perf_counter()
-        self.evaluator = LeastSquaresEvaluator(spec.residual, chunk=chunk, compile=compile)
-        self.ipopt_options = {**DEFAULT_IPOPT, **(ipopt_options or {})}
+        self.evaluator = LeastSquaresEvaluator(problem.residual, chunk=chunk, compile=compile)
         self.build_s = time.perf_counter() - t0
-        self.residual = spec.residual
+        self.fingerprint = problem.fingerprint
 
     # -- identifiability -------------------------------------------------------------------------------
     def jacobian(self, spec, x=None):
@@ -172,7 +172,7 @@ class LeastSquaresSolver:
         ident = identifiability(J[:, free], names, tol=tol, preference=preference or DEFAULT_PREFERENCE)
         has_prior = spec.prior_sd is not None and np.any(np.isfinite(np.asarray(spec.prior_sd)[free]))
         warns = []
-        m = int(np.count_nonzero(spec.rows["w"]))
+        m = int(np.count_nonzero(spec.w))
         if not has_prior:
             if m < len(names):
                 raise IdentifiabilityError(
@@ -182,8 +182,10 @@ class LeastSquaresSolver:
                 newfree = free.copy()
                 for n in ident.unidentifiable:
                     newfree[spec.x_names.index(n)] = False
-                warns.append(f"{len(ident.unidentifiable)} parameter(s) not identifiable from these data, fixed at "
-                             f"their initial values: {_with_confounders(J[:, spec.free], names, ident)}")
+                notes = _notes(J[:, spec.free], names, ident)
+                warns.append(Notice("fixed_unidentifiable",
+                                    f"{len(ident.unidentifiable)} parameter(s) not identifiable from these data, fixed "
+                                    f"at their initial values: {'; '.join(map(str, notes))}", notes))
                 free = newfree
         elif ident.unidentifiable:
             unprior = [n for n in ident.unidentifiable
@@ -191,29 +193,28 @@ class LeastSquaresSolver:
             if unprior:
                 raise IdentifiabilityError(f"not identifiable from these data and without a prior: "
                                            f"{', '.join(unprior)}; fix them (--fix) or widen the prior to them")
-            warns.append(f"{len(ident.unidentifiable)} parameter(s) set by their prior alone (the data do not "
-                         f"determine them): {_with_confounders(J[:, spec.free], names, ident)}")
+            notes = _notes(J[:, spec.free], names, ident)
+            warns.append(Notice("prior_only", f"{len(ident.unidentifiable)} parameter(s) set by their prior alone "
+                                f"(the data do not determine them): {'; '.join(map(str, notes))}", notes))
         return free, ident, warns
 
     def _load(self, spec):
-        if spec.residual is not self.residual:
-            raise ValueError("this solver was built for another residual function; build a new LeastSquaresSolver")
-        # the loaded arrays are kept referenced and compared by identity (an id alone can be reused by a new array
-        # once the old one is freed, which would silently evaluate stale data)
-        arrays = (spec.rows["q"], spec.rows["y"], spec.rows["w"])
+        if spec.fingerprint != self.fingerprint:
+            raise ValueError("this back end was built for another residual function")
+        # a problem's arrays are read-only copies: the same objects are the same data. They are kept referenced
+        # (an id alone could be reused by a new array once the old one is freed)
+        arrays = (spec.q, spec.y, spec.w)
         loaded = getattr(self, "_loaded", None)
-        if loaded is None or any(a is not b for a, b in zip(arrays, loaded[0])) or any(
-                not np.array_equal(a, c) for a, c in zip(arrays, loaded[1])):
+        if loaded is None or any(a is not b for a, b in zip(arrays, loaded)):
             self.evaluator.set_data(*arrays)
-            # contents are compared too: an array changed in place is new data
-            self._loaded = (arrays, tuple(np.array(a, copy=True) for a in arrays))
+            self._loaded = arrays
 
     # -- solve -------------------------------------------------------------------------------------------
     def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None,
-              stats: bool = True) -> Result:
-        """Solve `spec` (same residual Function, any data). check: identifiability first (fixing what the data
-        cannot determine, unless a prior covers it); stats=False skips the residual statistics and covariance
-        (inner loops of cross-validation)."""
+              stats: bool = True, ipopt_options: dict | None = None) -> Solution:
+        """Solve `spec` (same residual Function, any data) with the l2 loss. check: identifiability first (fixing
+        what the data cannot determine, unless a prior covers it); stats=False skips the residual statistics and
+        covariance (inner loops of cross-validation)."""
         self._load(spec)
         warns: list[str] = []
         free = np.asarray(spec.free, bool)
@@ -233,7 +234,7 @@ class LeastSquaresSolver:
             x = ca.MX.sym("x", n)
             p = ca.MX.sym("p", 0, 1)
             nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
-            opts = dict(self.ipopt_options)
+            opts = {**DEFAULT_IPOPT, **(ipopt_options or {})}
             # f is a sum over rows: scaled by 1/rows, Ipopt's tolerances hold per row, and the rounding noise of a
             # sum over 10^4 rows no longer keeps it iterating past the solution
             opts.setdefault("ipopt.obj_scaling_factor", 1.0 / max(1, spec.n_rows))
@@ -259,14 +260,14 @@ class LeastSquaresSolver:
         if not np.all(np.isfinite(x)) or not np.isfinite(f):
             ok, status = False, status + " (non-finite estimate)"
         if not stats:
-            return Result(problem=spec.problem, solver=backend, names=tuple(spec.x_names), units=tuple(spec.units),
-                          x=x, x0=np.asarray(spec.x0, float), free=free, success=bool(ok), status=status,
-                          iterations=int(iters), build_s=self.build_s + build, solve_s=solve_s, objective=float(f),
-                          rank=ident.rank if ident else int(free.sum()),
-                          unidentifiable=tuple(ident.unidentifiable) if ident else (), warnings=tuple(warns),
-                          n_rows=spec.n_rows)
+            return Solution(problem=spec.name, method=METHOD_NAMES[backend], names=spec.x_names, units=spec.units,
+                            x=x, x0=spec.x0, free=free, success=bool(ok), status=status,
+                            iterations=int(iters), build_s=self.build_s + build, solve_s=solve_s, objective=float(f),
+                            rank=ident.rank if ident else int(free.sum()), identifiability=ident,
+                            unidentifiable=tuple(ident.unidentifiable) if ident else (), notices=tuple(warns),
+                            n_rows=spec.n_rows)
         r, _ = self.evaluator.residuals_and_jacobian(x)
-        w = np.asarray(spec.rows["w"])
+        w = spec.w
         m = int(np.count_nonzero(w))
         nfree = int(free.sum())
         has_prior = spec.prior_sd is not None and np.any(prob.prec[free] > 0)
@@ -279,33 +280,34 @@ class LeastSquaresSolver:
                 cov = Hinv if has_prior else sigma2 * Hinv
                 std[free] = np.sqrt(np.clip(np.diag(cov), 0, None))
             except np.linalg.LinAlgError:
-                warns = warns + ["the Hessian is singular at the solution: no standard errors"]
+                warns = warns + [Notice("singular_hessian", "the Hessian is singular at the solution: no standard "
+                                        "errors")]
         comp = {}
         for k, nm in enumerate(spec.residual_names):
             wk = w[:, k] != 0
             comp[nm] = float(np.sqrt(np.mean(r[wk, k] ** 2))) if wk.any() else float("nan")
         unid = ident.unidentifiable if ident is not None else ()
         fixed = tuple(n for n in unid if not free[spec.x_names.index(n)])
-        return Result(problem=spec.problem, solver=backend, names=tuple(spec.x_names), units=tuple(spec.units),
-                      x=x, x0=np.asarray(spec.x0, float), free=free, success=bool(ok), status=status,
-                      iterations=int(iters), build_s=self.build_s + build, solve_s=solve_s, objective=float(f),
-                      std=std, covariance=cov, sigma2=sigma2, rank=ident.rank if ident else nfree,
-                      unidentifiable=tuple(unid), fixed_by_diagnostic=fixed, warnings=tuple(warns),
-                      residual_rms=comp, n_rows=spec.n_rows)
+        return Solution(problem=spec.name, method=METHOD_NAMES[backend], names=spec.x_names, units=spec.units,
+                        x=x, x0=spec.x0, free=free, success=bool(ok), status=status,
+                        iterations=int(iters), build_s=self.build_s + build, solve_s=solve_s, objective=float(f),
+                        std_errors=std, covariance=cov, sigma2=sigma2, rank=ident.rank if ident else nfree,
+                        identifiability=ident, unidentifiable=tuple(unid), fixed_by_diagnostic=fixed,
+                        notices=tuple(warns), residual_rms=comp, n_rows=spec.n_rows)
 
 
-def _with_confounders(J, names, ident, limit=3):
-    """'a (with b, c), d (unobserved)': each redundant parameter and what it is confounded with."""
+def _notes(J, names, ident, limit=3) -> tuple:
+    """A ParameterNote per redundant parameter: unobserved, or confounded with (the largest contributions of) the
+    identifiable parameters that absorb it."""
     from .diagnostics import confounded_with
 
     out = []
     for n in ident.unidentifiable:
         if n in ident.zero_columns:
-            out.append(f"{n} (not seen by the data)")
+            out.append(ParameterNote(n, "unobserved"))
             continue
-        c = confounded_with(J, names, n, ident.identifiable, limit)
-        out.append(f"{n} (with {', '.join(c)})" if c else n)
-    return "; ".join(out)
+        out.append(ParameterNote(n, "confounded", tuple(confounded_with(J, names, n, ident.identifiable, limit))))
+    return tuple(out)
 
 
 def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):

@@ -20,6 +20,7 @@ Cramer-Rao bound: with measurement noise of standard deviation sigma (m) per com
 parameters have covariance C >= sigma^2 (J'J)^-1 (J unscaled, in parameter units); the tool position at a test pose t,
 with position Jacobian G_t (3 x m), then errs by dp_t with E|dp_t|^2 = trace(G_t C G_t'), and the achievable held-out
 RMS over T test poses is sqrt(1/T sum_t trace(G_t C G_t')) (metres): what least squares attains in the linear regime.
+``design_criteria`` and ``design_predicted_rms`` take them on a pose-design context (problems/pose_design.py).
 """
 from __future__ import annotations
 
@@ -146,3 +147,17 @@ def predicted_rms(J_design, G_test, sigma_m: float) -> float:
     """Achievable held-out position RMS (metres): sqrt(mean_t trace(G_t C G_t')) with C the Cramer-Rao bound of
     the design J_design (unscaled) for measurement noise sigma_m per component."""
     return float(np.sqrt(np.mean(position_crb(G_test, parameter_covariance(J_design, sigma_m)))))
+
+
+# -- of a pose design (problems/pose_design.py: its identifiable columns and fixed column scales) --------------------
+def design_criteria(design, Q) -> Criteria:
+    """The criteria of the pose set Q (N x n) under a PoseDesign context: its identifiable columns, scaled by its
+    fixed column scales (so that the criteria of different pose sets compare)."""
+    Q = design.as_configurations(Q)
+    return criteria(design.jacobians(Q), n_poses=len(Q), scale=design.scale)
+
+
+def design_predicted_rms(design, Q, Q_test, sigma_m: float) -> float:
+    """Cramer-Rao held-out RMS [m] of the first marker's position over the test poses Q_test after calibrating
+    the design's identifiable parameters from Q with noise sigma_m [m] per component."""
+    return predicted_rms(design.jacobians(Q).reshape(-1, design.m), design.jacobians(Q_test)[:, :3, :], sigma_m)

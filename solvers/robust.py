@@ -16,91 +16,41 @@ Gauss-Newton/Ipopt solver serves every loss, each reweighted solve warm-started 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
-DEFAULT_QUANTILE = {"huber": 0.95, "cauchy": 0.99}
+from kinecal.problems.loss import Loss, LossError
 
-
-class LossError(ValueError):
-    pass
-
-
-@dataclass(frozen=True)
-class Loss:
-    kind: str  # l2 | huber | cauchy | trim
-    c: float | None = None  # None: the chi^2 default for each row's number of components
-
-    def constant(self, m):
-        if self.c is not None:
-            return np.full(np.shape(m), self.c, float)
-        from scipy.special import gammaincinv  # chi2_m quantile q = 2 P^-1(m/2, q); lighter than scipy.stats
-
-        return np.sqrt(2.0 * gammaincinv(np.maximum(m, 1) / 2.0, DEFAULT_QUANTILE[self.kind]))
-
-    def weights(self, s, m=3):
-        s = np.asarray(s, float)
-        if self.kind == "huber":
-            return np.minimum(1.0, self.constant(m) / np.maximum(s, 1e-300))
-        if self.kind == "cauchy":
-            return 1.0 / (1.0 + (s / self.constant(m)) ** 2)
-        return np.ones_like(s)
-
-    def __str__(self):
-        return self.kind if self.kind == "l2" or self.c is None else f"{self.kind}:{self.c:g}"
-
-
-def parse_loss(text: str) -> Loss:
-    """'l2', 'huber', 'huber:2', 'cauchy:3', 'trim:5' (rows) or 'trim:0.1' (fraction of the rows)."""
-    text = (text or "l2").strip().lower()
-    kind, _, arg = text.partition(":")
-    if kind == "l2" and not arg:
-        return Loss("l2")
-    if kind in ("huber", "cauchy"):
-        try:
-            c = float(arg) if arg else None
-        except ValueError:
-            raise LossError(f"--loss {text}: the constant after ':' must be a number (in noise sd)") from None
-        if c is not None and not (c > 0 and np.isfinite(c)):
-            raise LossError(f"--loss {text}: the constant must be positive")
-        return Loss(kind, c)
-    if kind == "trim":
-        try:
-            k = float(arg)
-        except ValueError:
-            raise LossError(f"--loss {text}: trim needs a row count or fraction, e.g. trim:3 or trim:0.1") from None
-        if not np.isfinite(k) or k <= 0:
-            raise LossError(f"--loss {text}: trim count must be a positive finite number")
-        return Loss("trim", k)
-    raise LossError(f"unknown loss '{text}': use l2, huber[:C], cauchy[:C] or trim:K")
-
+from .solution import Notice
 
 def row_norms(r, w):
     """|r_i| over the measured components of each row (r: N x nr weighted residuals)."""
     return np.sqrt(np.sum(np.where(w != 0, r, 0.0) ** 2, axis=1))
 
 
-def solve_robust(solver, spec, loss: Loss, backend="ipopt", max_rounds: int = 30, tol: float = 1e-3,
-                 omega0=None, **kw):
-    """(Result, row weights) of the robust fit; the Result is the last weighted least-squares solve.
-    `omega0`: row weights to start from (a previous, similar fit's), else 1."""
-    w0 = np.asarray(spec.rows["w"], float)
+def solve_robust(backend, problem, backend_name="ipopt", max_rounds: int = 30, change_tol: float = 1e-3, omega0=None,
+                 **kw):
+    """Solution of the robust fit of `problem` (its ``loss``) on a LeastSquaresBackend: the last weighted
+    least-squares solve, with ``row_weights`` the final weight per row. `omega0`: row weights to start from (a
+    previous, similar fit's), else 1."""
+    loss: Loss = problem.loss
+    w0 = problem.w
     if loss.kind == "l2":
-        return solver.solve(spec, backend=backend, **kw), np.ones(len(w0))
+        return backend.solve(problem, backend=backend_name, **kw)
     N = len(w0)
     omega = np.ones(N) if omega0 is None or len(omega0) != N else np.asarray(omega0, float)
-    cur = replace(spec, rows={**spec.rows, "w": w0 * np.sqrt(omega)[:, None]})
+    cur = replace(problem, w=w0 * np.sqrt(omega)[:, None])
     # the reweighting rounds run the plain Gauss-Newton loop; the requested back end makes the final solve
-    res = first = solver.solve(cur, backend="gn", **kw)
-    if not res.success:  # never a silent fall-back to least squares: the Result says so
-        res = solver.solve(spec, backend=backend, **kw)
-        return replace(res, warnings=res.warnings + (f"robust loss {loss} abandoned: its first reweighted solve "
-                                                     f"failed ({first.status}); this is the plain least-squares fit",)
-                       ), np.ones(N)
+    res = first = backend.solve(cur, backend="gn", **kw)
+    if not res.success:  # never a silent fall-back to least squares: the Solution says so
+        res = backend.solve(problem, backend=backend_name, **kw)
+        note = Notice("robust_abandoned", f"robust loss {loss} abandoned: its first reweighted solve failed "
+                                          f"({first.status}); this is the plain least-squares fit")
+        return replace(res, notices=res.notices + (note,), row_weights=np.ones(N))
     cur = replace(cur, free=first.free)  # later rounds keep the free set the identifiability check chose
     for _ in range(max_rounds):
-        r, _ = solver.jacobian(spec, res.x)  # residuals with the original weights (noise sd units)
+        r, _ = backend.jacobian(problem, res.x)  # residuals with the original weights (noise sd units)
         s = row_norms(r, w0)
         if loss.kind == "trim":
             k = int(round(loss.c * N)) if loss.c < 1 else int(loss.c)
@@ -112,14 +62,15 @@ def solve_robust(solver, spec, loss: Loss, backend="ipopt", max_rounds: int = 30
             new = loss.weights(s, np.count_nonzero(w0, axis=1))
         change = np.max(np.abs(new - omega))
         omega = new
-        cur = replace(cur, x0=res.x, rows={**spec.rows, "w": w0 * np.sqrt(omega)[:, None]})
-        res = solver.solve(cur, backend="gn", check=False, stats=False)
-        if not res.success or change < tol:
+        cur = replace(cur, x0=res.x, w=w0 * np.sqrt(omega)[:, None])
+        res = backend.solve(cur, backend="gn", check=False, stats=False)
+        if not res.success or change < change_tol:
             break
-    if backend != "gn" or kw.get("stats", True):  # the last round ran without statistics
-        res = solver.solve(replace(cur, x0=res.x), backend=backend, check=False, stats=kw.get("stats", True))
+    if backend_name != "gn" or kw.get("stats", True):  # the last round ran without statistics
+        res = backend.solve(replace(cur, x0=res.x), backend=backend_name, check=False, stats=kw.get("stats", True),
+                            ipopt_options=kw.get("ipopt_options"))
     # the identifiability verdict is the first solve's (later rounds keep its free set)
-    res = replace(res, rank=first.rank, unidentifiable=first.unidentifiable,
-                  fixed_by_diagnostic=first.fixed_by_diagnostic,
-                  warnings=first.warnings + tuple(w for w in res.warnings if w not in first.warnings))
-    return res, omega
+    return replace(res, rank=first.rank, identifiability=first.identifiability, unidentifiable=first.unidentifiable,
+                   fixed_by_diagnostic=first.fixed_by_diagnostic,
+                   notices=first.notices + tuple(w for w in res.notices if w not in first.notices),
+                   row_weights=omega)

@@ -5,11 +5,13 @@ once, untimed, then ``check=False``):
   * kinecal: Ipopt with the Gauss-Newton Hessian from the chunked evaluator (default backend);
   * scipy:   ``scipy.optimize.least_squares(method="lm")`` on the stacked residuals / Jacobian;
   * gn:      the plain damped Gauss-Newton loop on (f, J'r, J'J).
-Times are best of k repeats of ``res.solve_s`` (solve only). Build = ``LeastSquaresSolver(spec)`` (code generation +
-gcc, or loading the cached shared library): "cold" once per run with an empty $KINECAL_CACHE and no in-memory cache,
-"warm" per N with the disk cache filled and the in-memory cache cleared. Total = spec + warm build + identifiability
-check + kinecal solve. Peak memory: tracemalloc peak of Python/numpy allocations during one extra (untimed) kinecal
-solve, and the process max RSS at the end of each N.
+Each is ``kinecal.solvers.solve(problem, method, check=False)`` with the method IpoptGaussNewton(), ScipyLM() or
+GaussNewton(); times are best of k repeats of ``Solution.solve_s`` (solve only). Build = the least-squares back end
+of the problem's residual (code generation + gcc, or loading the cached shared library), built with the solver and
+compiled-function caches in memory cleared: "cold" once per run with an empty $KINECAL_CACHE, "warm" per N with the
+disk cache filled. Total = problem statement (column spec_s) + warm build + identifiability check + kinecal solve.
+Peak memory: tracemalloc peak of Python/numpy allocations during one extra (untimed) kinecal solve, and the process
+max RSS at the end of each N.
 
     python -m kinecal.studies.bench_open_chain     # writes kinecal-out/bench_open_chain/{summary.json,bench.csv,bench.png,bench.pdf}
 """
@@ -37,37 +39,46 @@ def _problem(chain, N, seed):
     truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
     rows = simulate.measure(chain, Q, truth, "pose", SIGMA_POS_M, SIGMA_ROT_RAD, rng)
     t0 = time.perf_counter()
-    spec = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=SIGMA_POS_M, sigma_rot_rad=SIGMA_ROT_RAD))
-    return spec, truth, time.perf_counter() - t0
+    problem = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=SIGMA_POS_M, sigma_rot_rad=SIGMA_ROT_RAD))
+    return problem, truth, time.perf_counter() - t0
 
 
-def _build(spec):
-    from kinecal.solvers import LeastSquaresSolver
+def _build(problem):
+    """(back end, seconds) of building the solver of `problem` with every in-memory cache cleared (the compiled
+    library then comes from the disk cache, or from gcc when that is empty)."""
+    from kinecal.solvers import clear_caches
     from kinecal.solvers import evaluator as _ev
+    from kinecal.solvers.methods import least_squares_backend
 
+    clear_caches()
     _ev._COMPILED.clear()
     t0 = time.perf_counter()
-    solver = LeastSquaresSolver(spec)
-    return solver, time.perf_counter() - t0
+    backend = least_squares_backend(problem)
+    return backend, time.perf_counter() - t0
 
 
-def _best(solver, spec, backend, repeats):
-    """Best-of-`repeats` solve time; returns (best_s, last result, evaluator passes of the last solve)."""
+def _best(backend, problem, method, repeats):
+    """Best-of-`repeats` solve time of ``solve(problem, method, check=False)`` on the built `backend` (the one the
+    solver cache hands out); returns (best_s, last Solution, evaluator passes of the last solve)."""
+    from kinecal.solvers import solve
+
     best, res, passes = np.inf, None, 0
     for _ in range(repeats):
-        n0 = solver.evaluator.n_evals
-        solver.evaluator._last_x = None  # no evaluation cached from a previous solve
-        res = solver.solve(spec, backend=backend, check=False)
-        passes = solver.evaluator.n_evals - n0
+        n0 = backend.evaluator.n_evals
+        backend.evaluator._last_x = None  # no evaluation cached from a previous solve
+        res = solve(problem, method, check=False)
+        passes = backend.evaluator.n_evals - n0
         best = min(best, res.solve_s)
     return best, res, passes
 
 
-def _peak_mb(solver, spec):
-    solver.evaluator._last_x = None
+def _peak_mb(backend, problem):
+    from kinecal.solvers import solve
+
+    backend.evaluator._last_x = None
     tracemalloc.start()
     try:
-        solver.solve(spec, check=False)
+        solve(problem, check=False)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -100,6 +111,7 @@ def main(out_dir, quick=False):
     import pandas as pd
 
     from kinecal.models import load_robot
+    from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM, check_identifiability
 
     os.makedirs(out_dir, exist_ok=True)
     Ns = (100, 1000) if quick else (100, 1000, 10000)
@@ -112,20 +124,20 @@ def main(out_dir, quick=False):
     try:
         for N in Ns:
             reps = 1 if quick else 3
-            spec, truth, spec_s = _problem(chain, N, seed=N)
+            problem, truth, spec_s = _problem(chain, N, seed=N)
             if cold_s is None:  # empty disk cache, empty memory cache: generate C code and compile
-                _, cold_s = _build(spec)
-            solver, warm_s = _build(spec)  # disk cache hit, memory cache cleared
+                _, cold_s = _build(problem)
+            backend, warm_s = _build(problem)  # disk cache hit, memory cache cleared
             t0 = time.perf_counter()
-            free, _ident, _warns = solver.check_identifiability(spec)
+            free, _ident, _notices = check_identifiability(problem)
             check_s = time.perf_counter() - t0
-            spec2 = spec.with_free(free)
+            problem2 = problem.with_free(free)
 
-            k_s, k_res, k_passes = _best(solver, spec2, "ipopt", reps)
-            g_s, g_res, g_passes = _best(solver, spec2, "gn", reps)
+            k_s, k_res, k_passes = _best(backend, problem2, IpoptGaussNewton(), reps)
+            g_s, g_res, g_passes = _best(backend, problem2, GaussNewton(), reps)
             s_reps = reps if (N < 10000 or quick) else 2
-            s_s, s_res, _ = _best(solver, spec2, "scipy", s_reps)
-            peak = _peak_mb(solver, spec2)
+            s_s, s_res, _ = _best(backend, problem2, ScipyLM(), s_reps)
+            peak = _peak_mb(backend, problem2)
 
             dx = float(np.max(np.abs(k_res.x - s_res.x)))
             fr = k_res.free

@@ -56,30 +56,16 @@ class CalibrateConfig:
 
 # -------------------------------------------------------------------------------------------------------------
 def errors(chain, x, rows):
-    """Per-row position error [m] and rotation angle [rad] (nan for position data) of parameters x on rows."""
-    from kinecal.models import transforms as tf
+    """Per-row position error [m] and rotation angle [rad] (problems.metrics.row_errors)."""
+    from kinecal.problems.metrics import row_errors
 
-    m = rows.mask != 0
-    if rows.kind == "pose":
-        T = chain.fk_many(rows.q, x)
-        pos = np.linalg.norm((T[:, :3, 3] - rows.y[:, :3]) * m[:, :3], axis=1)
-        Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
-        if m[:, 3:].all():
-            rot = np.array([tf.rotation_angle(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
-        elif m[:, 3:].any():  # partial rotation: the measured components of the rotation vector
-            rot = np.array([np.linalg.norm(tf.rotation_log(Rm[i].T @ T[i, :3, :3]) * m[i, 3:]) for i in range(len(T))])
-        else:
-            rot = np.full(len(T), np.nan)
-        return pos, rot
-    P = chain.points_many(rows.q, x)
-    Pm = rows.y.reshape(len(rows), -1, 3)
-    return np.linalg.norm((P - Pm) * m.reshape(len(rows), -1, 3), axis=2).ravel(), np.full(len(rows), np.nan)
+    return row_errors(chain, x, rows)
 
 
 def rms_metrics(pos, rot):
-    out = {"pos_rms_mm": float(np.sqrt(np.mean(np.square(pos))) * 1e3)}
-    out["rot_rms_deg"] = None if np.all(np.isnan(rot)) else float(np.degrees(np.sqrt(np.nanmean(np.square(rot)))))
-    return out
+    from kinecal.problems.metrics import rms_metrics as rms
+
+    return rms(pos, rot)
 
 
 class Calibrator:
@@ -90,31 +76,26 @@ class Calibrator:
 
         self.chain, self.kind, self.cfg, self.log = chain, kind, cfg, log
         self.frame_names = [n for n in chain.params.names if n.split(".")[0] == "base" or n.startswith("tool")]
-        from kinecal.solvers import parse_loss
+        from kinecal.problems import parse_loss
 
         self.base_opts = OpenChainOptions(free=cfg.free, fix=cfg.fix)
         self.loss = parse_loss(("cauchy" if cfg.data else "l2") if cfg.loss == "default" else cfg.loss)
         self.row_weights = None  # of the last robust fit
-        self._solver = None
 
-    def solver(self, spec):
-        from kinecal.solvers import LeastSquaresSolver
+    def method(self, backend=None, **options):
+        """The solver method of a back-end name ('ipopt', 'scipy', 'gn'), with Ipopt's log under --verbose."""
+        from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM
 
-        if self._solver is None:
-            opts = {"ipopt.print_level": 5} if self.cfg.verbose else None
-            self._solver = LeastSquaresSolver(spec, ipopt_options=opts)
-        return self._solver
+        cls = {"ipopt": IpoptGaussNewton, "scipy": ScipyLM, "gn": GaussNewton}[backend or self.cfg.backend]
+        return cls(ipopt_options={"ipopt.print_level": 5} if self.cfg.verbose else None, **options)
 
-    def _solve(self, spec, backend=None, check=True, omega0=None, tol=1e-3, stats=True):
-        from kinecal.solvers import solve_robust
+    def _solve(self, problem, backend=None, check=True, omega0=None, tol=1e-3, stats=True):
+        from kinecal.solvers import solve
 
-        backend = backend or self.cfg.backend
-        if self.loss.kind == "l2":
-            self.row_weights = None
-            return self.solver(spec).solve(spec, backend=backend, check=check, stats=stats)
-        res, self.row_weights = solve_robust(self.solver(spec), spec, self.loss, backend=backend, check=check,
-                                             omega0=omega0, tol=tol, stats=stats)
-        return res
+        sol = solve(problem.with_loss(self.loss), self.method(backend, check=check, stats=stats, omega0=omega0,
+                                                               robust_tol=tol))
+        self.row_weights = sol.row_weights
+        return sol
 
     def spec(self, rows, **kw):
         from kinecal.problems import open_chain_ls
@@ -131,7 +112,9 @@ class Calibrator:
                          sigma_rot_rad=sig_r)
         # plain least squares even with a robust loss: it is the reference and the start of the calibrated fit
         # (which frees the frames again); the noise levels taken from it are median-based for robust losses
-        return self.solver(spec).solve(spec, backend=backend or self.cfg.backend)
+        from kinecal.solvers import solve
+
+        return solve(spec, self.method(backend))
 
     def noise_levels(self, res, rows):
         """Noise sd from a fit's residuals (dof-corrected): one for the position components [m] and, for pose
@@ -169,7 +152,7 @@ class Calibrator:
     def fit(self, rows, prior_scale=None, sig=None, frames=None, backend=None, check=True, omega0=None, tol=1e-3,
             stats=True):
         """Frames, then the calibrated model. prior_scale: None (plain LS), s (prior sd s mm and s mrad) or a
-        tuple (sd [m], sd [rad]). `frames` = (frames-only Result, noise levels) when already computed."""
+        tuple (sd [m], sd [rad]). `frames` = (frames-only Solution, noise levels) when already computed."""
         fr, (sig_m, sig_r) = frames if frames is not None else self.frames_and_noise(rows, sig, backend)
         x0 = fr.estimates
         kw = dict(x0=x0, sigma_pos_m=sig_m, sigma_rot_rad=sig_r)
@@ -307,7 +290,7 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
                         "std": None if not np.isfinite(s) else float(s),
                         **({"truth": float(truth[k])} if truth is not None else {})}
                        for k, (n, u, nom, e, s) in enumerate(zip(res.names, res.units, chain.params.nominal, res.x,
-                                                                  res.std))],
+                                                                  res.std_errors))],
         "cv_folds": None if cv is None else cv["folds"],
     }
     if not summary["success"]:
@@ -374,10 +357,10 @@ def load_plugin(path):
 
 
 def _atomic(path, write):
-    """write(tmp_path) then rename: a reader never sees a half-written file."""
-    tmp = path + ".tmp"
-    write(tmp)
-    os.replace(tmp, path)
+    """write(tmp_path) then rename: a reader never sees a half-written file (models.common.atomic_write)."""
+    from kinecal.models.common import atomic_write
+
+    atomic_write(path, write, binary_path=True)
 
 
 def write_outputs(cfg, chain, summary, res, fr, train, hold, cv):

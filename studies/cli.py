@@ -2,6 +2,7 @@
 
     kinecal calibrate [options]       calibrate a robot (default: simulated UR5, see --help)
     kinecal problems                  list the registered problems and model structures
+    kinecal solve NAME [--data CSV]   build a registered problem (a plugin's too) and solve it
     kinecal study NAME [--quick]      run a study (kinecal study --list)
 
 Errors in the input are one line naming the culprit, exit status 2; a failed solve exits with status 3.
@@ -97,6 +98,22 @@ def _parser():
     report.add_arguments(sub.add_parser("report", help="self-contained HTML report of a calibration result"))
     pr = sub.add_parser("problems", help="list registered problems and model structures")
     pr.add_argument("--plugin", action="append", default=[])
+    sv = sub.add_parser("solve", help="build a registered problem (a plugin's too) and solve it",
+                        description="Build the registered problem NAME from --data (the table, units converted to "
+                                    "m and rad, goes to the problem's builder with the chain of --robot) or, "
+                                    "without --data, take its example instance; solve it and print the "
+                                    "estimates. The calibration of measured pose/position tables with frames, "
+                                    "noise levels, priors and cross-validation is `kinecal calibrate`.")
+    sv.add_argument("name", help="registered problem (see `kinecal problems`)")
+    sv.add_argument("--plugin", action="append", default=[], help="Python file registering models/problems")
+    sv.add_argument("--data", help="measurement table (CSV or Parquet) for the problem's builder [its example]")
+    sv.add_argument("--robot", default="ur5", help="robot for the chain (as for calibrate) [ur5]")
+    sv.add_argument("--base-frame")
+    sv.add_argument("--tool-frame")
+    sv.add_argument("--model", default="placement", help="model structure [placement]")
+    sv.add_argument("--method", choices=["ipopt", "ipopt-gn", "ipopt-exact", "scipy", "gn"],
+                    help="solver method [the default of the problem's shape]")
+    sv.add_argument("--out", help="write DIR/solution.json (every parameter, status, notices)")
     s = sub.add_parser("study", help="run a study and write DIR/summary.json")
     s.add_argument("name", nargs="?", help="study name (see --list)")
     s.add_argument("--list", action="store_true", help="list the studies")
@@ -182,13 +199,14 @@ def main(argv=None) -> int:
             from kinecal.models import get_model, model_names
             from kinecal.problems import describe
 
-            print("problems:")
-            for n, d in describe():
-                print(f"  {n:24s} {d}")
-            print("model structures:")
-            for n in model_names():
-                print(f"  {n:24s} {get_model(n).description}")
+            rows = [("problems:", None)] + describe() + [("model structures:", None)] + [
+                (n, get_model(n).description) for n in model_names()]
+            width = max(len(n) for n, d in rows if d is not None) + 2
+            for n, d in rows:
+                print(n if d is None else f"  {n:{width}s}{d}")
             return 0
+        if args.cmd == "solve":
+            return _solve_command(args)
         if args.cmd == "study":
             if args.list or not args.name:
                 for n, d in STUDIES.items():
@@ -222,6 +240,59 @@ def main(argv=None) -> int:
 
 class _UsageError(ValueError):
     pass
+
+
+def _solve_command(args) -> int:
+    """kinecal solve NAME: build (from --data) or take the example of a registered problem, solve, print."""
+    import json
+    import os
+
+    import numpy as np
+
+    from kinecal.problems import build, example, get_problem, read_table
+    from kinecal.solvers import solve
+
+    from .calibrate import load_plugin
+
+    for f in args.plugin:
+        load_plugin(f)
+    get_problem(args.name)  # an unknown name lists the registered ones
+    if args.data:
+        from kinecal.models import load_robot
+
+        chain = load_robot(args.robot, args.base_frame, args.tool_frame, args.model)
+        problem = build(args.name, chain, read_table(args.data))
+    else:
+        problem = example(args.name)
+    sol = solve(problem, args.method)
+    print(f"{args.name}: {sol.method} {sol.status} after {sol.iterations} iterations, objective {sol.objective:.6g}, "
+          f"{int(sol.free.sum())} of {len(sol.x)} parameters estimated, {sol.solve_s:.3f} s")
+    for n in sol.notices:
+        print(f"warning: {n.kind}: {len(n.parameters) or ''} {n.message[:160]}".replace("  ", " "))
+    for i in np.flatnonzero(sol.free)[:60]:
+        sd = sol.std_errors[i] if sol.std_errors is not None else float("nan")
+        print(f"  {sol.names[i]:32s} {sol.x[i]: .9g} {sol.units[i]:10s} sd {sd:.3g}")
+    if args.out:
+        from kinecal.models.common import atomic_write
+
+        os.makedirs(args.out, exist_ok=True)
+        doc = {"problem": sol.problem, "method": sol.method, "success": sol.success, "status": sol.status,
+               "iterations": sol.iterations, "objective": sol.objective,
+               "parameters": [{"name": n, "unit": u, "initial": float(a), "estimate": float(v), "free": bool(f),
+                               "std": None if sol.std_errors is None or not np.isfinite(sol.std_errors[k])
+                               else float(sol.std_errors[k])}
+                              for k, (n, u, a, v, f) in enumerate(zip(sol.names, sol.units, sol.x0, sol.x, sol.free))],
+               "notices": [{"kind": n.kind, "message": n.message,
+                            "parameters": [{"name": p.name, "reason": p.reason,
+                                            "confounded_with": list(p.confounded_with)} for p in n.parameters]}
+                           for n in sol.notices]}
+        if sol.success:
+            atomic_write(os.path.join(args.out, "solution.json"), lambda f: json.dump(doc, f, indent=1))
+    if not sol.success:
+        print(f"kinecal: error: the solve of {args.name} did not converge ({sol.status}); nothing written",
+              file=sys.stderr)
+        return 3
+    return 0
 
 
 def _markers(s):

@@ -11,8 +11,9 @@ Mechanisms (kinecal.models.closed):
             point on the coupler. Free: the identifiable set of the identification Jacobian at the truth.
 Data: simulated, the truth = nominal values, the start = truth + N(0, 0.02) on lengths [m] and N(0, 1 deg) on
 angles, tip noise sd 1e-4 m, seed 0. For N = 15, 150, 1500 measurements (quick: 15 and 60), each formulation is
-solved by Ipopt (NlpSolver, exact Hessian); recorded: iterations, solve time [s], max |parameter error| against
-the truth, closure violation, condition of the reduced Hessian (N <= 150), the objective at every iteration.
+solved by Ipopt (``solve(problem, Ipopt(...))``, exact Hessian); recorded: iterations, solve time [s], max
+|parameter error| against the truth, closure violation, condition of the reduced Hessian (N <= 150), the objective
+at every iteration (``solution.extra['objective_history']``).
 
 Run: ``python -m kinecal.studies.closed_loop_formulations [out_dir]``; writes summary.json, formulations.csv,
 objective_vs_iteration.png/.pdf.
@@ -32,8 +33,8 @@ import scipy.linalg as sla
 from kinecal.models import transforms as tf
 from kinecal.models.closed import FrameDef, JointDef, LoopDef, MeasurementDef, Mechanism
 from kinecal.models.params import Param
-from kinecal.problems.closed_loop import (ClosedLoopOptions, Eliminate, Lagrange, Penalty, closed_loop, summarize)
-from kinecal.solvers import NlpSolver, identifiability
+from kinecal.problems.closed_loop import ClosedLoopOptions, Eliminate, Lagrange, Penalty, branch_seeds, closed_loop
+from kinecal.solvers import Ipopt, identifiability, solve
 
 D2R = np.pi / 180
 NOISE_M = 1e-4
@@ -83,7 +84,6 @@ def simulate(mech, n, rng, span):
 
 def five_bar_data(n, rng):
     from kinecal.studies import five_bar as fb
-    from kinecal.problems.closed_loop import branch_seeds
 
     mech = fb.five_bar()
     truth = mech.params.nominal
@@ -122,10 +122,10 @@ def rsur_data(n, rng):
     _, meas, _ = mech.functions()
     Y = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, Q)])
     # free set: identifiable columns of the (Eliminate) identification Jacobian at the truth
-    spec = closed_loop(mech, {"q": Q, "y": Y}, ClosedLoopOptions(enforce=Eliminate(), passive_guess=A))
-    x = ca.MX.sym("x", len(spec.x0))
-    J = np.asarray(ca.Function("J", [x], [ca.jacobian(ca.vec(spec.meta["residuals"](x, spec.p)), x)])(spec.x0))
-    ident = identifiability(J, spec.x_names)
+    problem = closed_loop(mech, {"q": Q, "y": Y}, ClosedLoopOptions(enforce=Eliminate(), passive_guess=A))
+    x = ca.MX.sym("x", len(problem.x0))
+    J = np.asarray(ca.Function("J", [x], [ca.jacobian(ca.vec(problem.residuals(x, problem.p)), x)])(problem.x0))
+    ident = identifiability(J, problem.x_names)
     return mech, ",".join(ident.identifiable), \
         {"q": Q, "y": Y + rng.normal(0, NOISE_M, Y.shape)}, A
 
@@ -138,17 +138,17 @@ def perturbed(mech, free, rng):
     return th
 
 
-def reduced_hessian_cond(spec, res):
+def reduced_hessian_cond(problem, sol):
     """cond(Z' H_L Z) over the free variables, Z a basis of the null space of the constraint Jacobian."""
-    free = np.flatnonzero(spec.free)
-    x = ca.MX.sym("x", len(spec.x0))
-    L = spec.f(x, spec.p)
-    if spec.g is not None:
-        lam = np.array([res.multipliers[n] for n in spec.g_names])
-        L = L + ca.dot(ca.DM(lam), spec.g(x, spec.p))
-    H = np.asarray(ca.Function("H", [x], [ca.hessian(L, x)[0]])(res.x))[np.ix_(free, free)]
-    if spec.g is not None:
-        Jg = np.asarray(ca.Function("Jg", [x], [ca.jacobian(spec.g(x, spec.p), x)])(res.x))[:, free]
+    free = np.flatnonzero(problem.free)
+    x = ca.MX.sym("x", len(problem.x0))
+    L = problem.f(x, problem.p)
+    if problem.g is not None:
+        lam = np.array([sol.multiplier(n) for n in problem.g_names])
+        L = L + ca.dot(ca.DM(lam), problem.g(x, problem.p))
+    H = np.asarray(ca.Function("H", [x], [ca.hessian(L, x)[0]])(sol.x))[np.ix_(free, free)]
+    if problem.g is not None:
+        Jg = np.asarray(ca.Function("Jg", [x], [ca.jacobian(problem.g(x, problem.p), x)])(sol.x))[:, free]
         Z = sla.null_space(Jg)
         H = Z.T @ H @ Z
     s = np.linalg.svd(H, compute_uv=False)
@@ -156,20 +156,17 @@ def reduced_hessian_cond(spec, res):
 
 
 def run_one(mech, free, data, A_true, enforce, theta0, want_cond):
-    spec = closed_loop(mech, data, ClosedLoopOptions(enforce=enforce, free=free, theta0=theta0))
-    solver = NlpSolver(spec, expand=spec.meta["expand"], ipopt_options={"ipopt.max_iter": 300})
-    res = solver.solve(spec)
-    s = summarize(spec, res)
-    # the objective at every iteration, from the built Ipopt solver's statistics
-    stats = next(iter(solver._built.values())).stats()
-    obj_hist = list(stats.get("iterations", {}).get("obj", []))
+    problem = closed_loop(mech, data, ClosedLoopOptions(enforce=enforce, free=free, theta0=theta0))
+    sol = solve(problem, Ipopt(ipopt_options={"ipopt.max_iter": 300}))  # expand: the problem's hint
+    s = problem.answer(sol).to_dict()
+    obj_hist = list(sol.extra["objective_history"])  # the objective at every Ipopt iteration
     truth = mech.params.nominal
     err = max(abs(s["theta"][n] - truth[mech.params.index(n)]) for n in mech.params.match(free))
     row = {"enforce": enforce.label, "success": s["success"], "status": s["status"], "iterations": s["iterations"],
            "solve_s": s["solve_s"], "build_s": s["build_s"], "max_abs_param_error": err,
            "closure_violation": s["closure_violation"], "rms_residual": s["rms_residual"],
            "rows_on_other_branch": len(s["rows_on_other_branch"]),
-           "reduced_hessian_cond": reduced_hessian_cond(spec, res) if want_cond else float("nan")}
+           "reduced_hessian_cond": reduced_hessian_cond(problem, sol) if want_cond else float("nan")}
     return row, obj_hist
 
 

@@ -131,9 +131,13 @@ def choose_degree(chain, Q, dQ, inputs, outputs, candidates=(1, 3, 5), k=5):
 
 
 def exact_corrections(chain, p_real, Q, joints=None):
-    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, compensate
+    """dq = q_comp - q at the commands Q (N x n) and the Compensation (problems.inverse_compensation)."""
+    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, inverse_compensation
+    from kinecal.solvers import solve
+    from kinecal.solvers.compensation import TargetwiseCompensation
 
-    r = compensate(chain, CompensationData(p_real, Q), CompensationOptions(joints=joints))
+    problem = inverse_compensation(chain, CompensationData(p_real, Q), CompensationOptions(joints=joints))
+    r = problem.answer(solve(problem, TargetwiseCompensation()))
     return r.q - Q, r
 
 
@@ -145,7 +149,7 @@ def main(out_dir="kinecal-out/compensation_maps", quick=False, seed=0) -> dict:
     import pandas as pd
 
     from kinecal.models import load_robot
-    from kinecal.problems import simulate
+    from kinecal.problems import pose_distance, simulate
     from kinecal.studies.style import plt, save
 
     rng = np.random.default_rng(seed)
@@ -172,12 +176,8 @@ def main(out_dir="kinecal-out/compensation_maps", quick=False, seed=0) -> dict:
     dQt, r_ex = exact_corrections(chain, p_real, Qt)
 
     def errs(Qc):
-        T = chain.fk_many(Qc, p_real)
-        from kinecal.models import transforms as tf
-
-        pos = np.linalg.norm(T[:, :3, 3] - T_nom[:, :3, 3], axis=1)
-        rot = np.array([tf.rotation_angle(T_nom[i, :3, :3].T @ T[i, :3, :3]) for i in range(len(T))])
-        return pos, rot
+        """Position [m] and rotation [rad] error of the real robot at the commands Qc against the nominal poses."""
+        return pose_distance(chain.fk_many(Qc, p_real), T_nom)
 
     table = {"nominal": errs(Qt), "exact": errs(r_ex.q)}
     for d, m in maps.items():
@@ -243,7 +243,9 @@ def run(args) -> int:
     import pandas as pd
 
     from kinecal.problems import DataError
-    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, compensate
+    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, inverse_compensation
+    from kinecal.solvers import solve
+    from kinecal.solvers.compensation import TargetwiseCompensation
 
     chain, p_real = chain_from_result(args.model)
     df = pd.read_csv(args.targets, comment="#")
@@ -251,8 +253,10 @@ def run(args) -> int:
     if missing:
         raise DataError(f"{args.targets}: missing joint columns {missing} (columns: {list(df.columns)})")
     Q = df[chain.joint_names].to_numpy(float)
-    r = compensate(chain, CompensationData(p_real, Q), CompensationOptions(target=args.target, joints=args.joints),
-                   trajectory=args.trajectory, smooth=1.0 if args.trajectory else 0.0)
+    problem = inverse_compensation(chain, CompensationData(p_real, Q),
+                                   CompensationOptions(target=args.target, joints=args.joints))
+    method = TargetwiseCompensation(trajectory=args.trajectory, smooth=1.0 if args.trajectory else 0.0)
+    r = problem.answer(solve(problem, method))
     out = pd.DataFrame(r.q, columns=chain.joint_names)
     out["reachable"] = r.reachable
     out["pos_residual_mm"] = r.pos_err_m * 1e3

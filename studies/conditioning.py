@@ -48,8 +48,9 @@ def _sets(ctx, family, values, rng):
 def main(out_dir, quick=False, seed=0):
     import pandas as pd
 
+    from kinecal.problems import simulate
     from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
-    from kinecal.solvers.observability import ObservabilityError, parameter_covariance, position_crb
+    from kinecal.solvers.observability import ObservabilityError, design_criteria, parameter_covariance, position_crb
     from .pose_design import NOISE_M, TRUE_SD_M, TRUE_SD_RAD, MonteCarlo, chain_for
     from .style import plt, save
 
@@ -67,7 +68,7 @@ def main(out_dir, quick=False, seed=0):
     for family, vals in values.items():
         rng = np.random.default_rng(seed + len(family))
         for v, Q in _sets(ctx, family, vals, rng):
-            c = ctx.criteria(Q)
+            c = design_criteria(ctx, Q)
             G = ctx.jacobians(Q_test)[:, :3, :]
             try:
                 C = parameter_covariance(ctx.jacobians(Q).reshape(-1, ctx.m), NOISE_M)
@@ -77,15 +78,11 @@ def main(out_dir, quick=False, seed=0):
                 crb_par = crb_pos = float("inf")
             par_err, pos_err, fails = [], [], mc.failed
             for _ in range(draws):
-                x_true = mc._sim.perturbed_parameters(ctx.chain, TRUE_SD_M, TRUE_SD_RAD, rng, ctx.names)
-                rows_m = mc._sim.measure(ctx.chain, Q, x_true, "position", noise_m=NOISE_M, rng=rng)
-                res = mc.solver.solve(mc._open(ctx.chain, rows_m, mc.opts), backend="gn", check=False)
-                if not res.success:
-                    mc.failed += 1
+                x_true = simulate.perturbed_parameters(ctx.chain, TRUE_SD_M, TRUE_SD_RAD, rng, ctx.names)
+                res = mc.calibrate(Q, x_true, rng)
                 d = (res.x - x_true)[ctx.index] / sd
                 par_err.append(float(np.mean(d * d)))
-                e = ctx.positions(Q_test, res.x) - ctx.positions(Q_test, x_true)
-                pos_err.append(float(np.mean(np.sum(e * e, axis=1))))
+                pos_err.append(mc.heldout_mse(res.x, x_true))
             rows.append({"family": family, "value_rad": float(v), "condition_number": c.condition_number,
                          "log_det": c.log_det, "O1": c.O1, "crb_param_error_rel": crb_par,
                          "mc_param_error_rel": float(np.sqrt(np.mean(par_err))),

@@ -95,7 +95,9 @@ def wrist56(gamma_sign=+1):
 
 def nlp_branch(chain, p_real, n, T0, th5):
     """delta_theta6 from kinecal's compensation NLP, the branch with the sign of theta5 [rad], and the result."""
-    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, compensate
+    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, inverse_compensation
+    from kinecal.solvers import solve
+    from kinecal.solvers.compensation import TargetwiseCompensation
 
     out = np.zeros(len(th5))
     ok = np.ones(len(th5), bool)
@@ -112,7 +114,8 @@ def nlp_branch(chain, p_real, n, T0, th5):
         Qs = Q.copy()
         Qs[:, 1] = sign * 0.05
         data = CompensationData(p_real, Qs, targets=np.repeat(T0[None], len(idx), 0))
-        r = compensate(chain, data, opts, solver_options={"ipopt.tol": 1e-14})
+        problem = inverse_compensation(chain, data, opts)
+        r = problem.answer(solve(problem, TargetwiseCompensation(ipopt_options={"ipopt.tol": 1e-14})))
         out[idx], ok[idx], plane[idx] = r.q[:, 1], r.reachable, r.residual[:, 0]
     return out, ok, plane
 
@@ -126,8 +129,6 @@ def odd_fit(x_deg, y_deg, order):
 
 
 def part56(quick=False):
-    from kinecal.problems.inverse_compensation import CompensationError  # noqa: F401  (module registers itself)
-
     th5_deg = np.linspace(-90, 90, 37 if quick else 181)
     th5 = th5_deg * D2R
     d7 = np.array([eq7_root(t) for t in th5])
@@ -257,7 +258,15 @@ def cpa_axis_offset(P, z_ref):
 
 
 def part46(quick=False):
-    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, compensate
+    from kinecal.problems import pose_distance
+    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, inverse_compensation
+    from kinecal.solvers import solve
+    from kinecal.solvers.compensation import TargetwiseCompensation
+
+    def compensate(data):
+        """The Compensation of joints 5 and 6 for the targets of `data` (options `opts` below)."""
+        problem = inverse_compensation(chain, data, opts)
+        return problem.answer(solve(problem, TargetwiseCompensation()))
 
     chain, p_nom, p_real, A = wrist456()
     step = 5.0 if quick else 1.0
@@ -268,7 +277,7 @@ def part46(quick=False):
     Qt = np.column_stack([th6, np.zeros_like(th6), np.zeros_like(th6)])
     T = chain.fk_many(Qt, p_nom)
     opts = CompensationOptions(target="position", directions=((1, 0, 0), (0, 1, 0)), joints=("joint5", "joint6"))
-    r = compensate(chain, CompensationData(p_real, Q, targets=T), opts)
+    r = compensate(CompensationData(p_real, Q, targets=T))
     d5n, d6n = r.q[:, 1], r.q[:, 2] - th6
     # the frontier between reachable and not, refined by bisection on |theta6|
     frontier = None
@@ -278,9 +287,8 @@ def part46(quick=False):
         lo, hi = th6_deg[th6_deg >= 0][k - 1] * D2R, th6_deg[th6_deg >= 0][k] * D2R
         for _ in range(8 if quick else 20):
             mid = 0.5 * (lo + hi)
-            rm = compensate(chain, CompensationData(p_real, np.array([[0, 0, mid]]),
-                                                    targets=chain.fk_many(np.array([[mid, 0, 0]]), p_nom)),
-                            opts)
+            rm = compensate(CompensationData(p_real, np.array([[0, 0, mid]]),
+                                             targets=chain.fk_many(np.array([[mid, 0, 0]]), p_nom)))
             lo, hi = (mid, hi) if rm.reachable[0] else (lo, mid)
         frontier = float(np.degrees(0.5 * (lo + hi)))
     d5c, d6c, Qang = eq10_11(th6)
@@ -310,7 +318,7 @@ def part46(quick=False):
     cpa = {k: cpa_axis_offset(TT[win, :3, 3], z_ref) * 1e3 for k, TT in
            (("uncompensated", T_un), ("exact", T_ex), ("poly7", T_po))}
     offs = d6n[both] - d6c[both]
-    dev = lambda TT: np.linalg.norm(TT[:, :3, 3] - T[:, :3, 3], axis=1) * 1e3  # noqa: E731  [mm]
+    dev = lambda TT: pose_distance(TT, T)[0] * 1e3  # noqa: E731  TCP position error [mm]
     inplane = lambda TT: np.linalg.norm(TT[:, :2, 3] - T[:, :2, 3], axis=1) * 1e3  # noqa: E731
     summary = {
         "delta_mm": DELTA * 1e3, "d6_mm": D6_46 * 1e3, "l4_mm": L4 * 1e3, "l6_mm": L6 * 1e3,

@@ -23,10 +23,12 @@ returns one row (dict) or a list of rows. ``Executor.map_chunks(fn, tasks, chunk
     A task that raises is a bug or a bad input, not bad luck: it is not retried, it stops the run with a
     TaskError naming the task, and the chunks finished so far stay on disk.
 
-Per-worker NLP reuse: ``worker_cached(key, build)`` returns the object built by ``build(key)`` once per process
-and key. Task functions call it with the problem description (a frozen dataclass: robot, model, measurement kind,
-...) so every worker builds each chain / CasADi Function / solver once, from the description, and re-solves it
-for all its tasks; nothing CasADi crosses a process boundary, only payloads and result rows.
+Per-worker reuse: ``worker_cached(key, build)`` returns the object built by ``build(key)`` once per process and
+key (a bounded cache: the last WORKER_CACHE_SIZE keys). Task functions call it with the study's description (a
+frozen dataclass: robot, model, measurement kind, ...) so every worker loads each chain once, from the
+description; the solvers built for it are kept by kinecal.solvers itself (keyed by the problem's fingerprint), so
+each task only states its problem and solves it. Nothing CasADi crosses a process boundary, only payloads and
+result rows.
 
 Executors: ``make_executor(spec)`` with spec
 
@@ -62,6 +64,8 @@ from multiprocessing.connection import wait as _wait_ready
 
 import numpy as np
 
+from kinecal.models.common import BoundedCache, atomic_write
+
 CHUNKS_PER_WORKER = 8
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -90,27 +94,27 @@ def task_rng(study_seed: int, task_index: int) -> np.random.Generator:
 
 
 # ---------------------------------------------------------------------------------------------- per-worker cache
-_CACHE: dict = {}
+WORKER_CACHE_SIZE = 16
+_CACHE = BoundedCache(WORKER_CACHE_SIZE)  # keys are the task descriptions (values), never id()
 _CACHE_LOCK = threading.Lock()
 _BUILDS = {"n": 0, "s": 0.0}  # builds done in this process (for the chunk statistics)
+_MISSING = object()
 
 
 def worker_cached(key, build):
-    """``build(key)``, computed once per process and key (a hashable problem description), then reused.
+    """``build(key)``, computed once per process and key (a hashable description), then reused.
 
-    Thread-safe (dask workers may run several threads); the build runs under the lock so two threads of one
-    worker never build the same NLP twice."""
-    try:
-        return _CACHE[key]
-    except KeyError:
-        pass
+    Thread-safe (dask workers may run several threads, and the LRU order changes on every read): the lookup and
+    the build run under the lock, so two threads of one worker never build the same object twice."""
     with _CACHE_LOCK:
-        if key not in _CACHE:
-            t0 = time.perf_counter()
-            _CACHE[key] = build(key)
-            _BUILDS["n"] += 1
-            _BUILDS["s"] += time.perf_counter() - t0
-        return _CACHE[key]
+        hit = _CACHE.get(key, _MISSING)
+        if hit is not _MISSING:
+            return hit
+        t0 = time.perf_counter()
+        value = _CACHE.put(key, build(key))
+        _BUILDS["n"] += 1
+        _BUILDS["s"] += time.perf_counter() - t0
+        return value
 
 
 def clear_worker_cache():
@@ -259,7 +263,7 @@ class _ChunkStore:
                         f"{path} was written by a run with {k} = {old.get(k)!r}, this run has {k} = {v!r}: rerun "
                         f"with the same settings to resume, or use another output directory")
         else:
-            _atomic_write(path, lambda p: _write_json(p, manifest))
+            atomic_write(path, lambda f: json.dump(manifest, f, indent=2))
 
     def path(self, chunk: int) -> str:
         return os.path.join(self.dir, f"chunk_{chunk:05d}.{self.ext}")
@@ -274,21 +278,12 @@ class _ChunkStore:
         return pd.read_parquet(p) if self.ext == "parquet" else pd.read_csv(p)
 
     def write(self, chunk: int, df):
+        # atomic: a chunk file either exists complete or not at all (resume trusts every chunk file it finds)
         if self.ext == "parquet":
-            _atomic_write(self.path(chunk), lambda p: df.to_parquet(p, index=False))
+            atomic_write(self.path(chunk), lambda p: df.to_parquet(p, index=False), binary_path=True)
         else:  # %.17g: floats round-trip exactly
-            _atomic_write(self.path(chunk), lambda p: df.to_csv(p, index=False, float_format="%.17g"))
-
-
-def _write_json(path, obj):
-    with open(path, "w") as f:
-        json.dump(obj, f, indent=2)
-
-
-def _atomic_write(path, writer):
-    tmp = f"{path}.tmp{os.getpid()}"
-    writer(tmp)
-    os.replace(tmp, path)  # a chunk file either exists complete or not at all
+            atomic_write(self.path(chunk), lambda p: df.to_csv(p, index=False, float_format="%.17g"),
+                         binary_path=True)
 
 
 def _frame(rows):

@@ -32,8 +32,11 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from kinecal.models.closed import FrameDef, JointDef, LoopDef, MeasurementDef, Mechanism
+from kinecal.models.closed import FrameDef, JointDef, LoopClosureError, LoopDef, MeasurementDef, Mechanism
 from kinecal.models.params import Param
+from kinecal.problems.closed_loop import (ClosedLoopOptions, ClosureReductionWarning, Eliminate, Lagrange, Penalty,
+                                          branch_seeds, branch_signs, closed_loop, parse_enforce)
+from kinecal.solvers import solve
 
 PI = np.pi
 D2R = PI / 180
@@ -85,21 +88,17 @@ def perturbed_start(mech: Mechanism) -> np.ndarray:
     return mech.params.vector(PERTURBED)
 
 
-def solve(mech, data, enforce, theta0=None, free=FREE, seed_strategy="measured", solver=None, ipopt_options=None):
-    """Build the closed_loop NLP, solve it with NlpSolver; returns (spec, result, summary dict)."""
-    from kinecal.problems.closed_loop import ClosedLoopOptions, closed_loop, summarize
-    from kinecal.solvers import NlpSolver
-
-    opts = ClosedLoopOptions(enforce=enforce, free=free, theta0=theta0, seed_strategy=seed_strategy)
-    spec = closed_loop(mech, data, opts)
-    solver = solver or NlpSolver(spec, expand=spec.meta["expand"], ipopt_options=ipopt_options)
-    res = solver.solve(spec)
-    return spec, res, summarize(spec, res)
+def calibrate(mech, data, enforce, theta0=None, free=FREE, seed_strategy="measured", **closed_loop_options):
+    """State the closed_loop problem, solve it (Ipopt; SX-expanded unless Eliminate: the problem's hint) and map
+    the Solution back; returns (problem, solution, answer as a dict: ClosedLoopAnswer.to_dict())."""
+    opts = ClosedLoopOptions(enforce=enforce, free=free, theta0=theta0, seed_strategy=seed_strategy,
+                             **closed_loop_options)
+    problem = closed_loop(mech, data, opts)
+    sol = solve(problem)
+    return problem, sol, problem.answer(sol).to_dict()
 
 
 def main(out_dir="kinecal-out/five_bar", quick=False) -> dict:
-    from kinecal.problems.closed_loop import Eliminate, Lagrange, Penalty, ClosureReductionWarning
-
     os.makedirs(out_dir, exist_ok=True)
     mech = five_bar()
     mech.to_toml(os.path.join(out_dir, "five_bar.toml"))
@@ -107,8 +106,6 @@ def main(out_dir="kinecal-out/five_bar", quick=False) -> dict:
     truth = mech.params.nominal
     theta0 = perturbed_start(mech)
     # 1. the reconstruction: closing the loop at the reading's parameters reproduces the table
-    from kinecal.problems.closed_loop import branch_seeds, branch_signs
-
     A = branch_seeds(mech, truth, data["q"], data["y"], [0, 1, 2])
     _, meas, _ = mech.functions()
     pred = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, data["q"])])
@@ -128,7 +125,7 @@ def main(out_dir="kinecal-out/five_bar", quick=False) -> dict:
     methods = [Lagrange(), Eliminate()] + ([Penalty(1e6)] if quick else [Penalty(1e2), Penalty(1e6), Penalty(1e10)])
     out, tab = {}, []
     for enf in methods:
-        spec, res, s = solve(mech, data, enf, theta0)
+        _, sol, s = calibrate(mech, data, enf, theta0)
         err = np.array([s["theta"][n] - truth[mech.params.index(n)] for n in mech.params.match(FREE)])
         s_out = {k: v for k, v in s.items() if k not in ("passive", "theta")}
         s_out["max_abs_param_error_vs_reading"] = float(np.max(np.abs(err)))
@@ -138,37 +135,30 @@ def main(out_dir="kinecal-out/five_bar", quick=False) -> dict:
                                                                    "max_abs_multiplier",
                                                                    "max_abs_param_error_vs_reading", "solve_s")}})
         if enf.label == "lagrange":
-            mult = res.multipliers
+            mult = sol.multipliers
             params_df = pd.DataFrame({"name": mech.params.names, "reading": truth, "start": theta0,
                                       "lagrange": [s["theta"][n] for n in mech.params.names],
                                       "free": [n in mech.params.match(FREE) for n in mech.params.names]})
     # Lagrange on a loop written as spatial: 6 equations per row, 3 redundant, reduced automatically
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always", ClosureReductionWarning)
-        spec6, res6, s6 = solve(five_bar(planar=False), data, Lagrange(), theta0)
+        problem6, _, s6 = calibrate(five_bar(planar=False), data, Lagrange(), theta0)
     out["lagrange_spatial_written"] = {"success": s6["success"], "iterations": s6["iterations"],
-                                       "rms_residual": s6["rms_residual"], "reduction": spec6.meta["reduction"],
-                                       "n_constraints": len(spec6.g_names),
+                                       "rms_residual": s6["rms_residual"], "reduction": problem6.reduction,
+                                       "n_constraints": len(problem6.g_names),
                                        "max_abs_param_difference_vs_planar":
                                            float(max(abs(s6["theta"][n] - out_theta) for n, out_theta in
                                                      zip(params_df.name, params_df.lagrange)))}
     # 3. branch handling: one start for every row, or continuation from the previous row
     branch_rows = {}
     for strategy in ("single", "previous"):
-        spec_b, res_b, s_b = solve(mech, data, Lagrange(), theta0, seed_strategy=strategy)
+        _, _, s_b = calibrate(mech, data, Lagrange(), theta0, seed_strategy=strategy)
         wrong = [int(k) + 1 for k in np.flatnonzero(np.array(s_b["branch"]) != branch)]
         branch_rows[strategy] = {"rows_on_wrong_branch": wrong, "rms_residual": s_b["rms_residual"],
                                  "iterations": s_b["iterations"], "success": s_b["success"]}
     # Eliminate with every row's Newton root solve started from row 1's passive angles
-    from kinecal.problems.closed_loop import ClosedLoopOptions, closed_loop, summarize
-    from kinecal.solvers import NlpSolver
-
-    from kinecal.models.closed import LoopClosureError
-
     try:
-        spec_n = closed_loop(mech, data, ClosedLoopOptions(enforce=Eliminate(), free=FREE, theta0=theta0,
-                                                            passive_guess=np.tile(A[0], (len(A), 1))))
-        s_n = summarize(spec_n, NlpSolver(spec_n, expand=False).solve(spec_n))
+        _, _, s_n = calibrate(mech, data, Eliminate(), theta0, passive_guess=np.tile(A[0], (len(A), 1)))
         wrong = [int(k) + 1 for k in np.flatnonzero(np.array(s_n["branch"]) != branch)]
         branch_rows["eliminate_from_row1_angles"] = {"rows_on_wrong_branch": wrong,
                                                      "rms_residual": s_n["rms_residual"],
@@ -218,19 +208,14 @@ def add_arguments(parser):
 def run(args) -> int:
     """Calibrate; prints the parameter table, writes OUT/summary.json and OUT/parameters.csv. 0 on success,
     3 when the solve failed (the mechanism and data errors are raised as MechanismError / DataError)."""
-    from kinecal.problems.closed_loop import parse_enforce
-
     mech = Mechanism.from_toml(args.mechanism)
     df = pd.read_csv(args.data)
     for j in mech.measured_names:
         if j not in df.columns and f"{j}_deg" in df.columns:
             df[j] = df[f"{j}_deg"] * D2R
-    from kinecal.problems.closed_loop import ClosedLoopOptions, closed_loop, summarize
-    from kinecal.solvers import NlpSolver
-
-    spec = closed_loop(mech, df, ClosedLoopOptions(enforce=parse_enforce(args.enforce), free=args.free, fix=args.fix))
-    res = NlpSolver(spec, expand=spec.meta["expand"]).solve(spec)
-    s = summarize(spec, res)
+    problem = closed_loop(mech, df, ClosedLoopOptions(enforce=parse_enforce(args.enforce), free=args.free,
+                                                      fix=args.fix))
+    s = problem.answer(solve(problem)).to_dict()
     os.makedirs(args.out, exist_ok=True)
     pd.DataFrame({"name": mech.params.names, "unit": mech.params.units, "initial": mech.params.nominal,
                   "estimate": [s["theta"][n] for n in mech.params.names]}).to_csv(

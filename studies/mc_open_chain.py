@@ -5,13 +5,16 @@ Each draw d (random stream from SeedSequence([seed, d]), so every executor gives
   2. n_poses training configurations uniform within the joint limits, n_holdout held-out ones;
   3. the same training configurations measured twice: as 6D poses (noise 0.02 mm / 0.002 deg per component)
      and as flange positions only (0.02 mm);
-  4. each data set calibrated with kinecal.solvers.LeastSquaresSolver (Ipopt, Gauss-Newton Hessian), with the
-     identifiability check of that draw's data (parameters the data cannot determine are fixed at nominal);
-  5. held-out flange position error |p(q, x_est) - p(q, x_true)| [mm] and rotation error [deg] on the held-out
-     configurations, and the same for the uncalibrated nominal model.
+  4. each data set stated as an ``open_chain_ls`` problem and solved by ``kinecal.solvers.solve`` (Ipopt with the
+     Gauss-Newton Hessian), with the identifiability check of that draw's data (parameters the data cannot
+     determine are fixed at nominal);
+  5. held-out flange position error |p(q, x_est) - p(q, x_true)| [mm] and rotation angle of R_true' R_est [deg]
+     on the held-out configurations (``problems.metrics.pose_distance``), and the same for the uncalibrated
+     nominal model.
 
-Every worker builds the chain and the two solvers (compiled residual and Jacobian) once, from the problem
-description in the task (``worker_cached``), and re-solves them for all its draws.
+Every worker loads the chain once, from the design in the task (``worker_cached``); the compiled solver of each
+measurement kind is built at the worker's first solve and reused for all its draws (kinecal.solvers caches built
+back ends by the problem's residual fingerprint, so a new draw's data never rebuilds it).
 
 The full run (1000 draws) also benchmarks the executors on the same 1000 draws: wall time serial vs processes
 (2 workers) vs dask LocalCluster (2 worker processes on 127.0.0.1), the speedups, the overhead fractions, and
@@ -40,8 +43,8 @@ SEED = 20240610
 
 
 @dataclass(frozen=True)
-class Problem:
-    """What a worker builds once (the worker cache key): robot, model structure and the simulation design."""
+class Design:
+    """The simulation design of the study (the worker cache key): robot, model structure, poses, errors, noise."""
     robot: str = "ur5"
     model: str = "dh"
     n_poses: int = 100
@@ -55,61 +58,51 @@ class Problem:
 
 @dataclass(frozen=True)
 class Draw:
-    problem: Problem
+    design: Design
     draw: int
 
 
-def _options(problem: Problem):
+def _options(design: Design):
     from kinecal.problems import OpenChainOptions
 
-    return OpenChainOptions(sigma_pos_m=problem.noise_mm * 1e-3, sigma_rot_rad=problem.noise_deg * D2R)
+    return OpenChainOptions(sigma_pos_m=design.noise_mm * 1e-3, sigma_rot_rad=design.noise_deg * D2R)
 
 
-def build(problem: Problem):
-    """(chain, {kind: LeastSquaresSolver}), built in the worker from the description (no CasADi is pickled).
-    The solvers are built on a noise-free nominal data set; every draw re-solves them with its own data."""
+def load_chain(design: Design):
+    """The design's chain, loaded in the worker from the description (nothing CasADi is pickled)."""
     from kinecal.models import load_robot
-    from kinecal.problems import open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver
 
-    chain = load_robot(problem.robot, model=problem.model)
-    rng = np.random.default_rng(0)
-    Q = simulate.random_configurations(chain, problem.n_poses, rng)
-    solvers = {}
-    for kind in problem.kinds:
-        rows = simulate.measure(chain, Q, chain.params.nominal, kind, 0.0, 0.0, rng)
-        solvers[kind] = LeastSquaresSolver(open_chain_ls(chain, rows, _options(problem)))
-    return chain, solvers
+    return load_robot(design.robot, model=design.model)
 
 
 def _holdout_errors(chain, Qh, x, T_true):
-    from kinecal.models import transforms as tf
+    """Held-out position error [mm] and rotation angle [deg] of parameters x against the true poses T_true."""
+    from kinecal.problems import pose_distance
 
-    T = chain.fk_many(Qh, x)
-    dp = np.linalg.norm(T[:, :3, 3] - T_true[:, :3, 3], axis=1) * 1e3
-    dr = np.array([float(tf.rotation_angle(Tt[:3, :3].T @ Te[:3, :3])) for Tt, Te in zip(T_true, T)]) / D2R
-    return dp, dr
+    pos, rot = pose_distance(chain.fk_many(Qh, x), T_true)
+    return pos * 1e3, rot / D2R
 
 
 def run_draw(task: Draw, rng) -> list[dict]:
     """One Monte Carlo draw: one row per measurement kind (see the module docstring)."""
     from kinecal.problems import open_chain_ls, simulate
+    from kinecal.solvers import solve
 
-    pb = task.problem
-    chain, solvers = worker_cached(pb, build)
-    opts = _options(pb)
-    truth = simulate.perturbed_parameters(chain, pb.error_mm * 1e-3, pb.error_deg * D2R, rng)
-    Q = simulate.random_configurations(chain, pb.n_poses, rng)
-    Qh = simulate.random_configurations(chain, pb.n_holdout, rng)
+    ds = task.design
+    chain = worker_cached(ds, load_chain)
+    opts = _options(ds)
+    truth = simulate.perturbed_parameters(chain, ds.error_mm * 1e-3, ds.error_deg * D2R, rng)
+    Q = simulate.random_configurations(chain, ds.n_poses, rng)
+    Qh = simulate.random_configurations(chain, ds.n_holdout, rng)
     T_true = chain.fk_many(Qh, truth)
     dp0, dr0 = _holdout_errors(chain, Qh, chain.params.nominal, T_true)
     out = []
-    for kind in pb.kinds:
-        rows = simulate.measure(chain, Q, truth, kind, pb.noise_mm * 1e-3, pb.noise_deg * D2R, rng)
-        res = solvers[kind].solve(open_chain_ls(chain, rows, opts), stats=False)
-        dp, dr = _holdout_errors(chain, Qh, res.x, T_true)
-        out.append({"draw": task.draw, "kind": kind, "success": bool(res.success), "iterations": int(res.iterations),
-                    "rank": int(res.rank), "n_fixed": len(res.unidentifiable),
+    for kind in ds.kinds:
+        rows = simulate.measure(chain, Q, truth, kind, ds.noise_mm * 1e-3, ds.noise_deg * D2R, rng)
+        sol = solve(open_chain_ls(chain, rows, opts), stats=False)  # no covariance: only the estimate is used
+        dp, dr = _holdout_errors(chain, Qh, sol.x, T_true)
+        out.append({"draw": task.draw, "kind": kind, "success": bool(sol.success), "iterations": int(sol.iterations),
+                    "rank": int(sol.rank), "n_fixed": len(sol.unidentifiable),
                     "holdout_pos_rms_mm": float(np.sqrt(np.mean(dp ** 2))), "holdout_pos_max_mm": float(dp.max()),
                     "holdout_rot_rms_deg": float(np.sqrt(np.mean(dr ** 2))),
                     "nominal_pos_rms_mm": float(np.sqrt(np.mean(dp0 ** 2))),
@@ -117,8 +110,8 @@ def run_draw(task: Draw, rng) -> list[dict]:
     return out
 
 
-def tasks_for(problem: Problem, n_draws: int) -> list[Draw]:
-    return [Draw(problem, d) for d in range(n_draws)]
+def tasks_for(design: Design, n_draws: int) -> list[Draw]:
+    return [Draw(design, d) for d in range(n_draws)]
 
 
 def study_chunk_size(n_draws: int) -> int:
@@ -128,12 +121,12 @@ def study_chunk_size(n_draws: int) -> int:
     return max(1, n_draws // 40)
 
 
-def run(problem: Problem, n_draws: int, executor="serial", seed: int = SEED, out_dir=None, chunk_size=None):
+def run(design: Design, n_draws: int, executor="serial", seed: int = SEED, out_dir=None, chunk_size=None):
     """(table, RunStats) of n_draws draws on `executor` (a spec string, Executor or dask Client)."""
     chunk_size = chunk_size or study_chunk_size(n_draws)
     ex = make_executor(executor)
     try:
-        df = ex.map_chunks(run_draw, tasks_for(problem, n_draws), chunk_size, seed=seed, out_dir=out_dir)
+        df = ex.map_chunks(run_draw, tasks_for(design, n_draws), chunk_size, seed=seed, out_dir=out_dir)
         return df, ex.last_run
     finally:
         if ex is not executor:
@@ -151,16 +144,17 @@ def _same(a, b) -> bool:
         return False
 
 
-def benchmark(problem: Problem, n_draws: int, workers: int = 2, seed: int = SEED, reference=None,
+def benchmark(design: Design, n_draws: int, workers: int = 2, seed: int = SEED, reference=None,
               rounds: int = 2) -> dict:
     """Wall time of the same n_draws draws on serial, processes:W and a dask LocalCluster of W processes.
 
-    Each run starts cold (serial: this process's worker cache cleared; processes: a new pool, so the time
-    includes spawning the workers, their imports and their NLP builds; dask: a new cluster whose start is
+    Each run starts cold (serial: this process's loaded chains and built solvers forgotten; processes: a new
+    pool, so the time includes spawning the workers, their imports and their NLP builds; dask: a new cluster whose start is
     timed separately, workers start with empty caches). Chunk files go to a temporary folder (no resume).
     The machine is shared: the three executors run interleaved (serial, processes, dask, serial, ...) for
     `rounds` rounds and each keeps its fastest round (every round's time is reported), so a burst of foreign
     load does not land on one executor only."""
+    from kinecal.solvers import clear_caches
     from kinecal.studies.executor import DaskExecutor, local_dask_cluster
 
     try:
@@ -172,7 +166,7 @@ def benchmark(problem: Problem, n_draws: int, workers: int = 2, seed: int = SEED
         def timed(name, k, executor, extra=None):
             load = os.getloadavg()[0]
             t0 = time.perf_counter()
-            df, st = run(problem, n_draws, executor, seed, os.path.join(tmp, f"{name}-{k}"))
+            df, st = run(design, n_draws, executor, seed, os.path.join(tmp, f"{name}-{k}"))
             wall = time.perf_counter() - t0
             tables.setdefault(name, []).append(df)
             rec = {**st.as_dict(), "wall_s": wall, "map_wall_s": st.wall_s, "loadavg_1min_before": load,
@@ -184,6 +178,7 @@ def benchmark(problem: Problem, n_draws: int, workers: int = 2, seed: int = SEED
 
         for k in range(rounds):
             clear_worker_cache()
+            clear_caches()
             timed("serial", k, "serial")
             timed("processes", k, f"processes:{workers}")
             if distributed is not None:
@@ -217,17 +212,17 @@ def benchmark(problem: Problem, n_draws: int, workers: int = 2, seed: int = SEED
     }
 
 
-def _figure(df, out_dir, n_draws, problem):
+def _figure(df, out_dir, n_draws, design):
     from kinecal.studies.style import plt, save
 
     fig, ax = plt().subplots(figsize=(6.5, 4.0))
     bins = np.linspace(0.0, float(df["holdout_pos_rms_mm"].quantile(0.99)) * 1e3, 60)  # shared bins; 1 % clipped
-    for kind in problem.kinds:
+    for kind in design.kinds:
         v = df.loc[df["kind"] == kind, "holdout_pos_rms_mm"] * 1e3
         ax.hist(v, bins=bins, alpha=0.6, label=f"{kind} measurements")
     ax.set_xlabel("held-out flange position error, RMS over configurations [um]")
     ax.set_ylabel("draws [-]")
-    ax.set_title(f"UR5 {problem.model.upper()} calibration from {problem.n_poses} poses: 6D pose vs position only\n"
+    ax.set_title(f"UR5 {design.model.upper()} calibration from {design.n_poses} poses: 6D pose vs position only\n"
                  f"{n_draws} Monte Carlo draws (errors 1 mm / 0.1 deg, noise 0.02 mm / 0.002 deg)")
     ax.legend()
     return save(fig, os.path.join(out_dir, "mc_open_chain"))
@@ -237,12 +232,12 @@ def main(out_dir, quick=False, executor="auto", benchmark_executors=None, n_draw
     """The study (resumable in out_dir/chunks) on `executor`; the full run also benchmarks serial / processes /
     dask on the same draws (benchmark_executors: default True unless quick)."""
     os.makedirs(out_dir, exist_ok=True)
-    problem = Problem(n_poses=30, n_holdout=20) if quick else Problem()
+    design = Design(n_poses=30, n_holdout=20) if quick else Design()
     n = n_draws or (12 if quick else 1000)
     ex = make_executor(executor)
     try:
         t0 = time.perf_counter()
-        df, st = run(problem, n, ex, SEED, out_dir)
+        df, st = run(design, n, ex, SEED, out_dir)
         wall = time.perf_counter() - t0
         used = ex.describe()
     finally:
@@ -258,15 +253,16 @@ def main(out_dir, quick=False, executor="auto", benchmark_executors=None, n_draw
                          "holdout_rot_rms_deg_mean": float(g["holdout_rot_rms_deg"].mean()),
                          "nominal_pos_rms_mm_mean": float(g["nominal_pos_rms_mm"].mean()),
                          "rank_median": float(g["rank"].median()), "n_fixed_median": float(g["n_fixed"].median())}
-    summary = {"problem": asdict(problem), "n_draws": n, "seed": SEED, "executor": used,
+    # "problem": the simulation design (the key name of earlier summaries)
+    summary = {"problem": asdict(design), "n_draws": n, "seed": SEED, "executor": used,
                "run": {**st.as_dict(), "wall_s": wall}, "by_kind": by_kind}
     summary["run"].pop("workers")
     do_bench = (not quick) if benchmark_executors is None else bool(benchmark_executors)
     if do_bench:
-        summary["benchmark"] = benchmark(problem, n, reference=df)
+        summary["benchmark"] = benchmark(design, n, reference=df)
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
-    _figure(df, out_dir, n, problem)
+    _figure(df, out_dir, n, design)
 
     print(f"{n} draws on {used}: {wall:.1f} s ({st.chunks_resumed} of {st.n_chunks} chunks resumed)")
     for kind, s in by_kind.items():

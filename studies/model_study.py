@@ -41,23 +41,28 @@ def _chain(spec, base, tool, model):
 
 
 def _jacobian_r(chain, kind, Q, p=None, free=None):
+    """(problem, R) of noise-free `kind` data of parameters p (default nominal) at configurations Q: R is the
+    triangular factor of the stacked identification Jacobian J = Q R at the nominal (J'J = R'R: the same rank,
+    column norms and base set as J, n x n whatever the number of rows)."""
     from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver
+    from kinecal.solvers import LeastSquaresEvaluator
 
     rows = simulate.measure(chain, Q, chain.params.nominal if p is None else p, kind, 0, 0)
-    spec = open_chain_ls(chain, rows, OpenChainOptions(free=free))
-    solver = LeastSquaresSolver(spec, compile=False)
-    solver._load(spec)
-    return spec, solver, solver.evaluator.jacobian_r(spec.x0)
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free))
+    # the evaluator itself, not a solve's identifiability check: this study wants R of every column, and the rank
+    # of data sets too small to calibrate from (the check refuses fewer measured components than parameters)
+    ev = LeastSquaresEvaluator(problem.residual, compile=False)
+    ev.set_data(problem.q, problem.y, problem.w)
+    return problem, ev.jacobian_r(problem.x0)
 
 
 def identify(chain, kind, Q, tol=1e-8, preference=None):
     """(row dict, identifiability, names, R) of one chain, measurement type and joint sets."""
     from kinecal.solvers import identifiability, null_space_combinations
 
-    spec, _, R = _jacobian_r(chain, kind, Q)
-    names = [n for n, f in zip(spec.x_names, spec.free) if f]
-    Rf = R[:, spec.free]
+    problem, R = _jacobian_r(chain, kind, Q)
+    names = problem.free_names
+    Rf = R[:, problem.free]
     ident = identifiability(Rf, names, tol=tol, **({"preference": preference} if preference else {}))
     sk = chain.skeleton
     expected = 4 * sk.n_revolute + 2 * sk.n_prismatic + (6 if kind == "pose" else 3)
@@ -74,22 +79,20 @@ def identify(chain, kind, Q, tol=1e-8, preference=None):
 
 
 def fk_fit(spec_robot, model, rng, n=40):
-    """Fit `model` to the noise-free poses of a perturbed placement model: the residual RMS [m, rad]."""
-    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver
+    """Fit `model` to the noise-free poses of a perturbed placement model: (position RMS over the poses [m],
+    Solution)."""
+    from kinecal.problems import OpenChainOptions, open_chain_ls, register_frames, row_errors, simulate
+    from kinecal.solvers import GaussNewton, solve
 
     real = _chain(*spec_robot[:3], "placement")
     Q = simulate.random_configurations(real, n, rng)
     truth = simulate.perturbed_parameters(real, 1e-3, np.radians(0.1), rng)
     rows = simulate.measure(real, Q, truth, "pose", 0, 0)
     chain = _chain(*spec_robot[:3], model)
-    from kinecal.problems import register_frames
-
-    spec = open_chain_ls(chain, rows, OpenChainOptions(x0=register_frames(chain, rows), sigma_pos_m=1e-3,
-                                                       sigma_rot_rad=1e-3))
-    res = LeastSquaresSolver(spec, compile=False).solve(spec, backend="gn")
-    T = chain.fk_many(rows.q, res.x)
-    pos = np.linalg.norm(T[:, :3, 3] - rows.y[:, :3], axis=1)
+    problem = open_chain_ls(chain, rows, OpenChainOptions(x0=register_frames(chain, rows), sigma_pos_m=1e-3,
+                                                          sigma_rot_rad=1e-3))
+    res = solve(problem, GaussNewton(compile=False))
+    pos, _ = row_errors(chain, res.x, rows)
     return float(np.sqrt(np.mean(pos ** 2))), res
 
 

@@ -86,9 +86,36 @@ def forward_remainders(chain, S, rng, n_dir=4, n_conf=3):
     return rows
 
 
+def evaluate(chain, rows, options=None, methods=("linear", "series", "exact"), identifiable=None) -> dict:
+    """Error estimates by each method: {'names', 'identifiable', 'conditioning', method: dp (m,) ...}.
+
+    linear: dp = K^+ dx;  series (eq 3.7): dp = K^+ (dx - 1/2 dp1' L dp1) (closed forms, no solver);  newton:
+    Gauss-Newton on the quadratic residual (expansion 2);  exact: Gauss-Newton on the exact pose residual. Only
+    the identifiable columns (a base set, or ``identifiable``) are estimated; the others stay 0."""
+    from dataclasses import replace
+
+    from kinecal.problems.perturbation_evaluation import (CLOSED_FORMS, PerturbationOptions, closed_form_estimates,
+                                                          perturbation_evaluation)
+    from kinecal.solvers import GaussNewton, solve
+
+    opts = options or PerturbationOptions()
+    out = closed_form_estimates(chain, rows, opts, methods=[m for m in methods if m in CLOSED_FORMS],
+                                identifiable=identifiable)
+    names, ident = out["names"], out["identifiable"]
+    for method, order in (("newton", 2), ("exact", "exact")):
+        if method not in methods:
+            continue
+        problem = perturbation_evaluation(chain, rows, replace(opts, errors=tuple(ident), expansion=order))
+        sol = solve(problem, GaussNewton(compile=False, check=False))
+        dp = dict(zip(problem.error_names, problem.answer(sol)))
+        out[method] = np.array([dp[n] if n in ident else 0.0 for n in names])
+        out[method + "_success"] = bool(sol.success)
+    return out
+
+
 def evaluation_errors(chain, S, rng, n_dir=3):
     from kinecal.problems import simulate
-    from kinecal.problems.perturbation_evaluation import error_names, evaluate, identifiable_errors
+    from kinecal.problems.perturbation_evaluation import closed_form_estimates, error_names, identifiable_errors
 
     Q = good_configurations(chain, 4, rng)
     names = error_names(chain, None)
@@ -102,15 +129,15 @@ def evaluation_errors(chain, S, rng, n_dir=3):
             for k, n in enumerate(ident):
                 p[chain.params.index(n)] += s * u[k]
                 truth[names.index(n)] = s * u[k]
-            out = evaluate(chain, simulate.measure(chain, Q, p, "pose"), methods=("linear", "series"), identifiable=ident)
+            out = closed_form_estimates(chain, simulate.measure(chain, Q, p, "pose"), identifiable=ident)
             rows.append({"robot": chain.name, "s": s, "direction": d,
                          "linear": np.abs(out["linear"] - truth).max(), "series": np.abs(out["series"] - truth).max()})
     return rows, ident
 
 
 def compensation_residuals(chain, p_real, Q):
-    from kinecal.problems.inverse_compensation import (CompensationData, CompensationOptions, compensate,
-                                                       series_correction)
+    from kinecal.problems.inverse_compensation import CompensationData, CompensationOptions, series_correction
+    from kinecal.solvers.compensation import compensate
 
     data = CompensationData(p_real, Q)
     T_nom = chain.fk_many(Q)
@@ -140,8 +167,7 @@ def compensation_sweep(chain, S, rng, n_conf=3):
 
 def conditioning_study(chain, rng, radii, n_over=(4, 8, 16, 32)):
     from kinecal.problems import simulate
-    from kinecal.problems.perturbation_evaluation import (conditioning, error_names, evaluate, expansion_of,
-                                                          identifiable_errors)
+    from kinecal.problems.perturbation_evaluation import conditioning, error_names, expansion_of, identifiable_errors
 
     names = error_names(chain, None)
     ex = expansion_of(chain, names)

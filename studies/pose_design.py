@@ -48,30 +48,68 @@ class MonteCarlo:
 
     def __init__(self, ctx, Q_test, noise_m=NOISE_M, compile=True):
         from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-        from kinecal.solvers import LeastSquaresSolver
+        from kinecal.solvers import GaussNewton
 
         self.ctx, self.Q_test, self.noise_m = ctx, Q_test, noise_m
         self.opts = OpenChainOptions(sigma_pos_m=noise_m, free=tuple(ctx.names))
         self._open, self._sim = open_chain_ls, simulate
-        rows = simulate.measure(ctx.chain, Q_test[:ctx.min_poses + 2], ctx.x_nominal, "position")
         # compiled residuals pay off over hundreds of draws; quick runs skip the ~1 s compilation
-        self.solver = LeastSquaresSolver(open_chain_ls(ctx.chain, rows, self.opts), compile=compile)
+        self.method = GaussNewton(compile=compile, check=False)
         self.failed = 0
+
+    def calibrate(self, Q, x_true, rng):
+        """The Solution of one calibration from noisy position measurements of the true robot x_true at Q."""
+        from kinecal.solvers import solve
+
+        rows = self._sim.measure(self.ctx.chain, Q, x_true, "position", noise_m=self.noise_m, rng=rng)
+        sol = solve(self._open(self.ctx.chain, rows, self.opts), self.method)
+        if not sol.success:
+            self.failed += 1
+        return sol
+
+    def heldout_mse(self, x, x_true) -> float:
+        """Mean squared position error [m^2] of parameters x against the true robot (noise-free) at Q_test."""
+        from kinecal.problems import row_errors
+
+        pos, _ = row_errors(self.ctx.chain, x, self._sim.measure(self.ctx.chain, self.Q_test, x_true, "position"))
+        return float(np.mean(pos ** 2))
 
     def draw(self, Q, rng) -> float:
         """Mean squared held-out position error [m^2] of one calibration."""
-        ch = self.ctx.chain
-        x_true = self._sim.perturbed_parameters(ch, TRUE_SD_M, TRUE_SD_RAD, rng, self.ctx.names)
-        rows = self._sim.measure(ch, Q, x_true, "position", noise_m=self.noise_m, rng=rng)
-        res = self.solver.solve(self._open(ch, rows, self.opts), backend="gn", check=False)
-        if not res.success:
-            self.failed += 1
-        e = self.ctx.positions(self.Q_test, res.x) - self.ctx.positions(self.Q_test, x_true)
-        return float(np.mean(np.sum(e * e, axis=1)))
+        x_true = self._sim.perturbed_parameters(self.ctx.chain, TRUE_SD_M, TRUE_SD_RAD, rng, self.ctx.names)
+        return self.heldout_mse(self.calibrate(Q, x_true, rng).x, x_true)
+
+
+def design(ctx, method, N, rng, candidates=None, starts=4):
+    """(Q, seconds) of one design method on a PoseDesign context: 'random', 'greedy', 'exchange' (candidate set:
+    max(20 N, 200) random poses unless given) or 'nlp' (MultiStart from `starts` random designs)."""
+    from kinecal.problems.pose_design import PoseDesignError
+    from kinecal.solvers import solve
+    from kinecal.solvers.pose_search import ExchangeSelection, GreedySelection, MultiStart
+
+    if method not in METHODS:
+        raise PoseDesignError(f"unknown design method '{method}'; use one of {', '.join(METHODS)}")
+    if N < ctx.min_poses:
+        ctx.check(ctx.random(N, rng), f"{N} poses")
+    t0 = time.perf_counter()
+    if method == "random":
+        return ctx.random(N, rng), time.perf_counter() - t0
+    if method == "nlp":
+        problem = ctx.problem(ctx.random(N, rng))
+        search = MultiStart(starts=starts, rng=rng)
+    else:
+        C = ctx.random(max(20 * N, 200), rng) if candidates is None else ctx.as_configurations(candidates)
+        problem = ctx.problem(C[:N], check=False)  # the selectors choose N of the candidates, from no start
+        search = GreedySelection(C) if method == "greedy" else ExchangeSelection(C)
+    sol = solve(problem, search)
+    if not sol.success:
+        raise PoseDesignError(sol.status)
+    return problem.answer(sol), time.perf_counter() - t0
 
 
 def run_robot(robot, model, label, ns, designed_ns, draws, n_test, starts, seed, log=print):
     from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+    from kinecal.solvers.observability import design_criteria, design_predicted_rms
 
     chain = chain_for(robot, model)
     ctx = PoseDesign(chain, PoseDesignOptions(seed=seed))
@@ -88,14 +126,14 @@ def run_robot(robot, model, label, ns, designed_ns, draws, n_test, starts, seed,
             mse, pred2, crit, design_s = [], [], [], 0.0
             Q = None
             if method != "random":
-                Q, design_s = ctx.design(method, N, rng, starts=starts)
+                Q, design_s = design(ctx, method, N, rng, starts=starts)
                 designs[(method, N)] = Q
             t0 = time.perf_counter()
             for d in range(draws):
                 Qd = ctx.random(N, rng) if method == "random" else Q
                 if method == "random" or d == 0:
-                    pr = ctx.predicted_rms(Qd, Q_test, NOISE_M)
-                    c = ctx.criteria(Qd)
+                    pr = design_predicted_rms(ctx, Qd, Q_test, NOISE_M)
+                    c = design_criteria(ctx, Qd)
                 pred2.append(pr ** 2)
                 crit.append(c.as_dict())
                 mse.append(mc.draw(Qd, rng))
@@ -263,6 +301,7 @@ def run(args) -> int:
     import pandas as pd
 
     from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+    from kinecal.solvers.observability import design_criteria, design_predicted_rms
 
     tool = _mm3(args.tool_mm, "--tool-mm")
     chain = chain_for(args.robot, args.model, None if tool is None else list(tool) + [0.0, 0.0, 0.0])
@@ -271,11 +310,11 @@ def run(args) -> int:
                                               workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm")))
     rng = np.random.default_rng(args.seed)
     cand = ctx.random(args.candidates, rng) if args.candidates else None
-    Q, design_s = ctx.design(args.method, args.poses, rng, candidates=cand, starts=args.starts)
+    Q, design_s = design(ctx, args.method, args.poses, rng, candidates=cand, starts=args.starts)
     ctx.check(Q, f"the {args.method} design")
     Q_test = ctx.random(args.test_poses, np.random.default_rng(args.seed + 1000))
-    pred = ctx.predicted_rms(Q, Q_test, args.noise_mm / 1e3)
-    crit = ctx.criteria(Q)
+    pred = design_predicted_rms(ctx, Q, Q_test, args.noise_mm / 1e3)
+    crit = design_criteria(ctx, Q)
     os.makedirs(args.out, exist_ok=True)
     df = pd.DataFrame(Q, columns=chain.joint_names)
     df.insert(0, "pose", np.arange(len(Q)))

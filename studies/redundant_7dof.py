@@ -66,46 +66,41 @@ def parallel_pairs(chain, tol=1e-9):
 
 def pose_errors(chain, Q, x_est, x_true):
     """Max position error [m] and max rotation angle [rad] of x_est against x_true at configurations Q."""
-    from kinecal.models import transforms as tf
+    from kinecal.problems import pose_distance
 
-    Te, Tt = chain.fk_many(Q, x_est), chain.fk_many(Q, x_true)
-    pos = np.linalg.norm(Te[:, :3, 3] - Tt[:, :3, 3], axis=1)
-    rot = np.array([tf.rotation_angle(Tt[i, :3, :3].T @ Te[i, :3, :3]) for i in range(len(Te))])
+    pos, rot = pose_distance(chain.fk_many(Q, x_est), chain.fk_many(Q, x_true))
     return float(pos.max()), float(rot.max())
 
 
 def study_model(model, seed=0, log=print):
     from kinecal.models.robots import load_robot
     from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver, identifiability, null_space_combinations
+    from kinecal.solvers import GaussNewton, identifiability, null_space_combinations, residuals_and_jacobian, solve
 
     rng = np.random.default_rng(seed)
     chain = load_robot("puma7", model=model)
     kinds = [j.kind for j in chain.skeleton.joints]
     Q = joint_matrix(kinds)
     rows = simulate.measure(chain, Q, chain.params.nominal, "pose", 0, 0, rng)
-    spec = open_chain_ls(chain, rows)
-    solver = LeastSquaresSolver(spec)
-    _, J = solver.jacobian(spec)
-    ident = identifiability(J, spec.x_names)
+    problem = open_chain_ls(chain, rows)
+    _, J = residuals_and_jacobian(problem)
+    ident = identifiability(J, problem.x_names)
     n_exp = expected_rank(chain)
     free = list(ident.identifiable)
 
     truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng, names=free)
     rows_t = simulate.measure(chain, Q, truth, "pose", 0, 0, rng)
-    spec_t = open_chain_ls(chain, rows_t, OpenChainOptions(free=free))
-    if spec_t.residual is not solver.residual:
-        solver = LeastSquaresSolver(spec_t)
-    res = solver.solve(spec_t)
-    res_gn = solver.solve(spec_t, backend="gn")
-    idx = [spec_t.x_names.index(n) for n in free]
+    problem_t = open_chain_ls(chain, rows_t, OpenChainOptions(free=free))
+    res = solve(problem_t)  # Ipopt, Gauss-Newton Hessian
+    res_gn = solve(problem_t, GaussNewton())  # the damped Gauss-Newton loop, as a cross-check
+    idx = [problem_t.x_names.index(n) for n in free]
     err = float(np.linalg.norm(res.x[idx] - truth[idx]))
     err_gn = float(np.linalg.norm(res_gn.x[idx] - truth[idx]))
     Qh = simulate.random_configurations(chain, 50, rng)
     hpos, hrot = pose_errors(chain, Qh, res.x, truth)
     par = parallel_pairs(chain)
     out = {
-        "model": model, "n_params": len(spec.x_names), "rank": int(ident.rank), "expected_rank": int(n_exp),
+        "model": model, "n_params": len(problem.x_names), "rank": int(ident.rank), "expected_rank": int(n_exp),
         "parallel_axis_pairs": par,
         # DH cannot describe a misalignment of consecutive parallel axes (Hayati): one independent parameter lost
         # per parallel pair; MDH, placement and POE are complete
@@ -116,9 +111,9 @@ def study_model(model, seed=0, log=print):
         "success": bool(res.success), "success_gn": bool(res_gn.success), "status": str(res.status),
         "status_gn": str(res_gn.status), "condition_number": float(ident.condition_number),
         "redundant": list(ident.unidentifiable),
-        "null_space": null_space_combinations(J, spec.x_names),
+        "null_space": null_space_combinations(J, problem.x_names),
     }
-    log(f"  {model}: {len(spec.x_names)} params, rank {ident.rank} (expected {n_exp}), |x - x_true| = {err:.3g} "
+    log(f"  {model}: {len(problem.x_names)} params, rank {ident.rank} (expected {n_exp}), |x - x_true| = {err:.3g} "
         f"(gn {err_gn:.3g}), held-out max {hpos * 1e3:.3g} mm, {res.status}")
     return out
 
@@ -133,18 +128,18 @@ def revolute_reading(models=("dh",), seed=0):
 def _revolute_one(model, seed=0):
     from kinecal.models.robots import PUMA7_DH, _dh_chain
     from kinecal.problems import open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver, identifiability
+    from kinecal.solvers import identifiability, residuals_and_jacobian
 
     table = [("joint4", "R", 0.0, 0.2, 0.0, 0.0) if r[0] == "joint4" else r for r in PUMA7_DH]
     chain = _dh_chain(table, "puma7R", model, (1,))
     Q = joint_matrix(["R"] * 7)
     rows = simulate.measure(chain, Q, chain.params.nominal, "pose", 0, 0, np.random.default_rng(seed))
-    spec = open_chain_ls(chain, rows)
-    _, J = LeastSquaresSolver(spec).jacobian(spec)
-    ident = identifiability(J, spec.x_names)
+    problem = open_chain_ls(chain, rows)
+    _, J = residuals_and_jacobian(problem)
+    ident = identifiability(J, problem.x_names)
     s = np.asarray(ident.singular_values)
     return {"model": model, "rank": int(ident.rank), "expected_rank": int(expected_rank(chain)),
-            "n_params": len(spec.x_names), "smallest_singular_value": float(s[ident.rank - 1]),
+            "n_params": len(problem.x_names), "smallest_singular_value": float(s[ident.rank - 1]),
             "largest_singular_value": float(s[0]), "condition_number": float(ident.condition_number),
             "joint4_range_deg": float(np.ptp(np.array(JOINT_SETS)[:, 3])),
             "redundant": list(ident.unidentifiable)}

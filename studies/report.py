@@ -28,9 +28,10 @@ import json
 import math
 import os
 import sys
-import tempfile
 
 import numpy as np
+
+from kinecal.models.common import atomic_write
 
 REQUIRED_FILES = ("result.json", "parameters.csv", "residuals.csv")
 RESIDUAL_COLUMNS = ("set", "row", "marker", "pos_mm_frames_only", "pos_mm_calibrated", "rot_deg_frames_only",
@@ -605,16 +606,7 @@ def write_report(result_dir, out_html=None):
     folder = os.path.dirname(os.path.abspath(out_html))
     if not os.path.isdir(folder):
         raise ReportError(f"output folder does not exist: {folder}")
-    fd, tmp = tempfile.mkstemp(prefix=".report-", suffix=".html.tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(page)
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a report is for reading
-        os.replace(tmp, out_html)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(out_html, lambda f: f.write(page))  # mode 0644: a report is for reading
     return out_html
 
 

@@ -25,10 +25,10 @@ NOISE_M = 2e-5
 TOOL_POINT = [0.05, 0.03, 0.1, 0.0, 0.0, 0.0]
 
 
-def simulate_case(chain, solver, free, truth, Q, Qtest, frac, rng):
+def simulate_case(chain, free, truth, Q, Qtest, frac, rng):
     """Rows with outliers, and per loss: held-out RMS [mm], parameter error, flagged rows (recall, false alarms)."""
-    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-    from kinecal.solvers import parse_loss, solve_robust
+    from kinecal.problems import OpenChainOptions, open_chain_ls, parse_loss, simulate
+    from kinecal.solvers import GaussNewton, solve
 
     rows = simulate.measure(chain, Q, truth, "position", NOISE_M, 0, rng)
     n_out = int(round(frac * len(Q)))
@@ -44,7 +44,8 @@ def simulate_case(chain, solver, free, truth, Q, Qtest, frac, rng):
     P_true = chain.points_many(Qtest, truth)
     out = {}
     for name in LOSSES:
-        res, w = solve_robust(solver, spec, parse_loss(name), backend="gn", check=False)
+        res = solve(spec.with_loss(parse_loss(name)), GaussNewton(check=False))
+        w = np.ones(len(Q)) if res.row_weights is None else res.row_weights
         err = np.linalg.norm(chain.points_many(Qtest, res.x) - P_true, axis=2)
         flagged = set(np.flatnonzero(w < 0.5).tolist())
         out[name] = {"holdout_rms_mm": float(np.sqrt(np.mean(err ** 2)) * 1e3),
@@ -83,7 +84,7 @@ def main(out_dir, quick=False):
 
     from kinecal.models import Chain, load_robot
     from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver
+    from kinecal.solvers import check_identifiability
 
     from .style import plt, save
 
@@ -94,7 +95,7 @@ def main(out_dir, quick=False):
     seeds = range(2) if quick else range(10)
     fracs = (0.0, 0.10) if quick else FRACTIONS
     rows_out = []
-    solver = free = None
+    free = None
     from .progress import Progress
 
     bar = Progress(len(seeds), "robustness: seeds")
@@ -103,14 +104,13 @@ def main(out_dir, quick=False):
         Q = simulate.random_configurations(chain, 60, rng)
         Qtest = simulate.random_configurations(chain, 200, rng)
         truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
-        if solver is None:
+        if free is None:
             nominal = simulate.measure(chain, Q, chain.params.nominal, "position", 0, 0)
             spec = open_chain_ls(chain, nominal, OpenChainOptions(sigma_pos_m=NOISE_M))
-            solver = LeastSquaresSolver(spec)
-            free_mask, ident, _ = solver.check_identifiability(spec)
+            free_mask, ident, _ = check_identifiability(spec)
             free = [n for n, f in zip(spec.x_names, free_mask) if f]
         for frac in fracs:
-            for loss, r in simulate_case(chain, solver, free, truth, Q, Qtest, frac, rng).items():
+            for loss, r in simulate_case(chain, free, truth, Q, Qtest, frac, rng).items():
                 rows_out.append({"seed": seed, "outlier_fraction": frac, "loss": loss, **r})
         bar.step()
     bar.close()

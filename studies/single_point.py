@@ -31,6 +31,9 @@ import time
 import numpy as np
 
 from kinecal.problems import single_point as sp
+from kinecal.problems.metrics import pose_distance, rms_metrics
+from kinecal.solvers import solve
+from kinecal.solvers.root_solve import FourTouchRoot
 
 D2R = np.pi / 180
 # 002 eq 82-86
@@ -99,42 +102,24 @@ def random_screws(n, spread_deg, rng):
 
 
 def split_error(T_est, T_true):
-    """(rotation error [deg] after projecting on SO(3), origin error [length])."""
-    from kinecal.models import transforms as tf
-
-    R = sp.project_so3(T_est[:3, :3])
-    return (float(tf.rotation_angle(T_true[:3, :3].T @ R)) / D2R,
-            float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
+    """(rotation error [deg] after projecting T_est's rotation on SO(3), origin error [length])."""
+    pos, rot = pose_distance(sp.homogeneous(sp.project_so3(T_est[:3, :3]), T_est[:3, 3]), T_true)
+    return rot / D2R, pos
 
 
 # ---------------------------------------------------------------------------------------------- Monte Carlo
-class LsSolvers:
-    """One NlpSolver per number of touches (built once, re-solved for every draw)."""
-
-    def __init__(self):
-        self.by_n = {}
-
-    def solve(self, data, length_unit="in"):
-        from kinecal.solvers import NlpSolver
-
-        spec = sp.single_point_fixture(None, data, sp.FixtureOptions(sigma=NOISE["translation_sd_in"],
-                                                                     length_unit=length_unit))
-        n = len(data.wT_s)
-        if n not in self.by_n:
-            self.by_n[n] = NlpSolver(spec)
-        res = self.by_n[n].solve(spec)
-        X, sT = sp.fixture_estimate(spec, res.x)
-        return X, sT, res
+def fixture_problem(data):
+    """The least-squares fixture problem of the touches (sigma = the translation noise [in]). Solvers built for
+    one number of touches are reused by solve() for every draw."""
+    return sp.single_point_fixture(None, data, sp.FixtureOptions(sigma=NOISE["translation_sd_in"], length_unit="in"))
 
 
-def monte_carlo(spacing, n_runs, seed=0, ls_sizes=LS_SIZES, spread_deg=EXTRA_SPREAD_DEG, solvers=None,
-                first_four="report"):
+def monte_carlo(spacing, n_runs, seed=0, ls_sizes=LS_SIZES, spread_deg=EXTRA_SPREAD_DEG, first_four="report"):
     """Per-run errors (pandas DataFrame). first_four='report' uses eq 85's orientations for the first four touches;
     'random' draws them too (fixture-design sweep)."""
     import pandas as pd
 
     rng = np.random.default_rng(seed)
-    solvers = solvers or LsSolvers()
     S, sT = fixture_points(spacing), true_sT_o()
     nmax = max(ls_sizes) if ls_sizes else 4
     rows = []
@@ -150,23 +135,24 @@ def monte_carlo(spacing, n_runs, seed=0, ls_sizes=LS_SIZES, spread_deg=EXTRA_SPR
         row = {"run": run, "spacing_in": spacing}
         inp = [sp.matrix_error(a, b) for a, b in zip(N4, T4)]
         row.update({f"input_error_touch{i}": e for i, e in enumerate(inp)})
-        d4 = sp.FixtureData(N4, np.arange(4), S)
-        rr = sp.four_touch_root(d4)
+        p4 = fixture_problem(sp.FixtureData(N4, np.arange(4), S))
+        root = solve(p4, FourTouchRoot())
+        rr = p4.answer(root)
         row["root_error"] = sp.matrix_error(rr.sT_o, sT) if np.all(np.isfinite(rr.sT_o)) else np.nan
-        row["root_converged"] = rr.converged
-        row["root_nfev"] = rr.nfev
+        row["root_converged"] = root.extra["converged"]
+        row["root_nfev"] = root.extra["nfev"]
         row["root_rot_deg"], row["root_pos_in"] = split_error(rr.sT_o, sT) if np.isfinite(row["root_error"]) \
             else (np.nan, np.nan)
         row["root_X_error_in"] = float(np.linalg.norm(rr.X - X_TRUE))
         allT = np.concatenate([N4, Nx])
         allk = np.concatenate([np.arange(4), kx])
         for n in ls_sizes:
-            d = sp.FixtureData(allT[:n], allk[:n], S)
-            X, sTe, res = solvers.solve(d)
-            row[f"ls{n}_error"] = sp.matrix_error(sTe, sT)
-            row[f"ls{n}_rot_deg"], row[f"ls{n}_pos_in"] = split_error(sTe, sT)
-            row[f"ls{n}_X_error_in"] = float(np.linalg.norm(X - X_TRUE))
-            row[f"ls{n}_success"] = bool(res.success)
+            problem = p4 if n == 4 else fixture_problem(sp.FixtureData(allT[:n], allk[:n], S))
+            est = problem.answer(solve(problem))
+            row[f"ls{n}_error"] = sp.matrix_error(est.sT_o, sT)
+            row[f"ls{n}_rot_deg"], row[f"ls{n}_pos_in"] = split_error(est.sT_o, sT)
+            row[f"ls{n}_X_error_in"] = float(np.linalg.norm(est.X - X_TRUE))
+            row[f"ls{n}_success"] = bool(est.solution.success)
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -199,13 +185,12 @@ SPREADS = (5.0, 10.0, 20.0, 35.0, 50.0, 70.0, 90.0)
 def design_sweep(n_runs, seed=1, spacings=SPACINGS, spreads=SPREADS, ls_sizes=(4, 16)):
     import pandas as pd
 
-    solvers = LsSolvers()
     out = []
     for d in spacings:
-        df = monte_carlo(d, n_runs, seed, ls_sizes, EXTRA_SPREAD_DEG, solvers, first_four="report")
+        df = monte_carlo(d, n_runs, seed, ls_sizes, EXTRA_SPREAD_DEG, first_four="report")
         out.append(_design_row(df, "spacing", d, EXTRA_SPREAD_DEG, ls_sizes))
     for s in spreads:
-        df = monte_carlo(10.0, n_runs, seed, ls_sizes, s, solvers, first_four="random")
+        df = monte_carlo(10.0, n_runs, seed, ls_sizes, s, first_four="random")
         out.append(_design_row(df, "spread", 10.0, s, ls_sizes))
     return pd.DataFrame(out)
 
@@ -303,15 +288,17 @@ def simulate_combined(seed=0, n_rows=30, touches_per_point=2, spacing_m=0.1, spr
     X). Returns a dict with chain, truth and CombinedData."""
     from kinecal.models import transforms as tf
     from kinecal.problems import open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver, identifiability
+    from kinecal.solvers import identifiability
+    from kinecal.solvers.methods import least_squares_backend
 
     rng = np.random.default_rng(seed)
     chain = ur5_sensor_chain()
     Q = simulate.random_configurations(chain, n_rows, rng)
     rows0 = simulate.measure(chain, Q, chain.params.nominal, "position", 0, 0, rng)
-    spec0 = open_chain_ls(chain, rows0)
-    _, J = LeastSquaresSolver(spec0, compile=False).jacobian(spec0)
-    free = [n for n in identifiability(J[:, spec0.free], list(np.array(spec0.x_names)[spec0.free])).identifiable]
+    problem0 = open_chain_ls(chain, rows0)
+    _, J = least_squares_backend(problem0, compile=False).jacobian(problem0)
+    free = [n for n in identifiability(J[:, problem0.free],
+                                       list(np.array(problem0.x_names)[problem0.free])).identifiable]
     p_true = simulate.perturbed_parameters(chain, 1e-3, 0.1 * D2R, rng, names=free)
     rows = simulate.measure(chain, Q, p_true, "position", noise_pos_m, 0, rng)
     S = np.array([[0, 0, 0], [spacing_m, 0, 0], [spacing_m, spacing_m, 0], [0, spacing_m, 0]])
@@ -332,39 +319,33 @@ def simulate_combined(seed=0, n_rows=30, touches_per_point=2, spacing_m=0.1, spr
 
 
 def tool_pose_errors(chain, Q, p_est, sT_est, p_true, sT_true):
-    """RMS position [m] of the fixture origin and RMS rotation [rad] of the fixture frame in the world."""
-    from kinecal.models import transforms as tf
-
+    """{'pos_rms_mm', 'rot_rms_deg'}: RMS position error of the fixture origin and RMS rotation error of the fixture
+    frame in the world (the estimated rotation projected on SO(3) first) over the configurations Q."""
     Te = chain.fk_many(Q, p_est) @ sT_est
-    Tt = chain.fk_many(Q, p_true) @ sT_true
-    pos = np.linalg.norm(Te[:, :3, 3] - Tt[:, :3, 3], axis=1)
-    rot = np.array([tf.rotation_angle(Tt[i, :3, :3].T @ sp.project_so3(Te[i, :3, :3])) for i in range(len(Q))])
-    return float(np.sqrt(np.mean(pos ** 2))), float(np.sqrt(np.mean(rot ** 2)))
+    Te[:, :3, :3] = np.stack([sp.project_so3(R) for R in Te[:, :3, :3]])
+    return rms_metrics(*pose_distance(Te, chain.fk_many(Q, p_true) @ sT_true))
 
 
-def solve_combined(case, solver=None, sigma_pos=1e-4, sigma_touch=1e-4):
-    from kinecal.solvers import NlpSolver
-
-    chain, data = case["chain"], case["data"]
-    spec = sp.combined_fixture(chain, data, sp.CombinedOptions(free=tuple(case["free"]), sigma_pos=sigma_pos,
-                                                               sigma_touch=sigma_touch))
-    solver = solver or NlpSolver(spec)
-    res = solver.solve(spec)
-    p, X, sT = sp.combined_estimate(spec, res.x)
-    return p, X, sT, res, solver
+def solve_combined(case, sigma_pos=1e-4, sigma_touch=1e-4):
+    """The combined NLP (arm and fixture in one solve): a CombinedEstimate (params, X, sT_o, solution)."""
+    problem = sp.combined_fixture(case["chain"], case["data"], sp.CombinedOptions(
+        free=tuple(case["free"]), sigma_pos=sigma_pos, sigma_touch=sigma_touch))
+    return problem.answer(solve(problem))
 
 
 def solve_two_step(case, sigma_pos=1e-4, sigma_touch=1e-4):
+    """Calibrate the arm from the sensor-point positions, then the fixture from the calibrated wT_s: (chain
+    parameters, the arm's Solution, the fixture's FixtureEstimate)."""
     from kinecal.problems import OpenChainOptions, open_chain_ls
-    from kinecal.solvers import LeastSquaresSolver
+    from kinecal.solvers import IpoptGaussNewton
 
     chain, data = case["chain"], case["data"]
-    spec = open_chain_ls(chain, data.rows, OpenChainOptions(free=tuple(case["free"]), sigma_pos_m=sigma_pos))
-    res = LeastSquaresSolver(spec, compile=False).solve(spec, check=False)
+    arm = open_chain_ls(chain, data.rows, OpenChainOptions(free=tuple(case["free"]), sigma_pos_m=sigma_pos))
+    res = solve(arm, IpoptGaussNewton(check=False, compile=False))
     T = chain.fk_many(data.touch_q, res.x)
-    fe = sp.solve_fixture(sp.FixtureData(T, data.point_index, data.points),
-                          sp.FixtureOptions(sigma=sigma_touch, length_unit="m"))
-    return res.x, fe.X, fe.sT_o, res, fe.result
+    fixture = sp.single_point_fixture(None, sp.FixtureData(T, data.point_index, data.points),
+                                      sp.FixtureOptions(sigma=sigma_touch, length_unit="m"))
+    return res.x, res, fixture.answer(solve(fixture))
 
 
 def combined_study(seeds, n_rows=30, noise_pos_m=1e-4, noise_touch_m=1e-4, log=print):
@@ -378,18 +359,17 @@ def combined_study(seeds, n_rows=30, noise_pos_m=1e-4, noise_touch_m=1e-4, log=p
         chain = case["chain"]
         Qh = simulate.random_configurations(chain, 50, np.random.default_rng(1000 + seed))
         t0 = time.perf_counter()
-        pc, Xc, sTc, rc, _ = solve_combined(case, sigma_pos=max(noise_pos_m, 1e-6),
-                                            sigma_touch=max(noise_touch_m, 1e-6))
+        ec = solve_combined(case, sigma_pos=max(noise_pos_m, 1e-6), sigma_touch=max(noise_touch_m, 1e-6))
         tc = time.perf_counter() - t0
         t0 = time.perf_counter()
-        p2, X2, sT2, r2a, r2b = solve_two_step(case, sigma_pos=max(noise_pos_m, 1e-6),
-                                               sigma_touch=max(noise_touch_m, 1e-6))
+        p2, arm, e2 = solve_two_step(case, sigma_pos=max(noise_pos_m, 1e-6), sigma_touch=max(noise_touch_m, 1e-6))
         t2 = time.perf_counter() - t0
-        for name, (p, X, sT, ok, dt) in {"combined": (pc, Xc, sTc, rc.success, tc),
-                                         "two_step": (p2, X2, sT2, r2a.success and r2b.success, t2)}.items():
-            pos, rot = tool_pose_errors(chain, Qh, p, sT, case["p_true"], case["sT_o"])
+        for name, (p, X, sT, ok, dt) in {
+                "combined": (ec.params, ec.X, ec.sT_o, ec.solution.success, tc),
+                "two_step": (p2, e2.X, e2.sT_o, arm.success and e2.solution.success, t2)}.items():
+            err = tool_pose_errors(chain, Qh, p, sT, case["p_true"], case["sT_o"])
             out.append({"seed": seed, "method": name, "success": bool(ok), "time_s": dt,
-                        "tool_pos_rms_mm": pos * 1e3, "tool_rot_rms_deg": rot / D2R,
+                        "tool_pos_rms_mm": err["pos_rms_mm"], "tool_rot_rms_deg": err["rot_rms_deg"],
                         "X_error_mm": float(np.linalg.norm(X - case["X"])) * 1e3,
                         "sTo_pos_error_mm": float(np.linalg.norm(sT[:3, 3] - case["sT_o"][:3, 3])) * 1e3,
                         "sTo_rot_error_deg": split_error(sT, case["sT_o"])[0]})
@@ -415,11 +395,10 @@ def main(out_dir, quick=False):
                                     f"z >= 0.3 of the sphere, angle uniform in +-{EXTRA_SPREAD_DEG:g} deg), same noise",
                    "seeds": "tables 1-3 all use seed 0 (the report says tables 1 and 3 used the same random "
                             "numbers; table 2's first 100 runs are table 1's)"}}
-    solvers = LsSolvers()
     frames = []
     for key, (n, spacing) in TABLES.items():
         n_use = min(n, 20) if quick else n
-        df = monte_carlo(spacing, n_use, seed=0, solvers=solvers)
+        df = monte_carlo(spacing, n_use, seed=0)
         df.insert(0, "table", key)
         frames.append(df)
         s = table_summary(df)

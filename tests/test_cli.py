@@ -48,14 +48,14 @@ def test_plugin_model_through_cli_and_python(tmp_path, capsys):
     assert r["model"] == "test_offsets" and any(p["name"].endswith(".offset") for p in r["parameters"])
     from kinecal.models import load_robot
     from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver
+    from kinecal.solvers import solve
 
     chain = load_robot("ur5", model="test_offsets")
     rng = np.random.default_rng(3)
     truth = chain.params.vector({"wrist_2_joint.offset": 0.01, "shoulder_pan_joint.dz": 0.002})
     rows = simulate.measure(chain, simulate.random_configurations(chain, 20, rng), truth, "pose")
     spec = open_chain_ls(chain, rows, OpenChainOptions(fix="base.*,tool.*"))
-    res = LeastSquaresSolver(spec).solve(spec)
+    res = solve(spec)
     assert res.success
     Qh = simulate.random_configurations(chain, 10, rng)
     assert np.abs(chain.fk_many(Qh, res.x) - chain.fk_many(Qh, truth)).max() < 1e-9
@@ -137,13 +137,13 @@ def test_dh_table_csv_robot(tmp_path, capsys):
 def test_a_failed_solve_is_reported_not_dressed_up(rng):
     from kinecal.models import load_robot
     from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-    from kinecal.solvers import LeastSquaresSolver, SolveError
+    from kinecal.solvers import IpoptGaussNewton, SolveError, solve
 
     chain = load_robot("ur5")
     truth = simulate.perturbed_parameters(chain, 0.05, 0.2, rng)
     rows = simulate.measure(chain, simulate.random_configurations(chain, 30, rng), truth, "pose")
     spec = open_chain_ls(chain, rows, OpenChainOptions())
-    res = LeastSquaresSolver(spec, ipopt_options={"ipopt.max_iter": 1}).solve(spec)
+    res = solve(spec, IpoptGaussNewton(ipopt_options={"ipopt.max_iter": 1}))
     assert not res.success and "Maximum_Iterations" in res.status
     with pytest.raises(SolveError, match="did not converge"):
         res.raise_on_failure()

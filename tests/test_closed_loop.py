@@ -1,19 +1,28 @@
 """Closed-loop calibration (issue 4): the mechanism model, the three enforcements, the five-bar of 002 section 2.3."""
 
+import json
+from types import SimpleNamespace
+
 import numpy as np
+import pandas as pd
 import pytest
 
 from kinecal.models.closed import LoopClosureError, Mechanism, MechanismError
-from kinecal.problems.closed_loop import (ClosedLoopOptions, ClosureReductionWarning, Eliminate, Lagrange, Penalty,
-                                          branch_seeds, branch_signs, closed_loop, parse_enforce, summarize)
-from kinecal.solvers import NlpSolver
+from kinecal.problems.closed_loop import (ClosedLoopAnswer, ClosedLoopOptions, ClosedLoopProblem,
+                                          ClosureReductionWarning, Eliminate, Lagrange, Penalty, branch_seeds,
+                                          branch_signs, closed_loop, parse_enforce, planar_five_bar,
+                                          planar_five_bar_rows)
+from kinecal.problems.problem import ProblemError
+from kinecal.problems.registry import example
+from kinecal.solvers import solve
 from kinecal.studies import five_bar as fb
 
 
 def _solve(mech, data, enforce, theta0, **kw):
-    spec = closed_loop(mech, data, ClosedLoopOptions(enforce=enforce, free=fb.FREE, theta0=theta0, **kw))
-    res = NlpSolver(spec, expand=spec.meta["expand"]).solve(spec)
-    return spec, res, summarize(spec, res)
+    """(problem, solution, answer) of one closed-loop calibration of the free set fb.FREE."""
+    problem = closed_loop(mech, data, ClosedLoopOptions(enforce=enforce, free=fb.FREE, theta0=theta0, **kw))
+    sol = solve(problem)
+    return problem, sol, problem.answer(sol)
 
 
 @pytest.fixture(scope="module")
@@ -53,15 +62,17 @@ def test_five_bar_reading_reproduces_the_table(mech):
 
 
 def test_five_bar_calibration_from_the_perturbed_start(mech, table_lagrange):
-    spec, res, s = table_lagrange
-    assert res.success
-    assert s["rms_residual"] < 3.4e-4  # at least as good as the reading itself (3.38e-4)
-    assert s["closure_violation"] < 1e-10
-    assert s["rows_on_other_branch"] == []
+    problem, sol, s = table_lagrange
+    assert sol.success
+    assert s.rms_residual < 3.4e-4  # at least as good as the reading itself (3.38e-4)
+    assert s.closure_violation < 1e-10
+    assert s.rows_on_other_branch == ()
     truth = mech.params.nominal
     for n in mech.params.match(fb.FREE):
-        assert abs(s["theta"][n] - truth[mech.params.index(n)]) < 1e-2, n  # rounding of the table, not the start
-    assert len(res.multipliers) == 45 and "five_bar[10].rz" in res.multipliers
+        assert abs(s.theta[n] - truth[mech.params.index(n)]) < 1e-2, n  # rounding of the table, not the start
+        assert s.theta[n] == sol.value(n)  # the answer reads the Solution by name
+    assert len(sol.multipliers) == 45 and "five_bar[10].rz" in sol.multipliers
+    assert sol.multiplier("five_bar[10].rz") == sol.multipliers["five_bar[10].rz"]
 
 
 def test_noise_free_three_formulations_agree_with_zero_multipliers(mech, noise_free):
@@ -70,11 +81,12 @@ def test_noise_free_three_formulations_agree_with_zero_multipliers(mech, noise_f
     free = mech.params.match(fb.FREE)
     est = {}
     for enf in (Lagrange(), Penalty(1e4), Eliminate()):
-        spec, res, s = _solve(mech, noise_free, enf, theta0)
-        assert res.success, (enf, res.status)
-        est[enf.label] = np.array([s["theta"][n] for n in free])
+        problem, sol, s = _solve(mech, noise_free, enf, theta0)
+        assert sol.success, (enf, sol.status)
+        assert problem.expand == (not isinstance(enf, Eliminate))  # the solve hint travels in the problem
+        est[enf.label] = np.array([s.theta[n] for n in free])
         if isinstance(enf, Lagrange):
-            assert s["max_abs_multiplier"] < 1e-8
+            assert s.max_abs_multiplier < 1e-8
     t = np.array([truth[mech.params.index(n)] for n in free])
     for k, v in est.items():
         assert np.max(np.abs(v - t)) < 1e-8, k
@@ -84,30 +96,30 @@ def test_noise_free_three_formulations_agree_with_zero_multipliers(mech, noise_f
 def test_penalty_approaches_lagrange_as_the_weight_grows(mech, table_lagrange):
     _, _, s_l = table_lagrange
     free = mech.params.match(fb.FREE)
-    lag = np.array([s_l["theta"][n] for n in free])
-    theta0 = np.array([s_l["theta"][n] for n in mech.params.names])  # warm start: the trend, not the valley
+    lag = np.array([s_l.theta[n] for n in free])
+    theta0 = np.array([s_l.theta[n] for n in mech.params.names])  # warm start: the trend, not the valley
     dist, viol = [], []
     for w in (1e0, 1e2, 1e4):
-        _, res, s = _solve(mech, fb.table_data(), Penalty(w), theta0)
-        assert res.success, (w, res.status)
-        dist.append(np.max(np.abs(np.array([s["theta"][n] for n in free]) - lag)))
-        viol.append(s["closure_violation"])
+        _, sol, s = _solve(mech, fb.table_data(), Penalty(w), theta0)
+        assert sol.success, (w, sol.status)
+        dist.append(np.max(np.abs(np.array([s.theta[n] for n in free]) - lag)))
+        viol.append(s.closure_violation)
     assert dist[0] > dist[1] > dist[2] and dist[2] < 0.1 * dist[0]
     assert viol[0] > viol[1] > viol[2]
 
 
 def test_lagrange_multipliers_satisfy_stationarity(table_lagrange):
-    spec, res, s = table_lagrange
-    lam = np.array([res.multipliers[n] for n in spec.g_names])
+    problem, sol, s = table_lagrange
+    lam = np.array([sol.multiplier(n) for n in problem.g_names])
     assert np.max(np.abs(lam)) > 1e-4  # rounded data: nonzero multipliers, so the check means something
-    free = np.flatnonzero(spec.free)
-    x = res.x.copy()
+    free = np.flatnonzero(problem.free)
+    x = sol.x.copy()
 
     def f(v):
-        return float(spec.f(v, spec.p))
+        return float(problem.f(v, problem.p))
 
     def g(v):
-        return np.asarray(spec.g(v, spec.p)).ravel()
+        return np.asarray(problem.g(v, problem.p)).ravel()
 
     # central differences: an independent twin of the AD derivatives Ipopt used
     grad_L = np.zeros(len(free))
@@ -122,10 +134,13 @@ def test_lagrange_multipliers_satisfy_stationarity(table_lagrange):
 
 def test_redundant_closure_equations_are_reduced(mech, table_lagrange):
     with pytest.warns(ClosureReductionWarning, match="z, rx, ry"):
-        spec6, res6, s6 = _solve(fb.five_bar(planar=False), fb.table_data(), Lagrange(), fb.perturbed_start(mech))
-    assert res6.success and len(spec6.g_names) == 45
-    th = table_lagrange[2]["theta"]
-    assert max(abs(s6["theta"][n] - th[n]) for n in th) < 1e-8
+        problem6, sol6, s6 = _solve(fb.five_bar(planar=False), fb.table_data(), Lagrange(),
+                                    fb.perturbed_start(mech))
+    assert sol6.success and len(problem6.g_names) == 45
+    assert "z, rx, ry" in problem6.reduction and len(problem6.keep) == 3
+    assert all(c.split(".")[1] in ("x", "y", "rz") for c in problem6.closure_components)
+    th = table_lagrange[2].theta
+    assert max(abs(s6.theta[n] - th[n]) for n in th) < 1e-8
 
 
 def test_loop_that_cannot_close_names_the_loop(mech):
@@ -171,3 +186,82 @@ def test_toml_round_trip(mech, tmp_path, rng):
     T_o = tf.mul(tf.tz(1), tf.rz(qm[0] + np.pi), tf.rx(-np.pi / 2), tf.tx(4.5), tf.rz(np.pi), tf.rz(qm[1]), tf.tx(4),
                  tf.rz(qa[0]), tf.tx(3), tf.tx(6))
     np.testing.assert_allclose(back.measure(qm, qa, back.params.nominal), T_o[:3, 3], atol=1e-12)
+
+
+def test_problem_is_immutable_and_owns_its_data(mech):
+    d = fb.table_data()
+    problem = closed_loop(mech, d, ClosedLoopOptions(enforce=Lagrange(), free=fb.FREE))
+    assert isinstance(problem, ClosedLoopProblem) and problem.name == "closed_loop"
+    assert not hasattr(problem, "meta")
+    for a in (problem.Qm, problem.Y, problem.A0, problem.seed_branch, problem.x0, problem.free, problem.p):
+        assert not a.flags.writeable
+        with pytest.raises(ValueError):
+            a[0] = 0
+    Y_before = problem.Y.copy()
+    d["y"][:] = 0.0  # the caller's array changes; the problem's copy does not
+    d["q"][:] = 0.0
+    assert np.array_equal(problem.Y, Y_before) and np.any(problem.Qm != 0)
+    with pytest.raises(AttributeError):
+        problem.sd = 2.0
+    assert problem.n_theta == len(mech.params) and problem.passive_names == tuple(mech.passive_names)
+    with pytest.raises(ProblemError, match="do not hold the rows"):
+        problem.with_p(np.zeros_like(problem.p))  # data that disagree with Qm, Y: refused, not mis-answered
+
+
+def test_answer_is_a_frozen_record_with_the_summary_keys(table_lagrange):
+    problem, sol, s = table_lagrange
+    assert isinstance(s, ClosedLoopAnswer)
+    d = s.to_dict()
+    assert list(d) == ["enforce", "success", "status", "iterations", "objective", "rms_residual",
+                       "max_abs_residual", "closure_violation", "max_abs_multiplier", "theta", "passive", "branch",
+                       "rows_on_other_branch", "solve_s", "build_s"]
+    assert d["passive"].shape == (15, 3) and np.array_equal(d["passive"], problem.passive_solution(sol.x))
+    json.dumps({k: v for k, v in d.items() if k != "passive"})  # plain values
+    with pytest.raises(TypeError):
+        s.theta["base.h"] = 0.0
+    assert not s.passive.flags.writeable
+
+
+def test_registered_example_solves_and_answers():
+    problem = example("closed_loop")
+    assert isinstance(problem, ClosedLoopProblem)
+    sol = solve(problem)
+    ans = problem.answer(sol)
+    assert sol.success and ans.closure_violation < 1e-10 and ans.rms_residual < 1e-9
+    truth = problem.mechanism.params.nominal
+    assert max(abs(ans.theta[n] - truth[i]) for i, n in enumerate(problem.theta_names)) < 1e-9  # exact rows
+    assert ans.rows_on_other_branch == ()
+
+
+def test_planar_five_bar_rows_close_on_the_upper_branch():
+    mech = planar_five_bar()
+    d = planar_five_bar_rows(mech, 6, np.random.default_rng(3))
+    truth = mech.params.nominal
+    A = branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])
+    _, meas, _ = mech.functions()
+    assert max(np.max(np.abs(mech.closure(q, a, truth))) for q, a in zip(d["q"], A)) < 1e-10
+    pred = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, d["q"])])
+    np.testing.assert_allclose(pred, d["y"], atol=1e-10)
+
+
+def test_cli_run_calibrates_a_mechanism_file(mech, tmp_path, capsys):
+    """``kinecal calibrate --mechanism FILE --data CSV`` calls five_bar.run with these fields."""
+    path = tmp_path / "five_bar.toml"
+    free = set(mech.params.match(fb.FREE))
+    d = mech.to_dict()
+    for p in d["param"]:
+        p["free"] = p["name"] in free
+    Mechanism.from_dict(d).to_toml(str(path))
+    table = pd.DataFrame(fb.TABLE, columns=["q0_deg", "q1_deg", "q5_deg", "P.x", "P.y", "P.z"])
+    table.to_csv(tmp_path / "rows.csv", index=False)
+    out = tmp_path / "out"
+    args = SimpleNamespace(mechanism=str(path), data=str(tmp_path / "rows.csv"), enforce="lagrange", free=None,
+                           fix=None, out=str(out))
+    assert fb.run(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    _, _, ref = _solve(mech, fb.table_data(), Lagrange(), None)
+    assert summary["enforce"] == "lagrange" and summary["success"] and "passive" not in summary
+    assert abs(summary["rms_residual"] - ref.rms_residual) < 1e-12
+    est = pd.read_csv(out / "parameters.csv").set_index("name").estimate
+    assert max(abs(est[n] - ref.theta[n]) for n in free) < 1e-9
+    assert "lagrange Solve_Succeeded" in capsys.readouterr().out

@@ -1,7 +1,8 @@
 """studies/executor.py: serial == processes == dask to the last bit, resume, retry of a killed worker's chunk.
 
 The identical-numbers tests run the real Monte Carlo task of studies/mc_open_chain.py (UR5 DH calibration with
-Ipopt) in different processes; the resume / retry tests use cheap tasks below that log every call to a file, so
+Ipopt) in different processes, and check that the draws of one process reuse the solver built by its first draw
+(and never evaluate another draw's data); the resume / retry tests use cheap tasks below that log every call to a file, so
 the test can count which tasks ran how often. The dask tests start a LocalCluster of 2 worker processes on
 127.0.0.1 (module fixture) and close it."""
 from __future__ import annotations
@@ -13,10 +14,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from kinecal.models import load_robot
+from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+from kinecal.solvers import check_identifiability, clear_caches, methods, residuals_and_jacobian, solve
 from kinecal.studies import executor as exe
 from kinecal.studies import mc_open_chain as mc
 
-TINY = mc.Problem(n_poses=20, n_holdout=5)
+TINY = mc.Design(n_poses=20, n_holdout=5)
 
 
 # ---------------------------------------------------------------------------------------------- task functions
@@ -111,10 +115,71 @@ def test_processes_identical_to_serial_and_build_once_per_worker(serial_referenc
     pd.testing.assert_frame_equal(ref, df, check_exact=True)
     st = pool.last_run
     assert st.chunks_run == 3 and st.chunks_retried == 0
-    # every worker that ran chunks built the problem exactly once; a second study on the same pool rebuilds nothing
+    # every worker that ran chunks loaded the chain exactly once; a second study on the same pool loads nothing
     assert all(w["builds"] == 1 for w in st.workers.values()), st.workers
     pool.map_chunks(mc.run_draw, mc.tasks_for(TINY, 4), 1, seed=9)
     assert pool.last_run.builds == 0 and pool.last_run.chunks_run == 4
+
+
+def test_the_draws_of_a_process_reuse_the_solver_built_by_its_first(serial_reference, monkeypatch):
+    """Each draw states a new problem (new data, same residual): the solver cache hands back the back end the first
+    draw built, one per measurement kind, and the numbers are those of the reference run."""
+    built = []
+
+    class Counting(methods.LeastSquaresBackend):
+        def __init__(self, problem, *a, **k):
+            built.append(problem.info["kind"])
+            super().__init__(problem, *a, **k)
+
+    monkeypatch.setattr(methods, "LeastSquaresBackend", Counting)
+    clear_caches()
+    try:
+        with exe.SerialExecutor() as ex:
+            df = ex.map_chunks(mc.run_draw, mc.tasks_for(TINY, 6), 2, seed=7)
+    finally:
+        clear_caches()  # no counting back end outlives the test
+    assert sorted(built) == ["pose", "position"]  # 12 solves, 2 builds
+    pd.testing.assert_frame_equal(serial_reference[0], df, check_exact=True)
+
+
+@pytest.mark.parametrize("n_rows", [32, 30])  # a whole number of chunks (no padding) and a padded one
+def test_a_cached_solver_never_evaluates_stale_data(n_rows, rng):
+    """Problems are immutable: changing the caller's array after building a problem changes nothing, the problem's
+    arrays are read-only, and two problems of the same residual with different data, solved alternately through
+    the same cached back end, each give their own answer (every evaluation path sees that problem's data)."""
+    chain = load_robot("ur5", model="placement")
+    Q = simulate.random_configurations(chain, n_rows, rng)
+    probe = open_chain_ls(chain, simulate.measure(chain, Q, chain.params.nominal, "pose", 0, 0, rng))
+    _, ident, _ = check_identifiability(probe)
+    free = list(ident.identifiable)
+    opts = OpenChainOptions(free=free)
+    truths = [simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng, names=free) for _ in range(2)]
+    rows = [simulate.measure(chain, Q, t, "pose", 0, 0, rng) for t in truths]
+    problems = [open_chain_ls(chain, r, opts) for r in rows]
+    assert problems[0].fingerprint == problems[1].fingerprint  # one residual: one cached back end serves both
+
+    # the caller's arrays changed in place after the problem was built: the problem keeps its own copy
+    y0 = problems[0].y.copy()
+    rows[0].y[:] = rows[1].y
+    rows[0].q[:] = 0.0
+    assert np.array_equal(problems[0].y, y0) and not np.array_equal(problems[0].q, rows[0].q)
+    # ... and nobody can change the problem's arrays
+    for a in (problems[0].q, problems[0].y, problems[0].w, problems[0].x0, problems[0].free):
+        assert not a.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        problems[0].y[0, 0] = 1.0
+
+    idx = [problems[0].index(n) for n in free]
+    for k in (0, 1, 0, 1):  # alternately through the same back end
+        sol = solve(problems[k])
+        assert sol.success and np.abs(sol.x[idx] - truths[k][idx]).max() < 1e-9, (k, sol.status)
+        # the objective (summed chunk pass) and the residuals (per-row pass) evaluate this problem's data
+        r, _ = residuals_and_jacobian(problems[k], sol.x)
+        assert r.shape == (n_rows, 6) and abs(sol.objective - 0.5 * np.sum(r ** 2)) < 1e-12 * max(1.0, sol.objective)
+    # a fresh back end for the second problem alone gives the same estimate
+    clear_caches()
+    fresh = solve(problems[1])
+    assert np.abs(fresh.x - sol.x).max() < 1e-10
 
 
 def test_dask_identical_to_serial(serial_reference, dask_client):

@@ -6,9 +6,17 @@ from kinecal.models import load_robot
 from kinecal.models.joint_models import JointModel, amplitude_phase
 from kinecal.models.skeleton import ChainError
 from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-from kinecal.problems.inverse_compensation import (CompensationData, CompensationError, CompensationOptions,
-                                                   compensate)
-from kinecal.solvers import LeastSquaresSolver
+from kinecal.problems.inverse_compensation import (REACH_TOL, CompensationData, CompensationError,
+                                                   CompensationOptions, InverseCompensationProblem,
+                                                   inverse_compensation)
+from kinecal.solvers import MethodError, solve
+from kinecal.solvers.compensation import TargetwiseCompensation
+
+
+def compensate(chain, data, options=None, **method):
+    """The seam: statement, target-wise solve, answer."""
+    problem = inverse_compensation(chain, data, options)
+    return problem.answer(solve(problem, TargetwiseCompensation(**method)))
 
 
 def test_joint_models_equal_the_plain_chain_at_the_mapped_joint_values(rng):
@@ -41,7 +49,7 @@ def test_gear_eccentricity_is_recovered_by_open_chain_ls(rng):
     free = "elbow_joint.scale,elbow_joint.offset,elbow_joint.ecc_*,tool.z,wrist_2_joint.y"
     spec = open_chain_ls(chain, rows, OpenChainOptions(free=free, fix="elbow_joint.ecc_freq", sigma_pos_m=1e-4,
                                                        sigma_rot_rad=1e-4))
-    res = LeastSquaresSolver(spec).solve(spec)
+    res = solve(spec)
     assert res.success
     est = res.estimates
     for name in ("elbow_joint.scale", "elbow_joint.ecc_sin", "elbow_joint.ecc_cos", "elbow_joint.offset", "tool.z"):
@@ -88,10 +96,18 @@ def test_trajectory_compensation_is_smooth_and_exact(rng):
     chain, p_real = _ur5_with_errors(rng)
     s = np.linspace(0, 1, 15)[:, None]
     Q = np.array([0.3, -1.2, 1.4, -1.0, 1.2, 0.4]) + s * np.array([0.8, 0.3, -0.4, 0.5, 0.3, -0.6])
-    r = compensate(chain, CompensationData(p_real, Q), trajectory=True, smooth=1.0)
+    problem = inverse_compensation(chain, CompensationData(p_real, Q))
+    sol = solve(problem, TargetwiseCompensation(trajectory=True, smooth=1.0))
+    r = problem.answer(sol)
     assert r.reachable.all() and r.pos_err_m.max() < 1e-9 and r.rot_err_rad.max() < 1e-9
     dq = r.q - Q  # the corrections vary slowly along a slowly varying path
     assert np.abs(np.diff(dq, axis=0)).max() < 0.2 * np.abs(dq).max()
+    # the Solution: the stacked joints by name, per-target facts in extra
+    assert sol.success and sol.method == "targetwise-compensation" and sol.x.shape == (Q.size,)
+    assert sol.value(f"elbow_joint[{len(Q) - 1}]") == r.q[-1, 2]
+    assert sol.extra["reachable"].all() and not sol.extra["fallback"].any()
+    assert sol.iterations == sum(sol.extra["iterations"]) == r.iterations.sum()
+    assert sol.constraint_violation < 1e-9
 
 
 def test_unreachable_targets_and_bad_requests_are_reported(rng):
@@ -99,9 +115,12 @@ def test_unreachable_targets_and_bad_requests_are_reported(rng):
     Q = np.array([[0.3, -1.2, 1.4, -1.0, 1.2, 0.4]] * 2)
     T = chain.fk_many(Q)
     T[1, :3, 3] += [2.0, 0, 0]  # 2 m out of a 0.85 m reach
-    r = compensate(chain, CompensationData(p_real, Q, targets=T))
+    problem = inverse_compensation(chain, CompensationData(p_real, Q, targets=T))
+    sol = solve(problem, TargetwiseCompensation())
+    r = problem.answer(sol)
     assert r.reachable.tolist() == [True, False]
     assert r.pos_err_m[1] > 1.0 and r.pos_err_m[0] < 1e-9
+    assert sol.extra["fallback"].tolist() == [False, True]  # the least-squares form found the closest pose
     # joint limits are respected: with joint 1 frozen in a narrow box the pose cannot be met exactly
     lo, hi = chain.skeleton.limits.copy()
     lo[0], hi[0] = Q[0, 0] - 1e-7, Q[0, 0] + 1e-7
@@ -111,6 +130,58 @@ def test_unreachable_targets_and_bad_requests_are_reported(rng):
         compensate(chain, CompensationData(p_real, Q), CompensationOptions(joints=("joint9",)))
     with pytest.raises(CompensationError, match="order"):
         compensate(chain, CompensationData(p_real, Q), CompensationOptions(order=3))
+    # the method fits its problem, the answer its Solution
+    with pytest.raises(MethodError, match="open_chain_ls"):
+        solve(open_chain_ls(chain, simulate.measure(chain, Q, p_real, "pose")), TargetwiseCompensation())
+    two = inverse_compensation(chain, CompensationData(p_real, Q))
+    with pytest.raises(CompensationError, match="TargetwiseCompensation"):
+        two.answer(solve(two))  # a plain NLP solve states the first target only
+
+
+def test_problem_is_an_immutable_statement_with_value_keyed_functions(rng):
+    chain, p_real = _ur5_with_errors(rng)
+    Q = np.array([[0.3, -1.2, 1.4, -1.0, 1.2, 0.4], [0.5, -1.0, 1.2, -1.1, 1.3, 0.2]])
+    problem = inverse_compensation(chain, CompensationData(p_real, Q), CompensationOptions(joints="elbow_joint"))
+    assert isinstance(problem, InverseCompensationProblem) and problem.n_rows == 2
+    for a in (problem.targets, problem.q_cmd, problem.p_real, problem.p_nominal, problem.x0, problem.p):
+        assert not a.flags.writeable
+    with pytest.raises(ValueError):
+        problem.q_cmd[0, 0] = 1.0
+    q_before, p_before = problem.q_cmd.copy(), problem.p_real.copy()
+    Q[0, 0] += 1.0  # the caller's arrays are copied: changing them does not change the statement
+    p_real[0] += 1.0
+    assert np.array_equal(problem.q_cmd, q_before) and np.array_equal(problem.p_real, p_before)
+    assert problem.free.tolist() == [n == "elbow_joint" for n in chain.joint_names]
+    assert problem.residual_names == ("x", "y", "z", "rx", "ry", "rz")
+    assert problem.g_names == tuple(f"target[{c}]" for c in problem.residual_names)
+    # target i: its p and start, the fixed joints at their command
+    row = problem.for_target(1, x0=Q[1] + 0.1)
+    assert np.array_equal(row.p, problem.target_parameters(1))
+    assert np.array_equal(row.x0[~row.free], q_before[1][~row.free])
+    ls = problem.least_squares_form()
+    assert ls.g is None and ls.options.formulation == "least_squares" and ls.fingerprint != problem.fingerprint
+    # functions built from a chain are shared by value (its structure), not by the chain object
+    twin = load_robot("ur5", model="xdh")
+    other = inverse_compensation(twin, CompensationData(p_before, q_before), CompensationOptions(joints="elbow_joint"))
+    assert twin is not chain and other.fingerprint == problem.fingerprint and other.f is problem.f
+    from kinecal.problems import inverse_compensation as module
+    from kinecal.models.common import BoundedCache
+
+    assert isinstance(module._FUNCTION_CACHE, BoundedCache) and isinstance(module._SERIES_CACHE, BoundedCache)
+
+
+def test_registered_example_solves_and_answers():
+    from kinecal.problems.registry import example
+    from kinecal.solvers.compensation import compensate as shorthand
+
+    ex = example("inverse_compensation")
+    for method in (None, TargetwiseCompensation()):  # one target: the plain NLP solve answers too
+        r = ex.answer(solve(ex, method))
+        assert r.reachable.all() and r.pos_err_m.max() < REACH_TOL and r.rot_err_rad.max() < REACH_TOL
+        assert r.uncompensated_pos_err_m.min() > 1e-4
+    data = CompensationData(ex.p_real, ex.q_cmd, p_nominal=ex.p_nominal)
+    r2 = shorthand(ex.chain, data)  # the shorthand is the same seam
+    assert np.array_equal(r2.q, r.q) and r2.status == r.status
 
 
 def test_conjoint_rotation_56_eq7_and_the_wrist_model_decide_the_sign():

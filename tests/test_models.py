@@ -119,3 +119,12 @@ def test_rpy_from_matrix_is_exact_near_gimbal_lock(rng):
             r, y = rng.uniform(-3, 3, 2)
             R = tf.rx(0.1)[:3, :3] @ tf.rx(-0.1)[:3, :3] @ tf.rpy(r, pitch, y)[:3, :3]
             assert np.abs(tf.rpy(*tf.rpy_from_matrix(R))[:3, :3] - R).max() < 1e-14
+
+
+def test_chain_fingerprint_is_a_value_of_the_structure():
+    """Caches of functions built from a chain are keyed by its fingerprint: equal for two loads of the same chain,
+    different for another structure, robot or tool point."""
+    a, b = load_robot("ur5", model="dh"), load_robot("ur5", model="dh")
+    assert a is not b and a.fingerprint == b.fingerprint
+    others = [load_robot("ur5", model="mdh"), load_robot("ur10", model="dh"), load_robot("ur5", model="placement")]
+    assert len({a.fingerprint, *(c.fingerprint for c in others)}) == 4

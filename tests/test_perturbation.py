@@ -6,12 +6,15 @@ import pytest
 from kinecal.models import load_robot
 from kinecal.models.expansion import Expansion, dh_q_matrices, distinct_second_derivatives
 from kinecal.models.skeleton import dh_matrix
-from kinecal.problems import DataError, simulate
+from kinecal.problems import DataError, LeastSquaresProblem, simulate
 from kinecal.problems.inverse_compensation import (CompensationData, CompensationError, CompensationOptions,
-                                                   compensate, series_correction)
-from kinecal.problems.perturbation_evaluation import (PerturbationError, PerturbationOptions, evaluate,
-                                                      identifiable_errors, perturbation_evaluation, series_inversion)
-from kinecal.studies.perturbation_orders import (evaluation_errors, forward_remainders, good_configurations,
+                                                   series_correction)
+from kinecal.problems.perturbation_evaluation import (PerturbationError, PerturbationOptions, PerturbationProblem,
+                                                      closed_form_estimates, expansion_of, identifiable_errors,
+                                                      perturbation_evaluation, series_inversion, truncated_residual)
+from kinecal.solvers import GaussNewton, solve
+from kinecal.solvers.compensation import compensate
+from kinecal.studies.perturbation_orders import (evaluate, evaluation_errors, forward_remainders, good_configurations,
                                                  slope)
 
 
@@ -150,8 +153,13 @@ def test_evaluation_recovers_the_truth_and_nearby_poses_are_ill_conditioned(arms
     err = {m: np.abs(out[m] - truth).max() for m in ("linear", "series", "newton", "exact")}
     assert err["exact"] < 1e-10 and out["exact_success"]
     assert err["series"] < 0.05 * err["linear"] and err["newton"] < 0.05 * err["linear"] and err["linear"] < 1e-4
+    # the closed forms alone need no solver and give the same numbers
+    closed = closed_form_estimates(chain, simulate.measure(chain, Q, p, "pose"), identifiable=ident)
+    assert np.array_equal(closed["linear"], out["linear"]) and np.array_equal(closed["series"], out["series"])
+    with pytest.raises(PerturbationError, match="method 'exact'"):
+        closed_form_estimates(chain, simulate.measure(chain, Q, p, "pose"), methods=("exact",))
     # four configurations within 0.01 rad of one another: far worse conditioned than four spread ones
-    from kinecal.problems.perturbation_evaluation import conditioning, expansion_of
+    from kinecal.problems.perturbation_evaluation import conditioning
 
     ex = expansion_of(chain, names)
     cols = [names.index(n) for n in ident]
@@ -163,6 +171,66 @@ def test_evaluation_recovers_the_truth_and_nearby_poses_are_ill_conditioned(arms
     Q8 = good_configurations(chain, 8, rng)
     out8 = evaluate(chain, simulate.measure(chain, Q8, p, "pose"), methods=("exact",), identifiable=ident)
     assert np.abs(out8["exact"] - truth).max() < 1e-10
+
+
+def test_the_problem_is_an_immutable_least_squares_statement_answering_dp(arms):
+    chain = arms["ur5"]
+    rng = np.random.default_rng(4)
+    Q = good_configurations(chain, 6, rng)
+    names = [q.name for q in chain.structure.params]
+    ident = identifiable_errors(chain, Q)
+    p = simulate.perturbed_parameters(chain, 1e-4, 1e-4, rng, ident)  # errors on a base set only
+    rows = simulate.measure(chain, Q, p, "pose")
+    keep = rows.y.copy()
+    problems = {o: perturbation_evaluation(chain, rows, PerturbationOptions(expansion=o)) for o in (1, 2, "exact")}
+    for o, pr in problems.items():
+        assert isinstance(pr, PerturbationProblem) and isinstance(pr, LeastSquaresProblem) and pr.expansion == o
+        assert pr.name == "perturbation_evaluation" and pr.error_names == tuple(names) and pr.info["expansion"] == o
+        assert not hasattr(pr, "meta") and pr.free_names == names
+        for a in (pr.q, pr.y, pr.w, pr.x0, pr.free, pr.nominal):
+            assert not a.flags.writeable
+        with pytest.raises(ValueError):
+            pr.y[0, 0] = 1.0
+    rows.y[:] = 0.0  # the caller's arrays are not the problem's
+    assert np.array_equal(problems[1].y, keep)
+    # each residual model is its own structure: solvers built for one are never reused for another
+    assert len({pr.fingerprint for pr in problems.values()}) == 3
+    # answer: dp on the error parameters, 0 where the identifiability check fixed one
+    sol = solve(problems[1], GaussNewton(compile=False))
+    assert len(sol.fixed_by_diagnostic) == 24 - len(ident) == 2
+    assert np.all(problems[1].answer(sol)[[names.index(n) for n in sol.fixed_by_diagnostic]] == 0.0)
+    truth = np.array([p[chain.params.index(n)] - chain.params.nominal[chain.params.index(n)] for n in ident])
+    for o in (1, 2, "exact"):
+        pr = perturbation_evaluation(chain, simulate.measure(chain, Q, p, "pose"),
+                                     PerturbationOptions(expansion=o, errors=tuple(ident)))
+        assert set(pr.error_names) == set(ident)
+        dp = pr.answer(solve(pr, GaussNewton(compile=False, check=False)))
+        want = truth[[list(ident).index(n) for n in pr.error_names]]
+        # the truncated models err at second (linear) or third order in |dp| ~ 1e-4; the exact one not at all
+        tol = {1: 1e-2, 2: 1e-5, "exact": 1e-8}[o]
+        assert np.abs(dp - want).max() < tol * np.abs(truth).max(), o
+
+
+def test_caches_are_keyed_by_the_chain_value(arms):
+    chain = arms["stanford"]
+    names = [q.name for q in chain.structure.params]
+    twin = load_robot("stanford", model="dh")  # an equal chain, another object
+    assert twin is not chain and expansion_of(twin, names) is expansion_of(chain, names)
+    assert truncated_residual(twin, names, 1) is truncated_residual(chain, names, 1)
+    # the nominal is built into the truncated residual: a chain of equal structure but other nominal values
+    # gets its own function and its own fingerprint
+    from kinecal.models import Chain
+
+    moved = Chain(chain.skeleton, "dh", (1,), None, [0.0, 0.0, 0.1, 0.0, 0.0, 0.0], chain.name)
+    assert moved.fingerprint == chain.fingerprint and truncated_residual(moved, names, 1) is not \
+        truncated_residual(chain, names, 1)
+    Q = good_configurations(chain, 4, np.random.default_rng(0))
+    a = perturbation_evaluation(chain, simulate.measure(chain, Q, chain.params.nominal, "pose"))
+    b = perturbation_evaluation(moved, simulate.measure(moved, Q, moved.params.nominal, "pose"))
+    assert a.fingerprint != b.fingerprint
+    # both are solved right (noise-free measurements of the nominal robot: dp = 0)
+    for pr in (a, b):
+        assert np.abs(pr.answer(solve(pr, GaussNewton(compile=False)))).max() < 1e-9
 
 
 def test_compensation_residuals_fall_with_the_order(arms):

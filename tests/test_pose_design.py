@@ -6,10 +6,13 @@ import os
 import numpy as np
 import pytest
 
-from kinecal.problems.pose_design import (PoseDesign, PoseDesignError, PoseDesignOptions, RankDeficientDesignError,
-                                          pose_design)
-from kinecal.solvers.observability import (ObservabilityError, criteria, parameter_covariance, position_crb,
-                                           predicted_rms)
+from kinecal.problems import NlpProblem
+from kinecal.problems.pose_design import (PoseDesign, PoseDesignError, PoseDesignOptions, PoseDesignProblem,
+                                          RankDeficientDesignError, design_context, pose_design)
+from kinecal.solvers import MethodError, solve
+from kinecal.solvers.observability import (ObservabilityError, criteria, design_criteria, design_predicted_rms,
+                                           parameter_covariance, position_crb, predicted_rms)
+from kinecal.solvers.pose_search import ExchangeSelection, GreedySelection, MultiStart
 from kinecal.studies import pose_design as study
 
 
@@ -97,16 +100,67 @@ def test_predicted_heldout_rms_matches_monte_carlo_calibrations(ur5):
     rng = np.random.default_rng(5)
     mcr = np.sqrt(np.mean([mc.draw(Q, rng) for _ in range(40)]))
     assert mc.failed == 0
-    assert mcr / ur5.predicted_rms(Q, Q_test, study.NOISE_M) == pytest.approx(1.0, abs=0.2)
+    assert mcr / design_predicted_rms(ur5, Q, Q_test, study.NOISE_M) == pytest.approx(1.0, abs=0.2)
+
+
+# -- the statement ---------------------------------------------------------------------------------------------------
+def test_the_problem_is_an_immutable_statement_that_answers_poses(ur5):
+    Q0 = ur5.random(10, np.random.default_rng(11))
+    keep = Q0.copy()
+    problem = pose_design(ur5.chain, Q0, ur5.options, context=ur5)
+    assert isinstance(problem, PoseDesignProblem) and isinstance(problem, NlpProblem) and not hasattr(problem, "meta")
+    assert problem.n_poses == 10 and problem.criterion == "D" and problem.identifiable == ur5.names
+    assert problem.hessian == "limited-memory" and not problem.expand and len(problem.x_names) == 60
+    for a in (problem.x0, problem.lbx, problem.ubx, problem.p, problem.free, problem.scale):
+        assert not a.flags.writeable
+    with pytest.raises(ValueError):
+        problem.x0[0] = 1.0
+    Q0[:] = 0.0  # the caller's array is not the problem's
+    assert np.array_equal(problem.configurations(problem.x0), np.clip(keep, ur5.lower, ur5.upper))
+    assert problem.fingerprint == ur5.problem(keep).fingerprint != ur5.problem(keep[:9]).fingerprint
+    assert ur5.problem(keep, criterion="A").fingerprint != problem.fingerprint
+    # one Ipopt run from the start: the answer is the N x n poses, within the limits
+    sol = solve(problem)
+    Q = problem.answer(sol)
+    assert Q.shape == (10, 6) and np.all(Q >= ur5.lower - 1e-7) and np.all(Q <= ur5.upper + 1e-7)
+    assert ur5.log_det(Q) > ur5.log_det(keep)
+
+
+def test_the_context_is_cached_by_value_not_by_object():
+    a = design_context(study.chain_for("ur5", "dh"), PoseDesignOptions(n_reference=60))
+    b = design_context(study.chain_for("ur5", "dh"), PoseDesignOptions(n_reference=60))  # another, equal chain
+    assert a is b
+    assert design_context(study.chain_for("ur5", "dh"), PoseDesignOptions(n_reference=61)) is not a
+    other_tool = study.chain_for("ur5", "dh", [0.05, 0.03, 0.2, 0.0, 0.0, 0.0])  # same structure, other nominal
+    c = design_context(other_tool, PoseDesignOptions(n_reference=60))
+    assert c is not a and not np.array_equal(c.x_nominal, a.x_nominal)
+    with pytest.raises(PoseDesignError, match="another structure"):
+        pose_design(study.chain_for("puma7", "dh"), np.zeros((12, 7)), context=a)
 
 
 # -- designs --------------------------------------------------------------------------------------------------------
 def test_nlp_improves_log_det_over_its_start_and_respects_the_limits(ur5):
     Q0 = ur5.random(10, np.random.default_rng(11))
-    Q, results = ur5.nlp(10, starts=1, Q0=Q0)
-    assert results[0].success, results[0].status
+    problem = ur5.problem(Q0)
+    sol = solve(problem, MultiStart(starts=1))
+    Q = problem.answer(sol)
+    assert sol.success and sol.method == "multistart"
+    assert sol.extra["solutions"][0].success, sol.extra["solutions"][0].status
     assert ur5.log_det(Q) > ur5.log_det(Q0) + 1.0
+    assert sol.objective == pytest.approx(-ur5.log_det(Q), rel=1e-12)
     assert np.all(Q >= ur5.lower - 1e-9) and np.all(Q <= ur5.upper + 1e-9)
+
+
+def test_multistart_keeps_the_best_start_and_a_seed_repeats_it(ur5):
+    problem = ur5.problem(ur5.random(10, np.random.default_rng(12)))
+    a = solve(problem, MultiStart(starts=2, rng=5))
+    b = solve(problem, MultiStart(starts=2, rng=5))
+    assert np.array_equal(a.x, b.x)
+    assert len(a.extra["solutions"]) == 2 and a.objective == pytest.approx(min(a.extra["criterion_values"]))
+    # a Generator is consumed: the next run draws other starts
+    rng = np.random.default_rng(5)
+    c, d = solve(problem, MultiStart(starts=2, rng=rng)), solve(problem, MultiStart(starts=2, rng=rng))
+    assert np.array_equal(c.x, a.x) and not np.array_equal(d.extra["solutions"][1].x0, c.extra["solutions"][1].x0)
 
 
 def test_nlp_keeps_the_tool_inside_a_workspace_box():
@@ -114,7 +168,9 @@ def test_nlp_keeps_the_tool_inside_a_workspace_box():
                                                                      workspace_hi_m=(1, 1, 0.6)))
     Q0 = ctx.random(10, np.random.default_rng(2))
     assert np.all(ctx.positions(Q0)[:, 2] >= 0.2)  # random starts are drawn inside the box
-    Q, res = ctx.nlp(10, starts=1, Q0=Q0)
+    problem = ctx.problem(Q0)
+    assert problem.g_names[:3] == ("workspace0[x]", "workspace0[y]", "workspace0[z]")
+    Q = problem.answer(solve(problem, MultiStart(starts=1)))
     P = ctx.positions(Q)
     assert np.all(P[:, 2] >= 0.2 - 1e-6) and np.all(P[:, 2] <= 0.6 + 1e-6)
     assert ctx.log_det(Q) > ctx.log_det(Q0)
@@ -123,14 +179,25 @@ def test_nlp_keeps_the_tool_inside_a_workspace_box():
 def test_greedy_and_exchange_are_never_worse_than_their_start(ur5):
     rng = np.random.default_rng(8)
     C = ur5.random(300, rng)
-    g = ur5.greedy(C, 12)
-    assert len(set(g)) == 12
+    problem = ur5.problem(C[:12])
+    sg = solve(problem, GreedySelection(C))
+    g = sg.extra["indices"]
+    assert len(set(g)) == 12 and np.array_equal(problem.answer(sg), C[g]) and sg.method == "greedy"
     random_sets = [rng.choice(300, 12, replace=False) for _ in range(20)]
     assert ur5.log_det(C[g]) > max(ur5.log_det(C[s]) for s in random_sets)
     for start in [g, random_sets[0]]:
-        e = ur5.exchange(C, start=start)
+        e = solve(problem, ExchangeSelection(C, start=start)).extra["indices"]
         assert len(set(e)) == 12 and ur5.log_det(C[e]) >= ur5.log_det(C[start]) - 1e-9
-    assert ur5.log_det(C[ur5.exchange(C, start=random_sets[0])]) > ur5.log_det(C[random_sets[0]]) + 1.0
+    e = solve(problem, ExchangeSelection(C, start=random_sets[0]))
+    assert ur5.log_det(problem.answer(e)) > ur5.log_det(C[random_sets[0]]) + 1.0
+    # default start: the greedy design
+    assert ur5.log_det(problem.answer(solve(problem, ExchangeSelection(C)))) >= ur5.log_det(C[g]) - 1e-9
+    with pytest.raises(MethodError, match="12 distinct indices"):
+        solve(problem, ExchangeSelection(C, start=g[:11]))
+    plain = NlpProblem(name="plain", x_names=problem.x_names, units=problem.units, x0=problem.x0,
+                       free=problem.free, f=problem.f, p=problem.p)  # the same NLP without its design context
+    with pytest.raises(MethodError, match="'plain' is not a pose_design problem"):
+        solve(plain, GreedySelection(C))
 
 
 def test_rank_deficient_designs_are_named_before_optimising(ur5):
@@ -144,9 +211,25 @@ def test_rank_deficient_designs_are_named_before_optimising(ur5):
     with pytest.raises(RankDeficientDesignError, match="shoulder_pan_joint.theta"):
         PoseDesign(ur5.chain, PoseDesignOptions(free=("base.*", "shoulder_pan_joint.theta"), n_reference=50))
     with pytest.raises(PoseDesignError, match="configurations must be N x 6"):
-        ur5.criteria(np.zeros((4, 5)))
+        design_criteria(ur5, np.zeros((4, 5)))
     with pytest.raises(PoseDesignError, match="unknown design method 'sobol'"):
-        ur5.design("sobol", 12, np.random.default_rng(0))
+        study.design(ur5, "sobol", 12, np.random.default_rng(0))
+    # a random start of MultiStart is checked as well
+    good = ur5.random(20, np.random.default_rng(2))
+    with pytest.raises(RankDeficientDesignError, match="start design"):
+        solve(ur5.problem(good), MultiStart(starts=2, rng=_FrozenElbow(np.random.default_rng(3))))
+
+
+class _FrozenElbow(np.random.Generator):
+    """A Generator whose draws keep the elbow (joint 3) at one value: rank-deficient random starts."""
+
+    def __init__(self, rng):
+        super().__init__(rng.bit_generator)
+
+    def random(self, size=None, *args, **kwargs):
+        u = super().random(size, *args, **kwargs)
+        u[..., 2] = 0.5
+        return u
 
 
 # -- studies and CLI ------------------------------------------------------------------------------------------------

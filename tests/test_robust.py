@@ -4,7 +4,8 @@ import pytest
 
 from kinecal.models import Chain, load_robot
 from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-from kinecal.solvers import LeastSquaresSolver, LossError, parse_loss, solve_robust
+from kinecal.problems import LossError, parse_loss
+from kinecal.solvers import GaussNewton, check_identifiability, residuals_and_jacobian, solve
 from kinecal.solvers.robust import row_norms
 
 
@@ -17,24 +18,24 @@ def _case(rng, n_out=6):
     bad = rng.choice(60, n_out, replace=False)
     rows.y[bad] += 0.02
     spec = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=2e-5))
-    solver = LeastSquaresSolver(spec)
-    free, _, _ = solver.check_identifiability(spec)
-    return chain, solver, spec.with_free(free), truth, set(bad.tolist())
+    free, _, _ = check_identifiability(spec)
+    return chain, spec.with_free(free), truth, set(bad.tolist())
 
 
 @pytest.mark.parametrize("name", ["huber", "cauchy:3"])
 def test_reweighting_reaches_a_stationary_point_of_the_robust_objective(name, rng):
-    chain, solver, spec, truth, bad = _case(rng)
+    chain, spec, truth, bad = _case(rng)
     loss = parse_loss(name)
-    res, w = solve_robust(solver, spec, loss, backend="gn", check=False, tol=1e-10, max_rounds=200)
+    res = solve(spec.with_loss(loss), GaussNewton(check=False, robust_tol=1e-10, robust_rounds=200))
+    w = res.row_weights
     flagged = set(np.flatnonzero(w < 0.5).tolist())
     assert res.success and bad <= flagged and len(flagged - bad) <= 2  # a clean row past C sd now and then
 
     def objective(z):
         x = res.x.copy()
         x[res.free] = z
-        r, _ = solver.jacobian(spec, x)
-        s = row_norms(r, spec.rows["w"])
+        r, _ = residuals_and_jacobian(spec, x)
+        s = row_norms(r, spec.w)
         c = loss.constant(3)
         if loss.kind == "huber":
             return np.sum(np.where(s <= c, 0.5 * s ** 2, c * s - 0.5 * c ** 2))
@@ -43,18 +44,18 @@ def test_reweighting_reaches_a_stationary_point_of_the_robust_objective(name, rn
     z = res.x[res.free]
     h = 1e-7
     grad = np.array([(objective(z + h * e) - objective(z - h * e)) / (2 * h) for e in np.eye(len(z))])
-    r, J = solver.jacobian(spec, res.x)
+    r, J = residuals_and_jacobian(spec, res.x)
     scale = np.abs(J[:, res.free]).sum(axis=0) * np.abs(r).max()  # gradient size of a unit mistake
     assert np.all(np.abs(grad) < 1e-5 * scale)
 
 
 def test_l2_is_ruined_by_outliers_and_robust_losses_are_not(rng):
-    chain, solver, spec, truth, bad = _case(rng)
+    chain, spec, truth, bad = _case(rng)
     Qt = simulate.random_configurations(chain, 100, rng)
     P = chain.points_many(Qt, truth)
     err = {}
     for name in ("l2", "huber", "cauchy", "trim:6"):
-        res, _ = solve_robust(solver, spec, parse_loss(name), backend="gn", check=False)
+        res = solve(spec.with_loss(parse_loss(name)), GaussNewton(check=False))
         err[name] = np.sqrt(np.mean(np.sum((chain.points_many(Qt, res.x) - P) ** 2, axis=2)))
     assert err["l2"] > 1e-3  # millimetres off
     assert max(err["huber"], err["cauchy"], err["trim:6"]) < 5e-5  # at the noise level

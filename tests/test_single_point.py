@@ -6,8 +6,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kinecal.problems import DataError
+from kinecal.problems import DataError, LeastSquaresProblem, registry
 from kinecal.problems import single_point as sp
+from kinecal.solvers import MethodError, solve
+from kinecal.solvers.root_solve import FourTouchRoot
 from kinecal.studies import single_point as study
 
 # 002 eq 88, the four wT_s as printed (OCR read row by row; the first three rows of each matrix)
@@ -43,6 +45,19 @@ def homog(M34):
     return T
 
 
+def root_solve(data, **options):
+    """The report's four-touch root solve on the fixture problem of `data`: (FixtureEstimate, Solution)."""
+    problem = sp.single_point_fixture(None, data)
+    sol = solve(problem, FourTouchRoot(**options))
+    return problem.answer(sol), sol
+
+
+def fit(data, options=None):
+    """The least-squares FixtureEstimate of `data` (default method: Ipopt on f(x, p))."""
+    problem = sp.single_point_fixture(None, data, options)
+    return problem.answer(solve(problem))
+
+
 def random_touches(rng, n, spacing=10.0, spread=50.0, X=study.X_TRUE, sT=None, S=None):
     sT = study.true_sT_o() if sT is None else sT
     S = study.fixture_points(spacing) if S is None else S
@@ -64,8 +79,9 @@ def test_rebuilt_eq84_and_eq88_match_the_printed_matrices():
 
 
 def test_root_solve_on_printed_eq89_reproduces_eq90():
-    rr = sp.four_touch_root(sp.FixtureData(homog(EQ89), np.arange(4), study.fixture_points(10.0)))
-    assert rr.converged
+    rr, sol = root_solve(sp.FixtureData(homog(EQ89), np.arange(4), study.fixture_points(10.0)))
+    assert sol.success and sol.extra["converged"] and sol.method == "four-touch-root"
+    assert sol.extra["residual_norm"] < 1e-9 and 0 < sol.extra["nfev"] <= 1000
     err = np.abs(rr.sT_o[:3] - EQ90)
     # rotation entries agree to the printed digits; the translation column to 1.04e-5 (z): the inputs are printed
     # to 7 significant digits and their rounding alone moves the solution by ~2e-6 (median) to 5e-6 (95 %)
@@ -78,9 +94,23 @@ def test_root_solve_noise_free_recovers_truth(spacing):
     # (plain Newton from X = 0 lands on a wrong root at spacing 5; hybrd must not)
     T = np.stack([study.touch_pose(study.X_TRUE, study.true_sT_o(), study.fixture_points(spacing)[i], ax, an)
                   for i, (ax, an) in enumerate(study.TOUCH_SCREWS)])
-    rr = sp.four_touch_root(sp.FixtureData(T, np.arange(4), study.fixture_points(spacing)))
+    rr, sol = root_solve(sp.FixtureData(T, np.arange(4), study.fixture_points(spacing)))
     assert np.abs(rr.X - study.X_TRUE).max() < 1e-8
     assert np.abs(rr.sT_o - study.true_sT_o()).max() < 1e-8
+    assert rr.residual_rms < 1e-8  # the touches close on X
+    # Solution.x is the same answer in the problem's chart (X, t, w)
+    problem = sp.single_point_fixture(None, sp.FixtureData(T, np.arange(4), study.fixture_points(spacing)))
+    X, sT = problem.fixture_pose(sol.x)
+    assert np.abs(X - study.X_TRUE).max() < 1e-8 and np.abs(sT - study.true_sT_o()).max() < 1e-8
+
+
+def test_root_solve_keeps_the_last_estimate_when_it_does_not_converge():
+    T = study.report_touches(5.0)
+    rr, sol = root_solve(sp.FixtureData(T, np.arange(4), study.fixture_points(5.0)), max_fev=15)
+    assert not sol.success and not sol.extra["converged"] and "maxfev" in sol.status
+    # the last estimate, moved from X = 0 towards the root but not on it, is kept
+    assert 0 < np.linalg.norm(rr.X - study.X_TRUE) < np.linalg.norm(study.X_TRUE)
+    assert np.array_equal(rr.X, sol.x[:3]) and sol.extra["residual_norm"] > 1e-3
 
 
 def test_exp_so3_symbolic_matches_numeric_twin(rng):
@@ -98,9 +128,8 @@ def test_least_squares_recovers_truth_noise_free(rng):
     data, _ = random_touches(rng, 16)
     # start away from the truth (the linear closed form alone would already be exact)
     sT0 = study.true_sT_o() @ sp.homogeneous(sp.exp_so3([0.2, -0.1, 0.15]), [0.5, -0.3, 0.4])
-    est = sp.solve_fixture(data, sp.FixtureOptions(length_unit="in", X0=tuple(study.X_TRUE + [1.0, -0.5, 0.7]),
-                                                   sT_o0=sT0))
-    assert est.result.success
+    est = fit(data, sp.FixtureOptions(length_unit="in", X0=tuple(study.X_TRUE + [1.0, -0.5, 0.7]), sT_o0=sT0))
+    assert est.solution.success and est.solution.method == "ipopt"
     assert np.abs(est.X - study.X_TRUE).max() < 1e-9
     assert np.abs(est.sT_o - study.true_sT_o()).max() < 1e-9
 
@@ -110,24 +139,64 @@ def test_least_squares_general_fixture_and_two_back_ends_agree(rng):
     S = np.array([[1.0, 2.0, 0.5], [9.0, 1.5, 0.0], [8.0, 9.0, 1.0], [2.0, 8.0, 3.0], [5.0, 5.0, 6.0]])
     sT = sp.homogeneous(sp.exp_so3([0.3, -0.4, 1.0]), [1.0, -4.0, 7.0])
     data, _ = random_touches(rng, 10, S=S, sT=sT)
-    est = sp.solve_fixture(data)
+    est = fit(data)
     assert np.abs(est.X - study.X_TRUE).max() < 1e-9 and np.abs(est.sT_o - sT).max() < 1e-9
     # the four-touch root solve handles the general fixture through its canonical frame
     d4 = sp.FixtureData(data.wT_s[:4], data.point_index[:4], S)
-    rr = sp.four_touch_root(d4)
+    rr, _ = root_solve(d4)
     assert np.abs(rr.sT_o - sT).max() < 1e-8
-    # noisy touches: Ipopt on f(x, p) and the per-touch residual with LeastSquaresSolver (Gauss-Newton) agree
-    from kinecal.solvers import LeastSquaresSolver
-
+    # four touches of a non-planar fixture have no closed-form start: stated without one, started from the root
+    p4 = sp.single_point_fixture(None, d4)
+    assert np.isnan(p4.x0[:6]).all() and p4.info["initial_guess"].startswith("none")
+    p4 = p4.with_initial_guess(rr.X, rr.sT_o)
+    e4 = p4.answer(solve(p4))
+    assert e4.solution.success and np.abs(e4.sT_o - sT).max() < 1e-8 and e4.residual_rms < 1e-8
+    # noisy touches: Ipopt on f(x, p) and the per-touch residual with Gauss-Newton (the least-squares form) agree
     noisy = data.wT_s.copy()
     noisy[:, :3, 3] += rng.normal(size=(len(noisy), 3)) * 0.1
     dn = sp.FixtureData(noisy, data.point_index, S)
-    spec = sp.single_point_fixture(None, dn, sp.FixtureOptions(sigma=0.1, length_unit="in"))
-    a = sp.solve_fixture(dn, sp.FixtureOptions(sigma=0.1, length_unit="in"))
-    b = LeastSquaresSolver(spec, compile=False).solve(spec, backend="gn", check=False)
-    Xb, sTb = sp.fixture_estimate(spec, b.x)
-    assert np.abs(a.X - Xb).max() < 1e-7 and np.abs(a.sT_o - sTb).max() < 1e-7
+    problem = sp.single_point_fixture(None, dn, sp.FixtureOptions(sigma=0.1, length_unit="in"))
+    a = problem.answer(solve(problem))
+    ls = problem.as_least_squares()
+    assert isinstance(ls, LeastSquaresProblem) and ls.n_rows == len(noisy)
+    b = ls.answer(solve(ls, "gn", check=False, compile=False))
+    assert b.solution.method == "gn" and b.solution.success
+    assert np.abs(a.X - b.X).max() < 1e-7 and np.abs(a.sT_o - b.sT_o).max() < 1e-7
     assert 0 < a.residual_rms < 0.2
+    # the rms is that of the touch residuals, 2 f = sum |r / sigma|^2 over the 3 N components
+    assert a.residual_rms == pytest.approx(np.sqrt(2 * a.solution.objective / (3 * len(noisy))) * 0.1, rel=1e-10)
+
+
+def test_problem_is_a_read_only_statement(rng):
+    data, _ = random_touches(rng, 8)
+    T = data.wT_s.copy()
+    problem = sp.single_point_fixture(None, sp.FixtureData(T, data.point_index, data.points))
+    for a in (problem.wT_s, problem.points, problem.point_index, problem.R0, problem.p, problem.x0):
+        assert not a.flags.writeable
+    with pytest.raises(ValueError):
+        problem.wT_s[0, 0, 3] = 1.0
+    before = problem.answer(solve(problem))
+    T[:, :3, 3] += 5.0  # the caller's array changes; the problem does not
+    assert np.abs(problem.wT_s[:, :3, 3] - data.wT_s[:, :3, 3]).max() == 0
+    after = problem.answer(solve(problem))
+    assert np.array_equal(before.X, after.X) and np.array_equal(before.sT_o, after.sT_o)
+    ls = problem.as_least_squares()
+    for a in (ls.q, ls.y, ls.w, ls.wT_s):
+        assert not a.flags.writeable
+
+
+def test_four_touch_root_only_solves_fixture_problems():
+    with pytest.raises(MethodError, match="single_point_fixture"):
+        solve(registry.example("open_chain_ls"), FourTouchRoot())
+
+
+@pytest.mark.parametrize("name", ["single_point_fixture", "single_point_fixture_combined"])
+def test_examples_solve_and_answer(name):
+    problem = registry.example(name)
+    sol = solve(problem)
+    assert sol.success
+    est = problem.answer(sol)
+    assert est.solution is sol and np.all(np.isfinite(est.X)) and np.abs(est.sT_o[3] - [0, 0, 0, 1]).max() == 0
 
 
 def test_more_touches_reduce_the_error():
@@ -138,17 +207,18 @@ def test_more_touches_reduce_the_error():
 
 def test_combined_nlp_equals_truth_noise_free():
     case = study.simulate_combined(seed=0, n_rows=20, touches_per_point=2)
-    p, X, sT, res, _ = study.solve_combined(case, sigma_pos=1e-3, sigma_touch=1e-3)
-    assert res.success
-    assert np.abs(X - case["X"]).max() < 1e-8
-    assert np.abs(sT - case["sT_o"]).max() < 1e-8
+    est = study.solve_combined(case, sigma_pos=1e-3, sigma_touch=1e-3)
+    assert est.solution.success
+    assert np.abs(est.X - case["X"]).max() < 1e-8
+    assert np.abs(est.sT_o - case["sT_o"]).max() < 1e-8
     from kinecal.problems import simulate
 
     Qh = simulate.random_configurations(case["chain"], 20, np.random.default_rng(5))
-    pos, rot = study.tool_pose_errors(case["chain"], Qh, p, sT, case["p_true"], case["sT_o"])
-    assert pos < 1e-8 and rot < 1e-8
-    p2, X2, sT2, _, _ = study.solve_two_step(case, sigma_pos=1e-3, sigma_touch=1e-3)
-    assert np.abs(X2 - case["X"]).max() < 1e-8 and np.abs(sT2 - case["sT_o"]).max() < 1e-8
+    err = study.tool_pose_errors(case["chain"], Qh, est.params, est.sT_o, case["p_true"], case["sT_o"])
+    assert err["pos_rms_mm"] < 1e-8 * 1e3 and err["rot_rms_deg"] < np.degrees(1e-8)
+    _, arm, e2 = study.solve_two_step(case, sigma_pos=1e-3, sigma_touch=1e-3)
+    assert arm.success  # (the noise-free fixture fit ends at f ~ 1e-24 with Search_Direction_Becomes_Too_Small)
+    assert np.abs(e2.X - case["X"]).max() < 1e-8 and np.abs(e2.sT_o - case["sT_o"]).max() < 1e-8
 
 
 # ---------------------------------------------------------------------------------------------- bad input
@@ -176,7 +246,7 @@ def test_too_few_touches_and_bad_indices():
     with pytest.raises(sp.FixtureError, match="S0, S1 were touched"):
         sp.FixtureData(T, np.array([0, 1, 0, 1]), S)
     with pytest.raises(sp.FixtureError, match="exactly four touches of four different"):
-        sp.four_touch_root(sp.FixtureData(np.concatenate([T, T[:1]]), np.array([0, 1, 2, 3, 0]), S))
+        root_solve(sp.FixtureData(np.concatenate([T, T[:1]]), np.array([0, 1, 2, 3, 0]), S))
 
 
 def test_non_rigid_pose_names_the_touch():

@@ -2,19 +2,66 @@
 
 The reference is always kinecal's own chain.fk(q, x) (CasADi expression of the structure), the tested output a
 file read back by an independent reader (pinocchio's URDF parser, kinecal's DH loader)."""
+import json
 import os
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
-from kinecal.models import load_robot, model_names
+from kinecal.models import Param, Structure, load_robot, model_names, register_model
 from kinecal.models import transforms as tf
+from kinecal.models.structures import DHTable, JointOffset, dh_frames
 from kinecal.models.urdf_export import (ExportError, configuration_by_name, dh_table_fk, export_dh_table,
                                         export_urdf, read_dh_export, urdf_path_of, urdf_rpy, world_twists)
 from kinecal.problems.simulate import perturbed_parameters, random_configurations
-from conftest import REAL
+from conftest import HERE, REAL
+
+
+@register_model("test_craig_dh")
+class CraigDH(Structure):
+    """A user's structure, plugged in here: Craig's modified (proximal) DH, A_i = Rx(alpha_i) Tx(a_i)
+    Rz(theta_i + q_i) Tz(d_i) (d_i + q_i for a prismatic joint), where (alpha_i, a_i) place joint i's axis from
+    the previous one. Nominal values from kinecal's Paul DH frames: Paul's (a, alpha) of link i-1 are Craig's of
+    link i (Tx and Rx commute), the first is 0 and the last Paul row's (zero in those frames) stays in `post`."""
+
+    description = "test plugin: Craig's modified DH (alpha, a, theta, d per joint)"
+    columns = (("alpha", "rad"), ("a", "m"), ("theta", "rad"), ("d", "m"))
+
+    def __init__(self, skeleton):
+        super().__init__(skeleton)
+        self.pre, rows, post, _ = dh_frames(skeleton)
+        alpha_prev = a_prev = 0.0
+        for j, (theta, d, a, alpha) in zip(skeleton.joints, rows):
+            nominal = {"alpha": alpha_prev, "a": a_prev, "theta": theta, "d": d}
+            self.params += [Param(f"{j.name}.{c}", float(nominal[c]), u) for c, u in self.columns]
+            alpha_prev, a_prev = alpha, a
+        self.post = tf.mul(tf.tx(a_prev), tf.rx(alpha_prev), post)
+
+    @classmethod
+    def dh_link(cls, kind, qi, value, components):
+        theta, d = value("theta"), value("d")
+        theta, d = (theta + qi, d) if kind == "R" else (theta, d + qi)
+        return tf.mul(tf.rx(value("alpha")), tf.tx(value("a")), tf.rz(theta), tf.tz(d))
+
+    def fk(self, q, P):
+        T = self.pre
+        for i, j in enumerate(self.skeleton.joints):
+            T = tf.mul(T, self.dh_link(j.kind, q[i], lambda c, j=j: P(f"{j.name}.{c}"), None))
+        return tf.mul(T, self.post)
+
+    def joint_offsets(self, P):
+        nominal = {p.name: p.nominal for p in self.params}
+        keys = {j.name: f"{j.name}.{'theta' if j.kind == 'R' else 'd'}" for j in self.skeleton.joints}
+        return {j: JointOffset(P(k) - nominal[k], f"change of {k} (Craig DH)") for j, k in keys.items()}
+
+    def dh_table(self, P):
+        rows = [{c: P(f"{j.name}.{c}") for c, _ in self.columns} for j in self.skeleton.joints]
+        return DHTable(formula="A = Rx(alpha) Tx(a) Rz(theta) Tz(d)", columns=self.columns, rows=rows,
+                       pre=self.pre, post=self.post, plain=False)
 
 TIAGO_URDF = f"{REAL}/tiago/tiago_48_schunk.urdf"
 ROBOTS = {"ur5": ("ur5", None, None), "panda": ("panda", None, None),
@@ -227,6 +274,76 @@ def test_modified_and_extended_dh_tables_read_back(model, tmp_path):
     assert m == model and ({"beta_deg"} if model == "mdh" else {"g", "gamma_deg"}) <= set(df.columns)
     for q in random_configurations(chain, 10, np.random.default_rng(24)):
         assert np.abs(dh_table_fk(path, q) - chain.fk(q, x)).max() < 1e-12
+
+
+# -- plugged-in structures -------------------------------------------------------------------------
+
+def test_a_plugged_in_structure_exports_its_joint_offsets_and_dh_rows(tmp_path):
+    """The structure registered above says what its offsets and DH rows are; urdf_export asks it, by no name."""
+    chain = chain_of("panda", "test_craig_dh")
+    Q = random_configurations(chain, 10, np.random.default_rng(41))
+    nominal_fk = chain_of("panda", "placement").fk_many(Q)
+    assert np.abs(chain.fk_many(Q) - nominal_fk).max() < 1e-12  # a valid structure: the robot at nominal
+    x = perturbed_parameters(chain, 1e-3, np.radians(0.1), np.random.default_rng(42))
+    nominal = dict(zip(chain.params.names, chain.params.nominal))
+    value = dict(zip(chain.params.names, x))
+
+    out = str(tmp_path / "craig.urdf")
+    rep = export_urdf(chain, x, urdf_path_of("panda"), out)  # checked by pinocchio before the rename
+    assert rep["verified_max_position_error_m"] < 1e-9 and rep["verified_max_rotation_error_rad"] < 1e-9
+    with open(rep["sidecar"]) as f:
+        side = json.load(f)
+    for j in chain.joint_names:
+        k = f"{j}.theta"
+        offset = rep["joint_offsets"][j]
+        assert offset["offset"] == pytest.approx(value[k] - nominal[k], abs=1e-15) and offset["unit"] == "rad"
+        assert offset["offset_deg"] == pytest.approx(np.degrees(value[k] - nominal[k]), abs=1e-12)
+        assert offset["from"] == f"change of {k} (Craig DH)" and side["joint_offsets"][j] == offset
+    assert side["model"] == "test_craig_dh"
+
+    path = str(tmp_path / "craig.csv")
+    res = export_dh_table(chain, x, path)
+    model, df, base_T, tool_T = read_dh_export(path)
+    assert model == "test_craig_dh" and res["model"] == model
+    assert list(df.columns) == ["joint", "type", "alpha_deg", "a", "theta_deg", "d", "lower", "upper"]
+    assert np.allclose(df["theta_deg"], np.degrees([value[f"{j}.theta"] for j in chain.joint_names]), atol=1e-13)
+    assert np.allclose(df["a"], [value[f"{j}.a"] for j in chain.joint_names], atol=1e-16)
+    with open(path) as f:
+        header = f.read().split("joint,")[0]
+    assert "# link transform A = Rx(alpha) Tx(a) Rz(theta) Tz(d);" in header
+    assert "# NOTE: the link transform is not plain DH; read with" in header
+    for q in Q:  # read back with the plug-in's own link transform
+        assert np.abs(dh_table_fk(path, q) - chain.fk(q, x)).max() < 1e-12
+
+
+def test_structures_without_dh_rows_say_so_by_name(tmp_path):
+    for model in ("poe", "complete"):
+        chain = chain_of("ur5", model)
+        with pytest.raises(ExportError, match=f"'{model}' model structure has no DH rows.*test_craig_dh"):
+            export_dh_table(chain, chain.params.nominal, str(tmp_path / "no.csv"))
+    assert os.listdir(tmp_path) == []
+
+
+def test_the_plugin_files_structure_lists_its_joint_offsets(tmp_path):
+    """tests/plugin_model.py (what `--plugin FILE.py` loads) gives its offsets through the same export. In a
+    fresh interpreter: loading the file here would register its structure a second time in test_cli."""
+    script = (
+        "import json, runpy, sys\n"
+        "runpy.run_path(sys.argv[1])\n"
+        "from kinecal.models import load_robot\n"
+        "from kinecal.models.urdf_export import export_urdf, urdf_path_of\n"
+        "chain = load_robot('ur5', model='test_offsets')\n"
+        "x = chain.params.vector({'elbow_joint.offset': 0.01, 'shoulder_pan_joint.dz': 0.002})\n"
+        "rep = export_urdf(chain, x, urdf_path_of('ur5'), sys.argv[2])\n"
+        "print(json.dumps(rep['joint_offsets']))\n")
+    run = subprocess.run([sys.executable, "-c", script, os.path.join(HERE, "plugin_model.py"),
+                          str(tmp_path / "plugin.urdf")], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    offsets = json.loads(run.stdout.strip().splitlines()[-1])
+    assert offsets["elbow_joint"] == {"offset": 0.01, "unit": "rad", "from": "elbow_joint.offset",
+                                      "offset_deg": pytest.approx(0.5729577951308232, rel=1e-15)}
+    assert all(offsets[j]["offset"] == 0.0 for j in offsets if j != "elbow_joint")
+    assert os.path.exists(tmp_path / "plugin.calibration.json")
 
 
 # -- bad input ------------------------------------------------------------------------------------

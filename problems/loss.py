@@ -1,0 +1,70 @@
+"""Robust losses as part of a least-squares statement: rho of each row's residual norm s = |r_i| (module
+docstring of kinecal.solvers.robust for the algorithm that minimises them).
+
+    l2         rho(s) = s^2 / 2                                 weight 1
+    huber:C    rho(s) = s^2 / 2 (s <= C), C s - C^2 / 2 (s > C)    weight min(1, C / s)
+    cauchy:C   rho(s) = C^2 / 2 log(1 + (s / C)^2)              weight 1 / (1 + (s / C)^2)
+    trim:K     the K rows with the largest s are dropped (K < 1: a fraction of the rows)
+Default constants (no C given) follow the row's chi^2 law: huber C = sqrt(chi2_m quantile 0.95), cauchy
+C = sqrt(chi2_m quantile 0.99) (m = 3: 2.80 and 3.37; m = 6: 3.55 and 4.20).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_QUANTILE = {"huber": 0.95, "cauchy": 0.99}
+
+
+class LossError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Loss:
+    kind: str  # l2 | huber | cauchy | trim
+    c: float | None = None  # None: the chi^2 default for each row's number of components
+
+    def constant(self, m):
+        if self.c is not None:
+            return np.full(np.shape(m), self.c, float)
+        from scipy.special import gammaincinv  # chi2_m quantile q = 2 P^-1(m/2, q); lighter than scipy.stats
+
+        return np.sqrt(2.0 * gammaincinv(np.maximum(m, 1) / 2.0, DEFAULT_QUANTILE[self.kind]))
+
+    def weights(self, s, m=3):
+        s = np.asarray(s, float)
+        if self.kind == "huber":
+            return np.minimum(1.0, self.constant(m) / np.maximum(s, 1e-300))
+        if self.kind == "cauchy":
+            return 1.0 / (1.0 + (s / self.constant(m)) ** 2)
+        return np.ones_like(s)
+
+    def __str__(self):
+        return self.kind if self.kind == "l2" or self.c is None else f"{self.kind}:{self.c:g}"
+
+
+def parse_loss(text: str) -> Loss:
+    """'l2', 'huber', 'huber:2', 'cauchy:3', 'trim:5' (rows) or 'trim:0.1' (fraction of the rows)."""
+    text = (text or "l2").strip().lower()
+    kind, _, arg = text.partition(":")
+    if kind == "l2" and not arg:
+        return Loss("l2")
+    if kind in ("huber", "cauchy"):
+        try:
+            c = float(arg) if arg else None
+        except ValueError:
+            raise LossError(f"--loss {text}: the constant after ':' must be a number (in noise sd)") from None
+        if c is not None and not (c > 0 and np.isfinite(c)):
+            raise LossError(f"--loss {text}: the constant must be positive")
+        return Loss(kind, c)
+    if kind == "trim":
+        try:
+            k = float(arg)
+        except ValueError:
+            raise LossError(f"--loss {text}: trim needs a row count or fraction, e.g. trim:3 or trim:0.1") from None
+        if not np.isfinite(k) or k <= 0:
+            raise LossError(f"--loss {text}: trim count must be a positive finite number")
+        return Loss("trim", k)
+    raise LossError(f"unknown loss '{text}': use l2, huber[:C], cauchy[:C] or trim:K")
