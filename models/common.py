@@ -75,13 +75,20 @@ def atomic_write(path: str, write, mode: str = "w", check=None, binary_path: boo
                 write(f)
         if check is not None:
             check(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; results are for reading
+        os.chmod(tmp, _file_mode())  # mkstemp makes it 0600: give it what open() would (a ROS node reads it)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _file_mode() -> int:
+    """The mode the user's umask gives a new regular file (0666 & ~umask)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def frozen_array(a, dtype=float):
