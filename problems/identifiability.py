@@ -43,8 +43,14 @@ def _classes(names, preference):
     return order
 
 
-def identifiability(J, names, tol: float = 1e-8, preference=DEFAULT_PREFERENCE) -> Identifiability:
-    """Rank and a base set of the columns of J (rows: measured components, columns: `names`)."""
+def identifiability(J, names, tol: float = 1e-8, preference=DEFAULT_PREFERENCE,
+                    prefer_stronger: bool = False) -> Identifiability:
+    """Rank and a base set of the columns of J (rows: measured components, columns: `names`).
+
+    prefer_stronger: of columns that tie after the unit scaling (equal up to a factor), keep the one with the
+    larger raw norm (the data see it most per unit) rather than the one rounding favours; a relative nudge of
+    1e-9, far above rounding and far below the rank tolerance. Off by default: the base sets of existing results
+    were chosen with rounding as the tie-break."""
     J = np.asarray(J, float)
     names = list(names)
     norms = np.linalg.norm(J, axis=0)
@@ -62,6 +68,8 @@ def identifiability(J, names, tol: float = 1e-8, preference=DEFAULT_PREFERENCE) 
         A = Js[:, cand] - Q @ (Q.T @ Js[:, cand])
         if A.shape[0] == 0:
             continue
+        if prefer_stronger:
+            A = A * (1.0 + 1e-9 * norms[cand] / norms[cand].max())
         _, R, piv = sla.qr(A, mode="economic", pivoting=True)
         d = np.abs(np.diag(R))
         k = int(np.sum(d > tol * max(1.0, s[0] if s.size else 1.0)))

@@ -64,6 +64,34 @@ def residual_function(chain, kind: str) -> ca.Function:
     return _RESIDUAL_CACHE.put(key, f)
 
 
+_PREDICTION_CACHE = BoundedCache(32)
+
+
+def prediction_function(chain) -> ca.Function:
+    """The model's value of one pose row, (x, q) -> y = (p [m], R column-major): the y with zero residual."""
+    hit = _PREDICTION_CACHE.get(chain.fingerprint)
+    if hit is not None:
+        return hit
+    x, q = ca.SX.sym("x", len(chain.params)), ca.SX.sym("q", chain.n_inputs)
+    T = chain.symbolic_fk(q, x)
+    f = ca.Function("prediction", [x, q], [ca.vertcat(T[:3, 3], ca.reshape(T[:3, :3], 9, 1))], ["x", "q"], ["y"])
+    return _PREDICTION_CACHE.put(chain.fingerprint, f)
+
+
+def partial_rotation(rows: Rows) -> bool:
+    """Some row measures some but not all components of the rotation (e.g. --measure x,y,z,rz).
+
+    Then the rank test must not read the Jacobian at the data: d log(R_m' R) = Jr^-1(e) J_model mixes the
+    unmeasured error components e into the measured ones, so a rotation the data cannot see at all (the measured
+    frame turned about an unmeasured axis: noise-free data are fitted exactly along it) gets a small, noise-like
+    column, passes the test, and the solver wanders along a flat curved valley. With the whole rotation (or none)
+    measured, Jr^-1(e) is invertible per row and the null space at the data is the model's: nothing changes."""
+    if rows.kind != "pose":
+        return False
+    m = np.asarray(rows.mask)[:, 3:] != 0
+    return bool(np.any(m.any(axis=1) & ~m.all(axis=1)))
+
+
 def residual_names(kind, markers):
     if kind == "pose":
         return ("x", "y", "z", "rx", "ry", "rz")
@@ -137,6 +165,7 @@ def open_chain_ls(chain, rows: Rows, options: OpenChainOptions | None = None) ->
         prior_mean=None if sd is None else pv.nominal,
         prior_sd=sd,
         loss=opts.loss,
+        prediction=prediction_function(chain) if partial_rotation(rows) else None,
         info={"kind": rows.kind, "structurally_absent": sorted(absent), "chain": chain.name, "model": chain.model},
     )
 

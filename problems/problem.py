@@ -100,7 +100,10 @@ class _Statement:
 @dataclass(frozen=True, kw_only=True)
 class LeastSquaresProblem(_Statement):
     """Sum of squares over measurement rows (module docstring). ``residual``: CasADi Function (x, q, y, w) -> r of
-    ONE row; q: N x nq, y: N x ny, w: N x nr; ``residual_names``: the nr components."""
+    ONE row; q: N x nq, y: N x ny, w: N x nr; ``residual_names``: the nr components. ``prediction`` (optional):
+    Function (x, q) -> y of one row, the model's value of the measurement, so that r(x, q, prediction(x, q), w) = 0;
+    given, the identifiability check reads the Jacobian at data the model fits exactly at x0 (the linearised
+    model) instead of at the measured y, whose residual would otherwise leak into the rank test (partial masks)."""
 
     residual: object
     q: np.ndarray
@@ -111,6 +114,7 @@ class LeastSquaresProblem(_Statement):
     prior_sd: np.ndarray | None = None
     loss: Loss = _L2
     fingerprint: str = ""  # of the residual Function's structure: solvers built for it are reused by value
+    prediction: object = None  # Function (x, q) -> y of one row, or None (the check then reads J at the data)
 
     def __post_init__(self):
         self._freeze(q=float, y=float, w=float, prior_mean=float, prior_sd=float)

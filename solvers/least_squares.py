@@ -166,10 +166,13 @@ class LeastSquaresBackend:
         from .diagnostics import DEFAULT_PREFERENCE
 
         self._load(spec)
-        J = self.evaluator.jacobian_r(spec.x0)  # R of J = QR: same rank and base set, n x n whatever the rows
+        J = self._identification_r(spec)  # R of J = QR: same rank and base set, n x n whatever the rows
         free = np.asarray(spec.free, bool)
         names = [n for n, f in zip(spec.x_names, free) if f]
-        ident = identifiability(J[:, free], names, tol=tol, preference=preference or DEFAULT_PREFERENCE)
+        # at the model's own data, a parameter confounded with another up to a factor (the measured frame's
+        # pitch sees rz only through sin(roll)) ties with it: keep the one the data see most, not rounding's pick
+        ident = identifiability(J[:, free], names, tol=tol, preference=preference or DEFAULT_PREFERENCE,
+                                prefer_stronger=spec.prediction is not None)
         has_prior = spec.prior_sd is not None and np.any(np.isfinite(np.asarray(spec.prior_sd)[free]))
         warns = []
         m = int(np.count_nonzero(spec.w))
@@ -197,6 +200,19 @@ class LeastSquaresBackend:
             warns.append(Notice("prior_only", f"{len(ident.unidentifiable)} parameter(s) set by their prior alone "
                                 f"(the data do not determine them): {'; '.join(map(str, notes))}", notes))
         return free, ident, warns
+
+    def _identification_r(self, spec):
+        """R factor of the Jacobian at x0 that the rank test reads: at the measured data, or, when the problem
+        states its measurement model, at y = prediction(x0, q), where the residual is zero and J is the model's
+        Jacobian (masked by w) whatever the measured values of the unmeasured components."""
+        if spec.prediction is None:
+            return self.evaluator.jacobian_r(spec.x0)
+        y_model = np.asarray(spec.prediction.map(spec.n_rows)(spec.x0, spec.q.T)).T
+        self.evaluator.set_data(spec.q, y_model, spec.w)
+        try:
+            return self.evaluator.jacobian_r(spec.x0)
+        finally:
+            self.evaluator.set_data(spec.q, spec.y, spec.w)  # the loaded data are the problem's again
 
     def _load(self, spec):
         if spec.fingerprint != self.fingerprint:
