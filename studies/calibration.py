@@ -1,4 +1,12 @@
-"""The main job: calibrate a serial robot from simulated or measured data, with held-out and cross-validated errors.
+"""The calibration of a serial robot from simulated or measured data, as a Python object.
+
+    cal = calibrate(robot="ur10.urdf", data="ur10.csv", base_frame="universe", tool_frame="wrist_3_link", cv=5)
+    cal.metrics, cal.parameters, cal.rows, cal.cv_rows      # dicts and pandas DataFrames
+    cal.save("out/"); cal.report("out/report.html"); cal.export_urdf("calibrated.urdf"); cal.plot()
+
+The keyword arguments are the options of ``kinecal calibrate`` with underscores; every option is declared once in
+``CalibrateOptions`` (name, type, default, help), from which the command line (studies/cli.py) and ``--config
+FILE.toml`` are built. Nothing is printed and nothing written unless asked (``log=print``, ``save``).
 
 Method (the default is what did best on the real data sets, see README):
   1. frames: closed-form registration of the unknown base and tool frames, then a least-squares fit of the frames
@@ -11,47 +19,213 @@ Metrics: pos_rms_mm = sqrt(mean_rows |p_est - p_meas|^2) [mm]; rot_rms_deg the s
 """
 from __future__ import annotations
 
+import datetime
+import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
+from .plugins import load_plugin
+
 D2R = np.pi / 180
 PRIOR_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)  # prior sd: s mm on lengths and s mrad on angles
+DEFAULT_OUT = os.path.join("kinecal-out", "calibrate")
+
+
+class OptionError(ValueError):
+    """An unknown option, or an option value of the wrong type (names the option)."""
+
+
+def _int_tuple(text):
+    if isinstance(text, (list, tuple)):
+        return tuple(int(v) for v in text)
+    try:
+        return tuple(int(v) for v in str(text).split(",") if v.strip())
+    except ValueError:
+        raise OptionError(f"must be a comma list of whole numbers, got '{text}'") from None
+
+
+def _name_tuple(text):
+    if isinstance(text, (list, tuple)):
+        return tuple(str(v) for v in text)
+    return tuple(v.strip() for v in str(text).split(",") if v.strip())
+
+
+def opt(default, help, kind=None, choices=None, metavar=None, parse=None, action=None, cli=True):
+    """An option: its default, help text, type (``kind``; from the default unless None), allowed values, a parser
+    of its command-line text (``parse``), an argparse action ('store_true', 'append') and whether the command line
+    shows it (``cli``; every option is accepted in a config file)."""
+    return field(default=default, metadata={"help": help, "kind": kind or type(default), "choices": choices,
+                                            "metavar": metavar, "parse": parse, "action": action, "cli": cli})
 
 
 @dataclass(frozen=True)
-class CalibrateConfig:
-    robot: str = "ur5"
-    base_frame: str | None = None
-    tool_frame: str | None = None
-    model: str = "placement"
-    measure: str = "pose"
-    data: str | None = None
-    markers: tuple = (1,)
-    poses: int = 60
-    holdout: int = 30
-    error_mm: float = 1.0
-    error_deg: float = 0.1
-    noise_mm: float = 0.02
-    noise_deg: float = 0.002
-    seed: int = 0
-    cv: int = 0
-    free: str | None = None
-    fix: str | None = None
-    prior: str = "default"  # "default" (auto for measured data, none for simulated), "auto", "none", "given"
-    prior_mm: float | None = None
-    prior_deg: float | None = None
-    backend: str = "ipopt"
-    out: str = os.path.join("kinecal-out", "calibrate")
-    plugin: tuple = ()
-    compliance: tuple = ()  # joints with a gravity compliance parameter <joint>.k
-    loss: str = "default"  # l2 | huber[:C] | cauchy[:C] | trim:K (C in noise sd); default: cauchy for measured data
-    export_urdf: str | None = None  # calibrated URDF out
-    export_dh: str | None = None  # calibrated DH table out
-    verbose: bool = False  # Ipopt's own log
+class CalibrateOptions:
+    """Every option of the calibrate job, declared once (the command line and config files are built from it)."""
+
+    robot: str = opt("ur5", "example-robot-data name, URDF file, DH table .csv, or a built-in arm (puma7, "
+                            "stanford) [ur5]")
+    base_frame: str | None = opt(None, "frame the chain starts at [robot default, usually universe]", kind=str)
+    tool_frame: str | None = opt(None, "frame the measured marker is attached to [robot default]", kind=str)
+    model: str = opt("placement", "model structure: placement|dh|mdh|xdh|poe|complete|complete_shifted or a "
+                                  "plugin's [placement]")
+    measure: str = opt("pose", "pose | position | a list of components like x,y,z,rz [pose]")
+    data: str | None = opt(None, "measurement table (CSV or Parquet); without it, data are simulated", kind=str)
+    markers: tuple = opt((1,), "markers used together, e.g. 1,2,3 (position data) [1]", parse=_int_tuple,
+                         metavar="LIST")
+    poses: int = opt(60, "simulated training poses [60]")
+    holdout: int = opt(30, "simulated held-out poses [30] (measured data: none, use --cv)")
+    error_mm: float = opt(1.0, "sd of the simulated parameter errors, lengths [1]")
+    error_deg: float = opt(0.1, "... and angles [0.1]")
+    noise_mm: float = opt(0.02, "simulated measurement noise sd, position [0.02]")
+    noise_deg: float = opt(0.002, "... and rotation [0.002]")
+    seed: int = opt(0, "random seed [0]")
+    cv: int = opt(0, "K-fold cross-validation, row i in fold i mod K [off]")
+    free: str | None = opt(None, "parameters to estimate (names or globs, comma separated) [all]", kind=str)
+    fix: str | None = opt(None, "parameters to hold at nominal, e.g. 'base.*,*.rz'", kind=str)
+    prior: str = opt("default", "Gaussian prior on the model parameters: auto = width by nested CV (default for "
+                                "measured data), none = plain least squares (default for simulated data)",
+                     choices=("default", "auto", "none"))
+    prior_mm: float | None = opt(None, "prior sd on lengths [mm] (sets the width, no CV)", kind=float)
+    prior_deg: float | None = opt(None, "prior sd on angles [deg]", kind=float)
+    compliance: tuple = opt((), "joints that bend under gravity: adds <joint>.k [rad/(N m)], with gravity torques "
+                                "from the URDF inertias (e.g. shoulder_lift_joint,elbow_joint)", parse=_name_tuple,
+                            metavar="JOINTS")
+    loss: str = opt("default", "l2 | huber[:C] | cauchy[:C] | trim:K - robust losses, C in noise sd, K rows (or a "
+                               "fraction) trimmed; the outliers are reported [cauchy for measured data, l2 for "
+                               "simulated]")
+    verbose: bool = opt(False, "show Ipopt's own log", action="store_true")
+    backend: str = opt("ipopt", "solver back end [ipopt]", choices=("ipopt", "scipy", "gn"))
+    plugin: tuple = opt((), "Python file registering models/problems (repeatable)", parse=_name_tuple,
+                        action="append", metavar="FILE.py")
+    mechanism: str | None = opt(None, "closed-loop mechanism (TOML, see kinecal.models.closed): calibrate it from "
+                                      "--data with the loop enforced by --enforce", kind=str)
+    enforce: str = opt("lagrange", "closed loops: lagrange | penalty:WEIGHT | eliminate [lagrange]")
+    export_urdf: str | None = opt(None, "write the calibrated URDF (joint origins, base and tool frames as fixed "
+                                        "joints kinecal_world/kinecal_tool; offsets in OUT.calibration.json); any "
+                                        "model, URDF robots", kind=str, metavar="OUT.urdf")
+    export_dh: str | None = opt(None, "write the calibrated DH table (dh, mdh, xdh models)", kind=str,
+                                metavar="OUT.csv")
+    out: str | None = opt(None, f"output directory [{DEFAULT_OUT}]", kind=str)
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            kind, parse = f.metadata["kind"], f.metadata["parse"]
+            try:
+                if v is None:
+                    continue
+                if parse is not None:
+                    v = parse(v)
+                elif kind is bool:
+                    if not isinstance(v, bool):
+                        raise ValueError
+                elif kind is int:
+                    if isinstance(v, bool) or float(v) != int(float(v)):
+                        raise ValueError
+                    v = int(v)
+                elif kind is float:
+                    if isinstance(v, bool):
+                        raise ValueError
+                    v = float(v)
+                elif kind is str:
+                    if not isinstance(v, str):
+                        raise ValueError
+            except OptionError as e:
+                raise OptionError(f"--{f.name.replace('_', '-')} {e}") from None
+            except (TypeError, ValueError):
+                raise OptionError(f"--{f.name.replace('_', '-')}: expected {getattr(kind, '__name__', kind)}, got "
+                                  f"{v!r}") from None
+            if f.metadata["choices"] and v not in f.metadata["choices"]:
+                raise OptionError(f"--{f.name.replace('_', '-')}: '{v}' is not one of "
+                                  f"{', '.join(f.metadata['choices'])}")
+            object.__setattr__(self, f.name, v)
+        if not self.markers or min(self.markers) < 1:
+            raise OptionError(f"--markers must be positive marker numbers, got {self.markers}")
+
+    @classmethod
+    def names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+    @classmethod
+    def from_mapping(cls, values: dict, where: str = "options", base: "CalibrateOptions | None" = None):
+        """Options from a mapping (keys with '-' or '_'), over `base` (default: the defaults); an unknown key is an
+        OptionError naming it and `where`."""
+        known = set(cls.names())
+        out = {}
+        for k, v in values.items():
+            name = str(k).replace("-", "_")
+            if name not in known:
+                raise OptionError(f"{where}: unknown option '{k}'; options: {', '.join(sorted(known))}")
+            out[name] = tuple(v) if isinstance(v, list) else v
+        return replace(base or cls(), **out)
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+def read_config(path: str) -> dict:
+    """The options of a TOML file (top-level keys, or a [calibrate] table); relative paths of files (robot, data,
+    plugin, mechanism) are taken relative to the file's folder when they exist there."""
+    import tomllib
+
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"config file not found: {path}")
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise OptionError(f"{path}: not valid TOML ({e})") from None
+    doc = doc.get("calibrate", doc)
+    here = os.path.dirname(os.path.abspath(path))
+
+    def rel(v):
+        if isinstance(v, str) and not os.path.isabs(v) and os.path.exists(os.path.join(here, v)):
+            return os.path.join(here, v)
+        return v
+
+    for k in ("robot", "data", "mechanism"):
+        if k in doc:
+            doc[k] = rel(doc[k])
+    if "plugin" in doc:
+        doc["plugin"] = [rel(v) for v in (doc["plugin"] if isinstance(doc["plugin"], list) else [doc["plugin"]])]
+    return doc
+
+
+def add_option_arguments(parser):
+    """argparse flags of every CalibrateOptions field shown on the command line (defaults left out, so that a
+    config file's values are overridden only by flags actually given)."""
+    import argparse
+
+    for f in fields(CalibrateOptions):
+        md = f.metadata
+        if not md["cli"]:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        kw = {"help": md["help"], "default": argparse.SUPPRESS}
+        if md["action"] == "store_true":
+            kw["action"] = "store_true"
+        else:
+            if md["action"] == "append":
+                kw["action"] = "append"
+            kw["type"] = str if md["parse"] is not None else md["kind"]
+            if md["choices"]:
+                kw["choices"] = md["choices"]
+            if md["metavar"]:
+                kw["metavar"] = md["metavar"]
+        parser.add_argument(flag, **kw)
+
+
+def options_from_args(args, config=None) -> CalibrateOptions:
+    """Defaults, then the config file's values, then the flags given."""
+    base = CalibrateOptions.from_mapping(read_config(config), where=config) if config else CalibrateOptions()
+    given = {k: v for k, v in vars(args).items() if k in set(CalibrateOptions.names())}
+    if "plugin" in given:  # repeated --plugin flags add to the config's
+        given["plugin"] = tuple(base.plugin) + tuple(given["plugin"])
+    return CalibrateOptions.from_mapping(given, where="command line", base=base)
 
 
 # -------------------------------------------------------------------------------------------------------------
@@ -71,7 +245,7 @@ def rms_metrics(pos, rot):
 class Calibrator:
     """Fits for one chain and measurement kind, sharing one built solver across folds, priors and data sets."""
 
-    def __init__(self, chain, kind, cfg: CalibrateConfig, log=print):
+    def __init__(self, chain, kind, cfg: CalibrateOptions, log=print):
         from kinecal.problems import OpenChainOptions
 
         self.chain, self.kind, self.cfg, self.log = chain, kind, cfg, log
@@ -188,7 +362,7 @@ class Calibrator:
 
 
 # -------------------------------------------------------------------------------------------------------------
-def load_data(cfg: CalibrateConfig, chain, log=print):
+def load_data(cfg: CalibrateOptions, chain, log=print):
     """(train rows, held-out rows or None, truth or None, simulation info)."""
     from kinecal.problems import simulate, to_arrays
     from kinecal.problems.measurements import parse_measure
@@ -218,14 +392,24 @@ def _prior_mode(cfg):
     return cfg.prior
 
 
-def run(cfg: CalibrateConfig, log=print) -> dict:
-    """Run one calibration job; writes result.json, parameters.csv, residuals.csv and a figure to cfg.out."""
+def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None, config=None, **kwargs):
+    """Calibrate a serial robot; returns a Calibration. ``kwargs`` are the options (CalibrateOptions field names,
+    the CLI flags with underscores); ``options`` a CalibrateOptions to start from. ``log``: a callable for progress
+    messages (None: silent). ``command`` / ``config``: the command line and config file, recorded as provenance.
+    Raises SolveFailed (with ``.calibration``) when the solve does not converge; input errors name the culprit."""
+    if kwargs:
+        try:
+            options = CalibrateOptions.from_mapping(kwargs, where="calibrate()", base=options)
+        except TypeError as e:
+            raise OptionError(str(e)) from None
+    cfg = options or CalibrateOptions()
+    if cfg.mechanism:
+        raise OptionError("calibrate() is for serial chains; a closed-loop mechanism is calibrated by "
+                          "kinecal.studies.closed_calibration.calibrate_closed")
+    log = log or (lambda *a, **k: None)
     from kinecal.models import load_robot
 
     t_start = time.perf_counter()
-    for stale in ("result.json", "covariance.csv"):  # a failed or different rerun must not leave them behind
-        if os.path.exists(os.path.join(cfg.out, stale)):
-            os.remove(os.path.join(cfg.out, stale))
     for plug in cfg.plugin:
         load_plugin(plug)
     chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
@@ -252,8 +436,9 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
         + (f", {len(hold)} held-out" if hold is not None else "") + f", {kind} data, prior: {mode}")
     prior_s, prior_scores = prior_for(train, sim_sig)
     fr, res, sig = cal.fit(train, prior_s, sim_sig)
-    outliers = [] if cal.row_weights is None else [
-        {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(cal.row_weights) if w < 0.5]
+    row_weights = cal.row_weights
+    outliers = [] if row_weights is None else [
+        {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights) if w < 0.5]
     if outliers:
         log(f"{len(outliers)} row(s) down-weighted by the {cal.loss} loss: "
             + ", ".join(f"{o['row']} ({o['weight']:.2g})" for o in outliers))
@@ -293,15 +478,74 @@ def run(cfg: CalibrateConfig, log=print) -> dict:
                                                                   res.std_errors))],
         "cv_folds": None if cv is None else cv["folds"],
     }
+    # structured facts (additions to the keys above, which keep their values)
+    summary["prior"]["per_fold"] = None if cv is None else [{"fold": f["fold"], **f["prior"]} for f in cv["folds"]]
+    summary.update({
+        "kinecal_version": kinecal_version(),
+        "provenance": provenance(cfg, command, config),
+        "identifiability": identifiability_record(res),
+        "n_observations": int(np.count_nonzero(train.mask)),
+        "robust": {"loss": str(cal.loss), "row_weights": None if row_weights is None else [
+            {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights)]},
+        "cv_rows": None if cv is None else cv["rows"].to_dict(orient="records"),
+    })
+    calibration = Calibration(options=cfg, chain=chain, solution=res, frames_solution=fr, train=train, holdout=hold,
+                              truth=truth, noise=sig, result=summary, cv_rows=None if cv is None else cv["rows"])
     if not summary["success"]:
-        raise SolveFailed(f"the solve did not converge ({res.status}); nothing written as a result", summary)
+        raise SolveFailed(f"the solve did not converge ({res.status}); nothing written as a result", summary,
+                          calibration)
     if cfg.export_urdf or cfg.export_dh:
         from kinecal.models.urdf_export import export_results
 
         summary["exports"] = export_results(chain, res.x, cfg.robot, cfg.export_urdf, cfg.export_dh, log=log)
-    write_outputs(cfg, chain, summary, res, fr, train, hold, cv)
-    print_table(summary, log)
-    return summary
+    return calibration
+
+
+def kinecal_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("kinecal")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown"
+
+
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def provenance(cfg: CalibrateOptions, command=None, config=None) -> dict:
+    """What produced a result: version, command line or config file, date (UTC), sha256 of the data and robot."""
+    def file_record(path):
+        return {"path": path, "sha256": _sha256(path)} if path and os.path.isfile(path) else None
+
+    return {"kinecal_version": kinecal_version(), "command": None if command is None else list(command),
+            "config": file_record(config),
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "files": {"data": file_record(cfg.data), "robot": file_record(cfg.robot)},
+            "options": cfg.to_json()}
+
+
+def identifiability_record(res) -> dict:
+    """The unidentifiable parameters as data: each with why (unobserved, confounded), what absorbs it, and how it
+    was handled (fixed at its start value, or set by the prior)."""
+    out, seen = [], set()
+    for n in res.notices:
+        if n.kind not in ("fixed_unidentifiable", "prior_only"):
+            continue
+        for p in n.parameters:
+            seen.add(p.name)
+            out.append({"name": p.name, "reason": p.reason, "confounded_with": list(p.confounded_with),
+                        "handled": "fixed" if n.kind == "fixed_unidentifiable" else "prior"})
+    for name in res.unidentifiable:
+        if name not in seen:
+            out.append({"name": name, "reason": "confounded", "confounded_with": [],
+                        "handled": "fixed" if name in res.fixed_by_diagnostic else "prior"})
+    return {"rank": int(res.rank), "n_free": int(res.free.sum()), "unidentifiable": out}
 
 
 def _prior_json(s):
@@ -312,9 +556,11 @@ def _prior_json(s):
 
 
 class SolveFailed(RuntimeError):
-    def __init__(self, msg, summary=None):
+    """The solve did not converge: nothing is a result. ``summary`` / ``calibration``: what was computed."""
+
+    def __init__(self, msg, summary=None, calibration=None):
         super().__init__(msg)
-        self.summary = summary
+        self.summary, self.calibration = summary, calibration
 
 
 def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
@@ -324,8 +570,10 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
         from kinecal.problems import DataError
 
         raise DataError(f"--cv {k}: need 2 <= K <= {n} (the number of rows)")
+    import pandas as pd
+
     idx = np.arange(n)
-    pos_f, rot_f, pos_c, rot_c, folds = [], [], [], [], []
+    pos_f, rot_f, pos_c, rot_c, folds, per_row = [], [], [], [], [], []
     for f in range(k):
         tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
         s, _ = prior_for(tr, sim_sig)
@@ -333,6 +581,12 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
         p1, r1 = errors(cal.chain, fr.x, va)
         p2, r2 = errors(cal.chain, res.x, va)
         pos_f.append(p1), rot_f.append(r1), pos_c.append(p2), rot_c.append(r2)
+        K = len(p1) // len(va)  # position data: one error per marker
+        per_row.append(pd.DataFrame({
+            "row": np.repeat(va.index, K).astype(int), "marker": np.tile(cal.chain.markers, len(va)) if K > 1
+            else cal.chain.markers[0], "fold": f, "pos_mm_frames_only": p1 * 1e3, "pos_mm_calibrated": p2 * 1e3,
+            "rot_deg_frames_only": np.degrees(r1) if K == 1 else np.nan,
+            "rot_deg_calibrated": np.degrees(r2) if K == 1 else np.nan}))
         folds.append({"fold": f, "rows": [int(i) for i in idx[idx % k == f]], "prior": _prior_json(s),
                       "frames_only": rms_metrics(p1, r1), "calibrated": rms_metrics(p2, r2),
                       "success": bool(res.success and fr.success)})
@@ -340,20 +594,9 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
             f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {s})")
     cat = np.concatenate
     return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
-            "folds": folds, "per_row_pos_mm": (cat(pos_c) * 1e3).tolist()}
-
-
-def load_plugin(path):
-    """Import a user's Python file (it registers models or problems as a side effect)."""
-    import importlib.util
-
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"plugin file not found: {path}")
-    name = "kinecal_plugin_" + os.path.splitext(os.path.basename(path))[0]
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+            "folds": folds, "per_row_pos_mm": (cat(pos_c) * 1e3).tolist(),
+            "rows": pd.concat(per_row, ignore_index=True).sort_values(["row", "marker"], kind="stable")
+            .reset_index(drop=True)}
 
 
 def _atomic(path, write):
@@ -363,53 +606,196 @@ def _atomic(path, write):
     atomic_write(path, write, binary_path=True)
 
 
-def write_outputs(cfg, chain, summary, res, fr, train, hold, cv):
-    """result.json (written last, so its presence means success), parameters.csv, covariance.csv,
-    residuals.csv (per row and marker: error sizes, the measured point and the calibrated error vector) and the
-    residual figure; every file written atomically."""
-    import pandas as pd
+class Calibration:
+    """One calibration: the chain, the options it ran with, the Solution of the calibrated model (and of the
+    frames-only fit), the data, and its tables.
 
-    os.makedirs(cfg.out, exist_ok=True)
-    _atomic(os.path.join(cfg.out, "parameters.csv"),
-            lambda t: pd.DataFrame(summary["parameters"]).to_csv(t, index=False))
-    if res.covariance is not None:
-        names = [n for n, f in zip(res.names, res.free) if f]
-        _atomic(os.path.join(cfg.out, "covariance.csv"),
-                lambda t: pd.DataFrame(res.covariance, index=names, columns=names).to_csv(t))
-    sets = [("train", train)] + ([("holdout", hold)] if hold is not None else [])
-    tabs = []
-    for name, rows in sets:
-        p0, r0 = errors(chain, fr.x, rows)
-        p1, r1 = errors(chain, res.x, rows)
-        K = len(p0) // len(rows)
-        if rows.kind == "pose":
-            meas = rows.y[:, None, :3]
-            est = chain.fk_many(rows.q, res.x)[:, None, :3, 3]
-        else:
-            meas = rows.y.reshape(len(rows), K, 3)
-            est = chain.points_many(rows.q, res.x)
-        d = (est - meas).reshape(-1, 3) * 1e3
-        m = meas.reshape(-1, 3) * 1e3
-        tabs.append(pd.DataFrame({"set": name, "row": np.repeat(rows.index, K),
-                                  "marker": np.tile(chain.markers, len(rows)) if K > 1 else chain.markers[0],
-                                  "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
-                                  "rot_deg_frames_only": np.degrees(r0) if K == 1 else np.nan,
-                                  "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.nan,
-                                  "x_mm": m[:, 0], "y_mm": m[:, 1], "z_mm": m[:, 2],
-                                  "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]}))
-    df = pd.concat(tabs, ignore_index=True)
-    _atomic(os.path.join(cfg.out, "residuals.csv"), lambda t: df.to_csv(t, index=False))
-    from .style import residual_figure
+    result:      the dict written as result.json (metrics, parameters, identifiability, provenance, ...)
+    metrics:     {'nominal', 'train', 'train_frames_only', 'holdout', 'cv'}: {pos_rms_mm, rot_rms_deg} or None
+    parameters:  DataFrame, one row per parameter: name, unit, nominal, estimate, std, [truth], identifiable,
+                 confounded_with (the identifiable parameters that absorb an unidentifiable one)
+    rows:        DataFrame, one row per data row and marker (training, then held-out): set, row, marker, errors
+                 frames only and calibrated [mm, deg], measured point and calibrated error vector [mm], robust_weight
+    cv_rows:     DataFrame (None without cross-validation), one row per data row and marker: its fold and held-out
+                 errors [mm, deg], frames only and calibrated; a paired comparison with another model or tool
+                 on the same folds is a merge on 'row'
+    """
 
-    residual_figure(df, os.path.join(cfg.out, "residuals"),
-                    f"{os.path.basename(summary['robot'])} ({summary['model']} model, {summary['measure']} data, "
-                    f"{len(train)} training rows): per-row error, frames only vs calibrated")
+    def __init__(self, options, chain, solution, frames_solution, train, holdout, truth, noise, result, cv_rows):
+        self.options, self.chain, self.solution, self.frames_solution = options, chain, solution, frames_solution
+        self.train, self.holdout, self.truth, self.noise, self.result = train, holdout, truth, noise, result
+        self.cv_rows = cv_rows
+        self.saved_to = None
 
-    def dump(t):
-        with open(t, "w") as f:
-            json.dump(summary, f, indent=1)
+    # -- tables ------------------------------------------------------------------------------------------------
+    @property
+    def metrics(self) -> dict:
+        return self.result["metrics"]
 
-    _atomic(os.path.join(cfg.out, "result.json"), dump)
+    @property
+    def parameters(self):
+        import pandas as pd
+
+        df = pd.DataFrame(self.result["parameters"])
+        ident = self.result["identifiability"]
+        unid = {u["name"]: u for u in ident["unidentifiable"]}
+        free = dict(zip(self.solution.names, self.solution.free))
+        df["identifiable"] = [bool(free[n]) and n not in unid for n in df["name"]]
+        df["confounded_with"] = [tuple(unid[n]["confounded_with"]) if n in unid else () for n in df["name"]]
+        return df
+
+    def residuals_table(self):
+        """residuals.csv: per row and marker the error sizes, the measured point and the calibrated error vector."""
+        import pandas as pd
+
+        chain, res, fr = self.chain, self.solution, self.frames_solution
+        sets = [("train", self.train)] + ([("holdout", self.holdout)] if self.holdout is not None else [])
+        tabs = []
+        for name, rows in sets:
+            p0, r0 = errors(chain, fr.x, rows)
+            p1, r1 = errors(chain, res.x, rows)
+            K = len(p0) // len(rows)
+            if rows.kind == "pose":
+                meas = rows.y[:, None, :3]
+                est = chain.fk_many(rows.q, res.x)[:, None, :3, 3]
+            else:
+                meas = rows.y.reshape(len(rows), K, 3)
+                est = chain.points_many(rows.q, res.x)
+            d = (est - meas).reshape(-1, 3) * 1e3
+            m = meas.reshape(-1, 3) * 1e3
+            tabs.append(pd.DataFrame({"set": name, "row": np.repeat(rows.index, K),
+                                      "marker": np.tile(chain.markers, len(rows)) if K > 1 else chain.markers[0],
+                                      "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
+                                      "rot_deg_frames_only": np.degrees(r0) if K == 1 else np.nan,
+                                      "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.nan,
+                                      "x_mm": m[:, 0], "y_mm": m[:, 1], "z_mm": m[:, 2],
+                                      "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]}))
+        return pd.concat(tabs, ignore_index=True)
+
+    @property
+    def rows(self):
+        df = self.residuals_table()
+        w = self.solution.row_weights
+        weight = {} if w is None else dict(zip(self.train.index.tolist(), np.asarray(w, float).tolist()))
+        df["robust_weight"] = [weight.get(r, 1.0) if s == "train" else np.nan for s, r in zip(df["set"], df["row"])]
+        return df
+
+    # -- outputs -----------------------------------------------------------------------------------------------
+    def _title(self):
+        return (f"{os.path.basename(self.result['robot'])} ({self.result['model']} model, {self.result['measure']} "
+                f"data, {len(self.train)} training rows): per-row error, frames only vs calibrated")
+
+    def save(self, out_dir: str) -> str:
+        """Write result.json (last: its presence means success), parameters.csv, covariance.csv, residuals.csv,
+        residuals_cv.csv (with cross-validation) and the residual figure (PNG, PDF) to out_dir, atomically."""
+        import pandas as pd
+
+        from .style import save as save_figure
+
+        res = self.solution
+        os.makedirs(out_dir, exist_ok=True)
+        _atomic(os.path.join(out_dir, "parameters.csv"),
+                lambda t: pd.DataFrame(self.result["parameters"]).to_csv(t, index=False))
+        if res.covariance is not None:
+            names = [n for n, f in zip(res.names, res.free) if f]
+            _atomic(os.path.join(out_dir, "covariance.csv"),
+                    lambda t: pd.DataFrame(res.covariance, index=names, columns=names).to_csv(t))
+        df = self.residuals_table()
+        _atomic(os.path.join(out_dir, "residuals.csv"), lambda t: df.to_csv(t, index=False))
+        if self.cv_rows is not None:
+            _atomic(os.path.join(out_dir, "residuals_cv.csv"), lambda t: self.cv_rows.to_csv(t, index=False))
+        from .style import residual_plot
+
+        save_figure(residual_plot(df, self._title()), os.path.join(out_dir, "residuals"))
+
+        def dump(t):
+            with open(t, "w") as f:
+                json.dump(self.result, f, indent=1)
+
+        _atomic(os.path.join(out_dir, "result.json"), dump)
+        self.saved_to = out_dir
+        return out_dir
+
+    def export_urdf(self, path: str) -> dict:
+        """The calibrated URDF (any model structure; URDF robots), checked by loading it with pinocchio."""
+        from kinecal.models.urdf_export import export_results
+
+        return export_results(self.chain, self.solution.x, self.options.robot, path, None, log=lambda *a: None)
+
+    def export_dh(self, path: str) -> dict:
+        """The calibrated DH table (dh, mdh, xdh and plugged-in structures that describe DH rows)."""
+        from kinecal.models.urdf_export import export_results
+
+        return export_results(self.chain, self.solution.x, self.options.robot, None, path, log=lambda *a: None)
+
+    def report(self, path: str) -> str:
+        """A self-contained HTML report (the result is saved next to it first when it was not saved yet)."""
+        from .report import write_report
+
+        if self.saved_to is None:
+            self.save(os.path.join(os.path.dirname(os.path.abspath(path)), "calibration"))
+        return write_report(self.saved_to, path)
+
+    def plot(self):
+        """Matplotlib figures (returned, not saved): per-row errors before/after, and with cross-validation the
+        per-row held-out errors by fold."""
+        from .style import plt, residual_plot
+
+        figs = {"residuals": residual_plot(self.residuals_table(), self._title())}
+        if self.cv_rows is not None:
+            p = plt()
+            d = self.cv_rows
+            has_rot = d["rot_deg_calibrated"].notna().any()
+            fig, axes = p.subplots(1, 2 if has_rot else 1, figsize=(9 if has_rot else 5.5, 3.4), squeeze=False)
+            for ax, (q, unit) in zip(axes[0], [("pos", "mm"), ("rot", "deg")][: 2 if has_rot else 1]):
+                x = np.arange(len(d))
+                ax.plot(x, d[f"{q}_{unit}_frames_only"], "o", ms=3.5, color="#999999", label="frames only")
+                ax.scatter(x, d[f"{q}_{unit}_calibrated"], s=14, marker="s", c=d["fold"], cmap="tab10",
+                           label="calibrated (colour: fold)")
+                ax.set_xlabel("measurement row")
+                ax.set_ylabel(f"held-out {'position' if q == 'pos' else 'rotation'} error [{unit}]")
+                ax.set_ylim(bottom=0)
+                ax.legend()
+            fig.suptitle(f"{os.path.basename(self.result['robot'])}: per-row held-out error, "
+                         f"{self.options.cv}-fold cross-validation")
+            figs["cv_rows"] = fig
+        return figs
+
+    def summary_table(self):
+        """A small DataFrame: RMS errors [mm, deg] of each metric that was computed."""
+        import pandas as pd
+
+        rows = []
+        for label, key in (("nominal (held-out)", "nominal"), ("frames only (train)", "train_frames_only"),
+                           ("calibrated (train)", "train"), ("calibrated (held-out)", "holdout")):
+            if self.metrics.get(key):
+                rows.append({"metric": label, **self.metrics[key]})
+        if self.metrics.get("cv"):
+            rows += [{"metric": "cv frames only", **self.metrics["cv"]["frames_only"]},
+                     {"metric": "cv calibrated", **self.metrics["cv"]["calibrated"]}]
+        return pd.DataFrame(rows)
+
+    def __repr__(self):
+        m = self.metrics
+        best = (m.get("cv") or {}).get("calibrated") or m.get("holdout") or m.get("train")
+        return (f"Calibration({self.result['robot']!r}, model={self.result['model']}, {self.result['measure']} data, "
+                f"{len(self.train)} rows, rank {self.result['rank']}, pos {best['pos_rms_mm']:.4g} mm)")
+
+    def _repr_html_(self):
+        import html
+
+        r = self.result
+        head = (f"<p><b>kinecal calibration</b>: {html.escape(os.path.basename(r['robot']))}, {r['model']} model, "
+                f"{r['measure']} data, {r['n_poses_train']} training rows, rank {r['rank']} of "
+                f"{r['n_params_free']} free, loss {html.escape(r['loss'])}, prior {r['prior']['mode']}</p>")
+        return head + self.summary_table().to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep="-")
+
+
+def remove_stale_results(out_dir):
+    """A failed or different rerun must not leave a previous result behind."""
+    for stale in ("result.json", "covariance.csv", "residuals_cv.csv"):
+        if os.path.exists(os.path.join(out_dir, stale)):
+            os.remove(os.path.join(out_dir, stale))
 
 
 def print_table(s, log=print):

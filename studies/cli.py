@@ -31,50 +31,18 @@ STUDIES = {
 
 def _parser():
     p = argparse.ArgumentParser(prog="kinecal", description="Robot kinematic calibration on CasADi and Ipopt.")
+    p.add_argument("--version", action="version", version=f"kinecal {_version()}")
     sub = p.add_subparsers(dest="cmd")
     c = sub.add_parser("calibrate", help="calibrate a robot from simulated or measured data",
                        description="Calibrate a serial robot. With no arguments: UR5 (example-robot-data), 60 "
                                    "training + 30 held-out simulated 6D poses, true errors ~1 mm / 0.1 deg on every "
                                    "placement parameter, noise 0.02 mm / 0.002 deg, seed 0.")
-    c.add_argument("--robot", default="ur5", help="example-robot-data name, URDF file, DH table .csv, or a "
-                                                  "built-in arm (puma7, stanford) [ur5]")
-    c.add_argument("--base-frame", help="frame the chain starts at [robot default, usually universe]")
-    c.add_argument("--tool-frame", help="frame the measured marker is attached to [robot default]")
-    c.add_argument("--model", default="placement", help="model structure: placement|dh|mdh|xdh|poe or a plugin's")
-    c.add_argument("--measure", default="pose", help="pose | position | a list of components like x,y,z,rz")
-    c.add_argument("--data", help="measurement table (CSV or Parquet); without it, data are simulated")
-    c.add_argument("--markers", default="1", help="markers used together, e.g. 1,2,3 (position data) [1]")
-    c.add_argument("--poses", type=int, default=60, help="simulated training poses [60]")
-    c.add_argument("--holdout", type=int, default=30, help="simulated held-out poses [30]")
-    c.add_argument("--error-mm", type=float, default=1.0, help="sd of the simulated parameter errors, lengths [1]")
-    c.add_argument("--error-deg", type=float, default=0.1, help="... and angles [0.1]")
-    c.add_argument("--noise-mm", type=float, default=0.02, help="simulated measurement noise sd, position [0.02]")
-    c.add_argument("--noise-deg", type=float, default=0.002, help="... and rotation [0.002]")
-    c.add_argument("--seed", type=int, default=0, help="random seed [0]")
-    c.add_argument("--cv", type=int, default=0, help="K-fold cross-validation, row i in fold i mod K [off]")
-    c.add_argument("--free", help="parameters to estimate (names or globs, comma separated) [all]")
-    c.add_argument("--fix", help="parameters to hold at nominal, e.g. 'base.*,*.rz'")
-    c.add_argument("--prior", default="default", choices=["default", "auto", "none"],
-                   help="Gaussian prior on the model parameters: auto = width by nested CV (default for measured "
-                        "data), none = plain least squares (default for simulated data)")
-    c.add_argument("--prior-mm", type=float, help="prior sd on lengths [mm] (sets the width, no CV)")
-    c.add_argument("--prior-deg", type=float, help="prior sd on angles [deg]")
-    c.add_argument("--compliance", default="", help="joints that bend under gravity: adds <joint>.k [rad/(N m)], "
-                                                    "with gravity torques from the URDF inertias (e.g. "
-                                                    "shoulder_lift_joint,elbow_joint)")
-    c.add_argument("--loss", default="default", help="l2 | huber[:C] | cauchy[:C] | trim:K - robust losses, C in noise "
-                                                     "sd, K rows (or a fraction) trimmed; the outliers are reported "
-                                                     "[cauchy for measured data, l2 for simulated]")
-    c.add_argument("--verbose", action="store_true", help="show Ipopt's own log")
-    c.add_argument("--backend", default="ipopt", choices=["ipopt", "scipy", "gn"], help="solver back end [ipopt]")
-    c.add_argument("--plugin", action="append", default=[], help="Python file registering models/problems")
-    c.add_argument("--mechanism", help="closed-loop mechanism (TOML, see kinecal.models.closed): calibrate it "
-                                       "from --data with the loop enforced by --enforce")
-    c.add_argument("--enforce", default="lagrange", help="closed loops: lagrange | penalty:WEIGHT | eliminate")
-    from kinecal.models.urdf_export import add_export_arguments
+    c.add_argument("--config", metavar="FILE.toml",
+                   help="read the options from a TOML file (top-level keys or a [calibrate] table, named as the "
+                        "flags with - or _; relative file paths from the file's folder); flags given override it")
+    from .calibration import add_option_arguments
 
-    add_export_arguments(c)
-    c.add_argument("--out", default=None, help="output directory [kinecal-out/calibrate]")
+    add_option_arguments(c)
     i = sub.add_parser("identify", help="identifiability table of one chain: rank, N = 4R + 2P + 6, redundant "
                                         "parameters and what absorbs them")
     i.add_argument("--robot", default="ur5")
@@ -142,41 +110,15 @@ def main(argv=None) -> int:
         p.print_help()
         return 0
     try:
-        if args.cmd == "calibrate" and args.mechanism:
-            from types import SimpleNamespace
-
-            from .five_bar import run as closed_run
-
-            if not args.data:
-                raise _UsageError("--mechanism needs --data (the measured joints and tip of every row)")
-            return closed_run(SimpleNamespace(mechanism=args.mechanism, data=args.data, enforce=args.enforce,
-                                              free=args.free, fix=args.fix,
-                                              out=args.out or os.path.join("kinecal-out", "calibrate_closed")))
         if args.cmd in ("compensate", "design", "report"):
             import importlib
 
             mod = {"compensate": "compensation_maps", "design": "pose_design", "report": "report"}[args.cmd]
             return importlib.import_module(f"kinecal.studies.{mod}").run(args)
         if args.cmd == "calibrate":
-            from .calibrate import CalibrateConfig, SolveFailed, run
-
-            cfg = CalibrateConfig(
-                robot=args.robot, base_frame=args.base_frame, tool_frame=args.tool_frame, model=args.model,
-                measure=args.measure, data=args.data, markers=_markers(args.markers), poses=args.poses,
-                holdout=0 if args.data else args.holdout, error_mm=args.error_mm, error_deg=args.error_deg,
-                noise_mm=args.noise_mm, noise_deg=args.noise_deg, seed=args.seed, cv=args.cv, free=args.free,
-                fix=args.fix, prior=args.prior, prior_mm=args.prior_mm, prior_deg=args.prior_deg,
-                backend=args.backend, out=args.out or os.path.join("kinecal-out", "calibrate"),
-                plugin=tuple(args.plugin), export_urdf=args.export_urdf, export_dh=args.export_dh, loss=args.loss, verbose=args.verbose, compliance=tuple(j for j in args.compliance.split(",") if j))
-            try:
-                run(cfg)
-            except SolveFailed as e:
-                print(f"kinecal: error: {e}", file=sys.stderr)
-                return 3
-            print(f"results in {cfg.out}/ (result.json, parameters.csv, residuals.csv, residuals.png)")
-            return 0
+            return _calibrate_command(args, sys.argv[1:] if argv is None else list(argv))
         if args.cmd == "identify":
-            from .calibrate import load_plugin
+            from .plugins import load_plugin
             from .model_study import identify_report
 
             for f in args.plugin:
@@ -192,7 +134,7 @@ def main(argv=None) -> int:
             print(f"{args.input} -> {args.output}: {len(df)} rows, {df.shape[1]} columns (metres, radians)")
             return 0
         if args.cmd == "problems":
-            from .calibrate import load_plugin
+            from .plugins import load_plugin
 
             for f in args.plugin:
                 load_plugin(f)
@@ -242,6 +184,50 @@ class _UsageError(ValueError):
     pass
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("kinecal")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _calibrate_command(args, argv) -> int:
+    """kinecal calibrate: options from --config and the flags, the Calibration object, its files."""
+    import os
+
+    from .calibration import DEFAULT_OUT, SolveFailed, calibrate, options_from_args, print_table, remove_stale_results
+
+    opts = options_from_args(args, args.config)
+    out = opts.out or (os.path.join("kinecal-out", "calibrate_closed") if opts.mechanism else DEFAULT_OUT)
+    if opts.mechanism:
+        from .closed_calibration import calibrate_closed
+
+        if not opts.data:
+            raise _UsageError("--mechanism needs --data (the measured joints and tip of every row)")
+        try:
+            cal = calibrate_closed(mechanism=opts.mechanism, data=opts.data, enforce=opts.enforce, free=opts.free,
+                                   fix=opts.fix, log=print, command=["kinecal", *argv], config=args.config)
+        except SolveFailed as e:  # a closed chain's failure too
+            e.calibration.save(out)  # summary.json + parameters.csv of the attempt, as before; no result.json
+            print(f"kinecal: error: {e}", file=sys.stderr)
+            return 3
+        cal.save(out)
+        return 0
+    remove_stale_results(out)
+    try:
+        cal = calibrate(opts, log=print, command=["kinecal", *argv], config=args.config)
+    except SolveFailed as e:
+        print(f"kinecal: error: {e}", file=sys.stderr)
+        return 3
+    cal.save(out)
+    print_table(cal.result)
+    print(f"results in {out}/ (result.json, parameters.csv, residuals.csv, residuals.png"
+          + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")
+    return 0
+
+
 def _solve_command(args) -> int:
     """kinecal solve NAME: build (from --data) or take the example of a registered problem, solve, print."""
     import json
@@ -252,7 +238,7 @@ def _solve_command(args) -> int:
     from kinecal.problems import build, example, get_problem, read_table
     from kinecal.solvers import solve
 
-    from .calibrate import load_plugin
+    from .plugins import load_plugin
 
     for f in args.plugin:
         load_plugin(f)
@@ -293,16 +279,6 @@ def _solve_command(args) -> int:
               file=sys.stderr)
         return 3
     return 0
-
-
-def _markers(s):
-    try:
-        m = tuple(int(v) for v in str(s).split(",") if v.strip())
-    except ValueError:
-        raise _UsageError(f"--markers must be a comma list of marker numbers, got '{s}'") from None
-    if not m or min(m) < 1:
-        raise _UsageError(f"--markers must be positive marker numbers, got '{s}'")
-    return m
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ import pandas as pd
 from kinecal.models.closed import FrameDef, JointDef, LoopClosureError, LoopDef, MeasurementDef, Mechanism
 from kinecal.models.params import Param
 from kinecal.problems.closed_loop import (ClosedLoopOptions, ClosureReductionWarning, Eliminate, Lagrange, Penalty,
-                                          branch_seeds, branch_signs, closed_loop, parse_enforce)
+                                          branch_seeds, branch_signs, closed_loop)
 from kinecal.solvers import solve
 
 PI = np.pi
@@ -206,28 +206,19 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
-    """Calibrate; prints the parameter table, writes OUT/summary.json and OUT/parameters.csv. 0 on success,
-    3 when the solve failed (the mechanism and data errors are raised as MechanismError / DataError)."""
-    mech = Mechanism.from_toml(args.mechanism)
-    df = pd.read_csv(args.data)
-    for j in mech.measured_names:
-        if j not in df.columns and f"{j}_deg" in df.columns:
-            df[j] = df[f"{j}_deg"] * D2R
-    problem = closed_loop(mech, df, ClosedLoopOptions(enforce=parse_enforce(args.enforce), free=args.free,
-                                                      fix=args.fix))
-    s = problem.answer(solve(problem)).to_dict()
-    os.makedirs(args.out, exist_ok=True)
-    pd.DataFrame({"name": mech.params.names, "unit": mech.params.units, "initial": mech.params.nominal,
-                  "estimate": [s["theta"][n] for n in mech.params.names]}).to_csv(
-        os.path.join(args.out, "parameters.csv"), index=False)
-    with open(os.path.join(args.out, "summary.json"), "w") as fh:
-        json.dump({k: v for k, v in s.items() if k != "passive"}, fh, indent=2, default=float)
-    print(f"{mech.name}: {s['enforce']} {s['status']} in {s['iterations']} iterations, rms residual "
-          f"{s['rms_residual']:.3g} m, closure violation {s['closure_violation']:.2g}, rows on another branch: "
-          f"{s['rows_on_other_branch']}")
-    for n in mech.params.names:
-        print(f"  {n:16s} {s['theta'][n]: .6f}")
-    return 0 if s["success"] else 3
+    """Calibrate (kinecal.studies.closed_calibration.calibrate_closed); prints the parameter table, writes
+    OUT/summary.json and OUT/parameters.csv, and OUT/result.json after a successful solve. 0 on success, 3 when
+    the solve failed (the mechanism and data errors are raised as MechanismError / DataError)."""
+    from .closed_calibration import ClosedSolveFailed, calibrate_closed
+
+    try:
+        cal = calibrate_closed(mechanism=args.mechanism, data=args.data, enforce=args.enforce, free=args.free,
+                               fix=args.fix, log=print)
+    except ClosedSolveFailed as e:  # the attempt is still written (summary.json, parameters.csv), no result.json
+        e.calibration.save(args.out)
+        return 3
+    cal.save(args.out)
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """`kinecal report DIR`: one self-contained HTML page from a result directory of `kinecal calibrate --out DIR`.
 
-Input files: result.json (metrics, parameters with std and truth, identifiability, prior, noise estimate, CV folds),
+Input files: result.json (metrics, parameters with std and truth, identifiability, prior, noise estimate, CV folds,
+robust row weights, the number of training observations, provenance; read as fields, never from warning text),
 residuals.csv (per measurement row and marker: position error [mm] and rotation angle [deg], frames-only fit and
 calibrated model, training and held-out sets) and, when present, residuals.png (the per-row figure of calibrate).
 Optional inputs, used when present and reported as missing otherwise (nothing is made up in their place):
@@ -10,9 +11,11 @@ Optional inputs, used when present and reported as missing otherwise (nothing is
                         prediction minus measurement) -> 3D plot of the residual vectors over the workspace.
 
 Predicted accuracy (linearised least squares, measurement noise sd sigma per component, r identifiable
-parameters, m scalar observations in the training set, a new pose drawn like the training poses):
-  E|e_pos|^2 = 3 sigma_pos^2 (1 + r/m)     -> predicted held-out position RMS [mm],
-  E theta^2  = sum_axes sigma_rot,k^2 (1 + r/m) -> predicted held-out rotation RMS [deg];
+parameters, m scalar observations in the training set (result.json "n_observations"), a new pose drawn like the
+training poses; the errors are norms over the measured components, n_pos of x, y, z per point, the measured
+rotation axes k):
+  E|e_pos|^2 = n_pos sigma_pos^2 (1 + r/m)          -> predicted held-out position RMS [mm],
+  E theta^2  = sum_measured k sigma_rot,k^2 (1 + r/m) -> predicted held-out rotation RMS [deg];
 the training residuals shrink by (1 - r/m) instead. The term r/m is the mean parameter-uncertainty contribution
 (trace of the hat matrix over m); with a prior (MAP) the effective count is below r, so this is an upper bound.
 Achieved accuracy is what the held-out rows and the cross-validation folds measured.
@@ -23,7 +26,6 @@ from __future__ import annotations
 
 import base64
 import html
-import io
 import json
 import math
 import os
@@ -119,40 +121,49 @@ def error_statistics(res):
     return out
 
 
-def observations_per_row(result, res):
-    """Scalar observations one training row contributes: 6 for a pose, 3 per marker for positions, the mask
-    count for partial measures (e.g. 'position:xy'), when it can be read from the measure string."""
-    measure = str(result.get("measure", "pose"))
+def measured_components(result, res):
+    """What one training row measures, from the measure option ('pose', 'position' or a component list such as
+    'x,y,z,rz'): {'n_pos': position components per point, 'rot_axes': indices (0 x, 1 y, 2 z) of the measured
+    rotation axes, 'per_row': scalar observations per row}; None when the option cannot be read."""
+    from kinecal.problems.measurements import DataError, parse_measure
+
     markers = max(1, int(res.loc[res["set"] == "train", "marker"].nunique()))
-    if measure == "pose":
-        return 6
-    if measure == "position":
-        return 3 * markers
-    if ":" in measure:  # partial: the components after the colon
-        comps = measure.split(":", 1)[1]
-        return max(1, len([c for c in comps if c.isalpha()])) * markers
-    return None
+    try:
+        kind, mask = parse_measure(str(result.get("measure", "pose")), tuple(range(markers)))
+    except DataError:
+        return None
+    mask = np.asarray(mask, bool)
+    return {"n_pos": int(np.count_nonzero(mask[:3])),
+            "rot_axes": tuple(int(k) for k in np.flatnonzero(mask[3:6])) if kind == "pose" else (),
+            "per_row": int(np.count_nonzero(mask))}
 
 
 def predicted_accuracy(result, res):
-    """Predicted train / held-out RMS from the noise estimate and the rank (see the module docstring);
-    None entries where result.json lacks what the prediction needs."""
+    """Predicted train / held-out RMS from the noise estimate, the rank and m (see the module docstring); None
+    entries where result.json lacks what the prediction needs ('missing' names it). m is result.json's
+    "n_observations"; a result without it (older kinecal) gives rows x observations per row of the measure."""
     noise = result.get("noise_estimate") or {}
-    rank = result.get("rank")
-    n_train = result.get("n_poses_train")
-    per_row = observations_per_row(result, res)
+    ident = result.get("identifiability") or {}
+    rank = ident.get("rank", result.get("rank"))
+    comps = measured_components(result, res)
+    m = result.get("n_observations")
+    if m is None and comps and result.get("n_poses_train"):
+        m = int(result["n_poses_train"]) * comps["per_row"]
     out = {"pos_floor_mm": None, "pos_train_mm": None, "pos_new_mm": None,
-           "rot_floor_deg": None, "rot_train_deg": None, "rot_new_deg": None, "r": rank, "m": None}
-    if not rank or not n_train or not per_row:
+           "rot_floor_deg": None, "rot_train_deg": None, "rot_new_deg": None, "r": rank, "m": m,
+           "n_pos": comps and comps["n_pos"], "rot_axes": comps and comps["rot_axes"]}
+    out["missing"] = [what for what, v in (("the rank", rank), ("the number of observations", m),
+                                           ("the position noise estimate", noise.get("pos_mm")),
+                                           ("the measured components", comps)) if v is None]
+    if not rank or not m or not comps:
         return out
-    m = int(n_train) * per_row
-    out["m"] = m
     shrink, grow = math.sqrt(max(1 - rank / m, 0.0)), math.sqrt(1 + rank / m)
-    if noise.get("pos_mm") is not None:
-        floor = math.sqrt(3) * float(noise["pos_mm"])
+    if noise.get("pos_mm") is not None and comps["n_pos"]:
+        floor = math.sqrt(comps["n_pos"]) * float(noise["pos_mm"])
         out.update(pos_floor_mm=floor, pos_train_mm=floor * shrink, pos_new_mm=floor * grow)
-    if noise.get("rot_deg_per_axis"):
-        floor = math.sqrt(float(np.sum(np.square(noise["rot_deg_per_axis"]))))
+    if noise.get("rot_deg_per_axis") and comps["rot_axes"]:
+        sig = np.asarray(noise["rot_deg_per_axis"], float)[list(comps["rot_axes"])]
+        floor = math.sqrt(float(np.sum(np.square(sig))))
         out.update(rot_floor_deg=floor, rot_train_deg=floor * shrink, rot_new_deg=floor * grow)
     return out
 
@@ -172,16 +183,25 @@ def correlations(cov, flag=CORRELATION_FLAG):
     return pd.DataFrame(R, index=names, columns=names), pairs
 
 
-def partners_of_unidentifiable(warnings):
-    """{parameter: [unidentifiable parameters it moves with]} parsed from calibrate's warnings, which list each
-    unidentifiable parameter as 'name (with a, b, c)'."""
-    import re
+def unidentifiable_records(result):
+    """[{name, reason, confounded_with, handled}] of result.json's "identifiability" (reason 'unobserved' or
+    'confounded', handled 'fixed' or 'prior'). An older result without it: its name lists, reason unknown (None)
+    and nothing on what absorbs each."""
+    ident = result.get("identifiability")
+    if isinstance(ident, dict) and isinstance(ident.get("unidentifiable"), list):
+        return [{"name": u["name"], "reason": u.get("reason"), "confounded_with": list(u.get("confounded_with") or []),
+                 "handled": u.get("handled")} for u in ident["unidentifiable"]]
+    fixed = set(result.get("fixed_by_diagnostic") or [])
+    return [{"name": n, "reason": None, "confounded_with": [], "handled": "fixed" if n in fixed else "prior"}
+            for n in result.get("unidentifiable") or []]
 
+
+def partners_of_unidentifiable(records):
+    """{parameter: [unidentifiable parameters it absorbs]}: the inverse of each record's confounded_with."""
     out = {}
-    for w in warnings:
-        for name, group in re.findall(r"([\w.]+) \(with ([^)]*)\)", w):
-            for partner in (g.strip() for g in group.split(",")):
-                out.setdefault(partner, []).append(name)
+    for u in records:
+        for partner in u["confounded_with"]:
+            out.setdefault(partner, []).append(u["name"])
     return out
 
 
@@ -192,13 +212,9 @@ def display_scale(unit):
 
 # ------------------------------------------------------------------------------------------------ figures
 def _png(fig):
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=100)
-    import matplotlib.pyplot as p
+    from kinecal.studies.style import png_base64
 
-    p.close(fig)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
+    return png_base64(fig)
 
 
 def histogram_figure(res, title):
@@ -391,10 +407,15 @@ def render_html(result_dir, result, res, cov):
         f"{'simulated data (truth known)' if simulated else 'measured data'}; prior: {_e(prior_txt)}; "
         f"noise estimate: {_e(noise_txt)}; solver status {_e(s.get('status', '?'))} after "
         f"{_e(s.get('iterations', '?'))} iterations, total {_f(s.get('total_s'), 3)} s.</p>")
-    if s.get("loss") not in (None, "l2"):
+    robust = s.get("robust") if isinstance(s.get("robust"), dict) else {}
+    loss = robust.get("loss", s.get("loss"))
+    if loss not in (None, "l2"):
         outliers = s.get("outliers") or []
-        parts.append(f"<p>Robust loss <code>{_e(s['loss'])}</code>: {len(outliers)} training row(s) down-weighted "
-                     "below 0.5.</p>")
+        weights = [w.get("weight") for w in robust.get("row_weights") or [] if w.get("weight") is not None]
+        spread = (f" (row weights of all {len(weights)} training rows: lowest {_f(min(weights), 3)}, "
+                  f"{sum(w < 1 for w in weights)} below 1)" if weights else "")
+        parts.append(f"<p>Robust loss <code>{_e(loss)}</code>: {len(outliers)} training row(s) down-weighted "
+                     f"below 0.5{spread}.</p>")
         if outliers:
             parts.append(_table(["row", "weight"], [[o.get("row"), _f(o.get("weight"), 3)] for o in outliers],
                                 "outlier-table", left=0))
@@ -439,8 +460,11 @@ def render_html(result_dir, result, res, cov):
                         "error-stats", left=3))
     folds = s.get("cv_folds") or []
     if folds:
+        # the prior of each fold: prior.per_fold (an older result: the fold's own record)
+        fold_prior = {p.get("fold"): p for p in prior.get("per_fold") or []}
         frows = [[f["fold"] + 1, len(f.get("rows", [])),
-                  _f((f.get("prior") or {}).get("sd_mm"), 3), _f(f["frames_only"]["pos_rms_mm"]),
+                  _f(fold_prior.get(f["fold"], f.get("prior") or {}).get("sd_mm"), 3),
+                  _f(f["frames_only"]["pos_rms_mm"]),
                   _f(f["calibrated"]["pos_rms_mm"])]
                  + ([_f(f["frames_only"].get("rot_rms_deg")), _f(f["calibrated"].get("rot_rms_deg"))] if pose else [])
                  + ["yes" if f.get("success") else "NO"] for f in folds]
@@ -453,7 +477,8 @@ def render_html(result_dir, result, res, cov):
     parts.append('<h2 id="accuracy">Predicted vs achieved accuracy</h2>')
     pred = predicted_accuracy(s, res)
     if pred["m"] is None or pred["pos_floor_mm"] is None:
-        parts.append('<p class="note">No prediction: result.json lacks the noise estimate or the rank.</p>')
+        parts.append('<p class="note" id="no-prediction">No prediction: result.json lacks '
+                     + _e(", ".join(pred["missing"]) or "a measured position component") + ".</p>")
     else:
         arows = [["position RMS [mm]", _f(pred["pos_floor_mm"]), _f(pred["pos_train_mm"]),
                   _f(_metric(m, "train") and m["train"]["pos_rms_mm"]), _f(pred["pos_new_mm"]),
@@ -469,11 +494,15 @@ def render_html(result_dir, result, res, cov):
                             "accuracy-table"))
         basis = ("the simulation's given noise" if simulated else
                  "the noise estimated from the frames-only residuals (model errors included)")
-        parts.append(f"<p>Predicted from {_e(basis)}, rank r = {pred['r']} and m = {pred['m']} scalar training "
-                     f"observations: noise floor sqrt(3)&middot;&sigma;<sub>pos</sub> (rotation: "
-                     f"sqrt(&Sigma;&sigma;<sub>k</sub><sup>2</sup>)), training &times; sqrt(1 &minus; r/m), new "
-                     f"poses &times; sqrt(1 + r/m) (linearised least squares; an upper bound on the "
-                     f"parameter-uncertainty term when a prior is used).</p>")
+        axes = "".join("xyz"[k] for k in pred["rot_axes"] or ())
+        parts.append(f"<p id=\"accuracy-basis\">Predicted from {_e(basis)}, rank r = {pred['r']} and m = {pred['m']} "
+                     f"scalar training observations: noise floor sqrt({pred['n_pos']})&middot;&sigma;<sub>pos</sub> "
+                     f"({pred['n_pos']} measured position components"
+                     + (f"; rotation: sqrt(&Sigma;&sigma;<sub>k</sub><sup>2</sup>) over the measured axes {_e(axes)}"
+                        if pose and pred["rot_floor_deg"] is not None else "") + "), "
+                     "training &times; sqrt(1 &minus; r/m), new "
+                     "poses &times; sqrt(1 + r/m) (linearised least squares; an upper bound on the "
+                     "parameter-uncertainty term when a prior is used).</p>")
         achieved = _metric(m.get("holdout"), "pos_rms_mm") or _metric((m.get("cv") or {}).get("calibrated"),
                                                                       "pos_rms_mm")
         if achieved is not None:
@@ -495,14 +524,23 @@ def render_html(result_dir, result, res, cov):
 
     # ---- identifiability
     parts.append('<h2 id="identifiability">Identifiability</h2>')
-    unid = list(s.get("unidentifiable") or [])
-    fixed = list(s.get("fixed_by_diagnostic") or [])
+    ident = s.get("identifiability") if isinstance(s.get("identifiability"), dict) else {}
+    records = unidentifiable_records(s)
+    unid = [u["name"] for u in records]
+    fixed = [u["name"] for u in records if u["handled"] == "fixed"]
     parts.append(_table(["parameters", "free", "rank", "unidentifiable", "fixed by the diagnostic", "prior"],
-                        [[s.get("n_params", len(s["parameters"])), s.get("n_params_free", "-"), s.get("rank", "-"),
-                          len(unid), len(fixed), prior.get("mode", "-")]], "ident-table", left=0))
+                        [[s.get("n_params", len(s["parameters"])), ident.get("n_free", s.get("n_params_free", "-")),
+                          ident.get("rank", s.get("rank", "-")), len(unid), len(fixed), prior.get("mode", "-")]],
+                        "ident-table", left=0))
+
+    def why(u):
+        if u["reason"] == "unobserved":
+            return " (not seen by the data)"
+        return f" (with {', '.join(u['confounded_with'])})" if u["confounded_with"] else ""
+
     if unid:
-        parts.append(f"<p>Not identifiable from these data ({len(unid)}): " + ", ".join(
-            f"<code>{_e(n)}</code>" for n in unid) + ".</p>")
+        parts.append(f"<p id=\"unidentifiable\">Not identifiable from these data ({len(unid)}): " + ", ".join(
+            f"<code>{_e(u['name'])}</code>{_e(why(u))}" for u in records) + ".</p>")
     else:
         parts.append('<p class="ok">Every free parameter is identifiable from these data.</p>')
     warnings = list(s.get("warnings") or [])
@@ -526,13 +564,14 @@ def render_html(result_dir, result, res, cov):
     has_truth = simulated
     prow, pcls = [], []
     fixed_set, unid_set = set(fixed), set(unid)
-    partners = partners_of_unidentifiable(warnings)
+    unobserved = {u["name"] for u in records if u["reason"] == "unobserved"}
+    partners = partners_of_unidentifiable(records)
     for q in s["parameters"]:
         f, du = display_scale(q.get("unit", ""))
         std = q.get("std")
         status = []
         if q["name"] in fixed_set:
-            status.append("fixed (unidentifiable)")
+            status.append("fixed (not seen by the data)" if q["name"] in unobserved else "fixed (unidentifiable)")
         elif q["name"] in unid_set:
             status.append("prior only")
         if q["name"] in partners:
@@ -555,7 +594,7 @@ def render_html(result_dir, result, res, cov):
     parts.append("<p>Lengths in mm, angles in deg (stored in m and rad). std: the standard error of the estimate "
                  "from the fit's covariance ('-' where the parameter was fixed; equal to the prior sd where the data "
                  "do not determine it). 'absorbs X': X is not identifiable and moves together with this parameter "
-                 "(from the warnings), so this estimate carries X's error too"
+                 "(result.json's identifiability record), so this estimate carries X's error too"
                  + ("; that is why estimate - truth can be many std for such parameters while the predicted poses "
                     "are right (see the held-out errors)" if has_truth else "") + ".</p>")
     if cov is None:
@@ -594,8 +633,39 @@ def render_html(result_dir, result, res, cov):
         with open(png, "rb") as f:
             parts.append(_figure(base64.b64encode(f.read()).decode("ascii"),
                                  "Per-row errors as written by kinecal calibrate (residuals.png)", "fig-rows"))
+    parts += provenance_html(s)
     parts.append("</main></body></html>\n")
     return "".join(parts)
+
+
+def provenance_html(result):
+    """The provenance section: kinecal version, command line or config file, date, data and robot files with
+    their sha256 (result.json "provenance"); a note when the result has none (written by an older kinecal)."""
+    import shlex
+
+    parts = ['<h2 id="provenance">Provenance</h2>']
+    prov = result.get("provenance")
+    if not isinstance(prov, dict):
+        return parts + ['<p class="note" id="no-provenance">No provenance: this result.json was written by a kinecal '
+                        "older than 0.2.0 (no version, command, date or file checksums recorded).</p>"]
+
+    def file_cell(rec, builtin=None):
+        if isinstance(rec, dict) and rec.get("path"):
+            return f"{rec['path']} (sha256 {rec.get('sha256') or '-'})"
+        return builtin or "-"
+
+    command = prov.get("command")
+    config = prov.get("config")
+    options = prov.get("options") or {}
+    rows = [["kinecal version", prov.get("kinecal_version") or result.get("kinecal_version") or "-"],
+            ["command", shlex.join(str(a) for a in command) if command else "-"],
+            ["config file", file_cell(config)],
+            ["date (UTC)", prov.get("date") or "-"],
+            ["data", file_cell((prov.get("files") or {}).get("data"),
+                               "simulated (no data file)" if not options.get("data") else None)],
+            ["robot", file_cell((prov.get("files") or {}).get("robot"),
+                                f"'{options['robot']}' (a named robot, no file)" if options.get("robot") else None)]]
+    return parts + [_table(["", "value"], rows, "provenance-table", left=2)]
 
 
 def write_report(result_dir, out_html=None):

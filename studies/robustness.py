@@ -57,21 +57,18 @@ def simulate_case(chain, free, truth, Q, Qtest, frac, rng):
 
 
 def real_tiago(log=print):
-    """Rows flagged in the TIAGo file by each robust loss (all 34 rows, default pipeline otherwise)."""
-    from .calibrate import CalibrateConfig, Calibrator, load_data
-    from kinecal.models import load_robot
+    """Rows flagged in the TIAGo file by each robust loss (all 34 rows, prior sd 3 mm / 3 mrad, no CV), through
+    the calibrate job (kinecal.studies.calibrate)."""
+    from .calibration import calibrate
 
     here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "real", "tiago")
     out = {}
     for loss in LOSSES[1:]:
-        cfg = CalibrateConfig(robot=os.path.join(here, "tiago_48_schunk.urdf"), base_frame="universe",
-                              tool_frame="wrist_ft_tool_link", measure="position",
-                              data=os.path.join(here, "tiago_qualisys_34.csv"), loss=loss, holdout=0)
-        chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model)
-        rows, _, _ = load_data(cfg, chain, log=lambda *a: None)
-        cal = Calibrator(chain, rows.kind, cfg, log=lambda *a: None)
-        _, res, _ = cal.fit(rows, 3.0)
-        w = cal.row_weights
+        cal = calibrate(robot=os.path.join(here, "tiago_48_schunk.urdf"), base_frame="universe",
+                        tool_frame="wrist_ft_tool_link", measure="position",
+                        data=os.path.join(here, "tiago_qualisys_34.csv"), loss=loss, prior_mm=3.0,
+                        prior_deg=float(np.degrees(3e-3)))
+        w, rows = cal.solution.row_weights, cal.train
         out[loss] = {"flagged_rows": [{"row": int(rows.index[i]), "weight": round(float(w[i]), 3)}
                                       for i in np.argsort(w) if w[i] < 0.5]}
         log(f"  TIAGo, {loss}: flagged " + (", ".join(f"{f['row']} ({f['weight']})" for f in out[loss]["flagged_rows"])

@@ -27,7 +27,12 @@ def save(fig, stem):
 
 
 def residual_figure(df, stem, title):
-    """Per-row position (and rotation) errors, frames only vs calibrated, training and held-out rows."""
+    """residual_plot written to stem.png and stem.pdf."""
+    return save(residual_plot(df, title), stem)
+
+
+def residual_plot(df, title):
+    """Per-row position (and rotation) errors, frames only vs calibrated, training and held-out rows (a figure)."""
     p = plt()
     has_rot = df["rot_deg_calibrated"].notna().any()
     fig, axes = p.subplots(1, 2 if has_rot else 1, figsize=(9 if has_rot else 5.5, 3.4), squeeze=False)
@@ -43,4 +48,18 @@ def residual_figure(df, stem, title):
         ax.set_ylabel(f"{'position' if q == 'pos' else 'rotation'} error [{unit}]")
         ax.legend()
     fig.suptitle(title)
-    return save(fig, stem)
+    return fig
+
+
+def png_base64(fig, dpi: int = 100) -> str:
+    """The figure as base64 PNG text (for self-contained HTML pages); the figure is closed."""
+    import base64
+    import io
+
+    import matplotlib.pyplot as p
+
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=dpi)
+    p.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")

@@ -60,7 +60,7 @@ def test_the_import_check_sees_imports_inside_functions(tmp_path):
 
 
 def _load_plugins():
-    from kinecal.studies.calibrate import load_plugin
+    from kinecal.studies.plugins import load_plugin
 
     load_plugin(os.path.join(HERE, "plugin_ballbar.py"))
 

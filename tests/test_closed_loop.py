@@ -265,3 +265,10 @@ def test_cli_run_calibrates_a_mechanism_file(mech, tmp_path, capsys):
     est = pd.read_csv(out / "parameters.csv").set_index("name").estimate
     assert max(abs(est[n] - ref.theta[n]) for n in free) < 1e-9
     assert "lagrange Solve_Succeeded" in capsys.readouterr().out
+    # issue 14: run is a wrapper over calibrate_closed; result.json (written last) adds version and provenance
+    result = json.loads((out / "result.json").read_text())
+    assert {k: result[k] for k in summary} == summary
+    assert result["kinecal_version"] == result["provenance"]["kinecal_version"]
+    assert result["provenance"]["files"]["robot"]["path"] == str(path)
+    assert result["provenance"]["files"]["data"]["path"] == str(tmp_path / "rows.csv")
+    assert sorted(p.name for p in out.iterdir()) == ["parameters.csv", "result.json", "summary.json"]

@@ -1,8 +1,11 @@
 """`kinecal report DIR`: the HTML page of a calibration result, checked against the result it reports and rendered
 by a real headless browser (Debian's chromium; installed with apt-get when missing, skipped only if that fails)."""
 import base64
+import hashlib
 import json
+import math
 import os
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -31,6 +34,31 @@ def result_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def report_path(result_dir):
     return report.write_report(str(result_dir))
+
+
+@pytest.fixture(scope="module")
+def partial_dir(tmp_path_factory):
+    """The simulated UR5 measured partially: position and the rotation about the measured z axis only."""
+    out = tmp_path_factory.mktemp("partial")
+    assert main(["calibrate", "--measure", "x,y,z,rz", "--out", str(out)]) == 0
+    return out
+
+
+def edited_copy(src, dst, edit):
+    """A copy of the result directory `src` whose result.json is changed in place by edit(result)."""
+    shutil.copytree(src, dst)
+    for name in ("report.html",):
+        if (dst / name).exists():
+            os.remove(dst / name)
+    r = json.load(open(dst / "result.json"))
+    edit(r)
+    (dst / "result.json").write_text(json.dumps(r))
+    return dst
+
+
+def status_of(dom):
+    """{parameter: status cell} of the parameter table."""
+    return {row[0]: row[-1] for row in dom.tables["param-table"][1:]}
 
 
 @pytest.fixture(scope="module")
@@ -165,7 +193,7 @@ def test_predicted_accuracy_matches_held_out_on_simulated_data(result_dir):
     """Simulated data with the true noise and a correct model: the held-out RMS is what the noise predicts."""
     r, res, _ = report.load_result_dir(str(result_dir))
     pred = report.predicted_accuracy(r, res)
-    assert pred["m"] == 6 * r["n_poses_train"] and pred["r"] == r["rank"]
+    assert pred["m"] == 6 * r["n_poses_train"] == r["n_observations"] and pred["r"] == r["identifiability"]["rank"]
     assert 0.7 < r["metrics"]["holdout"]["pos_rms_mm"] / pred["pos_new_mm"] < 1.4
     assert 0.7 < r["metrics"]["holdout"]["rot_rms_deg"] / pred["rot_new_deg"] < 1.4
     assert pred["pos_train_mm"] < pred["pos_floor_mm"] < pred["pos_new_mm"]
@@ -192,10 +220,10 @@ def test_residual_vectors_give_the_3d_plot(result_dir, tmp_path):
     """Residual vectors recomputed from the chain (same simulation, estimates from result.json); their norms
     must equal residuals.csv's errors, and with them in residuals.csv the page has the 3D figure."""
     from kinecal.models import load_robot
-    from kinecal.studies.calibrate import CalibrateConfig, load_data
+    from kinecal.studies.calibration import CalibrateOptions, load_data
 
     r = json.load(open(result_dir / "result.json"))
-    cfg = CalibrateConfig(poses=20, holdout=10)
+    cfg = CalibrateOptions(poses=20, holdout=10)
     chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
     train, hold, _ = load_data(cfg, chain, log=lambda *a: None)
     x = np.array([p["estimate"] for p in r["parameters"]])
@@ -213,6 +241,145 @@ def test_residual_vectors_give_the_3d_plot(result_dir, tmp_path):
     res.to_csv(d / "residuals.csv", index=False)
     dom = parse(open(report.write_report(str(d), str(tmp_path / "r.html"))).read())
     assert "fig-3d" in dom.ids and "no-3d" not in dom.ids
+
+
+# ------------------------------------------------------------------------------------------------ partial data
+def test_partial_measure_calibrates_to_the_noise_and_fixes_the_unseen_tool_rotations(partial_dir):
+    """x, y, z and rz only: the tool frame's rotations about x and y change nothing measured (noise-free data are
+    fitted exactly along them), so they are fixed and named; the rest calibrates down to the noise."""
+    r = json.load(open(partial_dir / "result.json"))
+    assert r["success"] and r["n_observations"] == 4 * r["n_poses_train"]
+    ident = {u["name"]: u for u in r["identifiability"]["unidentifiable"]}
+    assert ident["tool.rx"]["reason"] == "unobserved" and ident["tool.rx"]["handled"] == "fixed"
+    assert ident["tool.ry"]["confounded_with"] == ["tool.rz"] and ident["tool.ry"]["handled"] == "fixed"
+    assert "tool.rz" not in ident
+    noise = r["noise_estimate"]
+    hold = r["metrics"]["holdout"]
+    assert 0.8 < hold["pos_rms_mm"] / (math.sqrt(3) * noise["pos_mm"]) < 1.3  # three position components
+    assert 0.8 < hold["rot_rms_deg"] / noise["rot_deg_per_axis"][2] < 1.3  # one rotation component, about z
+
+
+def test_partial_measure_report_shows_the_predicted_accuracy_with_m_of_the_measured_components(partial_dir):
+    """The prediction of the page against the formula computed here from the noise estimate, the rank and
+    m = 4 scalar observations per training row (x, y, z, rz): 6 per row (a pose) or none at all must fail."""
+    r = json.load(open(partial_dir / "result.json"))
+    noise, rank, n = r["noise_estimate"], r["identifiability"]["rank"], r["n_poses_train"]
+    m = 4 * n
+    grow, shrink = math.sqrt(1 + rank / m), math.sqrt(1 - rank / m)
+    pos_floor = math.sqrt(3) * noise["pos_mm"]
+    rot_floor = noise["rot_deg_per_axis"][2]  # only the z axis is measured
+    _, res, _ = report.load_result_dir(str(partial_dir))
+    pred = report.predicted_accuracy(r, res)
+    assert pred["m"] == m and pred["r"] == rank
+    assert pred["pos_new_mm"] == pytest.approx(pos_floor * grow, rel=1e-12)
+    assert pred["pos_train_mm"] == pytest.approx(pos_floor * shrink, rel=1e-12)
+    assert pred["rot_new_deg"] == pytest.approx(rot_floor * grow, rel=1e-12)
+    dom = parse(open(report.write_report(str(partial_dir))).read())
+    assert "no-prediction" not in dom.ids
+    rows = {row[0]: row for row in dom.tables["accuracy-table"][1:]}
+    head = dom.tables["accuracy-table"][0]
+    new, held = head.index("predicted new poses"), head.index("achieved held-out")
+    assert rows["position RMS [mm]"][new] == report._f(pos_floor * grow)
+    assert rows["rotation RMS [deg]"][new] == report._f(rot_floor * grow)
+    assert rows["position RMS [mm]"][held] == report._f(r["metrics"]["holdout"]["pos_rms_mm"])
+    assert 0.7 < r["metrics"]["holdout"]["pos_rms_mm"] / (pos_floor * grow) < 1.4
+    html = open(partial_dir / "report.html").read()
+    assert f"m = {m} scalar" in html and f"rank r = {rank}" in html
+    # the unidentifiable tool rotations, read from the identifiability record
+    status = status_of(dom)
+    assert status["tool.rx"] == "fixed (not seen by the data)"
+    assert status["tool.ry"] == "fixed (unidentifiable)"
+    assert status["tool.rz"].startswith("absorbs ") and "tool.ry" in status["tool.rz"]
+
+
+# ------------------------------------------------------------------------------------------------ structured fields
+def test_what_absorbs_a_parameter_comes_from_the_identifiability_record_not_the_warnings(partial_dir, tmp_path):
+    def edit(r):
+        for u in r["identifiability"]["unidentifiable"]:
+            if u["name"] == "tool.ry":
+                u["confounded_with"] = ["elbow_joint.z"]
+        r["warnings"] = ["tool.ry (with wrist_1_joint.x)"]  # text that a parser would have believed
+
+    before = status_of(parse(open(report.write_report(str(partial_dir), str(tmp_path / "a.html"))).read()))
+    assert before["elbow_joint.z"] == before["wrist_1_joint.x"] == "" and "tool.ry" in before["tool.rz"]
+    d = edited_copy(partial_dir, tmp_path / "edited", edit)
+    status = status_of(parse(open(report.write_report(str(d))).read()))
+    assert status["elbow_joint.z"] == "absorbs tool.ry"
+    assert "tool.ry" not in status["tool.rz"] and status["wrist_1_joint.x"] == ""
+
+
+def test_robust_row_weights_and_prior_per_fold_are_read_from_their_fields(result_dir, tmp_path):
+    n_train = json.load(open(result_dir / "result.json"))["n_poses_train"]
+
+    def edit(r):
+        weights = [1.0] * n_train
+        weights[3], weights[7] = 0.2, 0.9
+        r["robust"] = {"loss": "huber:2", "row_weights": [{"row": i, "weight": w} for i, w in enumerate(weights)]}
+        r["loss"] = "l2"  # the old key disagrees: the robust record wins
+        r["outliers"] = [{"row": 3, "weight": 0.2}]
+        r["metrics"]["cv"] = {"frames_only": r["metrics"]["train_frames_only"], "calibrated": r["metrics"]["train"]}
+        r["cv_folds"] = [{"fold": k, "rows": list(range(k, n_train, 2)), "prior": {"sd_mm": None, "sd_deg": None},
+                          "frames_only": r["metrics"]["train_frames_only"], "calibrated": r["metrics"]["train"],
+                          "success": True} for k in range(2)]
+        r["prior"]["per_fold"] = [{"fold": k, "sd_mm": 0.25 * (k + 1), "sd_deg": 0.01} for k in range(2)]
+
+    d = edited_copy(result_dir, tmp_path / "robust", edit)
+    page = open(report.write_report(str(d))).read()
+    dom = parse(page)
+    assert (f"Robust loss <code>huber:2</code>: 1 training row(s) down-weighted below 0.5 (row weights of all "
+            f"{n_train} training rows: lowest 0.200, 2 below 1)") in page
+    assert dom.tables["outlier-table"][1] == ["3", "0.200"]
+    folds = dom.tables["cv-folds"]
+    sd = folds[0].index("prior sd [mm]")
+    assert [row[sd] for row in folds[1:]] == ["0.250", "0.500"]
+
+
+def test_provenance_is_at_the_bottom_with_the_file_checksums(result_dir, tmp_path):
+    data = tmp_path / "data.csv"
+    data.write_text("q1,x\n0,1\n")
+    sha = hashlib.sha256(data.read_bytes()).hexdigest()
+    r0 = json.load(open(result_dir / "result.json"))
+    prov = r0["provenance"]
+    assert prov["command"] == ["kinecal", "calibrate", "--poses", "20", "--holdout", "10", "--out", str(result_dir)]
+    page = open(report.write_report(str(result_dir), str(tmp_path / "a.html"))).read()
+    cells = dict(row for row in parse(page).tables["provenance-table"][1:])
+    assert cells["kinecal version"] == prov["kinecal_version"] and cells["date (UTC)"] == prov["date"]
+    assert cells["command"] == shlex.join(prov["command"])
+    assert cells["data"] == "simulated (no data file)" and cells["robot"] == "'ur5' (a named robot, no file)"
+    assert page.rindex('id="provenance"') > page.rindex("<figure")  # the last section
+
+    def edit(r):
+        r["provenance"]["files"] = {"data": {"path": str(data), "sha256": sha}, "robot": None}
+        r["provenance"]["options"]["data"] = str(data)
+        r["provenance"]["command"] = None
+        r["provenance"]["config"] = {"path": "job.toml", "sha256": "ab" * 32}
+
+    d = edited_copy(result_dir, tmp_path / "with_files", edit)
+    cells = dict(row for row in parse(open(report.write_report(str(d))).read()).tables["provenance-table"][1:])
+    assert cells["data"] == f"{data} (sha256 {sha})"
+    assert cells["config file"] == f"job.toml (sha256 {'ab' * 32})" and cells["command"] == "-"
+
+
+def test_an_older_result_without_the_new_fields_still_gives_a_report(partial_dir, tmp_path):
+    """result.json of kinecal < 0.2.0: no identifiability record, n_observations, robust, per-fold prior or
+    provenance. The sections that need them are left out or say so; m falls back to rows x measured components."""
+    new = ("kinecal_version", "provenance", "identifiability", "n_observations", "robust", "cv_rows")
+
+    def edit(r):
+        for k in new:
+            r.pop(k, None)
+        r["prior"].pop("per_fold", None)
+
+    d = edited_copy(partial_dir, tmp_path / "old", edit)
+    r, res, _ = report.load_result_dir(str(d))
+    assert not any(k in r for k in new)
+    pred = report.predicted_accuracy(r, res)
+    assert pred["m"] == 4 * r["n_poses_train"] and pred["r"] == r["rank"]
+    dom = parse(open(report.write_report(str(d))).read())
+    assert "no-provenance" in dom.ids and "provenance-table" not in dom.tables and "accuracy-table" in dom.tables
+    status = status_of(dom)
+    assert status["tool.rx"] == "fixed (unidentifiable)"  # from the old name lists: no reason, no partners
+    assert not any("absorbs" in v for v in status.values())
 
 
 # ------------------------------------------------------------------------------------------------ bad input
