@@ -63,9 +63,10 @@ def _dh_chain(table, name, model, markers, limits=None):
     rows = [(t * D2R, d, a, al * D2R) for _, _, t, d, a, al in table]
     names = [r[0] for r in table]
     kinds = [r[1] for r in table]
+    limited = limits is not None
     if limits is None:
         limits = [(-np.pi, np.pi) if k == "R" else (-0.5, 1.0) for k in kinds]
-    sk = skeleton_from_dh(rows, names, kinds, limits, source=name)
+    sk = skeleton_from_dh(rows, names, kinds, limits, source=name, limited=limited)
     return Chain(sk, model, markers, name=name)
 
 
@@ -73,7 +74,14 @@ def read_dh_csv(path):
     """A DH table from CSV; errors name the missing column or bad row."""
     import pandas as pd
 
-    df = pd.read_csv(path, comment="#")
+    with open(path, "rb") as f:
+        if b"\x00" in f.read(4096):
+            raise ChainError(f"{path}: not a text CSV file (binary content); a DH table is a CSV of joint rows")
+    try:
+        df = pd.read_csv(path, comment="#")
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as e:
+        raise ChainError(f"{path}: not a readable DH table ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+                         ) from None
     cols = set(df.columns)
 
     def col(*names):
@@ -104,6 +112,20 @@ def read_dh_csv(path):
     return table, (limits or None)
 
 
+def _check_urdf_xml(path):
+    """ChainError unless `path` is an XML file whose root element is <robot>."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise ChainError(f"{path} is not a URDF: not XML ({e})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ChainError(f"cannot read URDF {path}: {e}") from None
+    if root.tag != "robot":
+        raise ChainError(f"{path} is not a URDF: its root element is <{root.tag}>, not <robot>")
+
+
 def load_pinocchio_model(spec):
     """pinocchio Model from a URDF path or an example-robot-data name."""
     import pinocchio as pin
@@ -111,6 +133,7 @@ def load_pinocchio_model(spec):
     if str(spec).endswith(".urdf"):
         if not os.path.exists(spec):
             raise ChainError(f"URDF file not found: {spec}")
+        _check_urdf_xml(spec)  # before pinocchio: urdfdom prints its own parse errors on the process's stderr
         try:
             return pin.buildModelFromUrdf(str(spec))
         except (RuntimeError, ValueError) as e:  # pinocchio's parse errors
@@ -126,8 +149,10 @@ def load_pinocchio_model(spec):
 
 
 def load_robot(spec: str = "ur5", base_frame: str | None = None, tool_frame: str | None = None,
-               model: str = "placement", markers=(1,), compliance=()) -> Chain:
-    """A Chain for `spec` (see the module docstring)."""
+               model: str = "placement", markers=(1,), compliance=(), warn=None) -> Chain:
+    """A Chain for `spec` (see the module docstring). Frames are found by name (skeleton.find_frame): of several
+    frames of one name at one placement the link's is taken, with a one-line note to `warn` (if given; the notes
+    are also in chain.skeleton.notes); at different placements, a ChainError listing them."""
     spec = str(spec)
     if compliance and (spec in BUILTIN_DH or spec.endswith(".csv")):
         raise ChainError("joint compliance needs a URDF or robot model with inertias, not a DH table")
@@ -144,7 +169,7 @@ def load_robot(spec: str = "ur5", base_frame: str | None = None, tool_frame: str
     base_frame = base_frame or db
     if tool_frame is None:
         tool_frame = dt or pm.frames[len(pm.frames) - 1].name
-    sk = skeleton_from_pinocchio(pm, base_frame, tool_frame, source=name)
+    sk = skeleton_from_pinocchio(pm, base_frame, tool_frame, source=name, warn=warn)
     return Chain(sk, model, markers, name=name, pin_model=pm, compliance=tuple(compliance))
 
 

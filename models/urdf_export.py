@@ -512,9 +512,12 @@ def verify_urdf(chain, x, urdf, tool_link: str = TOOL_LINK, n: int = 20, seed: i
 
     pm = pin.buildModelFromUrdf(str(urdf))
     data = pm.createData()
-    fid = pm.getFrameId(tool_link)
-    if fid >= len(pm.frames):
-        raise ExportError(f"{urdf} has no frame '{tool_link}'")
+    from .skeleton import ChainError, find_frame
+
+    try:
+        fid, _ = find_frame(pm, tool_link, "exported tool")  # the one lookup by name (shared names resolved)
+    except ChainError as e:
+        raise ExportError(f"{urdf}: {e}") from None
     lo, hi = chain.skeleton.limits
     lo, hi = np.maximum(lo, -np.pi), np.minimum(hi, np.pi)  # (models must not import problems.simulate)
     Q = np.vstack([np.zeros(chain.n_joints), np.random.default_rng(seed).uniform(lo, hi, (n, chain.n_joints))])

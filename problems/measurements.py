@@ -12,12 +12,14 @@ load (``read_table``).
 
 ``to_arrays`` validates a table (missing or non-numeric columns, NaN/inf, rotations, joint limits) and returns the
 row arrays a problem puts into its LeastSquaresProblem. Every error names the column and the row.
+``check_plausibility`` checks the units of those rows against the robot (joint limits, 2 pi, the chain's reach)
+before any fit: one-line errors that say which columns look like which unit and how to declare it.
 """
 from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -64,13 +66,16 @@ class Rows:
     kind: str
     mask: np.ndarray
     index: np.ndarray  # original row labels
+    # where the rows came from (to_arrays): column names, declared units, raw angle ranges; check_plausibility
+    # reads it to name the columns in its messages. None for rows built from arrays.
+    info: dict | None = field(default=None, compare=False, repr=False)
 
     def __len__(self):
         return len(self.q)
 
     def subset(self, idx) -> "Rows":
         idx = np.asarray(idx)
-        return Rows(self.q[idx], self.y[idx], self.kind, self.mask[idx], self.index[idx])
+        return Rows(self.q[idx], self.y[idx], self.kind, self.mask[idx], self.index[idx], self.info)
 
 
 _LENGTH = {"mm": 1e-3, "m": 1.0, "cm": 1e-2, "in": 0.0254}
@@ -79,11 +84,13 @@ _ANGLE_COLS = re.compile(r"^(roll|pitch|yaw|phi[xyz]\d*|rv[xyz]\d*)$")
 _LENGTH_COLS = re.compile(r"^[xyz]\d*$")
 
 
-def read_table(path: str) -> pd.DataFrame:
+def read_table(path: str, warn=None) -> pd.DataFrame:
     """A measurement table from CSV or Parquet, with units converted to metres and radians.
 
     Errors (DataError) name the file and what is wrong with it: unreadable or empty, duplicated columns, an unknown
-    unit. Joint columns with an angle suffix are converted; a header unit comment applies to measured columns."""
+    unit. Joint columns with an angle suffix are converted; a header unit comment applies to measured columns.
+    Column names padded with spaces (`` shoulder_pan_joint``, ``x `` as FIGAROH writes them) are stripped, with a
+    one-line note: to `warn` if given, else kept in ``df.attrs["notes"]`` for ``to_arrays`` to pass to its own."""
     if not os.path.exists(path):
         raise DataError(f"data file not found: {path}")
     header_units = {}
@@ -126,7 +133,25 @@ def read_table(path: str) -> pd.DataFrame:
         raise
     if df.shape[1] == 0 or len(df) == 0:
         raise DataError(f"{path}: the table is empty")
-    return normalise_units(df, header_units, path)
+    notes = []
+    names = [str(c) for c in df.columns]
+    stripped = [c.strip() for c in names]
+    if stripped != names:
+        dup = sorted({c for c in stripped if stripped.count(c) > 1 and c})
+        if dup:  # (a CSV's are caught above, on the header line; a Parquet file's here)
+            raise DataError(f"{path}: duplicated column(s) {', '.join(dup)}")
+        padded = [repr(c) for c, t in zip(names, stripped) if c != t]
+        df.columns = stripped
+        notes.append(f"{path}: {len(padded)} column name(s) padded with spaces, read without them: "
+                     + ", ".join(padded[:4]) + (" ..." if len(padded) > 4 else ""))
+    df = normalise_units(df, header_units, path)
+    if notes:
+        if warn is not None:
+            for n in notes:
+                warn(n)
+        else:
+            df.attrs["notes"] = notes
+    return df
 
 
 def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.DataFrame:
@@ -137,13 +162,14 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
     if lu not in _LENGTH or au not in _ANGLE:
         raise DataError(f"{source}: unknown unit in the header (length={lu}, angle={au}); "
                         f"lengths: {', '.join(_LENGTH)}; angles: {', '.join(_ANGLE)}")
-    out = {}
+    out, original, declared = {}, {}, {}
     for c in df.columns:
         name, factor = str(c), None
         m = re.match(r"^(.*)_(mm|m|cm|deg|rad)$", name)
         if m and not name.endswith("_arm") and m.group(1):
             name, unit = m.group(1), m.group(2)
             factor = _LENGTH.get(unit, _ANGLE.get(unit))
+            declared[name] = unit
         elif _LENGTH_COLS.match(name):
             factor = _LENGTH[lu]
         elif _ANGLE_COLS.match(name):
@@ -158,7 +184,11 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
                 i = int(np.flatnonzero(bad.to_numpy())[0])
                 raise DataError(f"column '{c}' is not numeric (row {i + 1}: {df[c].iloc[i]!r})")
         out[name] = col
+        original[name] = str(c)
     res = pd.DataFrame(out, index=df.index)
+    res.attrs["columns"] = original  # plain name -> the column's name in the file
+    res.attrs["units"] = declared  # plain name -> the unit of its suffix
+    res.attrs["header_units"] = dict(header_units)
     # joint columns are only known with the chain: to_arrays applies these to the unsuffixed ones
     res.attrs["joint_units"] = {"angle": _ANGLE[au], "length": _LENGTH[lu],
                                 "suffixed": sorted(str(c) for c in df.columns if re.match(r"^.*_(mm|m|cm|deg|rad)$",
@@ -246,6 +276,8 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
         raise DataError(f"measurements must be a pandas DataFrame, got {type(df).__name__}")
     if len(df) == 0:
         raise DataError("the measurement table has no rows")
+    for note in df.attrs.get("notes", ()):  # read_table's notes (names stripped of spaces) when it had no warn
+        warn(note)
     joints = chain.joint_names
     missing = [j for j in joints if j not in df.columns]
     if missing:
@@ -260,6 +292,7 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
                 q[:, k] *= ju["angle"] if jt.kind == "R" else ju["length"]
     used = set(joints)
     ys = []
+    position_columns, angles_max = [], {}
     for m in markers:
         pc, rc = _marker_columns(df, m)
         miss = [c for c in pc + (rc if kind == "pose" else []) if c not in df.columns]
@@ -267,9 +300,12 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
             raise DataError(f"missing measurement column(s) {', '.join(miss)} for marker {m} ({kind} data)")
         P = np.column_stack([_numeric(df, c) for c in pc])
         used |= set(pc)
+        position_columns.append(list(pc))
         if kind == "pose":
             Rs = _rotations(df, rc)
             used |= set(rc)
+            if len(rc) == 3:  # angles (rpy, phi, rotation vector): their largest magnitude, for the unit check
+                angles_max.update({c: float(np.abs(_numeric(df, c)).max()) for c in rc})
             ys.append(np.column_stack([P, Rs.transpose(0, 2, 1).reshape(len(df), 9)]))
         else:
             ys.append(P)
@@ -277,6 +313,7 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
     # joint limits: a warning, the data may still be right
     lo, hi = chain.skeleton.limits
     out = (q < lo - 1e-9) | (q > hi + 1e-9)
+    out[:, [not j.limited for j in chain.skeleton.joints]] = False  # default limits (continuous joints, DH tables)
     for k in np.flatnonzero(out.any(axis=0)):
         rows = np.flatnonzero(out[:, k])[:5] + 1
         warn(f"warning: joint '{joints[k]}' outside its limits [{lo[k]:.4g}, {hi[k]:.4g}] in row(s) "
@@ -291,7 +328,176 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
     if rest:
         warn("warning: unrecognised column(s) ignored: " + ", ".join(rest))
     mask = np.tile(comp_mask.astype(float), (len(df), 1))
-    return Rows(q, y, kind, mask, df.index.to_numpy())
+    hu = dict(df.attrs.get("header_units") or {})
+    units = dict(df.attrs.get("units") or {})
+    info = {"columns": {c: (df.attrs.get("columns") or {}).get(c, c) for c in used},
+            "joint_units": {j.name: units.get(j.name, hu.get("angle" if j.kind == "R" else "length"))
+                            for j in chain.skeleton.joints},
+            "position_columns": position_columns,
+            "length_units": {c: units.get(c, hu.get("length")) for pc in position_columns for c in pc},
+            "angles_max": angles_max,
+            "angle_units": {c: units.get(c, hu.get("angle")) for c in angles_max}}
+    return Rows(q, y, kind, mask, df.index.to_numpy(), info)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# plausibility of the units, before any fit
+NO_PLAUSIBILITY = "--no-plausibility"  # the switch that skips check_plausibility (named in its errors)
+LIMIT_TOLERANCE = 0.05  # joint values past a limit by more than this fraction of the joint's range: an error
+REACH_FACTOR = 10.0  # measured points spread more than this times the chain's reach (+ margin): not metres
+TOOL_MARGIN = 0.5  # [m] added to the reach for the unknown tool frame (marker offset, camera, probe)
+_UNIT_WORD = {"deg": "degrees", "mm": "millimetres", "cm": "centimetres", "in": "inches"}
+
+
+def chain_reach(chain) -> float:
+    """Upper bound [m] of the distance from the first joint to the tool frame: the lengths of the constant
+    transforms from the first joint on (the skeleton's constants) plus the travel of the prismatic joints."""
+    sk = chain.skeleton
+    r = sum(float(np.linalg.norm(np.asarray(C, float)[:3, 3])) for C in sk.constants[1:])
+    return r + sum(max(abs(j.lower), abs(j.upper)) for j in sk.joints if j.kind == "P")
+
+
+def _median_spread(P):
+    """Median distance of the points (rows) from their coordinate-wise median."""
+    return float(np.median(np.linalg.norm(P - np.median(P, axis=0), axis=1))) if len(P) else 0.0
+
+
+def _row_numbers(rows: Rows, positions):
+    """1-based row numbers of the table (from the rows' labels when they are integers, else the positions)."""
+    positions = np.asarray(positions, int)
+    try:
+        return np.asarray(rows.index, int)[positions] + 1
+    except (TypeError, ValueError):
+        return positions + 1
+
+
+def _rows_text(numbers, k=5):
+    numbers = np.asarray(numbers)
+    return ", ".join(map(str, numbers[:k])) + (" ..." if len(numbers) > k else "")
+
+
+def check_plausibility(chain, rows: Rows, table_info: dict | None = None) -> list[str]:
+    """Units of measured data checked against the robot before any fit; returns warnings, raises DataError.
+
+    Errors (one line, naming the columns, the unit they look like and how to declare it, and NO_PLAUSIBILITY):
+      - a joint past a limit by more than LIMIT_TOLERANCE of its range (joints without known limits: revolute
+        against +-2 pi, prismatic against their default range widened by itself); the column "looks like degrees"
+        (millimetres, for a prismatic joint) when most of its values are past and all fit once converted;
+      - orientation angles (roll/pitch/yaw, phi, rotation vector) beyond 2 pi + 5 %: degrees;
+      - measured points whose median distance from their median point is more than REACH_FACTOR times the chain's
+        reach (chain_reach + TOOL_MARGIN): not metres; the unit named is the one that brings their spread nearest
+        to the spread of the nominal robot's tool at the same joint values.
+    Warnings: single points beyond any reach of the others, points that barely move while the tool moves.
+    Small joint excursions (to_arrays' warnings) are not repeated. `table_info`: the rows' provenance
+    (Rows.info, which to_arrays fills: column names, declared units); rows from arrays get generic names."""
+    info = table_info if table_info is not None else (rows.info or {})
+    cols = info.get("columns") or {}
+    joint_units = info.get("joint_units") or {}
+    sk = chain.skeleton
+    q = np.asarray(rows.q, float)
+    problems, warnings = [], []
+    switch = f"if the values are right, run with {NO_PLAUSIBILITY}"
+
+    # joints ------------------------------------------------------------------------------------------------
+    looks = {}  # unit -> [(joint, original column, example)]
+    past = []
+    for k, j in enumerate(sk.joints):
+        v = q[:, k]
+        lo, hi = float(j.lower), float(j.upper)
+        if not j.limited:
+            lo, hi = ((-2 * np.pi, 2 * np.pi) if j.kind == "R" else (lo - (hi - lo), hi + (hi - lo)))
+        tol = LIMIT_TOLERANCE * (hi - lo)
+        bad = (v < lo - tol) | (v > hi + tol)
+        if not bad.any():
+            continue
+        col = cols.get(j.name, j.name)
+        declared = joint_units.get(j.name)
+        worst = int(np.argmax(np.maximum(lo - v, v - hi)))
+        unit = None
+        if declared is None and bad.mean() > 0.5:
+            for u in (("deg",) if j.kind == "R" else ("mm", "cm")):
+                f = _ANGLE.get(u, _LENGTH.get(u))
+                if np.all((v * f >= lo - tol) & (v * f <= hi + tol)):
+                    unit = u
+                    break
+        lim = f"[{lo:.4g}, {hi:.4g}] {'rad' if j.kind == 'R' else 'm'}" + ("" if j.limited else " (no limits known)")
+        if unit:
+            row = _row_numbers(rows, [worst])[0]
+            looks.setdefault(unit, []).append((j.name, col, f"{col}: {v[worst]:.4g} in row {row}, limits {lim}"))
+        else:
+            past.append(f"joint '{col}'{f' (declared {declared})' if declared else ''} is past its limits {lim} by "
+                        f"{max(lo - v[worst], v[worst] - hi):.4g} (more than {LIMIT_TOLERANCE:.0%} of its range) in "
+                        f"row(s) {_rows_text(_row_numbers(rows, np.flatnonzero(bad)))}")
+    for unit, items in looks.items():
+        names = [c for _, c, _ in items]
+        suffixed = [f"{n}_{unit}" for n, _, _ in items]
+        kind = "angle" if unit == "deg" else "length"
+        problems.append(f"joint column(s) {', '.join(names)} look like {_UNIT_WORD[unit]} ({items[0][2]}): name them "
+                        f"{', '.join(suffixed)} or add the header line `# units: {kind}={unit}` (it applies to every "
+                        f"{kind} column without a suffix)")
+    problems += past
+
+    # orientation angles ------------------------------------------------------------------------------------
+    angle_units = info.get("angle_units") or {}
+    deg_cols = [c for c, a in (info.get("angles_max") or {}).items()
+                if a > 2 * np.pi * (1 + LIMIT_TOLERANCE) and angle_units.get(c) is None]
+    if deg_cols:
+        orig = [cols.get(c, c) for c in deg_cols]
+        problems.append(f"orientation column(s) {', '.join(orig)} look like degrees (up to "
+                        f"{max(info['angles_max'][c] for c in deg_cols):.4g}, beyond 2 pi): name them "
+                        f"{', '.join(o + '_deg' for o in orig)} or add the header line `# units: angle=deg`")
+
+    # positions ---------------------------------------------------------------------------------------------
+    reach = chain_reach(chain)
+    bound = REACH_FACTOR * (reach + TOOL_MARGIN)
+    pos_cols = info.get("position_columns") or [[f"{c}{m + 1}" for c in "xyz"] for m in range(
+        rows.y.shape[1] // 3 if rows.kind == "position" else 1)]
+    length_units = info.get("length_units") or {}
+    pris = [cols.get(j.name, j.name) for j in sk.joints if j.kind == "P" and joint_units.get(j.name) is None]
+    fk_spread = None
+    if not looks and not past and len(rows):  # the nominal tool's spread at the data's joints (when they are sane)
+        idx = np.linspace(0, len(q) - 1, min(len(q), 200)).round().astype(int)
+        F = np.array([np.asarray(sk.fk(qi), float)[:3, 3] for qi in q[idx]])
+        fk_spread = _median_spread(F)
+    for m, names in enumerate(pos_cols):
+        c0 = 3 * m
+        measured = np.asarray(rows.mask, float)[:, c0:c0 + 3].all(axis=0) if rows.mask is not None else np.ones(3, bool)
+        if not measured.any():
+            continue
+        P = np.asarray(rows.y, float)[:, c0:c0 + 3][:, measured]
+        sel = [n for n, ok in zip(names, measured) if ok]
+        orig = [cols.get(n, n) for n in sel]
+        spread = _median_spread(P)
+        declared = sorted({length_units.get(n) for n in sel} - {None})
+        if spread > bound:
+            if declared:
+                problems.append(f"measured points {', '.join(orig)} (declared {'/'.join(declared)}) spread "
+                                f"{spread:.4g} m around their median, more than {REACH_FACTOR:.0f}x the reach of the "
+                                f"chain ({reach:.3g} m + {TOOL_MARGIN} m for the tool): wrong units?")
+                continue
+            ref = fk_spread if fk_spread and fk_spread > 1e-3 else max(reach, 0.1) / 2
+            unit = min(("mm", "cm", "in"), key=lambda u: abs(np.log(spread * _LENGTH[u] / ref)))
+            problems.append(f"columns {', '.join(orig)} look like {_UNIT_WORD[unit]}: the measured points spread "
+                            f"{spread:.4g} m around their median, more than {REACH_FACTOR:.0f}x the reach of the chain "
+                            f"({reach:.3g} m + {TOOL_MARGIN} m for the tool); name them "
+                            f"{', '.join(o + '_' + unit for o in orig)} or add the header line "
+                            f"`# units: length={unit}`" + (f" (it applies to every length column without a suffix: "
+                                                          f"name the prismatic joint column(s) "
+                                                          f"{', '.join(c + '_m' for c in pris)} then)" if pris else ""))
+            continue
+        d = np.linalg.norm(P - np.median(P, axis=0), axis=1)
+        far = np.flatnonzero(d > 2 * (reach + TOOL_MARGIN))
+        if far.size:
+            warnings.append(f"row(s) {_rows_text(_row_numbers(rows, far))}: measured point ({', '.join(orig)}) up to "
+                            f"{d.max():.4g} m from the others, beyond the reach of the chain ({reach:.3g} m): a data "
+                            f"error?")
+        if fk_spread is not None and fk_spread > 0.05 and spread < fk_spread / 100:
+            warnings.append(f"the measured points ({', '.join(orig)}) spread {spread * 1e3:.3g} mm around their median "
+                            f"while the nominal tool moves {fk_spread * 1e3:.3g} mm: lengths in metres declared as "
+                            f"millimetres?")
+    if problems:
+        raise DataError("implausible measurement data: " + "; ".join(problems) + f"; {switch}")
+    return warnings
 
 
 def rows_from_arrays(q, T_or_P, kind="pose") -> Rows:
