@@ -32,7 +32,9 @@ class _Problem:
             sd = np.asarray(spec.prior_sd, float)
             bad = [n for n, v in zip(spec.x_names, sd) if not v > 0]
             if bad:
-                raise ValueError(f"prior sd must be positive (inf for no prior): {', '.join(bad[:5])}")
+                from kinecal.problems.problem import ProblemError
+
+                raise ProblemError(f"prior sd must be positive (inf for no prior): {', '.join(bad[:5])}")
             self.prec = np.where(np.isfinite(sd), 1.0 / np.where(np.isfinite(sd), sd, 1.0) ** 2, 0.0)
             self.mu = self.x_full.copy() if spec.prior_mean is None else np.asarray(spec.prior_mean, float)
         else:
@@ -161,8 +163,10 @@ class LeastSquaresBackend:
         self._load(spec)
         return self.evaluator.residuals_and_jacobian(spec.x0 if x is None else x)
 
-    def check_identifiability(self, spec, tol=1e-8, preference=None):
-        """(free mask to use, Identifiability of the free columns, warnings) at the initial guess."""
+    def check_identifiability(self, spec, tol=1e-8, preference=None, fix_unprior=False):
+        """(free mask to use, Identifiability of the free columns, notices) at the initial guess. With a prior,
+        an unidentifiable parameter that the prior does not cover is an error, or with `fix_unprior` fixed at its
+        initial value (a notice says which)."""
         from .diagnostics import DEFAULT_PREFERENCE
 
         self._load(spec)
@@ -193,12 +197,22 @@ class LeastSquaresBackend:
         elif ident.unidentifiable:
             unprior = [n for n in ident.unidentifiable
                        if not np.isfinite(spec.prior_sd[spec.x_names.index(n)])]
-            if unprior:
+            if unprior and not fix_unprior:
                 raise IdentifiabilityError(f"not identifiable from these data and without a prior: "
                                            f"{', '.join(unprior)}; fix them (--fix) or widen the prior to them")
             notes = _notes(J[:, spec.free], names, ident)
-            warns.append(Notice("prior_only", f"{len(ident.unidentifiable)} parameter(s) set by their prior alone "
-                                f"(the data do not determine them): {'; '.join(map(str, notes))}", notes))
+            fixed = [n for n in notes if n.name in unprior]
+            if fixed:
+                free = free.copy()
+                for n in fixed:
+                    free[spec.x_names.index(n.name)] = False
+                warns.append(Notice("fixed_unidentifiable",
+                                    f"{len(fixed)} parameter(s) without a prior not identifiable from these data, "
+                                    f"fixed at their initial values: {'; '.join(map(str, fixed))}", tuple(fixed)))
+            held = tuple(n for n in notes if n.name not in unprior)
+            if held:
+                warns.append(Notice("prior_only", f"{len(held)} parameter(s) set by their prior alone "
+                                    f"(the data do not determine them): {'; '.join(map(str, held))}", held))
         return free, ident, warns
 
     def _identification_r(self, spec):
@@ -227,7 +241,7 @@ class LeastSquaresBackend:
 
     # -- solve -------------------------------------------------------------------------------------------
     def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None,
-              stats: bool = True, ipopt_options: dict | None = None) -> Solution:
+              stats: bool = True, ipopt_options: dict | None = None, fix_unprior: bool = False) -> Solution:
         """Solve `spec` (same residual Function, any data) with the l2 loss. check: identifiability first (fixing
         what the data cannot determine, unless a prior covers it); stats=False skips the residual statistics and
         covariance (inner loops of cross-validation)."""
@@ -236,7 +250,8 @@ class LeastSquaresBackend:
         free = np.asarray(spec.free, bool)
         ident = None
         if check:
-            free, ident, warns = self.check_identifiability(spec, tol=tol, preference=preference)
+            free, ident, warns = self.check_identifiability(spec, tol=tol, preference=preference,
+                                                            fix_unprior=fix_unprior)
         prob = _Problem(self.evaluator, spec, free)
         z0 = np.asarray(spec.x0, float)[free]
         t0 = time.perf_counter()

@@ -69,6 +69,7 @@ class _LeastSquaresMethod:
     robust_tol: float = 1e-3
     robust_rounds: int = 30
     omega0: object = None
+    fix_unprior: bool = False  # with a prior: fix (with a notice) an unidentifiable parameter it does not cover
 
     def run(self, problem):
         from kinecal.problems.problem import LeastSquaresProblem
@@ -79,7 +80,8 @@ class _LeastSquaresMethod:
             raise MethodError(f"{type(self).__name__} solves least-squares problems; '{problem.name}' is a general "
                               f"NLP (use Ipopt())")
         be = least_squares_backend(problem, self.chunk, self.compile)
-        kw = dict(check=self.check, tol=self.rank_tol, preference=self.preference, stats=self.stats)
+        kw = dict(check=self.check, tol=self.rank_tol, preference=self.preference, stats=self.stats,
+                  fix_unprior=self.fix_unprior)
         if self.ipopt_options:
             kw["ipopt_options"] = dict(self.ipopt_options)
         if problem.loss.kind == "l2":

@@ -110,6 +110,10 @@ class CalibrateOptions:
     export_dh: str | None = opt(None, "write the calibrated DH table (dh, mdh, xdh models)", kind=str,
                                 metavar="OUT.csv")
     out: str | None = opt(None, f"output directory [{DEFAULT_OUT}]", kind=str)
+    no_plausibility: bool = opt(False, "skip the plausibility checks of units and frames before and after the "
+                                       "frames-only fit (joint values against the limits, positions against the "
+                                       "reach, the frames-only residual against the reach): for the rare real case "
+                                       "they reject", action="store_true")
 
     def __post_init__(self):
         for f in fields(self):
@@ -145,6 +149,15 @@ class CalibrateOptions:
             object.__setattr__(self, f.name, v)
         if not self.markers or min(self.markers) < 1:
             raise OptionError(f"--markers must be positive marker numbers, got {self.markers}")
+        for name, low, strict in (("poses", 1, False), ("holdout", 0, False), ("cv", 0, False), ("error_mm", 0, False),
+                                  ("error_deg", 0, False), ("noise_mm", 0, False), ("noise_deg", 0, False),
+                                  ("prior_mm", 0, True), ("prior_deg", 0, True)):
+            v = getattr(self, name)
+            if v is not None and (not np.isfinite(v) or v < low or (strict and v <= low)):
+                raise OptionError(f"--{name.replace('_', '-')} must be {'>' if strict else '>='} {low} and finite, "
+                                  f"got {v}")
+        if self.cv == 1:
+            raise OptionError("--cv 1 is not a cross-validation: use 0 (off) or K >= 2 folds")
 
     @classmethod
     def names(cls) -> list[str]:
@@ -177,9 +190,13 @@ def read_config(path: str) -> dict:
     try:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise OptionError(f"{path}: not valid TOML ({e})") from None
+    except OSError as e:
+        raise OptionError(f"cannot read config file {path}: {e.strerror}") from None
     doc = doc.get("calibrate", doc)
+    if not isinstance(doc, dict):
+        raise OptionError(f"{path}: 'calibrate' must be a table of options ([calibrate]), got {doc!r}")
     here = os.path.dirname(os.path.abspath(path))
 
     def rel(v):
@@ -266,8 +283,10 @@ class Calibrator:
     def _solve(self, problem, backend=None, check=True, omega0=None, tol=1e-3, stats=True):
         from kinecal.solvers import solve
 
+        # fix_unprior: a frame parameter that neither the data nor the prior determine (a short chain) is fixed at its
+        # registered value with a notice, as plain least squares does, never a refusal
         sol = solve(problem.with_loss(self.loss), self.method(backend, check=check, stats=stats, omega0=omega0,
-                                                               robust_tol=tol))
+                                                               robust_tol=tol, fix_unprior=True))
         self.row_weights = sol.row_weights
         return sol
 
@@ -341,7 +360,12 @@ class Calibrator:
         """Prior width by K-fold cross-validation inside `rows` (held-out position + rotation error, each
         normalised by its noise level)."""
         n = len(rows)
-        k = min(k, n)
+        if n < k:  # never shrink the folds silently: a width chosen on 1-row folds is noise
+            from kinecal.problems import DataError
+
+            raise DataError(f"--prior auto chooses the prior width by {k}-fold cross-validation inside the "
+                            f"{n} training rows: at least {k} rows are needed; give the width (--prior-mm/--prior-deg) "
+                            f"or use --prior none")
         idx = np.arange(n)
         scores = {}
         scores = {s: 0.0 for s in PRIOR_GRID}
@@ -412,7 +436,8 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     t_start = time.perf_counter()
     for plug in cfg.plugin:
         load_plugin(plug)
-    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
+    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance,
+                       warn=log)
     train, hold, truth = load_data(cfg, chain, log)
     kind = train.kind
     cal = Calibrator(chain, kind, cfg, log)
@@ -434,6 +459,12 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
 
     log(f"kinecal calibrate: {chain!r}, {len(train)} training rows"
         + (f", {len(hold)} held-out" if hold is not None else "") + f", {kind} data, prior: {mode}")
+    if cfg.data and not cfg.no_plausibility:  # units and frames, before any joint calibration
+        from kinecal.problems.measurements import check_plausibility
+
+        for w in check_plausibility(chain, train):
+            log(w)
+        check_frames_residual(chain, cal.frames_and_noise(train, sim_sig)[0], train)
     prior_s, prior_scores = prior_for(train, sim_sig)
     fr, res, sig = cal.fit(train, prior_s, sim_sig)
     row_weights = cal.row_weights
@@ -499,6 +530,30 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
 
         summary["exports"] = export_results(chain, res.x, cfg.robot, cfg.export_urdf, cfg.export_dh, log=log)
     return calibration
+
+
+FRAMES_RESIDUAL_FRACTION = 0.25  # of the reach: no robot's nominal model is that far from its measurements
+
+
+def reach_m(chain) -> float:
+    """The sum of the joint-to-joint distances of the chain's skeleton [m] (a bound on how far the tool can be
+    from the first joint)."""
+    return float(sum(np.linalg.norm(np.asarray(T, float)[:3, 3]) for T in chain.skeleton.constants))
+
+
+def check_frames_residual(chain, frames_solution, rows):
+    """After the base and tool frames are fitted, a residual that is a large fraction of the robot's reach means
+    data that are not of this robot and these frames, or in other units: a DataError, not a calibration."""
+    from kinecal.problems import DataError
+
+    pos, _ = errors(chain, frames_solution.x, rows)
+    rms, reach = float(np.sqrt(np.mean(pos ** 2))), reach_m(chain)
+    if reach > 0 and rms > FRAMES_RESIDUAL_FRACTION * reach:
+        raise DataError(f"after fitting the base and tool frames the position residual is {rms * 1e3:.0f} mm RMS, "
+                        f"{100 * rms / reach:.0f} % of the reach of {chain.skeleton.base_frame} -> "
+                        f"{chain.skeleton.tool_frame} ({reach * 1e3:.0f} mm): the data do not fit this chain (wrong "
+                        f"frames, or units: declare them with column suffixes such as x_mm, elbow_joint_deg or a "
+                        f"'# units: length=mm angle=deg' header); --no-plausibility skips this check")
 
 
 def kinecal_version() -> str:

@@ -5,6 +5,7 @@ import os
 import re
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from conftest import HERE, REAL
@@ -153,3 +154,55 @@ def test_every_option_is_declared_once():
     flags = {a.dest for a in sub._actions if a.dest not in ("help", "config")}
     assert flags == {f.name for f in fields(CalibrateOptions)}
     assert all(a.help for a in sub._actions)
+
+
+def _short_chain_csv(tmp_path):
+    """Simulated position data of a chain of one prismatic joint (TIAGo's torso lift) written as a measured table."""
+    from kinecal.models import load_robot
+    from kinecal.problems import simulate
+
+    urdf = f"{REAL}/tiago/tiago_48_schunk.urdf"
+    chain = load_robot(urdf, "universe", "torso_lift_link", "placement")
+    rng = np.random.default_rng(0)
+    Q = simulate.random_configurations(chain, 20, rng)
+    truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
+    truth[chain.params.index("tool.x")] += 0.05
+    rows = simulate.measure(chain, Q, truth, "position", 1e-4, 0, rng)
+    path = tmp_path / "short.csv"
+    pd.DataFrame({"torso_lift_joint": Q[:, 0], "x": rows.y[:, 0], "y": rows.y[:, 1], "z": rows.y[:, 2]}).to_csv(
+        path, index=False)
+    return urdf, path
+
+
+def test_the_default_never_refuses_what_plain_least_squares_solves(tmp_path, capsys):
+    """One prismatic joint between base and marker: frame parameters that neither the data nor the prior
+    determine are fixed (one line says which), as --prior none does; the two fits agree."""
+    from kinecal.studies.cli import main
+
+    urdf, csv = _short_chain_csv(tmp_path)
+    args = ["calibrate", "--robot", urdf, "--base-frame", "universe", "--tool-frame", "torso_lift_link",
+            "--measure", "position", "--data", str(csv)]
+    assert main(args + ["--out", str(tmp_path / "auto")]) == 0
+    out = capsys.readouterr().out
+    assert "without a prior not identifiable from these data, fixed at their initial values: base.rz" in out
+    assert main(args + ["--prior", "none", "--out", str(tmp_path / "none")]) == 0
+    a = json.load(open(tmp_path / "auto" / "result.json"))
+    b = json.load(open(tmp_path / "none" / "result.json"))
+    fixed = {u["name"] for u in a["identifiability"]["unidentifiable"] if u["handled"] == "fixed"}
+    assert {"base.rz", "tool.x", "tool.y", "tool.z"} <= fixed
+    assert a["metrics"]["train"]["pos_rms_mm"] == pytest.approx(b["metrics"]["train"]["pos_rms_mm"], rel=1e-3)
+
+
+def test_too_few_rows_for_the_nested_prior_choice_is_a_one_line_error(tmp_path, capsys):
+    from kinecal.studies.cli import main
+
+    df = pd.read_csv(UR10["data"]).iloc[:3]
+    df.to_csv(tmp_path / "three.csv", index=False)
+    args = ["calibrate", "--robot", UR10["robot"], "--base-frame", "universe", "--tool-frame", "wrist_3_link",
+            "--data", str(tmp_path / "three.csv"), "--out", str(tmp_path / "o")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "at least 5 rows are needed" in err and "--prior-mm" in err and err.count("\n") == 1
+    assert not (tmp_path / "o" / "result.json").exists()
+    # a stated width needs no nested choice
+    assert main(args + ["--prior-mm", "1", "--prior-deg", "0.06"]) == 0

@@ -102,13 +102,17 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys, args, needle):
     assert code == 2 and needle in err and "Traceback" not in err
 
 
-def test_joint_outside_limits_is_a_warning(tmp_path, capsys):
+def test_joint_outside_limits_is_a_warning_when_small_and_an_error_when_large(tmp_path, capsys):
     d = _ur10_frame()
-    d.loc[0, "elbow_joint"] = 9.0
+    d.loc[0, "elbow_joint"] = np.pi + 0.1  # 1.6 % of the range past the limit: the data may still be right
     d.to_csv(tmp_path / "w.csv", index=False)
-    code, out, err = run(["calibrate", *UR10, "--data", str(tmp_path / "w.csv"), "--prior", "none", "--out",
-                          str(tmp_path / "o")], capsys)
+    args = ["calibrate", *UR10, "--data", str(tmp_path / "w.csv"), "--prior", "none", "--out", str(tmp_path / "o")]
+    code, out, err = run(args, capsys)
     assert code == 0 and "joint 'elbow_joint' outside its limits" in out
+    d.loc[0, "elbow_joint"] = 9.0  # 93 % of the range past it: not a reading of this joint
+    d.to_csv(tmp_path / "w.csv", index=False)
+    code, out, err = run(args, capsys)
+    assert code == 2 and "elbow_joint" in err and "--no-plausibility" in err and err.count("\n") == 1
 
 
 def test_console_script_and_module_entry_points(tmp_path):
