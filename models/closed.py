@@ -64,6 +64,7 @@ names the loop that cannot close for a measurement.
 """
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass
 
@@ -429,10 +430,12 @@ class Mechanism:
 
     @classmethod
     def from_toml(cls, path):
+        if not os.path.isfile(path):
+            raise MechanismError(f"mechanism file not found: {path}")
         with open(path, "rb") as fh:
             try:
                 d = tomllib.load(fh)
-            except tomllib.TOMLDecodeError as e:
+            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
                 raise MechanismError(f"{path}: not valid TOML ({e})") from None
         return cls.from_dict(d)
 

@@ -118,6 +118,8 @@ def compensating_mask(chain, joints) -> np.ndarray:
     for j in joints:
         if j not in names:
             raise CompensationError(f"compensating joint '{j}' is not a joint of the chain ({', '.join(names)})")
+    if not len(joints):
+        raise CompensationError(f"no compensating joint given; name at least one of {', '.join(names)}")
     return np.array([n in joints for n in names])
 
 

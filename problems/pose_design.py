@@ -140,7 +140,10 @@ class PoseDesign:
 
     def as_configurations(self, Q) -> np.ndarray:
         """Q as an N x n float array of joint values, or PoseDesignError naming what is wrong."""
-        Q = np.atleast_2d(np.asarray(Q, float))
+        try:
+            Q = np.atleast_2d(np.asarray(Q, float))
+        except (TypeError, ValueError) as e:
+            raise PoseDesignError(f"{self.chain.name}: configurations must be numbers ({e})") from None
         if Q.ndim != 2 or Q.shape[1] != self.chain.n_joints:
             raise PoseDesignError(f"{self.chain.name}: configurations must be N x {self.chain.n_joints} "
                                   f"({', '.join(self.chain.joint_names)}), got shape {np.shape(Q)}")

@@ -5,11 +5,13 @@
     kinecal solve NAME [--data CSV]   build a registered problem (a plugin's too) and solve it
     kinecal study NAME [--quick]      run a study (kinecal study --list)
 
-Errors in the input are one line naming the culprit, exit status 2; a failed solve exits with status 3.
+Errors in the input are one line naming the culprit, exit status 2 (`kinecal` without a command too: the help,
+then that line); a failed solve exits with status 3. Anything else that fails is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 STUDIES = {
@@ -68,7 +70,9 @@ def _parser():
     pr.add_argument("--plugin", action="append", default=[])
     sv = sub.add_parser("solve", help="build a registered problem (a plugin's too) and solve it",
                         description="Build the registered problem NAME from --data (the table, units converted to "
-                                    "m and rad, goes to the problem's builder with the chain of --robot) or, "
+                                    "m and rad, goes to the problem's builder with the chain of --robot; a "
+                                    "problem of measured rows such as open_chain_ls gets the rows of --measure) "
+                                    "or, "
                                     "without --data, take its example instance; solve it and print the "
                                     "estimates. The calibration of measured pose/position tables with frames, "
                                     "noise levels, priors and cross-validation is `kinecal calibrate`.")
@@ -79,6 +83,9 @@ def _parser():
     sv.add_argument("--base-frame")
     sv.add_argument("--tool-frame")
     sv.add_argument("--model", default="placement", help="model structure [placement]")
+    sv.add_argument("--measure", default="pose",
+                    help="measured components of --data for a problem of measured rows (open_chain_ls, ...): "
+                         "pose | position | a list like x,y,z,rz [pose]")
     sv.add_argument("--method", choices=["ipopt", "ipopt-gn", "ipopt-exact", "scipy", "gn"],
                     help="solver method [the default of the problem's shape]")
     sv.add_argument("--out", help="write DIR/solution.json (every parameter, status, notices)")
@@ -90,7 +97,16 @@ def _parser():
     from .executor import add_executor_argument
 
     add_executor_argument(s)
+    p.commands = tuple(sub.choices)
     return p
+
+
+def error(message):
+    """'kinecal: error: MESSAGE' on stderr as one line: a message quoting a file's contents (a binary header, a
+    parser's multi-line text) must not break the line nor write control characters to the terminal."""
+    text = re.sub(r"\s*[\r\n]+\s*", " ", str(message).strip())
+    text = "".join(c if c.isprintable() else "?" for c in text)
+    print(f"kinecal: error: {text}", file=sys.stderr)
 
 
 def _is_input_error(e) -> bool:
@@ -106,9 +122,10 @@ def main(argv=None) -> int:
 
     p = _parser()
     args = p.parse_args(argv)
-    if args.cmd is None:
+    if args.cmd is None:  # the commands on stdout, and a failed exit: a script that forgot the command must notice
         p.print_help()
-        return 0
+        error(f"no command given; choose one of {', '.join(p.commands)} (kinecal COMMAND --help)")
+        return 2
     try:
         if args.cmd in ("compensate", "design", "report"):
             import importlib
@@ -121,6 +138,8 @@ def main(argv=None) -> int:
             from .plugins import load_plugin
             from .model_study import identify_report
 
+            if args.poses < 1:
+                raise _UsageError(f"--poses {args.poses}: need at least one random joint set")
             for f in args.plugin:
                 load_plugin(f)
             identify_report(args.robot, args.base_frame, args.tool_frame, args.model, args.measure, args.poses,
@@ -129,6 +148,9 @@ def main(argv=None) -> int:
         if args.cmd == "convert":
             from kinecal.problems import read_table, write_table
 
+            check_output_file(args.output, "output")
+            if not args.output.endswith((".csv", ".parquet")):
+                raise _UsageError(f"{args.output}: the output format is chosen by the extension, .csv or .parquet")
             df = read_table(args.input)
             write_table(df, args.output)
             print(f"{args.input} -> {args.output}: {len(df)} rows, {df.shape[1]} columns (metres, radians)")
@@ -162,19 +184,24 @@ def main(argv=None) -> int:
 
             mod = importlib.import_module(f"kinecal.studies.{args.name}")
             out = args.out or os.path.join("kinecal-out", args.name)
-            kw = {"executor": args.executor} if "executor" in inspect.signature(mod.main).parameters else {}
+            check_output_dir(out)
+            takes_executor = "executor" in inspect.signature(mod.main).parameters
+            if not takes_executor and not _EXECUTOR_SPEC.match(args.executor):
+                # a study without tasks to distribute ignores the executor, but a misspelt one is still an error
+                raise _UsageError(f"unknown executor '{args.executor}': use serial, processes[:N], dask://HOST:PORT, "
+                                  f"dask-scheduler-file:PATH, dask-local[:N] or auto")
+            kw = {"executor": args.executor} if takes_executor else {}
             mod.main(out, quick=args.quick, **kw)
             print(f"summary in {out}/summary.json")
             return 0
     except BrokenPipeError:  # output piped into head & co.
         return 0
     except _UsageError as e:
-        print(f"kinecal: error: {e}", file=sys.stderr)
+        error(e)
         return 2
     except Exception as e:  # only the library's own input errors become one line; anything else is a bug
         if _is_input_error(e):
-            msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
-            print(f"kinecal: error: {msg}", file=sys.stderr)
+            error(e.args[0] if isinstance(e, KeyError) and e.args else e)
             return 2
         raise
     return 0
@@ -182,6 +209,54 @@ def main(argv=None) -> int:
 
 class _UsageError(ValueError):
     pass
+
+
+# the forms of executor.make_executor, checked without starting one (for the studies that have no tasks to give it)
+_EXECUTOR_SPEC = re.compile(r"^\s*(auto|serial|processes(:\d+)?|dask://.+:\d+|dask-scheduler-file:.+"
+                            r"|dask-local(:\d+)?)\s*$")
+
+
+def naming_file(path, fn, *args, **kwargs):
+    """fn(*args, **kwargs), with a DataError about the table's contents (a column, a row) prefixed by the file."""
+    from kinecal.problems import DataError
+
+    try:
+        return fn(*args, **kwargs)
+    except DataError as e:
+        if str(e).startswith(str(path)):
+            raise
+        raise DataError(f"{path}: {e}") from None
+
+
+def _existing_ancestor(path):
+    import os
+
+    d = os.path.abspath(path)
+    while not os.path.exists(d):
+        d = os.path.dirname(d)
+    return d
+
+
+def check_output_dir(path, flag="--out"):
+    """An output directory is a directory or can be made one (missing folders are created): said before any
+    work, not after the fit."""
+    import os
+
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise _UsageError(f"{flag} {path}: exists and is not a directory")
+    if not os.path.isdir(_existing_ancestor(path)):
+        raise _UsageError(f"{flag} {path}: {_existing_ancestor(path)} is a file, not a folder")
+
+
+def check_output_file(path, flag="--out"):
+    """An output file is not a directory, and its folder exists or can be made (not under a file)."""
+    import os
+
+    if os.path.isdir(path):
+        raise _UsageError(f"{flag} {path}: is a directory, expected a file name")
+    folder = _existing_ancestor(os.path.dirname(os.path.abspath(path)))
+    if not os.path.isdir(folder):
+        raise _UsageError(f"{flag} {path}: {folder} is a file, not a folder")
 
 
 def _version() -> str:
@@ -201,6 +276,10 @@ def _calibrate_command(args, argv) -> int:
 
     opts = options_from_args(args, args.config)
     out = opts.out or (os.path.join("kinecal-out", "calibrate_closed") if opts.mechanism else DEFAULT_OUT)
+    check_output_dir(out)
+    for flag, path in (("--export-urdf", opts.export_urdf), ("--export-dh", opts.export_dh)):
+        if path:
+            check_output_file(path, flag)
     if opts.mechanism:
         from .closed_calibration import calibrate_closed
 
@@ -211,7 +290,7 @@ def _calibrate_command(args, argv) -> int:
                                    fix=opts.fix, log=print, command=["kinecal", *argv], config=args.config)
         except SolveFailed as e:  # a closed chain's failure too
             e.calibration.save(out)  # summary.json + parameters.csv of the attempt, as before; no result.json
-            print(f"kinecal: error: {e}", file=sys.stderr)
+            error(e)
             return 3
         cal.save(out)
         return 0
@@ -219,13 +298,36 @@ def _calibrate_command(args, argv) -> int:
     try:
         cal = calibrate(opts, log=print, command=["kinecal", *argv], config=args.config)
     except SolveFailed as e:
-        print(f"kinecal: error: {e}", file=sys.stderr)
+        error(e)
         return 3
     cal.save(out)
     print_table(cal.result)
     print(f"results in {out}/ (result.json, parameters.csv, residuals.csv, residuals.png"
           + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")
     return 0
+
+
+def _data_annotation(builder) -> str:
+    """The declared type of a problem builder's data argument (its second one), as text; '' when undeclared."""
+    import inspect
+
+    params = list(inspect.signature(builder).parameters.values())
+    if len(params) < 2 or params[1].annotation is inspect.Parameter.empty:
+        return ""
+    a = params[1].annotation
+    return a if isinstance(a, str) else getattr(a, "__name__", str(a))
+
+
+def _data_kind(builder):
+    """How `kinecal solve --data` hands the table to a builder: 'rows' (measured rows, as calibrate reads them),
+    'table' (the DataFrame: builders that declare none, a plugin's convention) or None (a builder of other
+    objects, such as a mechanism or compensation targets, that a table cannot be)."""
+    a = _data_annotation(builder)
+    if not a or "DataFrame" in a:
+        return "table"
+    if a.split(".")[-1] == "Rows":
+        return "rows"
+    return None
 
 
 def _solve_command(args) -> int:
@@ -240,21 +342,32 @@ def _solve_command(args) -> int:
 
     from .plugins import load_plugin
 
+    if args.out:
+        check_output_dir(args.out)
     for f in args.plugin:
         load_plugin(f)
-    get_problem(args.name)  # an unknown name lists the registered ones
+    builder = get_problem(args.name)  # an unknown name lists the registered ones
     if args.data:
         from kinecal.models import load_robot
+        from kinecal.problems import to_arrays
 
+        kind = _data_kind(builder)
+        if kind is None:
+            raise _UsageError(f"problem '{args.name}' is not built from a table ({_data_annotation(builder)}); "
+                              f"run `kinecal solve {args.name}` without --data for its example, or build it "
+                              f"from Python")
         chain = load_robot(args.robot, args.base_frame, args.tool_frame, args.model)
-        problem = build(args.name, chain, read_table(args.data))
+        df = read_table(args.data)
+        # a builder of measured rows gets them from the table like calibrate does; any other gets the table
+        data = naming_file(args.data, to_arrays, df, chain, args.measure) if kind == "rows" else df
+        problem = build(args.name, chain, data)
     else:
         problem = example(args.name)
     sol = solve(problem, args.method)
     print(f"{args.name}: {sol.method} {sol.status} after {sol.iterations} iterations, objective {sol.objective:.6g}, "
           f"{int(sol.free.sum())} of {len(sol.x)} parameters estimated, {sol.solve_s:.3f} s")
     for n in sol.notices:
-        print(f"warning: {n.kind}: {len(n.parameters) or ''} {n.message[:160]}".replace("  ", " "))
+        print(f"warning: {n.kind}: {n.message[:160]}")  # the message counts the parameters itself
     for i in np.flatnonzero(sol.free)[:60]:
         sd = sol.std_errors[i] if sol.std_errors is not None else float("nan")
         print(f"  {sol.names[i]:32s} {sol.x[i]: .9g} {sol.units[i]:10s} sd {sd:.3g}")

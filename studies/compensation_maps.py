@@ -221,22 +221,69 @@ def add_arguments(parser):
     parser.add_argument("--out", default=None, help="output CSV (default: <targets>_compensated.csv)")
 
 
+# what compensate reads from result.json (studies/report.py's schema notation)
+def _result_schema():
+    from .report import Opt, Req, NUM, STR
+
+    return {"robot": Req(STR), "model": Req(STR), "base_frame": Opt(STR), "tool_frame": Opt(STR),
+            "parameters": Req([{"name": Req(STR), "estimate": Req(NUM)}])}
+
+
 def chain_from_result(result_dir):
-    """The chain and the calibrated parameter vector of a kinecal calibrate result folder."""
+    """The chain and the calibrated parameter vector of a kinecal calibrate result folder; a missing folder, an
+    unreadable result.json, a key missing or of the wrong type, a robot or frame that no longer loads: one error
+    naming the folder or the file."""
     from kinecal.models import load_robot
     from kinecal.problems import DataError
 
+    from .report import read_result_json
+
+    res = read_result_json(result_dir, _result_schema(), flag="--model")
     path = os.path.join(result_dir, "result.json")
-    if not os.path.exists(path):
-        raise DataError(f"--model {result_dir}: no result.json there (the output folder of kinecal calibrate)")
-    with open(path) as f:
-        res = json.load(f)
-    chain = load_robot(res["robot"], res.get("base_frame"), res.get("tool_frame"), res["model"])
+    try:
+        chain = load_robot(res["robot"], res.get("base_frame"), res.get("tool_frame"), res["model"])
+    except (ValueError, KeyError) as e:
+        if not type(e).__module__.startswith("kinecal."):
+            raise
+        raise DataError(f"{path}: its robot does not load: {e.args[0] if isinstance(e, KeyError) else e}") from None
     est = {p["name"]: p["estimate"] for p in res["parameters"]}
     missing = [n for n in chain.params.names if n not in est]
     if missing:
-        raise DataError(f"{path}: parameters {missing[:5]} of the chain are not in the result")
+        raise DataError(f"{path}: {len(missing)} parameter(s) of the chain are not in the result, e.g. "
+                        f"{', '.join(missing[:5])}")
     return chain, chain.params.vector(est)
+
+
+def _read_targets(path, chain):
+    """The N x n joint targets [rad, m] of a table (CSV or Parquet, read as measurement tables are: _deg / _mm
+    suffixes and a '# units:' header converted), every joint of the chain a column of finite numbers; DataError
+    naming the file, column and row otherwise."""
+    import re
+
+    import pandas as pd
+
+    from kinecal.problems import DataError, read_table
+
+    df = read_table(path)
+    missing = [j for j in chain.joint_names if j not in df.columns]
+    if missing:
+        raise DataError(f"{path}: missing joint column(s) {', '.join(missing)} (columns: "
+                        f"{', '.join(map(str, df.columns))})")
+    ju = df.attrs.get("joint_units") or {}
+    suffixed = {re.sub(r"_(mm|m|cm|deg|rad)$", "", c) for c in ju.get("suffixed", ())}
+    Q = np.empty((len(df), chain.n_joints))
+    for k, jt in enumerate(chain.skeleton.joints):
+        col = df[jt.name]
+        v = pd.to_numeric(col, errors="coerce").to_numpy(float)
+        bad = np.flatnonzero(~np.isfinite(v))
+        if len(bad):
+            cell = col.iloc[bad[0]]
+            what = "is empty" if pd.isna(cell) else f"{cell!r} is not a finite number"
+            raise DataError(f"{path}: column '{jt.name}' row {bad[0] + 1} {what}")
+        if jt.name not in suffixed:  # header units on a joint column without a suffix
+            v = v * (ju.get("angle", 1.0) if jt.kind == "R" else ju.get("length", 1.0))
+        Q[:, k] = v
+    return Q
 
 
 def run(args) -> int:
@@ -247,14 +294,20 @@ def run(args) -> int:
     from kinecal.solvers import solve
     from kinecal.solvers.compensation import TargetwiseCompensation
 
+    from .cli import check_output_file
+
+    path = args.out or os.path.splitext(args.targets)[0] + "_compensated.csv"
+    check_output_file(path, "--out")
     chain, p_real = chain_from_result(args.model)
-    df = pd.read_csv(args.targets, comment="#")
-    missing = [j for j in chain.joint_names if j not in df.columns]
-    if missing:
-        raise DataError(f"{args.targets}: missing joint columns {missing} (columns: {list(df.columns)})")
-    Q = df[chain.joint_names].to_numpy(float)
+    joints = args.joints
+    if joints is not None:
+        joints = tuple(s.strip() for s in joints.split(",") if s.strip())
+        if not joints:
+            raise DataError(f"--joints '{args.joints}': name at least one compensating joint "
+                            f"({', '.join(chain.joint_names)})")
+    Q = _read_targets(args.targets, chain)
     problem = inverse_compensation(chain, CompensationData(p_real, Q),
-                                   CompensationOptions(target=args.target, joints=args.joints))
+                                   CompensationOptions(target=args.target, joints=joints))
     method = TargetwiseCompensation(trajectory=args.trajectory, smooth=1.0 if args.trajectory else 0.0)
     r = problem.answer(solve(problem, method))
     out = pd.DataFrame(r.q, columns=chain.joint_names)
@@ -262,8 +315,9 @@ def run(args) -> int:
     out["pos_residual_mm"] = r.pos_err_m * 1e3
     out["rot_residual_deg"] = np.degrees(r.rot_err_rad)
     out["pos_uncompensated_mm"] = r.uncompensated_pos_err_m * 1e3
-    path = args.out or os.path.splitext(args.targets)[0] + "_compensated.csv"
-    out.to_csv(path, index=False)
+    from kinecal.models.common import atomic_write
+
+    atomic_write(path, lambda f: out.to_csv(f, index=False))
     print(f"kinecal compensate: {len(out)} rows -> {path}; unreachable {int((~r.reachable).sum())}; "
           f"max residual {out['pos_residual_mm'].max():.3g} mm (uncompensated {out['pos_uncompensated_mm'].max():.3g} mm)")
     return 0 if r.reachable.all() else 1

@@ -197,13 +197,17 @@ def identify_report(robot="ur5", base_frame=None, tool_frame=None, model="placem
 
     chain = load_robot(robot, base_frame, tool_frame, model)
     if data:
-        import pandas as pd
+        from kinecal.problems import read_table, to_arrays
 
-        from kinecal.problems import to_arrays
+        from .cli import naming_file
 
-        df = pd.read_parquet(data) if data.endswith(".parquet") else pd.read_csv(data, comment="#")
-        Q = to_arrays(df, chain, measure, warn=lambda *a: None).q
+        # read as calibrate reads it: units converted, an unreadable/binary/empty file a DataError naming it
+        Q = naming_file(data, to_arrays, read_table(data), chain, measure, warn=lambda *a: None).q
     else:
+        if int(poses) < 1:
+            from kinecal.problems import DataError
+
+            raise DataError(f"poses={poses}: need at least one random joint set")
         Q = simulate.random_configurations(chain, poses, np.random.default_rng(seed))
     kind = "pose" if measure == "pose" else "position"
     row, ident, names, R = identify(chain, kind, Q)

@@ -294,7 +294,28 @@ def _mm3(s, what):
         raise PoseDesignError(f"{what}: expected 'x,y,z' in mm, got '{s}'") from None
     if len(v) != 3:
         raise PoseDesignError(f"{what}: expected 3 values 'x,y,z' in mm, got {len(v)}")
+    if not np.all(np.isfinite(v)):
+        raise PoseDesignError(f"{what}: '{s}' has a value that is not a finite number")
     return tuple(v)
+
+
+def _check_args(args):
+    """The numbers of `kinecal design` in their ranges, and --out usable, before any work (PoseDesignError)."""
+    import math
+
+    from kinecal.problems.pose_design import PoseDesignError
+
+    for flag, v in (("--poses", args.poses), ("--starts", args.starts), ("--test-poses", args.test_poses)):
+        if v < 1:
+            raise PoseDesignError(f"{flag} {v}: must be at least 1")
+    if args.candidates is not None and args.candidates < args.poses:
+        raise PoseDesignError(f"--candidates {args.candidates}: the search chooses --poses {args.poses} of them, "
+                              f"so it needs at least {args.poses}")
+    if not (math.isfinite(args.noise_mm) and args.noise_mm > 0):
+        raise PoseDesignError(f"--noise-mm {args.noise_mm}: the measurement noise sd must be positive and finite")
+    from .cli import check_output_dir
+
+    check_output_dir(args.out)
 
 
 def run(args) -> int:
@@ -303,13 +324,14 @@ def run(args) -> int:
     from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
     from kinecal.solvers.observability import design_criteria, design_predicted_rms
 
+    _check_args(args)
     tool = _mm3(args.tool_mm, "--tool-mm")
     chain = chain_for(args.robot, args.model, None if tool is None else list(tool) + [0.0, 0.0, 0.0])
     ctx = PoseDesign(chain, PoseDesignOptions(criterion=args.criterion, seed=args.seed,
                                               workspace_lo_m=_mm3(args.workspace_lo_mm, "--workspace-lo-mm"),
                                               workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm")))
     rng = np.random.default_rng(args.seed)
-    cand = ctx.random(args.candidates, rng) if args.candidates else None
+    cand = ctx.random(args.candidates, rng) if args.candidates is not None else None
     Q, design_s = design(ctx, args.method, args.poses, rng, candidates=cand, starts=args.starts)
     ctx.check(Q, f"the {args.method} design")
     Q_test = ctx.random(args.test_poses, np.random.default_rng(args.seed + 1000))

@@ -1,7 +1,8 @@
 """`kinecal report DIR`: one self-contained HTML page from a result directory of `kinecal calibrate --out DIR`.
 
 Input files: result.json (metrics, parameters with std and truth, identifiability, prior, noise estimate, CV folds,
-robust row weights, the number of training observations, provenance; read as fields, never from warning text),
+robust row weights, the number of training observations, provenance; read as fields, never from warning text, and
+checked against RESULT_SCHEMA first, so that a hand-edited file is told which key is wrong),
 residuals.csv (per measurement row and marker: position error [mm] and rotation angle [deg], frames-only fit and
 calibrated model, training and held-out sets) and, when present, residuals.png (the per-row figure of calibrate).
 Optional inputs, used when present and reported as missing otherwise (nothing is made up in their place):
@@ -39,7 +40,6 @@ REQUIRED_FILES = ("result.json", "parameters.csv", "residuals.csv")
 RESIDUAL_COLUMNS = ("set", "row", "marker", "pos_mm_frames_only", "pos_mm_calibrated", "rot_deg_frames_only",
                     "rot_deg_calibrated")
 VECTOR_COLUMNS = ("x_mm", "y_mm", "z_mm", "dx_mm", "dy_mm", "dz_mm")
-RESULT_KEYS = ("metrics", "parameters", "measure", "n_poses_train")
 CORRELATION_FLAG = 0.95  # |rho| above this: the pair is hard to separate with these data
 
 
@@ -48,9 +48,147 @@ class ReportError(ValueError):
 
 
 # ------------------------------------------------------------------------------------------------ loading
+NUM, INT, STR, BOOL, ANY = "a number", "a whole number", "a string", "true or false", "anything"
+
+
+class Opt:
+    """A schema node that may also be null."""
+
+    def __init__(self, node):
+        self.node = node
+
+
+class Req:
+    """A key of a schema object that must be present."""
+
+    def __init__(self, node):
+        self.node = node
+
+
+_METRIC = {"pos_rms_mm": Req(Opt(NUM)), "rot_rms_deg": Opt(NUM)}
+_FILE = Opt({"path": Opt(STR), "sha256": Opt(STR)})
+# what the report (and compensate) read from result.json, with its JSON type: a hand-edited file or one of another
+# program is told where it differs instead of failing half-way through the page. Keys not listed are not read.
+RESULT_SCHEMA = {
+    "robot": Opt(STR), "model": Opt(STR), "base_frame": Opt(STR), "tool_frame": Opt(STR), "measure": Req(STR),
+    "success": Opt(BOOL), "status": Opt(STR), "iterations": Opt(INT), "total_s": Opt(NUM),
+    "n_poses_train": Req(INT), "n_poses_holdout": Opt(INT), "n_params": Opt(INT), "n_params_free": Opt(INT),
+    "rank": Opt(INT), "n_observations": Opt(INT), "kinecal_version": Opt(STR),
+    "unidentifiable": Opt([STR]), "fixed_by_diagnostic": Opt([STR]), "warnings": Opt([ANY]), "loss": Opt(STR),
+    "outliers": Opt([{"row": Opt(INT), "weight": Opt(NUM)}]),
+    "prior": Opt({"mode": Opt(STR), "sd_mm": Opt(NUM), "sd_deg": Opt(NUM), "cv_scores": Opt({"*": Opt(NUM)}),
+                  "per_fold": Opt([{"fold": Opt(INT), "sd_mm": Opt(NUM), "sd_deg": Opt(NUM)}])}),
+    "noise_estimate": Opt({"pos_mm": Opt(NUM), "rot_deg_per_axis": Opt([NUM])}),
+    "metrics": Req({"train": Req(_METRIC), "train_frames_only": Opt(_METRIC), "nominal": Opt(_METRIC),
+                    "holdout": Opt(_METRIC),
+                    "cv": Opt({"frames_only": Req(_METRIC), "calibrated": Req(_METRIC)})}),
+    "parameters": Req([{"name": Req(STR), "estimate": Req(NUM), "unit": Opt(STR), "nominal": Opt(NUM),
+                        "std": Opt(NUM), "truth": Opt(NUM)}]),
+    "cv_folds": Opt([{"fold": Req(INT), "rows": Opt([ANY]), "success": Opt(BOOL),
+                      "prior": Opt({"sd_mm": Opt(NUM), "sd_deg": Opt(NUM)}),
+                      "frames_only": Req(_METRIC), "calibrated": Req(_METRIC)}]),
+    "identifiability": Opt({"rank": Opt(INT), "n_free": Opt(INT),
+                            "unidentifiable": Opt([{"name": Req(STR), "reason": Opt(STR),
+                                                    "confounded_with": Opt([STR]), "handled": Opt(STR)}])}),
+    "robust": Opt({"loss": Opt(STR), "row_weights": Opt([{"row": Opt(INT), "weight": Opt(NUM)}])}),
+    "provenance": Opt({"kinecal_version": Opt(STR), "command": Opt([ANY]), "config": _FILE, "date": Opt(STR),
+                       "files": Opt({"data": _FILE, "robot": _FILE}), "options": Opt({"*": ANY})}),
+}
+
+
+def _json_text(v, limit=40) -> str:
+    t = json.dumps(v)
+    return t if len(t) <= limit else t[:limit] + "..."
+
+
+def _schema_error(value, node, where="") -> str:
+    """The first place where `value` differs from the schema `node`, as "'key.sub[i]' must be ..."; '' if none."""
+    if isinstance(node, Req):
+        node = node.node
+    if isinstance(node, Opt):
+        if value is None:
+            return ""
+        node = node.node
+    if isinstance(node, dict):
+        if not isinstance(value, dict):
+            return f"'{where}' must be an object, got {_json_text(value)}"
+        for k, sub in node.items():
+            if k == "*":  # every value of a free-form object
+                errs = (_schema_error(v, sub, f"{where}.{kk}") for kk, v in value.items())
+            elif k in value:
+                errs = (_schema_error(value[k], sub, f"{where}.{k}" if where else k),)
+            elif isinstance(sub, Req):
+                return f"'{where}' has no key '{k}'" if where else f"missing key '{k}'"
+            else:
+                continue
+            err = next((e for e in errs if e), "")
+            if err:
+                return err
+        return ""
+    if isinstance(node, list):
+        if not isinstance(value, list):
+            return f"'{where}' must be a list, got {_json_text(value)}"
+        return next((e for e in (_schema_error(v, node[0], f"{where}[{i}]") for i, v in enumerate(value)) if e), "")
+    ok = {NUM: isinstance(value, (int, float)) and not isinstance(value, bool),
+          INT: isinstance(value, int) and not isinstance(value, bool),
+          STR: isinstance(value, str), BOOL: isinstance(value, bool), ANY: True}[node]
+    return "" if ok else f"'{where}' must be {node}, got {_json_text(value)}"
+
+
+def check_result(result, path, schema=None):
+    """ReportError naming the first key of `result` (a result.json document) that is missing or of the wrong JSON
+    type for `schema` (default RESULT_SCHEMA: what the report reads)."""
+    if not isinstance(result, dict):
+        raise ReportError(f"{path}: expected a JSON object, got {type(result).__name__}; not a result of "
+                          f"`kinecal calibrate`")
+    err = _schema_error(result, schema or RESULT_SCHEMA)
+    if err:
+        raise ReportError(f"{path}: {err} (edited by hand, or not written by `kinecal calibrate`)")
+    return result
+
+
+def _first_line(e) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0].strip() if text else type(e).__name__
+
+
+def read_result_json(result_dir, schema=None, flag=None):
+    """The result.json of a result directory, checked against `schema` (default RESULT_SCHEMA); ReportError
+    naming the directory or the file (and `flag`, the option that named the directory) otherwise."""
+    where = f"{flag} {result_dir}" if flag else result_dir
+    if not os.path.isdir(result_dir):
+        raise ReportError(f"not a result directory: {where} does not exist or is not a directory "
+                          f"(expected the --out directory of `kinecal calibrate`)")
+    path = os.path.join(result_dir, "result.json")
+    if not os.path.isfile(path):
+        raise ReportError(f"not a result directory: {where} has no result.json (`kinecal calibrate --out DIR` "
+                          f"writes {', '.join(REQUIRED_FILES)})")
+    try:
+        with open(path, encoding="utf-8") as f:
+            result = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ReportError(f"{path}: not readable as JSON ({_first_line(e)})") from None
+    return check_result(result, path, schema)
+
+
+def _read_csv(path, **kw):
+    """pandas.read_csv with every way of failing on a bad file as one ReportError naming it."""
+    import pandas as pd
+
+    try:
+        with open(path, "rb") as f:
+            if b"\x00" in f.read(4096):
+                raise ReportError(f"{path}: not a text CSV file (binary content)")
+        return pd.read_csv(path, **kw)
+    except (OSError, UnicodeDecodeError, ValueError, pd.errors.ParserError, pd.errors.EmptyDataError) as e:
+        if isinstance(e, ReportError):
+            raise
+        raise ReportError(f"{path}: not readable as CSV ({_first_line(e)})") from None
+
+
 def load_result_dir(result_dir):
     """(result dict, residuals DataFrame, covariance DataFrame or None) of a result directory; ReportError
-    naming the missing or unreadable file otherwise."""
+    naming the missing or unreadable file, or the key of result.json that is missing or of the wrong type."""
     import pandas as pd
 
     if not os.path.isdir(result_dir):
@@ -60,25 +198,9 @@ def load_result_dir(result_dir):
         if not os.path.isfile(os.path.join(result_dir, name)):
             raise ReportError(f"not a result directory: {os.path.join(result_dir, name)} is missing "
                               f"(`kinecal calibrate --out DIR` writes {', '.join(REQUIRED_FILES)})")
-    path = os.path.join(result_dir, "result.json")
-    try:
-        with open(path) as f:
-            result = json.load(f)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ReportError(f"{path}: not readable as JSON ({e})") from None
-    if not isinstance(result, dict):
-        raise ReportError(f"{path}: expected a JSON object, got {type(result).__name__}")
-    missing = [k for k in RESULT_KEYS if k not in result]
-    if missing:
-        raise ReportError(f"{path}: missing key(s) {', '.join(missing)}; not a result of `kinecal calibrate`")
-    if not isinstance(result["parameters"], list) or not all(isinstance(p, dict) and "name" in p and "estimate" in p
-                                                            for p in result["parameters"]):
-        raise ReportError(f"{path}: 'parameters' must be a list of objects with 'name' and 'estimate'")
+    result = read_result_json(result_dir)
     path = os.path.join(result_dir, "residuals.csv")
-    try:
-        res = pd.read_csv(path)
-    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as e:
-        raise ReportError(f"{path}: not readable as CSV ({e})") from None
+    res = _read_csv(path)
     missing = [c for c in RESIDUAL_COLUMNS if c not in res.columns]
     if missing:
         raise ReportError(f"{path}: missing column(s) {', '.join(missing)}")
@@ -88,10 +210,7 @@ def load_result_dir(result_dir):
     cov = None
     path = os.path.join(result_dir, "covariance.csv")
     if os.path.isfile(path):
-        try:
-            cov = pd.read_csv(path, index_col=0)
-        except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as e:
-            raise ReportError(f"{path}: not readable as CSV ({e})") from None
+        cov = _read_csv(path, index_col=0)
         if list(cov.index) != list(cov.columns) or not all(pd.api.types.is_numeric_dtype(cov[c]) for c in cov):
             raise ReportError(f"{path}: expected a square numeric table with the same parameter names as "
                               f"index and header")
@@ -672,10 +791,13 @@ def write_report(result_dir, out_html=None):
     """Write the report of `result_dir` to out_html (default result_dir/report.html) atomically; returns its path."""
     result, res, cov = load_result_dir(result_dir)
     out_html = out_html or os.path.join(result_dir, "report.html")
+    if os.path.isdir(out_html):
+        raise ReportError(f"--out {out_html}: is a directory, expected the HTML file to write")
     page = render_html(result_dir, result, res, cov)
     folder = os.path.dirname(os.path.abspath(out_html))
     if not os.path.isdir(folder):
-        raise ReportError(f"output folder does not exist: {folder}")
+        raise ReportError(f"--out {out_html}: the folder {folder} "
+                          + ("is a file, not a folder" if os.path.exists(folder) else "does not exist"))
     atomic_write(out_html, lambda f: f.write(page))  # mode 0644: a report is for reading
     return out_html
 
@@ -690,7 +812,9 @@ def run(args) -> int:
     try:
         path = write_report(args.dir, args.out)
     except ReportError as e:
-        print(f"kinecal: error: {e}", file=sys.stderr)
+        from .cli import error
+
+        error(e)
         return 2
     print(f"report in {path}")
     return 0
