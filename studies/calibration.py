@@ -459,14 +459,17 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
 
     log(f"kinecal calibrate: {chain!r}, {len(train)} training rows"
         + (f", {len(hold)} held-out" if hold is not None else "") + f", {kind} data, prior: {mode}")
-    if cfg.data and not cfg.no_plausibility:  # units and frames, before any joint calibration
+    if cfg.data and not cfg.no_plausibility:  # units, before any fit
         from kinecal.problems.measurements import check_plausibility
 
         for w in check_plausibility(chain, train):
             log(w)
-        check_frames_residual(chain, cal.frames_and_noise(train, sim_sig)[0], train)
-    prior_s, prior_scores = prior_for(train, sim_sig)
-    fr, res, sig = cal.fit(train, prior_s, sim_sig)
+    # the frames-only fit and the noise levels, once: the plausibility check, the prior choice and the fit share them
+    frames = cal.frames_and_noise(train, sim_sig)
+    if cfg.data and not cfg.no_plausibility:
+        check_frames_residual(chain, frames[0], train)
+    prior_s, prior_scores = prior_for(train, frames[1])
+    fr, res, sig = cal.fit(train, prior_s, frames=frames)
     row_weights = cal.row_weights
     outliers = [] if row_weights is None else [
         {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights) if w < 0.5]
@@ -631,8 +634,9 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
     pos_f, rot_f, pos_c, rot_c, folds, per_row = [], [], [], [], [], []
     for f in range(k):
         tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
-        s, _ = prior_for(tr, sim_sig)
-        fr, res, _ = cal.fit(tr, s, sim_sig)
+        frames = cal.frames_and_noise(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
+        s, _ = prior_for(tr, frames[1])
+        fr, res, _ = cal.fit(tr, s, frames=frames)
         p1, r1 = errors(cal.chain, fr.x, va)
         p2, r2 = errors(cal.chain, res.x, va)
         pos_f.append(p1), rot_f.append(r1), pos_c.append(p2), rot_c.append(r2)
