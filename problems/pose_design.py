@@ -327,6 +327,10 @@ def pose_design(chain, data, options: PoseDesignOptions | None = None, context: 
     elif context.chain.fingerprint != chain.fingerprint:
         raise PoseDesignError(f"pose_design: the context was built for chain '{context.chain.name}', not for "
                               f"'{chain.name}' (another structure)")
+    elif options is not None and replace(options, criterion=context.options.criterion) != context.options:
+        # the context fixes everything but the criterion: other options given with it would be ignored silently
+        raise PoseDesignError("pose_design: options other than the criterion differ from the context's; build the "
+                              "context with them (design_context(chain, options)) or leave them out")
     ctx = context
     Q0 = ctx.as_configurations(data)
     if check:

@@ -139,6 +139,19 @@ class LeastSquaresProblem(_Statement):
     def has_prior(self) -> bool:
         return self.prior_sd is not None and bool(np.any(np.isfinite(self.prior_sd[self.free])))
 
+    def prior_precision(self):
+        """(1 / sd^2 per parameter, 0 where there is no prior; the prior mean, x0 unless given). ProblemError for
+        an sd that is not positive (inf means no prior)."""
+        x0 = np.array(self.x0, float)
+        if self.prior_sd is None:
+            return np.zeros(len(x0)), x0
+        sd = self.prior_sd
+        bad = [n for n, v in zip(self.x_names, sd) if not v > 0]
+        if bad:
+            raise ProblemError(f"prior sd must be positive (inf for no prior): {', '.join(bad[:5])}")
+        prec = np.where(np.isfinite(sd), 1.0 / np.where(np.isfinite(sd), sd, 1.0) ** 2, 0.0)
+        return prec, (x0 if self.prior_mean is None else np.array(self.prior_mean, float))
+
     def with_rows(self, q=None, y=None, w=None):
         """Same statement, other data (a solver built for it is reused)."""
         return replace(self, q=self.q if q is None else q, y=self.y if y is None else y, w=self.w if w is None else w)

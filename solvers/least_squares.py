@@ -28,17 +28,7 @@ class _Problem:
     def __init__(self, ev: LeastSquaresEvaluator, spec, free):
         self.ev, self.free = ev, np.asarray(free, bool)
         self.x_full = np.array(spec.x0, float)
-        if spec.prior_sd is not None:
-            sd = np.asarray(spec.prior_sd, float)
-            bad = [n for n, v in zip(spec.x_names, sd) if not v > 0]
-            if bad:
-                from kinecal.problems.problem import ProblemError
-
-                raise ProblemError(f"prior sd must be positive (inf for no prior): {', '.join(bad[:5])}")
-            self.prec = np.where(np.isfinite(sd), 1.0 / np.where(np.isfinite(sd), sd, 1.0) ** 2, 0.0)
-            self.mu = self.x_full.copy() if spec.prior_mean is None else np.asarray(spec.prior_mean, float)
-        else:
-            self.prec, self.mu = np.zeros(len(self.x_full)), self.x_full.copy()
+        self.prec, self.mu = spec.prior_precision()
 
     def full(self, z):
         x = self.x_full.copy()
@@ -177,7 +167,7 @@ class LeastSquaresBackend:
         # pitch sees rz only through sin(roll)) ties with it: keep the one the data see most, not rounding's pick
         ident = identifiability(J[:, free], names, tol=tol, preference=preference or DEFAULT_PREFERENCE,
                                 prefer_stronger=spec.prediction is not None)
-        has_prior = spec.prior_sd is not None and np.any(np.isfinite(np.asarray(spec.prior_sd)[free]))
+        has_prior = spec.has_prior
         warns = []
         m = int(np.count_nonzero(spec.w))
         if not has_prior:

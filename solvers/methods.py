@@ -28,6 +28,7 @@ from .nlp import NlpBackend
 
 _LS_BACKENDS = BoundedCache(16)
 _NLP_BACKENDS = BoundedCache(64)
+_AS_NLP = BoundedCache(8)  # least-squares problems written as NLPs: f per (residual, rows)
 
 
 class MethodError(ValueError):
@@ -41,8 +42,19 @@ def _items(d):
 def least_squares_backend(problem, chunk: int = 512, compile: bool = True) -> LeastSquaresBackend:
     """The built back end of a least-squares problem's residual (from the cache when one of this structure was
     built before)."""
-    return _LS_BACKENDS.get_or_build((problem.fingerprint, int(chunk), bool(compile)),
-                                     lambda: LeastSquaresBackend(problem, compile=compile, chunk=chunk))
+    key = (problem.fingerprint, int(chunk), bool(compile))
+    be = _LS_BACKENDS.get(key)
+    if be is None or not _same_functions((be.evaluator.residual,), (problem.residual,)):
+        be = _LS_BACKENDS.put(key, LeastSquaresBackend(problem, compile=compile, chunk=chunk))
+    return be
+
+
+def _same_functions(built, given) -> bool:
+    """The Functions a cached back end was built for are the problem's: the same objects (the usual case, from the
+    builders' caches), or equal serialised forms. A fingerprint carried over by dataclasses.replace() with another
+    residual or objective must never reuse the old build."""
+    return all(a is b or (a is not None and b is not None and a.serialize() == b.serialize())
+               for a, b in zip(built, given))
 
 
 def clear_caches():
@@ -84,8 +96,6 @@ class _LeastSquaresMethod:
                   fix_unprior=self.fix_unprior)
         if self.ipopt_options:
             kw["ipopt_options"] = dict(self.ipopt_options)
-        if problem.loss.kind == "l2":
-            return be.solve(problem, backend=self.backend, **kw)
         return solve_robust(be, problem, self.backend, max_rounds=self.robust_rounds, change_tol=self.robust_tol,
                             omega0=self.omega0, **kw)
 
@@ -125,8 +135,9 @@ class Ipopt:
         hessian = problem.hessian if self.hessian is None else self.hessian
         free = np.asarray(problem.free, bool)
         key = (problem.fingerprint, free.tobytes(), bool(expand), hessian, _items(self.ipopt_options))
-        be = _NLP_BACKENDS.get_or_build(key, lambda: NlpBackend(problem, free, expand, hessian,
-                                                                dict(self.ipopt_options or {})))
+        be = _NLP_BACKENDS.get(key)
+        if be is None or not _same_functions((be.f, be.g), (problem.f, problem.g)):
+            be = _NLP_BACKENDS.put(key, NlpBackend(problem, free, expand, hessian, dict(self.ipopt_options or {})))
         return be.solve(problem, free, "ipopt" if hessian == "exact" else "ipopt-lbfgs")
 
 
@@ -138,6 +149,18 @@ def as_nlp(problem):
     r = problem.residual
     N = problem.n_rows
     nx, nq, ny, nw = (r.size1_in(i) for i in range(4))
+    fingerprint = f"as_nlp:{problem.fingerprint}:{N}"
+    f = _AS_NLP.get_or_build(fingerprint, lambda: _sum_of_squares(r, N))
+    prec_v, mu_v = problem.prior_precision()
+    data = np.concatenate([problem.q.ravel(), problem.y.ravel(), problem.w.ravel(), mu_v, prec_v])  # rows = columns
+    return NlpProblem(name=problem.name, x_names=problem.x_names, units=problem.units, x0=problem.x0,
+                      free=problem.free, lbx=problem.lbx, ubx=problem.ubx, f=f, p=data, expand=False,
+                      fingerprint=fingerprint, info={"n_rows": N})
+
+
+def _sum_of_squares(r, N):
+    """f(x, p) = 0.5 sum of |r|^2 over N rows + the Gaussian prior, p = [q, y, w of the rows, mean, precision]."""
+    nx, nq, ny, nw = (r.size1_in(i) for i in range(4))
     x = ca.MX.sym("x", nx)
     p = ca.MX.sym("p", N * (nq + ny + nw) + 2 * nx)
     o = 0
@@ -147,12 +170,4 @@ def as_nlp(problem):
         o += k * N
     mu, prec = p[o:o + nx], p[o + nx:o + 2 * nx]
     R = r.map(N)(x, *blocks)
-    f = 0.5 * ca.sumsqr(R) + 0.5 * ca.sum1(prec * (x - mu) ** 2)
-    sd = problem.prior_sd
-    prec_v = np.zeros(nx) if sd is None else np.where(np.isfinite(sd), 1.0 / np.where(np.isfinite(sd), sd, 1.0) ** 2,
-                                                      0.0)
-    mu_v = np.asarray(problem.x0 if problem.prior_mean is None else problem.prior_mean, float)
-    data = np.concatenate([problem.q.ravel(), problem.y.ravel(), problem.w.ravel(), mu_v, prec_v])  # rows = columns
-    return NlpProblem(name=problem.name, x_names=problem.x_names, units=problem.units, x0=problem.x0,
-                      free=problem.free, lbx=problem.lbx, ubx=problem.ubx, f=ca.Function("f", [x, p], [f]), p=data,
-                      expand=False, info={"n_rows": N})
+    return ca.Function("f", [x, p], [0.5 * ca.sumsqr(R) + 0.5 * ca.sum1(prec * (x - mu) ** 2)])

@@ -30,6 +30,7 @@ class NlpBackend:
             raise ValueError(f"{problem.name}: the problem has no objective function f(x, p)")
         t0 = time.perf_counter()
         self.fingerprint, self.has_g = problem.fingerprint, problem.g is not None
+        self.f, self.g = problem.f, problem.g  # what it was built for (a cache hit checks them)
         opts = {**DEFAULT_OPTIONS, **(ipopt_options or {})}
         if hessian != "exact":
             opts["ipopt.hessian_approximation"] = hessian

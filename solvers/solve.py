@@ -61,9 +61,7 @@ def residuals_and_jacobian(problem, x=None):
     (default its x0), on the built back end."""
     from .methods import least_squares_backend
 
-    be = least_squares_backend(problem)
-    be._load(problem)
-    return be.evaluator.residuals_and_jacobian(problem.x0 if x is None else x)
+    return least_squares_backend(problem).jacobian(problem, x)
 
 
 def check_identifiability(problem, tol: float = 1e-8, preference=None):

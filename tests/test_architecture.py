@@ -160,3 +160,22 @@ def test_a_plugin_problem_from_the_command_line(tmp_path, capsys):
     assert max(abs(est[n] - py.value(n)) for n in py.free_names) < 1e-9
     code = main(["solve", "no_such_problem", "--plugin", plug])
     assert code == 2 and "ballbar_distance" in capsys.readouterr().err
+
+
+def test_a_fingerprint_carried_over_by_replace_never_reuses_another_residuals_solver():
+    """dataclasses.replace keeps the fingerprint field: a problem given another residual (here twice the old one)
+    must still be solved with its own."""
+    from dataclasses import replace
+
+    import casadi as ca
+
+    from kinecal.problems import example
+    from kinecal.solvers import solve
+
+    p = example("open_chain_ls")
+    r = p.residual
+    x, q, y, w = (ca.SX.sym(n, r.size1_in(i)) for i, n in enumerate("xqyw"))
+    doubled = replace(p, residual=ca.Function("doubled", [x, q, y, w], [2 * r(x, q, y, w)]))
+    assert doubled.fingerprint == p.fingerprint
+    a, b = solve(p), solve(doubled)
+    assert b.objective == pytest.approx(4 * a.objective, rel=1e-6)  # same minimiser, four times the sum of squares

@@ -265,3 +265,11 @@ def test_quick_conditioning_study(tmp_path):
     shrink = [r for r in s["rows"] if r["family"] == "shrink"]
     assert shrink[-1]["condition_number"] > 100 * shrink[0]["condition_number"]  # 1 mrad spread vs 1 rad
     assert os.path.exists(tmp_path / "conditioning.png")
+
+
+def test_options_given_with_a_context_must_be_the_contexts(ur5):
+    """Only the criterion may differ: any other option given with a context would be ignored, so it is refused."""
+    Q = ur5.random(12, np.random.default_rng(0))
+    assert pose_design(ur5.chain, Q, PoseDesignOptions(n_reference=200, criterion="A"), context=ur5).criterion == "A"
+    with pytest.raises(PoseDesignError, match="differ from the context's"):
+        pose_design(ur5.chain, Q, PoseDesignOptions(n_reference=200, margin=0.2), context=ur5)
