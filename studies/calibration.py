@@ -140,7 +140,7 @@ class CalibrateOptions:
                         raise ValueError
             except OptionError as e:
                 raise OptionError(f"--{f.name.replace('_', '-')} {e}") from None
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise OptionError(f"--{f.name.replace('_', '-')}: expected {getattr(kind, '__name__', kind)}, got "
                                   f"{v!r}") from None
             if f.metadata["choices"] and v not in f.metadata["choices"]:
@@ -521,7 +521,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "n_observations": int(np.count_nonzero(train.mask)),
         "robust": {"loss": str(cal.loss), "row_weights": None if row_weights is None else [
             {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights)]},
-        "cv_rows": None if cv is None else cv["rows"].to_dict(orient="records"),
+        "cv_rows": None if cv is None else _records(cv["rows"]),
     })
     calibration = Calibration(options=cfg, chain=chain, solution=res, frames_solution=fr, train=train, holdout=hold,
                               truth=truth, noise=sig, result=summary, cv_rows=None if cv is None else cv["rows"])
@@ -557,6 +557,12 @@ def check_frames_residual(chain, frames_solution, rows):
                         f"{chain.skeleton.tool_frame} ({reach * 1e3:.0f} mm): the data do not fit this chain (wrong "
                         f"frames, or units: declare them with column suffixes such as x_mm, elbow_joint_deg or a "
                         f"'# units: length=mm angle=deg' header); --no-plausibility skips this check")
+
+
+def _records(df) -> list:
+    """A DataFrame as JSON records, NaN as null (result.json stays strict JSON)."""
+    return [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()}
+            for r in df.to_dict(orient="records")]
 
 
 def kinecal_version() -> str:
@@ -753,6 +759,7 @@ class Calibration:
 
         res = self.solution
         os.makedirs(out_dir, exist_ok=True)
+        remove_stale_results(out_dir)  # nothing of a previous run may sit beside these results
         _atomic(os.path.join(out_dir, "parameters.csv"),
                 lambda t: pd.DataFrame(self.result["parameters"]).to_csv(t, index=False))
         if res.covariance is not None:
@@ -771,7 +778,8 @@ class Calibration:
             with open(t, "w") as f:
                 json.dump(self.result, f, indent=1)
 
-        _atomic(os.path.join(out_dir, "result.json"), dump)
+        if self.result["success"]:  # its presence means success
+            _atomic(os.path.join(out_dir, "result.json"), dump)
         self.saved_to = out_dir
         return out_dir
 

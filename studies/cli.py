@@ -285,6 +285,20 @@ def _calibrate_command(args, argv) -> int:
 
         if not opts.data:
             raise _UsageError("--mechanism needs --data (the measured joints and tip of every row)")
+        from dataclasses import fields as _fields
+
+        from .calibration import CalibrateOptions
+
+        closed_uses = {"mechanism", "data", "enforce", "free", "fix", "out", "plugin", "no_plausibility"}
+        unused = [f.name for f in _fields(CalibrateOptions)
+                  if f.name not in closed_uses and getattr(opts, f.name) != f.default]
+        if unused:  # never silently dropped: a closed-chain run honours only the options above
+            raise _UsageError("--mechanism calibrates a closed chain from --data with --enforce, --free and --fix; "
+                              "not used with it: " + ", ".join("--" + n.replace("_", "-") for n in unused))
+        for plug in opts.plugin:
+            from .plugins import load_plugin
+
+            load_plugin(plug)
         try:
             cal = calibrate_closed(mechanism=opts.mechanism, data=opts.data, enforce=opts.enforce, free=opts.free,
                                    fix=opts.fix, log=print, command=["kinecal", *argv], config=args.config)

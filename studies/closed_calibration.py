@@ -122,6 +122,24 @@ def _load_mechanism(mechanism):
                          f"got {type(mechanism).__name__}")
 
 
+def _read_rows(path):
+    """The rows of a CSV or Parquet file; DataError naming the file when it cannot be read as a table."""
+    if not os.path.isfile(path):
+        raise DataError(f"data file not found: {path}")
+    try:
+        if path.endswith(".parquet"):
+            return pd.read_parquet(path)
+        with open(path, "rb") as f:
+            if b"\x00" in f.read(4096):
+                raise DataError(f"{path}: not a text CSV file (binary content); use .parquet for Parquet files")
+        return pd.read_csv(path)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError, OSError, ValueError) as e:
+        if isinstance(e, DataError):
+            raise
+        raise DataError(f"{path}: not a readable table ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+                        ) from None
+
+
 def _load_data(mech: Mechanism, data):
     """(table for closed_loop, path or None, {'path', 'sha256'} or None). A CSV path or a DataFrame: one column per
     measured joint [rad] (or NAME_deg [deg], converted) and per measured component; a dict {'q', 'y'} passes as is.
@@ -129,7 +147,7 @@ def _load_data(mech: Mechanism, data):
     path = None
     if isinstance(data, (str, os.PathLike)):
         path = os.fspath(data)
-        df, info = pd.read_csv(path), {"path": path, "sha256": _sha256_file(path)}
+        df, info = _read_rows(path), {"path": path, "sha256": _sha256_file(path)}
     elif isinstance(data, pd.DataFrame):
         df = data.copy()
         info = {"path": None, "sha256": _sha256_text(data.to_csv(index=False))}

@@ -206,3 +206,34 @@ def test_too_few_rows_for_the_nested_prior_choice_is_a_one_line_error(tmp_path, 
     assert not (tmp_path / "o" / "result.json").exists()
     # a stated width needs no nested choice
     assert main(args + ["--prior-mm", "1", "--prior-deg", "0.06"]) == 0
+
+
+def test_result_json_is_strict_json_and_save_never_leaves_a_stale_result(tmp_path, monkeypatch):
+    """Position data with CV: cv_rows' rotation entries are null, not NaN; a failed calibration saved into the
+    folder of a successful one leaves no result.json and nothing of the old run's cross-validation."""
+    from kinecal.solvers import IpoptGaussNewton
+    from kinecal.studies import calibrate
+    from kinecal.studies.calibration import Calibrator, SolveFailed
+
+    tiago = dict(robot=f"{REAL}/tiago/tiago_48_schunk.urdf", data=f"{REAL}/tiago/tiago_qualisys_34.csv",
+                 base_frame="universe", tool_frame="wrist_ft_tool_link", measure="position", prior="none", loss="l2")
+    calibrate(**tiago, cv=3).save(str(tmp_path))
+    text = (tmp_path / "result.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in result.json"))
+    assert all(r["rot_deg_calibrated"] is None for r in json.loads(text)["cv_rows"])
+    # Ipopt stopped after one iteration: the calibrated solve cannot converge
+    monkeypatch.setattr(Calibrator, "method", lambda self, backend=None, **o: IpoptGaussNewton(
+        ipopt_options={"ipopt.max_iter": 1}, **o))
+    with pytest.raises(SolveFailed) as e:
+        calibrate(**tiago)
+    e.value.calibration.save(str(tmp_path))
+    assert not (tmp_path / "result.json").exists() and not (tmp_path / "residuals_cv.csv").exists()
+
+
+def test_an_infinite_count_in_a_config_is_a_one_line_error(tmp_path, capsys):
+    from kinecal.studies.cli import main
+
+    (tmp_path / "c.toml").write_text("poses = inf\n")
+    assert main(["calibrate", "--config", str(tmp_path / "c.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--poses: expected int" in err and err.count("\n") == 1

@@ -207,3 +207,20 @@ def test_bad_inputs_name_the_culprit(files):
         cc.calibrate_closed(mechanism=42, data=files.rows)
     with pytest.raises(ValueError, match="missing column 'P.z'"):
         cc.calibrate_closed(mechanism=files.mech, data=pd.read_csv(files.rows).drop(columns=["P.z"]))
+
+
+def test_the_cli_refuses_options_a_closed_chain_does_not_use_and_reads_parquet(files, tmp_path, capsys):
+    out = tmp_path / "o"
+    code = cli_main(["calibrate", "--mechanism", files.mech, "--data", files.rows, "--cv", "5", "--export-urdf",
+                     str(tmp_path / "x.urdf"), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "not used with it: --cv, --export-urdf" in err and err.count("\n") == 1
+    assert not out.exists() and not (tmp_path / "x.urdf").exists()
+    pq = tmp_path / "rows.parquet"
+    pd.read_csv(files.rows).to_parquet(pq, index=False)
+    a = cc.calibrate_closed(mechanism=files.mech, data=str(pq))
+    b = cc.calibrate_closed(mechanism=files.mech, data=files.rows)
+    np.testing.assert_array_equal(a.solution.x, b.solution.x)
+    (tmp_path / "bin.csv").write_bytes(b"\x00\x01\x02")
+    with pytest.raises(cc.DataError, match="binary content"):
+        cc.calibrate_closed(mechanism=files.mech, data=str(tmp_path / "bin.csv"))
