@@ -20,6 +20,8 @@ from .evaluator import LeastSquaresEvaluator
 from .solution import Notice, ParameterNote, Solution
 
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+IPOPT_STALLED = ("Search_Direction_Becomes_Too_Small", "Maximum_Iterations_Exceeded")  # at the minimum when the GN
+# decrement says so (_at_minimum)
 
 
 class _Problem:
@@ -44,6 +46,16 @@ class _Problem:
         H = H + np.diag(self.prec)
         fr = self.free
         return f, g[fr], H[np.ix_(fr, fr)]
+
+
+def _at_minimum(f, g, H, rel=1e-10) -> bool:
+    """True when the Gauss-Newton step from here would lower the objective f = sum r^2 / 2 (+ prior) by less than
+    rel * f: the decrement g' H^-1 g / 2 (the model's predicted decrease) is that small."""
+    try:
+        dec = 0.5 * float(g @ np.linalg.lstsq(H, g, rcond=None)[0])
+    except np.linalg.LinAlgError:
+        return False
+    return bool(np.isfinite(dec) and dec <= rel * max(abs(f), 1e-300))
 
 
 def _callbacks(prob: _Problem, n: int):
@@ -280,6 +292,11 @@ class LeastSquaresBackend:
         f, g, H = prob.fgh(z)
         if not np.all(np.isfinite(x)) or not np.isfinite(f):
             ok, status = False, status + " (non-finite estimate)"
+        elif not ok and status in IPOPT_STALLED and _at_minimum(f, g, H):
+            # Ipopt stalls when its step is below rounding relative to x (lengths of metres, errors of microns) or
+            # its gradient tolerance is below the gradient's rounding noise; the Gauss-Newton decrement says whether
+            # any decrease is left
+            ok, status = True, status + " (at the minimum: Gauss-Newton decrement below 1e-10 of the objective)"
         if not stats:
             return Solution(problem=spec.name, method=METHOD_NAMES[backend], names=spec.x_names, units=spec.units,
                             x=x, x0=spec.x0, free=free, success=bool(ok), status=status,
