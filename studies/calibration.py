@@ -11,10 +11,12 @@ FILE.toml`` are built. Nothing is printed and nothing written unless asked (``lo
 Method (the default is what did best on the real data sets, see README):
   1. frames: closed-form registration of the unknown base and tool frames, then a least-squares fit of the frames
      alone ("frames only");
-  2. noise levels of position and rotation estimated from the training residuals (simulation: the given noise);
-  3. the calibrated model: every parameter free with a Gaussian prior (MAP) whose width is chosen by nested
-     cross-validation inside the training rows (``prior='auto'``), or a given width, or plain least squares with the
-     unidentifiable parameters fixed (``prior=None``).
+  2. noise levels of position and rotation estimated from the residuals of the full model fitted by plain least
+     squares on the training rows (simulation: the given noise);
+  3. the calibrated model: every parameter free with a Gaussian prior (MAP) whose widths, one on lengths and one on
+     angles, are chosen by nested cross-validation inside the training rows among 0.001-1000 mm and mrad and "frames
+     only" (``prior='auto'``), or given widths, or plain least squares with the unidentifiable parameters fixed
+     (``prior=None``).
 Metrics: pos_rms_mm = sqrt(mean_rows |p_est - p_meas|^2) [mm]; rot_rms_deg the same of the angle of R_meas' R_est.
 """
 from __future__ import annotations
@@ -25,13 +27,19 @@ import json
 import os
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 
 from .plugins import load_plugin
 
 D2R = np.pi / 180
-PRIOR_GRID = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)  # prior sd: s mm on lengths and s mrad on angles
+# prior widths [mm on lengths, mrad on angles]: the nested choice starts on PRIOR_GRID (one width for both) and moves
+# along PRIOR_LADDER, which it never leaves (0.001-1000: joint offsets of several degrees are ~100 mrad)
+PRIOR_LADDER = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
+PRIOR_GRID = (0.01, 0.1, 1.0, 10.0, 100.0)  # the first, coarse scan: a decade apart
+MOVE_GAIN = 0.01  # the coordinate search moves from one width pair to the next only for a 1 % lower CV score
+FRAMES_ONLY = "frames only"  # the candidate "no joint calibration": the frames-only model is the answer
 DEFAULT_OUT = os.path.join("kinecal-out", "calibrate")
 
 
@@ -84,6 +92,8 @@ class CalibrateOptions:
     noise_deg: float = opt(0.002, "... and rotation [0.002]")
     seed: int = opt(0, "random seed [0]")
     cv: int = opt(0, "K-fold cross-validation, row i in fold i mod K [off]")
+    cv_seed: int | None = opt(None, "assign the CV folds at random with this seed (same fold sizes) instead of row "
+                                    "i in fold i mod K", kind=int, metavar="SEED")
     free: str | None = opt(None, "parameters to estimate (names or globs, comma separated) [all]", kind=str)
     fix: str | None = opt(None, "parameters to hold at nominal, e.g. 'base.*,*.rz'", kind=str)
     prior: str = opt("default", "Gaussian prior on the model parameters: auto = width by nested CV (default for "
@@ -94,6 +104,9 @@ class CalibrateOptions:
     compliance: tuple = opt((), "joints that bend under gravity: adds <joint>.k [rad/(N m)], with gravity torques "
                                 "from the URDF inertias (e.g. shoulder_lift_joint,elbow_joint)", parse=_name_tuple,
                             metavar="JOINTS")
+    rotation_noise: str = opt("per-axis", "pose data: one rotation noise level per axis of the measured frame "
+                                          "(estimated from the residuals) or a single one [per-axis]",
+                              choices=("per-axis", "single"))
     loss: str = opt("default", "l2 | huber[:C] | cauchy[:C] | trim:K - robust losses, C in noise sd, K rows (or a "
                                "fraction) trimmed; the outliers are reported [cauchy for measured data, l2 for "
                                "simulated]")
@@ -151,7 +164,7 @@ class CalibrateOptions:
             raise OptionError(f"--markers must be positive marker numbers, got {self.markers}")
         for name, low, strict in (("poses", 1, False), ("holdout", 0, False), ("cv", 0, False), ("error_mm", 0, False),
                                   ("error_deg", 0, False), ("noise_mm", 0, False), ("noise_deg", 0, False),
-                                  ("prior_mm", 0, True), ("prior_deg", 0, True)):
+                                  ("prior_mm", 0, True), ("prior_deg", 0, True), ("cv_seed", 0, False)):
             v = getattr(self, name)
             if v is not None and (not np.isfinite(v) or v < low or (strict and v <= low)):
                 raise OptionError(f"--{name.replace('_', '-')} must be {'>' if strict else '>='} {low} and finite, "
@@ -259,6 +272,15 @@ def rms_metrics(pos, rot):
     return rms(pos, rot)
 
 
+class Frames(NamedTuple):
+    """The frames-only fit of a training set, its noise levels, and where the calibrated fit starts (the full
+    model's plain least-squares estimates when the noise levels came from them, else None: the frames-only ones)."""
+
+    solution: object
+    noise: tuple
+    start: dict | None
+
+
 class Calibrator:
     """Fits for one chain and measurement kind, sharing one built solver across folds, priors and data sets."""
 
@@ -315,7 +337,8 @@ class Calibrator:
         better than about the other two: weighting each axis by its own noise level helped on the UR10 data)."""
         from kinecal.models import transforms as tf
 
-        dof = max(1.0 - res.free.sum() / max(1, rows.mask.sum()), 0.2)
+        n_fit = min(int(res.free.sum()), int(res.rank)) if res.rank else int(res.free.sum())  # parameters fitted
+        dof = max(1.0 - n_fit / max(1, rows.mask.sum()), 0.2)
         pos, _ = errors(self.chain, res.x, rows)
         n_pos = max(1.0, float(np.mean(np.count_nonzero(rows.mask[:, :3], axis=1))))  # measured position axes
         robust = self.loss.kind != "l2"
@@ -331,23 +354,70 @@ class Calibrator:
         rv = np.array([tf.rotation_log(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
         if not rows.mask[:, 3:].any():
             return sm, 1.0
+        if self.cfg.rotation_noise == "single":  # one level for the three axes (pooled)
+            sr = float(np.median(np.abs(rv)) / 0.6745 / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(rv ** 2) / dof))
+            return sm, max(sr, 1e-7)
         sr = (np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)) if robust else np.sqrt(np.mean(rv ** 2, axis=0) / dof)
         sr = np.maximum(sr, 1e-7)
         return sm, tuple(float(v) for v in sr)
 
     def frames_and_noise(self, rows, sig=None, backend=None):
-        """Frames-only fit and the noise levels (estimated from its residuals when `sig` is None)."""
+        """Frames-only fit and the noise levels (estimated when `sig` is None: model_noise_levels)."""
         if sig is None:
             fr = self.fit_frames(rows, 1e-3, 1e-3, backend)
-            sig = self.noise_levels(fr, rows)
-        return self.fit_frames(rows, *sig, backend), sig
+            sig, start = self.model_noise_levels(rows, fr, self.noise_levels(fr, rows), backend)
+            return Frames(self.fit_frames(rows, *sig, backend), sig, start)
+        return Frames(self.fit_frames(rows, *sig, backend), sig, None)
+
+    def model_noise_levels(self, rows, frames, sig_frames, backend=None):
+        """(noise levels, the full model's estimates or None). Noise levels from the residuals of the full model fitted by plain least squares (weights from the
+        frames-only levels, unidentifiable parameters fixed), dof-corrected by its rank; per component at most the
+        frames-only levels. The frames-only residuals hold the joint errors too: with joint errors of degrees they
+        overstate the noise a thousandfold, and a prior width is only meaningful against the true noise (the MAP
+        trades |r|^2 / sig^2 against |theta|^2 / w^2). Fewer measured components than free parameters: a base set
+        of the identifiable ones is fitted; fewer than rank + 3: the frames-only levels stay (an upper bound)."""
+        from kinecal.problems import parse_loss
+        from kinecal.solvers import solve
+        from kinecal.solvers.diagnostics import IdentifiabilityError
+
+        kw = dict(x0=frames.estimates, sigma_pos_m=sig_frames[0], sigma_rot_rad=sig_frames[1])
+        method = self.method(backend, fix_unprior=True, stats=False)
+        try:
+            res = solve(self.spec(rows, **kw).with_loss(parse_loss("l2")), method)
+        except IdentifiabilityError:  # fewer measured components than free parameters: fit a base set of them
+            from kinecal.solvers import check_identifiability
+
+            _, ident, _ = check_identifiability(self.spec(rows, prior_sd_m=1.0, prior_sd_rad=1.0, **kw))
+            if rows.mask.sum() - ident.rank < 3:
+                return sig_frames, None
+            try:
+                res = solve(self.spec(rows, free=list(ident.identifiable), **kw).with_loss(parse_loss("l2")), method)
+            except IdentifiabilityError:
+                return sig_frames, None
+        if not res.success or rows.mask.sum() - min(int(res.free.sum()), int(res.rank)) < 3:
+            return sig_frames, None  # no redundancy left to measure the noise with
+        sm, sr = self.noise_levels(res, rows)
+        sm = min(sm, sig_frames[0])
+        if isinstance(sig_frames[1], tuple):
+            sr = tuple(float(v) for v in np.minimum(np.broadcast_to(sr, 3), sig_frames[1]))
+        else:
+            sr = float(min(np.min(sr), sig_frames[1])) if np.ndim(sr) else float(min(sr, sig_frames[1]))
+        return (sm, sr), res.estimates
 
     def fit(self, rows, prior_scale=None, sig=None, frames=None, backend=None, check=True, omega0=None, tol=1e-3,
-            stats=True):
-        """Frames, then the calibrated model. prior_scale: None (plain LS), s (prior sd s mm and s mrad) or a
-        tuple (sd [m], sd [rad]). `frames` = (frames-only Solution, noise levels) when already computed."""
-        fr, (sig_m, sig_r) = frames if frames is not None else self.frames_and_noise(rows, sig, backend)
-        x0 = fr.estimates
+            stats=True, start=None):
+        """Frames, then the calibrated model. prior_scale: None (plain LS), s (prior sd s mm and s mrad), a
+        tuple (sd [m], sd [rad]) or FRAMES_ONLY (the frames-only fit is the model: no joint calibration).
+        `frames` = (frames-only Solution, noise levels) when already computed; `start`: {name: value} to start the
+        calibrated fit from (default: the frames-only estimates)."""
+        frames = frames if frames is not None else self.frames_and_noise(rows, sig, backend)
+        fr, (sig_m, sig_r) = frames[0], frames[1]
+        if start is None and len(frames) > 2:
+            start = frames[2]  # the plain least-squares fit of the noise levels: near the MAP when the errors are large
+        if prior_scale == FRAMES_ONLY:
+            self.row_weights = None
+            return fr, fr, (sig_m, sig_r)
+        x0 = fr.estimates if start is None else start
         kw = dict(x0=x0, sigma_pos_m=sig_m, sigma_rot_rad=sig_r)
         if prior_scale is not None:
             sm, sr = prior_scale if isinstance(prior_scale, tuple) else (prior_scale * 1e-3, prior_scale * 1e-3)
@@ -356,33 +426,93 @@ class Calibrator:
         res = self._solve(spec, backend, check, omega0, tol, stats)
         return fr, res, (sig_m, sig_r)
 
-    def choose_prior(self, rows, sig, k=5):
-        """Prior width by K-fold cross-validation inside `rows` (held-out position + rotation error, each
-        normalised by its noise level)."""
+    def choose_prior(self, rows, sig, k=None):
+        """The prior widths by K-fold cross-validation inside `rows`; returns (choice, scores).
+
+        Score of a candidate = sum over the inner held-out rows of |p_err|^2 / sig_pos^2 + |r_err|^2 / mean(sig_rot^2)
+        (pose data), the noise levels `sig` those of `rows`. Candidates: a width pair (L mm on lengths, A mrad on
+        angles) and FRAMES_ONLY (the joint parameters at nominal). Search: the diagonal L = A on PRIOR_GRID (a decade
+        apart), extended by decades while the best is at an end (within PRIOR_LADDER, 0.001-1000); then a
+        coordinate search from the best diagonal pair, one PRIOR_LADDER step (half a decade) at a time in L, then in
+        A, while the score drops by at least MOVE_GAIN, until neither moves. The choice is
+        (sd [m], sd [rad]), or FRAMES_ONLY when the frames alone score at least as well as every width tried.
+        scores: {"L mm, A mrad": score, ..., "frames only": score} in the order tried. k: the inner folds, by
+        default 5, or leave-one-out when 5-fold inner training sets (80 % of the rows) would hold fewer measured
+        components than free parameters: below that count the width that predicts best for the inner sets is not
+        the one for all the rows (measured on a dozen rows: default_method study)."""
         n = len(rows)
-        if n < k:  # never shrink the folds silently: a width chosen on 1-row folds is noise
+        if k is None:
+            n_free = int(np.count_nonzero(self.spec(rows).free))
+            k = n if 0.8 * np.count_nonzero(rows.mask) < n_free else 5
+        if n < max(k, 5):  # never shrink the folds silently: a width chosen on 1-row folds is noise
             from kinecal.problems import DataError
 
-            raise DataError(f"--prior auto chooses the prior width by {k}-fold cross-validation inside the "
-                            f"{n} training rows: at least {k} rows are needed; give the width (--prior-mm/--prior-deg) "
-                            f"or use --prior none")
+            raise DataError(f"--prior auto chooses the prior width by cross-validation inside the {n} training "
+                            f"rows: at least {max(k, 5)} rows are needed; give the width (--prior-mm/--prior-deg) or "
+                            f"use --prior none")
         idx = np.arange(n)
-        scores = {}
-        scores = {s: 0.0 for s in PRIOR_GRID}
+        folds = []
         for f in range(k):
             tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
-            frames = self.frames_and_noise(tr, sig, backend="gn")
-            omega = None
-            for s in PRIOR_GRID:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
-                # robust losses: each width starts from the previous width's row weights
-                _, res, _ = self.fit(tr, s, frames=frames, backend="gn", check=False, omega0=omega, tol=1e-2,
-                                     stats=False)
-                omega = self.row_weights
-                pos, rot = errors(self.chain, res.x, va)
-                scores[s] += np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / np.mean(np.square(sig[1]))
-                                                               if rows.kind == "pose" else 0)
-        best = min(scores, key=scores.get)
-        return best, scores
+            folds.append({"train": tr, "val": va, "frames": self.frames_and_noise(tr, sig, backend="gn"),
+                          "omega": None, "x": None})
+
+        def loss_of(x, va):
+            pos, rot = errors(self.chain, x, va)
+            return float(np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / np.mean(np.square(sig[1]))
+                                                            if rows.kind == "pose" else 0.0))
+
+        scores = {}  # (i, j) ladder indices -> score
+
+        def score(i, j):
+            if (i, j) not in scores:
+                total = 0.0
+                for fd in folds:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
+                    # robust losses: each fit starts from the fold's previous row weights and estimates
+                    _, res, _ = self.fit(fd["train"], (PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3),
+                                         frames=fd["frames"], backend="gn", check=False, omega0=fd["omega"],
+                                         tol=1e-2, stats=False, start=fd["x"])
+                    # the next candidate starts where this one ended (neighbouring widths: a few iterations)
+                    fd["omega"], fd["x"] = self.row_weights, (res.estimates if res.success else None)
+                    total += loss_of(res.x, fd["val"])
+                scores[(i, j)] = total if np.isfinite(total) else np.inf  # a diverged inner fit is never chosen
+            return scores[(i, j)]
+
+        # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
+        # predict worse than both ends), extended by decades while its best is at an end
+        diag = [PRIOR_LADDER.index(v) for v in PRIOR_GRID]
+        for i in diag:
+            score(i, i)
+        while True:
+            b = min(diag, key=lambda i: scores[(i, i)])
+            if b == diag[-1] and b + 2 < len(PRIOR_LADDER):
+                diag.append(b + 2)
+                score(b + 2, b + 2)
+            elif b == diag[0] and b - 2 >= 0:
+                diag.insert(0, b - 2)
+                score(b - 2, b - 2)
+            else:
+                break
+        cur = (b, b)
+        moved = True
+        while moved:  # coordinate search: lengths, then angles, one ladder step at a time
+            moved = False
+            for axis in (0, 1):
+                for step in (1, -1):
+                    while True:
+                        nxt = list(cur)
+                        nxt[axis] += step
+                        # a move must gain 1 %: on flat stretches a smaller gain is the inner folds' noise, and
+                        # following it walks one width to the ladder's end
+                        if not 0 <= nxt[axis] < len(PRIOR_LADDER) or score(*nxt) >= (1 - MOVE_GAIN) * score(*cur):
+                            break
+                        cur, moved = tuple(nxt), True
+        frames_score = sum(loss_of(fd["frames"][0].x, fd["val"]) for fd in folds)
+        table = {f"{PRIOR_LADDER[i]:g} mm, {PRIOR_LADDER[j]:g} mrad": v for (i, j), v in scores.items()}
+        table[FRAMES_ONLY] = frames_score
+        if frames_score <= scores[cur]:
+            return FRAMES_ONLY, table
+        return (PRIOR_LADDER[cur[0]] * 1e-3, PRIOR_LADDER[cur[1]] * 1e-3), table
 
 
 # -------------------------------------------------------------------------------------------------------------
@@ -469,6 +599,10 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     if cfg.data and not cfg.no_plausibility:
         check_frames_residual(chain, frames[0], train)
     prior_s, prior_scores = prior_for(train, frames[1])
+    if prior_scores is not None:
+        log(f"prior chosen by nested cross-validation over {len(prior_scores)} candidates: {prior_text(prior_s)}"
+            + (" (the data do not support the joint parameters: the frames-only model is the answer)"
+               if prior_s == FRAMES_ONLY else ""))
     fr, res, sig = cal.fit(train, prior_s, frames=frames)
     row_weights = cal.row_weights
     outliers = [] if row_weights is None else [
@@ -487,7 +621,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         metrics["nominal"], metrics["holdout"] = None, None
     cv = None
     if cfg.cv:
-        cv = cross_validate(cal, train, cfg.cv, mode, sim_sig, prior_for, log)
+        cv = cross_validate(cal, train, cfg.cv, mode, sim_sig, prior_for, log, seed=cfg.cv_seed)
         metrics["cv"] = {"frames_only": cv["frames_only"], "calibrated": cv["calibrated"]}
     else:
         metrics["cv"] = None
@@ -524,7 +658,8 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "cv_rows": None if cv is None else _records(cv["rows"]),
     })
     calibration = Calibration(options=cfg, chain=chain, solution=res, frames_solution=fr, train=train, holdout=hold,
-                              truth=truth, noise=sig, result=summary, cv_rows=None if cv is None else cv["rows"])
+                              truth=truth, noise=sig, result=summary, cv_rows=None if cv is None else cv["rows"],
+                              cv_parameters=None if cv is None else cv["estimates"])
     if not summary["success"]:
         raise SolveFailed(f"the solve did not converge ({res.status}); nothing written as a result", summary,
                           calibration)
@@ -612,9 +747,19 @@ def identifiability_record(res) -> dict:
     return {"rank": int(res.rank), "n_free": int(res.free.sum()), "unidentifiable": out}
 
 
+def prior_text(s) -> str:
+    """A prior choice for people: 'none', 'frames only' or 'L mm, A mrad' (sd on lengths and on angles)."""
+    if s is None or s == FRAMES_ONLY:
+        return "none" if s is None else FRAMES_ONLY
+    sm, sr = s if isinstance(s, tuple) else (s * 1e-3, s * 1e-3)
+    return f"{sm * 1e3:.3g} mm, {sr * 1e3:.3g} mrad"
+
+
 def _prior_json(s):
     if s is None:
         return {"sd_mm": None, "sd_deg": None}
+    if s == FRAMES_ONLY:  # a prior of width zero on the joint parameters
+        return {"sd_mm": 0.0, "sd_deg": 0.0, "frames_only": True}
     sm, sr = s if isinstance(s, tuple) else (s * 1e-3, s * 1e-3)
     return {"sd_mm": sm * 1e3, "sd_deg": float(np.degrees(sr))}
 
@@ -627,8 +772,15 @@ class SolveFailed(RuntimeError):
         self.summary, self.calibration = summary, calibration
 
 
-def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
-    """K-fold CV, row i in fold i mod K; every fold's choices (prior width included) from its training rows."""
+def fold_of_rows(n, k, seed=None) -> np.ndarray:
+    """The fold of each of n rows: row i in fold i mod K, or (seed given) a seeded random assignment with the same
+    fold sizes."""
+    folds = np.arange(n) % k
+    return folds if seed is None else np.random.default_rng(seed).permutation(folds)
+
+
+def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
+    """K-fold CV (fold_of_rows); every fold's choices (prior width included) from its training rows only."""
     n = len(rows)
     if k < 2 or k > n:
         from kinecal.problems import DataError
@@ -636,13 +788,15 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
         raise DataError(f"--cv {k}: need 2 <= K <= {n} (the number of rows)")
     import pandas as pd
 
-    idx = np.arange(n)
+    idx, fold = np.arange(n), fold_of_rows(n, k, seed)
+    estimates = []
     pos_f, rot_f, pos_c, rot_c, folds, per_row = [], [], [], [], [], []
     for f in range(k):
-        tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
+        tr, va = rows.subset(idx[fold != f]), rows.subset(idx[fold == f])
         frames = cal.frames_and_noise(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
         s, _ = prior_for(tr, frames[1])
         fr, res, _ = cal.fit(tr, s, frames=frames)
+        estimates.append(np.array(res.x, float))
         p1, r1 = errors(cal.chain, fr.x, va)
         p2, r2 = errors(cal.chain, res.x, va)
         pos_f.append(p1), rot_f.append(r1), pos_c.append(p2), rot_c.append(r2)
@@ -652,14 +806,15 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log):
             else cal.chain.markers[0], "fold": f, "pos_mm_frames_only": p1 * 1e3, "pos_mm_calibrated": p2 * 1e3,
             "rot_deg_frames_only": np.degrees(r1) if K == 1 else np.nan,
             "rot_deg_calibrated": np.degrees(r2) if K == 1 else np.nan}))
-        folds.append({"fold": f, "rows": [int(i) for i in idx[idx % k == f]], "prior": _prior_json(s),
+        folds.append({"fold": f, "rows": [int(i) for i in rows.index[fold == f]], "prior": _prior_json(s),
                       "frames_only": rms_metrics(p1, r1), "calibrated": rms_metrics(p2, r2),
                       "success": bool(res.success and fr.success)})
         log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
-            f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {s})")
+            f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {prior_text(s)})")
     cat = np.concatenate
     return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
-            "folds": folds, "per_row_pos_mm": (cat(pos_c) * 1e3).tolist(),
+            "folds": folds, "estimates": pd.DataFrame(estimates, columns=list(cal.chain.params.names))
+            .rename_axis("fold"), "per_row_pos_mm": (cat(pos_c) * 1e3).tolist(),
             "rows": pd.concat(per_row, ignore_index=True).sort_values(["row", "marker"], kind="stable")
             .reset_index(drop=True)}
 
@@ -684,12 +839,15 @@ class Calibration:
     cv_rows:     DataFrame (None without cross-validation), one row per data row and marker: its fold and held-out
                  errors [mm, deg], frames only and calibrated; a paired comparison with another model or tool
                  on the same folds is a merge on 'row'
+    cv_parameters: DataFrame (None without cross-validation), one row per fold: the parameter estimates that
+                 predicted that fold's held-out rows (fitted on the other folds only)
     """
 
-    def __init__(self, options, chain, solution, frames_solution, train, holdout, truth, noise, result, cv_rows):
+    def __init__(self, options, chain, solution, frames_solution, train, holdout, truth, noise, result, cv_rows,
+                 cv_parameters=None):
         self.options, self.chain, self.solution, self.frames_solution = options, chain, solution, frames_solution
         self.train, self.holdout, self.truth, self.noise, self.result = train, holdout, truth, noise, result
-        self.cv_rows = cv_rows
+        self.cv_rows, self.cv_parameters = cv_rows, cv_parameters
         self.saved_to = None
 
     # -- tables ------------------------------------------------------------------------------------------------

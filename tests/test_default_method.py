@@ -1,0 +1,117 @@
+"""The default method for measured data: the nested prior choice (two widths, the extended ladder, "frames only"
+as a candidate), the cross-validation that cannot leak, and the default_method study's 5 % bar (quick)."""
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import REAL
+from kinecal.studies import calibrate
+from kinecal.studies.calibration import FRAMES_ONLY, PRIOR_LADDER, fold_of_rows
+
+UR10 = dict(robot=f"{REAL}/ur10/ur10_robot.urdf", base_frame="universe", tool_frame="wrist_3_link", measure="pose")
+UR10_CSV = f"{REAL}/ur10/ur10_handeye_23.csv"
+
+
+def test_cross_validation_cannot_leak(tmp_path):
+    """Rows of one fold corrupted (50 mm in the measured position, 5 deg in a joint): the parameters that predict
+    that fold are fitted without it, so they do not change at all; the other folds' parameters do."""
+    df = pd.read_csv(UR10_CSV)
+    bad = np.flatnonzero(fold_of_rows(len(df), 5) == 2)
+    corrupt = df.copy()
+    corrupt.loc[bad, ["x1", "y1", "z1"]] += 0.05
+    corrupt.loc[bad, "elbow_joint"] += np.radians(5.0)
+    corrupt.to_csv(tmp_path / "corrupt.csv", index=False)
+    clean = calibrate(**UR10, data=UR10_CSV, cv=5)
+    dirty = calibrate(**UR10, data=str(tmp_path / "corrupt.csv"), cv=5, no_plausibility=True)
+    assert list(clean.cv_parameters.index) == [0, 1, 2, 3, 4]
+    np.testing.assert_array_equal(clean.cv_parameters.loc[2].to_numpy(), dirty.cv_parameters.loc[2].to_numpy())
+    for f in (0, 1, 3, 4):  # the corrupted rows were training rows there
+        assert np.max(np.abs(clean.cv_parameters.loc[f] - dirty.cv_parameters.loc[f])) > 1e-6
+    # and the corrupted fold's held-out errors are those of the same model on the corrupted rows: large
+    rows = dirty.cv_rows[dirty.cv_rows.fold == 2]
+    assert set(rows.row) == set(bad) and rows.pos_mm_calibrated.min() > 20
+
+
+def test_seeded_fold_assignment_keeps_fold_sizes_and_every_row_once():
+    for n, k in ((23, 5), (34, 5), (12, 3)):
+        a, b = fold_of_rows(n, k, seed=7), fold_of_rows(n, k, seed=7)
+        np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(a, fold_of_rows(n, k, seed=8))
+        np.testing.assert_array_equal(np.bincount(a, minlength=k), np.bincount(np.arange(n) % k, minlength=k))
+
+
+def _simulated_table(tmp_path, n, err_mm, err_deg, seed=0, kind="position"):
+    from kinecal.studies.default_method import simulate_table
+
+    path = str(tmp_path / f"sim_{n}_{seed}.csv")
+    truth = simulate_table((err_mm, err_deg), n, kind, seed, path)
+    return path, truth
+
+
+def test_large_joint_errors_extend_the_grid_beyond_10(tmp_path):
+    """Joint errors of several degrees (here 7 deg sd, 120 mrad) need an angle width far beyond the old grid's top
+    (10 mrad): the choice leaves it, and the widths tried are recorded."""
+    path, _ = _simulated_table(tmp_path, 60, 20.0, 7.0)
+    cal = calibrate(robot="ur5", data=path, measure="position")
+    prior = cal.result["prior"]
+    assert prior["mode"] == "auto" and not prior.get("frames_only")
+    tried = prior["cv_scores"]
+    assert any(float(k.split(" mm")[0]) > 10 or float(k.split(", ")[1].split(" mrad")[0]) > 10
+               for k in tried if k != FRAMES_ONLY)
+    mrad = np.radians(prior["sd_deg"]) * 1e3
+    assert mrad > 10 or prior["sd_mm"] > 10
+    assert FRAMES_ONLY in tried
+    # the choice is the candidate of the smallest recorded score
+    assert min(tried, key=tried.get) == f"{prior['sd_mm']:g} mm, {mrad:g} mrad"
+
+
+def test_frames_only_is_chosen_where_the_joints_cannot_be_supported(tmp_path):
+    """Tiny joint errors (1 um, 0.1 mdeg) far below the noise, few rows: calibrating the joints can only add noise;
+    the nested choice returns the frames-only model itself and says so."""
+    path, _ = _simulated_table(tmp_path, 12, 0.001, 0.0001, seed=3)
+    log = []
+    cal = calibrate(robot="ur5", data=path, measure="position", log=log.append)
+    prior = cal.result["prior"]
+    assert prior.get("frames_only") is True and prior["sd_mm"] == 0.0
+    np.testing.assert_array_equal(cal.solution.x, cal.frames_solution.x)
+    assert any("frames-only model is the answer" in m for m in log)
+    json.dumps(cal.result, allow_nan=False)
+
+
+def test_the_ladder_spans_the_documented_range():
+    assert PRIOR_LADDER[0] == 0.001 and PRIOR_LADDER[-1] == 1000.0
+    assert all(b > a for a, b in zip(PRIOR_LADDER, PRIOR_LADDER[1:]))
+
+
+def test_default_method_study_quick_meets_its_bar(tmp_path):
+    from kinecal.studies import default_method
+
+    s = default_method.main(str(tmp_path), quick=True)
+    assert s["cases"] == 8
+    bad = [(r["errors"], r["rows"], r["kind"], round(r["ratio"], 3)) for r in s["table"] if not r["within_bar"]]
+    assert not bad, f"default more than 5 % worse than the best alternative in {bad}"
+
+
+def test_a_stalled_ipopt_is_accepted_only_at_the_minimum():
+    """Ipopt's stall statuses count as converged only when the Gauss-Newton decrement g' H^-1 g / 2 (the decrease
+    a further step would give) is below 1e-10 of the objective: checked on f = |A z - b|^2 / 2 + c."""
+    from kinecal.solvers.least_squares import _at_minimum
+
+    rng = np.random.default_rng(1)
+    A, b = rng.normal(size=(20, 4)) * np.array([1, 1e3, 1e-3, 1]), rng.normal(size=20)
+    H = A.T @ A
+    z_star = np.linalg.solve(H, A.T @ b)
+
+    def fg(z):
+        r = A @ z - b
+        return 0.5 * r @ r, A.T @ r
+
+    f, g = fg(z_star)
+    assert _at_minimum(f, g, H)
+    for dz in (1e-3, 1e-6):
+        f, g = fg(z_star + dz * rng.normal(size=4))
+        assert not _at_minimum(f, g, H)
+    f, g = fg(z_star + np.array([0, 0, 1e-9, 0]))  # a move along the weakest direction below rounding: still there
+    assert _at_minimum(f, g, H)
