@@ -324,9 +324,9 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
     rest = [c for c in df.columns if c not in used and c not in other_joints and c not in marker_cols
             and c not in ("roll", "pitch", "yaw", "qw", "qx", "qy", "qz", "rvx", "rvy", "rvz")]
     if other_joints or marker_cols:
-        warn("ignored columns (joints off the path, other markers): " + ", ".join(other_joints + marker_cols))
+        warn("ignored columns (joints off the path, other markers): " + _names_text(other_joints + marker_cols))
     if rest:
-        warn("warning: unrecognised column(s) ignored: " + ", ".join(rest))
+        warn("warning: unrecognised column(s) ignored: " + _names_text(rest))
     mask = np.tile(comp_mask.astype(float), (len(df), 1))
     hu = dict(df.attrs.get("header_units") or {})
     units = dict(df.attrs.get("units") or {})
@@ -369,6 +369,11 @@ def _row_numbers(rows: Rows, positions):
         return np.asarray(rows.index, int)[positions] + 1
     except (TypeError, ValueError):
         return positions + 1
+
+
+def _names_text(names, k=12):
+    """The first k names and how many more: one terminal line however wide the table."""
+    return ", ".join(names[:k]) + (f", ... ({len(names)} in all)" if len(names) > k else "")
 
 
 def _rows_text(numbers, k=5):

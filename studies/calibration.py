@@ -97,7 +97,8 @@ class CalibrateOptions:
     loss: str = opt("default", "l2 | huber[:C] | cauchy[:C] | trim:K - robust losses, C in noise sd, K rows (or a "
                                "fraction) trimmed; the outliers are reported [cauchy for measured data, l2 for "
                                "simulated]")
-    verbose: bool = opt(False, "show Ipopt's own log", action="store_true")
+    verbose: bool = opt(False, "print long warnings in full (every unidentifiable parameter) and Ipopt's own "
+                                "log", action="store_true")
     backend: str = opt("ipopt", "solver back end [ipopt]", choices=("ipopt", "scipy", "gn"))
     plugin: tuple = opt((), "Python file registering models/problems (repeatable)", parse=_name_tuple,
                         action="append", metavar="FILE.py")
@@ -457,8 +458,9 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
             return s, scores
         return None, None
 
-    log(f"kinecal calibrate: {chain!r}, {len(train)} training rows"
-        + (f", {len(hold)} held-out" if hold is not None else "") + f", {kind} data, prior: {mode}")
+    held = f" + {len(hold)} held-out" if hold is not None else ""
+    log(f"kinecal calibrate: {chain.name} {chain.skeleton.base_frame} -> {chain.skeleton.tool_frame}, {chain.model} "
+        f"({len(chain.params)} parameters); {len(train)} training{held} {kind} rows; prior {mode}")
     if cfg.data and not cfg.no_plausibility:  # units, before any fit
         from kinecal.problems.measurements import check_plausibility
 
@@ -473,11 +475,12 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     row_weights = cal.row_weights
     outliers = [] if row_weights is None else [
         {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights) if w < 0.5]
+    from .terminal import notice_line, outliers_line  # long lists summarised in one line unless --verbose
+
     if outliers:
-        log(f"{len(outliers)} row(s) down-weighted by the {cal.loss} loss: "
-            + ", ".join(f"{o['row']} ({o['weight']:.2g})" for o in outliers))
-    for w in res.warnings:
-        log("warning: " + w)
+        log(outliers_line(outliers, cal.loss, cfg.verbose))
+    for n in res.notices:
+        log(notice_line(n, cfg.verbose))
     metrics = {"train": rms_metrics(*errors(chain, res.x, train)),
                "train_frames_only": rms_metrics(*errors(chain, fr.x, train))}
     if hold is not None:

@@ -184,12 +184,17 @@ def test_the_default_never_refuses_what_plain_least_squares_solves(tmp_path, cap
             "--measure", "position", "--data", str(csv)]
     assert main(args + ["--out", str(tmp_path / "auto")]) == 0
     out = capsys.readouterr().out
-    assert "without a prior not identifiable from these data, fixed at their initial values: base.rz" in out
     assert main(args + ["--prior", "none", "--out", str(tmp_path / "none")]) == 0
     a = json.load(open(tmp_path / "auto" / "result.json"))
     b = json.load(open(tmp_path / "none" / "result.json"))
     fixed = {u["name"] for u in a["identifiability"]["unidentifiable"] if u["handled"] == "fixed"}
     assert {"base.rz", "tool.x", "tool.y", "tool.z"} <= fixed
+    # one short line says how many and where the list is; --verbose names them
+    assert f"warning: {len(fixed)} unidentifiable parameters fixed" in out and "--verbose, result.json" in out
+    capsys.readouterr()
+    assert main(args + ["--verbose", "--out", str(tmp_path / "verbose")]) == 0
+    assert "without a prior not identifiable from these data, fixed at their initial values: base.rz" in \
+        capsys.readouterr().out
     assert a["metrics"]["train"]["pos_rms_mm"] == pytest.approx(b["metrics"]["train"]["pos_rms_mm"], rel=1e-3)
 
 
