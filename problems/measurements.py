@@ -96,6 +96,7 @@ def read_table(path: str, warn=None) -> pd.DataFrame:
     header_units = {}
     try:
         if path.endswith(".parquet"):
+            require_parquet(path)
             df = pd.read_parquet(path)
         else:
             with open(path, "rb") as f:
@@ -196,9 +197,20 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
     return res
 
 
+def require_parquet(path: str):
+    """Parquet is read and written by pyarrow, an optional extra (170 MB): a DataError naming the file and the
+    extra to install when it is missing."""
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        raise DataError(f"{path}: Parquet files need pyarrow, which is not installed: pip install 'kinecal[parquet]' "
+                        f"(or use CSV)") from None
+
+
 def write_table(df: pd.DataFrame, path: str):
     """CSV or Parquet by extension, written atomically (a reader never sees half a table)."""
     if path.endswith(".parquet"):
+        require_parquet(path)
         atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False), binary_path=True)
     else:
         atomic_write(path, lambda tmp: df.to_csv(tmp, index=False), binary_path=True)

@@ -66,14 +66,15 @@ def opt(default, help, kind=None, choices=None, metavar=None, parse=None, action
 class CalibrateOptions:
     """Every option of the calibrate job, declared once (the command line and config files are built from it)."""
 
-    robot: str = opt("ur5", "example-robot-data name, URDF file, DH table .csv, or a built-in arm (puma7, "
-                            "stanford) [ur5]")
+    robot: str = opt("ur5", "example-robot-data name, URDF file, DH table .csv, a built-in arm (puma7, "
+                            "stanford), or an installed data set's URDF, kinecal-data:NAME (kinecal data) [ur5]")
     base_frame: str | None = opt(None, "frame the chain starts at [robot default, usually universe]", kind=str)
     tool_frame: str | None = opt(None, "frame the measured marker is attached to [robot default]", kind=str)
     model: str = opt("placement", "model structure: placement|dh|mdh|xdh|poe|complete|complete_shifted or a "
                                   "plugin's [placement]")
     measure: str = opt("pose", "pose | position | a list of components like x,y,z,rz [pose]")
-    data: str | None = opt(None, "measurement table (CSV or Parquet); without it, data are simulated", kind=str)
+    data: str | None = opt(None, "measurement table (CSV or Parquet; kinecal-data:NAME for an installed data set); "
+                                 "without it, data are simulated", kind=str)
     markers: tuple = opt((1,), "markers used together, e.g. 1,2,3 (position data) [1]", parse=_int_tuple,
                          metavar="LIST")
     poses: int = opt(60, "simulated training poses [60]")
@@ -428,6 +429,9 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         except TypeError as e:
             raise OptionError(str(e)) from None
     cfg = options or CalibrateOptions()
+    from .datasets import resolve  # kinecal-data:NAME -> the installed file
+
+    cfg = replace(cfg, robot=resolve(cfg.robot, "robot"), data=resolve(cfg.data, "data"))
     if cfg.mechanism:
         raise OptionError("calibrate() is for serial chains; a closed-loop mechanism is calibrated by "
                           "kinecal.studies.closed_calibration.calibrate_closed")

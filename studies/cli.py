@@ -1,6 +1,7 @@
 """The ``kinecal`` command: a thin layer that parses arguments and calls the library.
 
     kinecal calibrate [options]       calibrate a robot (default: simulated UR5, see --help)
+    kinecal data                      the measured data sets installed with kinecal (kinecal-data:NAME)
     kinecal problems                  list the registered problems and model structures
     kinecal solve NAME [--data CSV]   build a registered problem (a plugin's too) and solve it
     kinecal study NAME [--quick]      run a study (kinecal study --list)
@@ -66,6 +67,12 @@ def _parser():
     pose_design.add_arguments(sub.add_parser(
         "design", help="choose the poses to measure (NLP, greedy, exchange) and predict the accuracy"))
     report.add_arguments(sub.add_parser("report", help="self-contained HTML report of a calibration result"))
+    d = sub.add_parser("data", help="the measured data sets installed with kinecal, their paths and commands",
+                       description="List the data sets installed with kinecal. Each is named kinecal-data:NAME "
+                                   "wherever a robot or a data file is expected (--robot kinecal-data:ur10 is its "
+                                   "URDF, --data kinecal-data:ur10 its measurement table, kinecal-data:ur10/FILE "
+                                   "one file of it).")
+    d.add_argument("name", nargs="?", help="print only the path of this data set's folder")
     pr = sub.add_parser("problems", help="list registered problems and model structures")
     pr.add_argument("--plugin", action="append", default=[])
     sv = sub.add_parser("solve", help="build a registered problem (a plugin's too) and solve it",
@@ -127,6 +134,22 @@ def main(argv=None) -> int:
         error(f"no command given; choose one of {', '.join(p.commands)} (kinecal COMMAND --help)")
         return 2
     try:
+        from .datasets import resolve
+
+        for role in ("robot", "data"):  # kinecal-data:NAME -> the installed file, for every command that reads one
+            if isinstance(getattr(args, role, None), str):
+                setattr(args, role, resolve(getattr(args, role), role))
+        if args.cmd == "data":
+            from .datasets import PREFIX, installed, listing
+
+            if args.name:
+                sets = installed()
+                if args.name.removeprefix(PREFIX) not in sets:
+                    raise _UsageError(f"no installed data set '{args.name}'; installed: {', '.join(sets) or 'none'}")
+                print(sets[args.name.removeprefix(PREFIX)]["folder"])
+                return 0
+            print("\n".join(listing()))
+            return 0
         if args.cmd in ("compensate", "design", "report"):
             import importlib
 

@@ -128,6 +128,9 @@ def _read_rows(path):
         raise DataError(f"data file not found: {path}")
     try:
         if path.endswith(".parquet"):
+            from kinecal.problems.measurements import require_parquet
+
+            require_parquet(path)
             return pd.read_parquet(path)
         with open(path, "rb") as f:
             if b"\x00" in f.read(4096):
