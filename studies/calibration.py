@@ -512,6 +512,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "noise_estimate": {"pos_mm": sig[0] * 1e3,
                            "rot_deg_per_axis": np.degrees(np.broadcast_to(sig[1], 3)).tolist() if kind == "pose" else None},
         "metrics": metrics, "warnings": list(res.warnings), "loss": str(cal.loss), "outliers": outliers,
+        "notices": [{"kind": n.kind, "message": n.message} for n in res.notices],  # the warnings with their kind
         "parameters": [{"name": n, "unit": u, "nominal": float(nom), "estimate": float(e),
                         "std": None if not np.isfinite(s) else float(s),
                         **({"truth": float(truth[k])} if truth is not None else {})}

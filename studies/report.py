@@ -75,8 +75,10 @@ RESULT_SCHEMA = {
     "n_poses_train": Req(INT), "n_poses_holdout": Opt(INT), "n_params": Opt(INT), "n_params_free": Opt(INT),
     "rank": Opt(INT), "n_observations": Opt(INT), "kinecal_version": Opt(STR),
     "unidentifiable": Opt([STR]), "fixed_by_diagnostic": Opt([STR]), "warnings": Opt([ANY]), "loss": Opt(STR),
+    "notices": Opt([{"kind": Opt(STR), "message": Opt(STR)}]), "exports": Opt(ANY),
     "outliers": Opt([{"row": Opt(INT), "weight": Opt(NUM)}]),
-    "prior": Opt({"mode": Opt(STR), "sd_mm": Opt(NUM), "sd_deg": Opt(NUM), "cv_scores": Opt({"*": Opt(NUM)}),
+    # the prior-width grid is read generically (prior_grid): a {width: score} mapping or a list of records
+    "prior": Opt({"mode": Opt(STR), "sd_mm": Opt(NUM), "sd_deg": Opt(NUM), "cv_scores": Opt(ANY), "grid": Opt(ANY),
                   "per_fold": Opt([{"fold": Opt(INT), "sd_mm": Opt(NUM), "sd_deg": Opt(NUM)}])}),
     "noise_estimate": Opt({"pos_mm": Opt(NUM), "rot_deg_per_axis": Opt([NUM])}),
     "metrics": Req({"train": Req(_METRIC), "train_frames_only": Opt(_METRIC), "nominal": Opt(_METRIC),
@@ -217,6 +219,35 @@ def load_result_dir(result_dir):
     return result, res, cov
 
 
+CV_COLUMNS = ("row", "marker", "fold", "pos_mm_frames_only", "pos_mm_calibrated", "rot_deg_frames_only",
+              "rot_deg_calibrated")
+
+
+def load_cv_rows(result_dir, result):
+    """The per-row cross-validation errors: residuals_cv.csv of the result directory, else result.json's
+    "cv_rows" records, else None (no cross-validation). ReportError naming the file when it lacks a column."""
+    import pandas as pd
+
+    path = os.path.join(result_dir, "residuals_cv.csv")
+    if os.path.isfile(path):
+        d = _read_csv(path)
+        where = path
+    elif isinstance(result.get("cv_rows"), list) and result["cv_rows"]:
+        d = pd.DataFrame([r for r in result["cv_rows"] if isinstance(r, dict)])
+        where = os.path.join(result_dir, "result.json") + " cv_rows"
+    else:
+        return None
+    missing = [c for c in CV_COLUMNS if c not in d.columns]
+    if missing:
+        raise ReportError(f"{where}: missing column(s) {', '.join(missing)}")
+    d = d.copy()
+    for c in CV_COLUMNS:
+        d[c] = pd.to_numeric(d[c], errors="coerce")
+        if c in CV_COLUMNS[:3] and d[c].isna().any():
+            raise ReportError(f"{where}: column {c} must hold whole numbers")
+    return d
+
+
 # ------------------------------------------------------------------------------------------------ numbers
 def error_statistics(res):
     """Per (set, fit): number of points and RMS / mean / median / 95th percentile / max of the position error
@@ -330,10 +361,10 @@ def display_scale(unit):
 
 
 # ------------------------------------------------------------------------------------------------ figures
-def _png(fig):
+def _png(fig, tight=True):
     from kinecal.studies.style import png_base64
 
-    return png_base64(fig)
+    return png_base64(fig, tight=tight)
 
 
 def histogram_figure(res, title):
@@ -374,9 +405,9 @@ def histogram_figure(res, title):
     return _png(fig)
 
 
-def vector_figure(res, title):
-    """3D quiver of the calibrated residual vectors at the measured points [mm]; arrows scaled so that the
-    largest is 15% of the workspace extent (the scale factor is printed in the title)."""
+def vector_figure(res, title, png=True):
+    """3D quiver of the calibrated residual vectors at the measured points [mm] on equal axes (one mm as long along
+    x, y and z); arrows scaled so that the largest is 15% of the workspace extent (the factor is in the title)."""
     from kinecal.studies.style import plt
 
     p = plt()
@@ -395,12 +426,18 @@ def vector_figure(res, title):
             continue
         ax.scatter(*P[k].T, s=8, color=color, label=f"{'training' if s == 'train' else 'held-out'} points")
         ax.quiver(*P[k].T, *(V[k] * scale).T, color=color, arrow_length_ratio=0.25, linewidth=0.9)
+    if len(P):  # equal axes: one mm is as long along x, y and z, so the workspace is not distorted
+        ends = np.vstack([P, P + V * scale])
+        centre, half = (ends.max(axis=0) + ends.min(axis=0)) / 2, max(float(np.max(np.ptp(ends, axis=0))) / 2, 1e-9)
+        for set_lim, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
+            set_lim(c - half, c + half)
+        ax.set_box_aspect((1, 1, 1))
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("y [mm]")
     ax.set_zlabel("z [mm]")
     ax.legend(loc="upper left")
     ax.set_title(f"{title}\narrows: calibrated minus measured, magnified x{scale:.3g} (longest {vmax:.3g} mm)")
-    return _png(fig)
+    return _png(fig) if png else fig
 
 
 def parameter_figure(params):
@@ -443,7 +480,7 @@ main{max-width:1150px;margin:0 auto;padding:16px 24px 40px}
 h1{font-size:21px;margin:8px 0 4px}h2{font-size:16px;margin:26px 0 8px;border-bottom:2px solid #1f77b4;
 padding-bottom:3px}h3{font-size:13.5px;margin:14px 0 6px}
 p.meta{color:#555;margin:2px 0 10px}
-table{border-collapse:collapse;margin:6px 0 10px;font-size:12px}
+table{border-collapse:collapse;margin:6px 0 10px;font-size:12px;display:block;max-width:100%;overflow-x:auto}
 th,td{border:1px solid #ccc;padding:3px 7px;text-align:right;white-space:nowrap}
 th{background:#eef3f8}td.l,th.l{text-align:left}td.w{white-space:normal;min-width:150px;max-width:240px}
 tr:nth-child(even) td{background:#fafafa}
@@ -454,7 +491,10 @@ tr.fixed td{color:#888}tr.flag td{background:#fff3d6}
 figure{margin:10px 0}figure img{max-width:100%;height:auto;border:1px solid #ddd}
 figcaption{color:#555;font-size:12px;margin-top:3px}
 ul.warn li{margin:3px 0}
+p.headline{font-size:15px;line-height:1.45;padding:8px 12px}
+section#answer figure{margin:4px 0 6px}
 code{font-size:12px}
+#provenance-table td{white-space:normal;word-break:break-all;max-width:980px}
 """
 
 
@@ -501,48 +541,297 @@ def _metric(m, key):
     return None if not m else m.get(key)
 
 
-def render_html(result_dir, result, res, cov):
-    """The report page as a string."""
+def headline(result):
+    """The answer to "how good is the robot now": {'basis', 'label', 'before', 'after', 'held_out'} where before /
+    after are the {pos_rms_mm, rot_rms_deg} of the frames-only fit (nominal kinematics, base and tool frames fitted)
+    and of the calibrated model, on the most honest rows result.json has: the cross-validation folds (every row
+    predicted by a model fitted without it), else the held-out rows, else (held_out False) the training rows."""
+    m = result["metrics"]
+    if m.get("cv"):
+        k = len(result.get("cv_folds") or [])
+        return {"basis": "cv", "label": f"{k}-fold cross-validation" if k else "cross-validation",
+                "before": m["cv"]["frames_only"], "after": m["cv"]["calibrated"], "held_out": True,
+                "rows": f"all {result['n_poses_train']} rows, each predicted by a model fitted without it"}
+    if m.get("holdout"):
+        return {"basis": "holdout", "label": "held-out rows", "before": m.get("nominal"), "after": m["holdout"],
+                "held_out": True, "rows": f"{result.get('n_poses_holdout', '?')} rows not used in the fit"}
+    return {"basis": "train", "label": "training rows", "before": m.get("train_frames_only"), "after": m["train"],
+            "held_out": False, "rows": f"the {result['n_poses_train']} rows of the fit"}
+
+
+def _change(before, after):
+    """'5 % smaller', '179x smaller', '12 % larger' from two RMS values."""
+    if before is None or after is None or not before:
+        return None
+    if after <= before:
+        return f"{before / after:.3g}&times; smaller" if after > 0 and before / after >= 3 else \
+            f"{100 * (1 - after / before):.0f} % smaller"
+    return f"{100 * (after / before - 1):.0f} % larger"
+
+
+def headline_html(result, pose):
+    """One sentence: held-out accuracy before and after (cross-validated when available)."""
+    h = headline(result)
+    b, a = h["before"] or {}, h["after"] or {}
+    parts = []
+    for key, unit, what in (("pos_rms_mm", " mm", "position"), ("rot_rms_deg", "&deg;", "rotation")):
+        if key == "rot_rms_deg" and not pose:
+            continue
+        if a.get(key) is None:
+            continue
+        ch = _change(b.get(key), a[key])
+        parts.append(f"{what} <b>{_f(b.get(key), 3)}{unit} &rarr; {_f(a[key], 3)}{unit}</b> RMS"
+                     + (f" ({ch})" if ch else ""))
+    worse = (b.get("pos_rms_mm") is not None and a.get("pos_rms_mm") is not None
+             and a["pos_rms_mm"] > b["pos_rms_mm"])
+    cls = "bad" if worse else ("ok" if h["held_out"] else "note")
+    lead = (f"Accuracy on new poses ({_e(h['label'])}, {_e(h['rows'])}): " if h["held_out"] else
+            "Training accuracy only (no held-out rows and no cross-validation, which flatters the calibrated "
+            "model; run with <code>--cv 5</code>): ")
+    tail = ("; before: the nominal kinematics with the base and tool frames fitted, after: the calibrated model."
+            + (" The calibrated model predicts <b>worse</b> than the nominal one." if worse else ""))
+    return f'<p class="{cls} headline" id="headline">{lead}{", ".join(parts)}{tail}</p>'
+
+
+def _log_scale(values, span=30.0):
+    """Whether positive `values` span more than a factor `span` (then a log axis shows both ends)."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x) and x > 0], float)
+    return len(v) > 1 and v.max() > span * v.min()
+
+
+def accuracy_figure(result, res, cv_rows, title, png=True):
+    """RMS error before (frames only) and after calibration as bars, on the training rows, the held-out rows and
+    the cross-validation folds (those that exist), each row's own error a dot over its bar; position [mm] and,
+    for pose data, rotation [deg]; a log axis when the errors span more than a factor 30."""
+    from kinecal.studies.style import plt
+
+    p = plt()
+    m = result["metrics"]
+    tr, ho = res[res["set"] == "train"], res[res["set"] == "holdout"]
+    groups = [("training", m.get("train_frames_only"), m.get("train"), tr)]
+    if m.get("holdout"):
+        groups.append(("held-out", m.get("nominal"), m["holdout"], ho))
+    if m.get("cv"):
+        k = len(result.get("cv_folds") or [])
+        groups.append((f"{k}-fold CV" if k else "CV", m["cv"]["frames_only"], m["cv"]["calibrated"], cv_rows))
+    quantities = [("pos", "mm", "pos_rms_mm", "position error [mm]")]
+    if res["rot_deg_calibrated"].notna().any():
+        quantities.append(("rot", "deg", "rot_rms_deg", "rotation error [deg]"))
+    fig, axes = p.subplots(1, len(quantities), figsize=(5.3 * len(quantities), 3.3), squeeze=False)
+    colors = {"frames_only": "#9a9a9a", "calibrated": "#1f77b4"}
+    rng = np.random.default_rng(0)  # jitter of the dots only
+    for ax, (q, unit, key, label) in zip(axes[0], quantities):
+        values = []
+        for g, (name, before, after, rows) in enumerate(groups):
+            for j, (fit, metric) in enumerate((("frames_only", before), ("calibrated", after))):
+                x = g + (j - 0.5) * 0.38
+                rms = (metric or {}).get(key)
+                if rms is None:
+                    continue
+                ax.bar(x, rms, width=0.36, color=colors[fit], alpha=0.55 if fit == "frames_only" else 0.8,
+                       label=("frames only" if fit == "frames_only" else "calibrated") + " (RMS)" if g == 0 else None)
+                ax.annotate(_f(rms, 3), (x, rms), ha="center", va="bottom", fontsize=7.5, xytext=(0, 2),
+                            textcoords="offset points", zorder=5,
+                            bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.85))
+                values.append(rms)
+                if rows is not None and len(rows):
+                    v = rows[f"{q}_{unit}_{fit}"].to_numpy(float)
+                    v = v[np.isfinite(v)]
+                    ax.plot(x + rng.uniform(-0.12, 0.12, len(v)), v, "o", ms=2.4, color="k", alpha=0.45,
+                            label="one row" if g == 0 and j == 0 else None)
+                    values += v.tolist()
+        ax.set_xticks(range(len(groups)))
+        ax.set_xticklabels([f"{name}\n({len(rows) if rows is not None else 0} rows)" for name, _, _, rows in groups])
+        top = max(values) if values else 1.0
+        if _log_scale(values):
+            ax.set_yscale("log")
+            ax.set_ylim(top=top * 3)  # room for the value labels
+            ax.set_ylabel(label + " (log scale)")
+        else:
+            ax.set_ylabel(label)
+            ax.set_ylim(0, top * 1.12)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.93), ncol=3, fontsize=7.5, frameon=False)
+    return _png(fig, tight=False) if png else fig
+
+
+def held_out_rows(result, res, cv_rows):
+    """(DataFrame of per-row held-out errors, what they are): the cross-validation rows (residuals_cv.csv) when
+    there are any, else the held-out rows of residuals.csv, else None."""
+    if cv_rows is not None and len(cv_rows):
+        return cv_rows, "cv"
+    ho = res[res["set"] == "holdout"]
+    if len(ho):
+        return ho, "holdout"
+    return None, None
+
+
+def row_errors_figure(rows, kind, title, png=True):
+    """Per-row held-out error, frames only (grey) and calibrated (coloured by cross-validation fold), a line
+    joining the two of each row; position [mm] and rotation [deg]; a log axis when they span more than 30x."""
+    from kinecal.studies.style import plt
+
+    p = plt()
+    has_rot = rows["rot_deg_calibrated"].notna().any()
+    fig, axes = p.subplots(1, 2 if has_rot else 1, figsize=(10.5 if has_rot else 6, 3.2), squeeze=False)
+    x = rows["row"].to_numpy(float)
+    if rows["marker"].nunique() > 1:  # several markers of one row side by side
+        x = x + 0.15 * (rows["marker"].to_numpy(float) - rows["marker"].min())
+    for ax, (q, unit, label) in zip(axes[0], [("pos", "mm", "position"), ("rot", "deg", "rotation")][:1 + has_rot]):
+        a = rows[f"{q}_{unit}_frames_only"].to_numpy(float)
+        b = rows[f"{q}_{unit}_calibrated"].to_numpy(float)
+        ax.vlines(x, np.minimum(a, b), np.maximum(a, b), color="#cccccc", lw=0.8)
+        ax.plot(x, a, "o", ms=3.5, color="#9a9a9a", label="frames only")
+        if kind == "cv":
+            sc = ax.scatter(x, b, s=16, marker="s", c=rows["fold"].to_numpy(int) + 1, cmap="tab10", vmin=0.5,
+                            vmax=10.5, label="calibrated (colour: fold)")
+        else:
+            sc = ax.scatter(x, b, s=16, marker="s", color="#1f77b4", label="calibrated")
+        del sc
+        log = _log_scale(np.concatenate([a, b]))
+        if log:
+            ax.set_yscale("log")
+        else:
+            ax.set_ylim(bottom=0)
+        ax.set_xlabel("measurement row")
+        ax.set_ylabel(f"held-out {label} error [{unit}]" + (" (log scale)" if log else ""))
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    return _png(fig) if png else fig
+
+
+def row_table(rows, kind, weights, limit=25):
+    """(headers, table rows) of the per-row held-out errors, the largest calibrated position errors first
+    (at most `limit`); `weights`: {row: robust weight in the final fit} or None."""
+    has_rot = rows["rot_deg_calibrated"].notna().any()
+    multi = rows["marker"].nunique() > 1
+    d = rows.sort_values("pos_mm_calibrated", ascending=False, kind="stable").head(limit)
+    headers = (["row"] + (["marker"] if multi else []) + (["fold"] if kind == "cv" else [])
+               + ["position frames only [mm]", "position calibrated [mm]", "change [mm]"]
+               + (["rotation frames only [deg]", "rotation calibrated [deg]"] if has_rot else [])
+               + (["robust weight (final fit)"] if weights else []))
+    out = []
+    for _, r in d.iterrows():
+        out.append([int(r["row"])] + ([int(r["marker"])] if multi else []) + ([int(r["fold"]) + 1] if kind == "cv"
+                                                                              else [])
+                   + [_f(r["pos_mm_frames_only"]), _f(r["pos_mm_calibrated"]),
+                      _f(r["pos_mm_calibrated"] - r["pos_mm_frames_only"])]
+                   + ([_f(r["rot_deg_frames_only"]), _f(r["rot_deg_calibrated"])] if has_rot else [])
+                   + ([_f(weights.get(int(r["row"])), 3)] if weights else []))
+    return headers, out
+
+
+def prior_grid(prior):
+    """(headers, rows) of the prior-width grid that the inner cross-validation scored, from result.json's prior
+    record, in the units a user reads (lengths mm, angles deg), with the chosen width marked; None if there is no
+    grid. Read generically: a list of records (prior "grid", or "cv_scores" as a list) with any columns, or the
+    {width: score} mapping where a width 's' is s mm on lengths and s mrad on angles and '(a, b)' is a mm and
+    b mrad. Columns named *_mrad or *_rad are shown in deg, *_m in mm; unknown columns are shown as they are."""
+    import re
+
+    scores, grid = prior.get("cv_scores"), prior.get("grid")
+    records = []
+    if isinstance(grid, list):
+        records = [dict(r) for r in grid if isinstance(r, dict)]
+    elif isinstance(scores, list):
+        records = [dict(r) for r in scores if isinstance(r, dict)]
+    elif isinstance(scores, dict):
+        for k, v in scores.items():
+            nums = [float(t) for t in re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", str(k))]
+            rec = ({"sd_mm": nums[0], "sd_mrad": nums[-1]} if len(nums) in (1, 2) else {"width": k})
+            rec["score"] = v
+            records.append(rec)
+    if not records:
+        return None
+    keys = []
+    for r in records:
+        keys += [k for k in r if k not in keys and k != "chosen"]
+    names = {"sd_mm": "prior sd, lengths [mm]", "sd_mrad": "prior sd, angles [deg]", "sd_deg": "prior sd, angles [deg]",
+             "sd_m": "prior sd, lengths [mm]", "sd_rad": "prior sd, angles [deg]",
+             "score": "CV score (normalised squared error)"}
+
+    def column(k):
+        """(header, factor to the display unit)."""
+        for suffix, unit, f in (("_mrad", "deg", 0.18 / math.pi), ("_rad", "deg", 180 / math.pi), ("_mm", "mm", 1.0),
+                                ("_deg", "deg", 1.0), ("_m", "mm", 1e3)):
+            if k.endswith(suffix):
+                return names.get(k, f"{k[:-len(suffix)]} [{unit}]"), f
+        return names.get(k, k), None
+
+    cols = [column(k) for k in keys]
+    if any(r.get("chosen") for r in records):
+        chosen = next(i for i, r in enumerate(records) if r.get("chosen"))
+    else:
+        sc = [r.get("score") if isinstance(r.get("score"), (int, float)) else math.inf for r in records]
+        chosen = int(np.argmin(sc)) if np.isfinite(min(sc)) else None
+    rows = []
+    for i, r in enumerate(records):
+        cells = []
+        for k, (_, f) in zip(keys, cols):
+            v = r.get(k)
+            cells.append(_f(v * f if f is not None and isinstance(v, (int, float)) else v, 3)
+                         if isinstance(v, (int, float)) and not isinstance(v, bool) else ("-" if v is None else str(v)))
+        rows.append(cells + (["chosen" if i == chosen else ""]))
+    return [h for h, _ in cols] + [""], rows
+
+
+EXPORTED = (("result.json", "every number of this page, as fields"), ("parameters.csv", "the parameters"),
+            ("covariance.csv", "covariance of the free parameters [SI units]"),
+            ("residuals.csv", "per row: errors, measured point, calibrated error vector"),
+            ("residuals_cv.csv", "per row: its fold and held-out errors"),
+            ("residuals.png", "per-row errors (figure)"), ("residuals.pdf", "per-row errors (figure, PDF)"))
+
+
+def files_html(result_dir, result, out_html):
+    """Links (relative to the page) to the files of the result directory and the exported URDF / DH table."""
+    from urllib.parse import quote
+
+    here = os.path.dirname(os.path.abspath(out_html or os.path.join(result_dir, "report.html")))
+    items = [(os.path.join(result_dir, n), what) for n, what in EXPORTED]
+    ex = result.get("exports") if isinstance(result.get("exports"), dict) else {}
+    urdf = ex.get("urdf") if isinstance(ex.get("urdf"), dict) else {}
+    for path, what in ((urdf.get("urdf_out"), "calibrated URDF"), (urdf.get("sidecar"), "URDF export record"),
+                       (ex.get("dh") if isinstance(ex.get("dh"), str) else None, "calibrated DH table")):
+        if isinstance(path, str):
+            items.append((path, what))
+    links = [f'<li><a href="{_e(quote(os.path.relpath(os.path.abspath(p), here)))}">{_e(os.path.basename(p))}</a> '
+             f"&mdash; {_e(what)}</li>" for p, what in items if os.path.isfile(p)]
+    return ['<h2 id="files">Files</h2>', '<ul id="file-links">' + "".join(links) + "</ul>"]
+
+
+def render_html(result_dir, result, res, cov, cv_rows=None, out_html=None):
+    """The report page as a string. First what a user asks, "how good is my robot now" (held-out accuracy before
+    and after, one sentence and one figure), then the per-row held-out errors, the parameters, the diagnostics,
+    the files and the provenance. `cv_rows`: residuals_cv.csv as a DataFrame (None: read from result_dir or
+    result.json); `out_html`: where the page goes (its links to the files are relative to it)."""
     s = result
     m = s["metrics"]
+    if cv_rows is None:
+        cv_rows = load_cv_rows(result_dir, s)
     pose = s["measure"] == "pose" or res["rot_deg_calibrated"].notna().any()
     robot = os.path.basename(str(s.get("robot", "?")))
     title = f"kinecal calibration report: {robot}, {s.get('model', '?')} model, {s['measure']} data"
     parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{_e(title)}</title>"
              f"<style>{CSS}</style></head><body><main>", f"<h1>{_e(title)}</h1>"]
     prior = s.get("prior") or {}
-    prior_txt = prior.get("mode", "?")
-    if prior.get("sd_mm") is not None:
-        prior_txt += f" (sd {_f(prior['sd_mm'], 3)} mm on lengths, {_f(prior['sd_deg'], 3)} deg on angles)"
-    noise = s.get("noise_estimate") or {}
-    noise_txt = "-" if noise.get("pos_mm") is None else f"{_f(noise['pos_mm'], 3)} mm per position component"
-    if noise.get("rot_deg_per_axis"):
-        noise_txt += ", " + " / ".join(_f(v, 3) for v in noise["rot_deg_per_axis"]) + " deg about x / y / z"
     simulated = all("truth" in q for q in s["parameters"]) and bool(s["parameters"])
-    parts.append(
-        f'<p class="meta">result directory <code>{_e(os.path.abspath(result_dir))}</code>; frames '
-        f"{_e(s.get('base_frame', '?'))} &rarr; {_e(s.get('tool_frame', '?'))}; "
-        f"{s['n_poses_train']} training rows, {s.get('n_poses_holdout', 0)} held-out; "
-        f"{'simulated data (truth known)' if simulated else 'measured data'}; prior: {_e(prior_txt)}; "
-        f"noise estimate: {_e(noise_txt)}; solver status {_e(s.get('status', '?'))} after "
-        f"{_e(s.get('iterations', '?'))} iterations, total {_f(s.get('total_s'), 3)} s.</p>")
-    robust = s.get("robust") if isinstance(s.get("robust"), dict) else {}
-    loss = robust.get("loss", s.get("loss"))
-    if loss not in (None, "l2"):
-        outliers = s.get("outliers") or []
-        weights = [w.get("weight") for w in robust.get("row_weights") or [] if w.get("weight") is not None]
-        spread = (f" (row weights of all {len(weights)} training rows: lowest {_f(min(weights), 3)}, "
-                  f"{sum(w < 1 for w in weights)} below 1)" if weights else "")
-        parts.append(f"<p>Robust loss <code>{_e(loss)}</code>: {len(outliers)} training row(s) down-weighted "
-                     f"below 0.5{spread}.</p>")
-        if outliers:
-            parts.append(_table(["row", "weight"], [[o.get("row"), _f(o.get("weight"), 3)] for o in outliers],
-                                "outlier-table", left=0))
+    parts.append(f'<p class="meta">{_e(s.get("base_frame", "?"))} &rarr; {_e(s.get("tool_frame", "?"))}; '
+                 f"{s['n_poses_train']} training rows, {s.get('n_poses_holdout', 0)} held-out; "
+                 f"{'simulated data (truth known)' if simulated else 'measured data'}; "
+                 f'<a href="#provenance">version, command, date, data checksums</a> at the bottom.</p>')
     if s.get("success") is False:
         parts.append('<p class="bad">The solve did not succeed: the numbers below are not a calibration.</p>')
 
-    # ---- error statistics
-    parts.append('<h2 id="errors">Error statistics: before, after, held-out, cross-validated</h2>')
+    # ---- 1. the answer: held-out accuracy before and after, one sentence and one figure
+    parts.append('<section id="answer">')
+    parts.append(headline_html(s, pose))
+    parts.append(_figure(accuracy_figure(s, res, cv_rows, f"{robot}: RMS error before (frames only) and after "
+                                                          f"calibration"),
+                         "Bars: RMS error of the frames-only fit (nominal kinematics, base and tool frames fitted) "
+                         "and of the calibrated model; dots: single rows. Held-out and cross-validation errors are "
+                         "of rows the model was not fitted to.", "fig-answer"))
     rows = []
     for label, key, where in (("nominal kinematics, frames fitted", "nominal", "held-out"),
                               ("frames only", "train_frames_only", "training"),
@@ -557,44 +846,170 @@ def render_html(result_dir, result, res, cov):
             d = m["cv"][key]
             rows.append([label, f"{k}-fold cross-validation"] + [_f(d.get("pos_rms_mm"))]
                         + ([_f(d.get("rot_rms_deg"))] if pose else []))
-    parts.append("<h3>RMS from result.json</h3>")
     parts.append(_table(["fit", "evaluated on", "position RMS [mm]"] + (["rotation RMS [deg]"] if pose else []),
                         rows, "error-table", left=2))
-    if not m.get("holdout") and not m.get("cv"):
-        parts.append('<p class="note">No held-out rows and no cross-validation: only training errors, which '
-                     "flatter the calibrated model. Run with <code>--cv K</code> (or simulated held-out rows).</p>")
-    stats = error_statistics(res)
-    srows = []
-    for r in stats:
-        for q, unit in (("pos", "mm"), ("rot", "deg")):
-            d = r[q]
-            if d is None:
-                continue
-            srows.append([f"{'position' if q == 'pos' else 'rotation'} [{unit}]",
-                          {"train": "training", "holdout": "held-out"}[r["set"]],
-                          r["fit"].replace("_", " "), r["n"], _f(d["rms"]), _f(d["mean"]), _f(d["median"]),
-                          _f(d["p95"]), _f(d["max"])])
-    parts.append("<h3>Distribution per point, from residuals.csv</h3>")
-    parts.append(_table(["error", "rows", "fit", "points", "RMS", "mean", "median", "95th pct", "max"], srows,
-                        "error-stats", left=3))
+    parts.append("</section>")
+
+    # ---- 2. per-row held-out errors
+    parts.append('<h2 id="rows">Per-row held-out errors</h2>')
+    hrows, kind = held_out_rows(s, res, cv_rows)
+    robust = s.get("robust") if isinstance(s.get("robust"), dict) else {}
+    weights = {w.get("row"): w.get("weight") for w in robust.get("row_weights") or [] if w.get("weight") is not None}
+    if hrows is None:
+        parts.append('<p class="note" id="no-held-out">No held-out rows and no cross-validation: there is no '
+                     "per-row error on rows the model was not fitted to. Run with <code>--cv 5</code>.</p>")
+    else:
+        what = ("residuals_cv.csv: each row predicted by the fold's model, fitted without it" if kind == "cv"
+                else "the held-out rows of residuals.csv")
+        parts.append(_figure(row_errors_figure(hrows, kind, f"{robot}: held-out error per row"),
+                             f"Per-row held-out errors, frames only vs calibrated ({what})", "fig-held-out-rows"))
+        headers, trows = row_table(hrows, kind, weights)
+        parts.append(f"<p>The {len(trows)} largest calibrated position errors"
+                     + (f" of {len(hrows)}" if len(hrows) > len(trows) else "") + ", largest first"
+                     + ("; the robust weight is the row's weight in the final fit on all rows" if weights else "")
+                     + ".</p>")
+        parts.append(_table(headers, trows, "row-table", left=1 + (kind == "cv")))
     folds = s.get("cv_folds") or []
     if folds:
         # the prior of each fold: prior.per_fold (an older result: the fold's own record)
         fold_prior = {p.get("fold"): p for p in prior.get("per_fold") or []}
-        frows = [[f["fold"] + 1, len(f.get("rows", [])),
-                  _f(fold_prior.get(f["fold"], f.get("prior") or {}).get("sd_mm"), 3),
-                  _f(f["frames_only"]["pos_rms_mm"]),
-                  _f(f["calibrated"]["pos_rms_mm"])]
-                 + ([_f(f["frames_only"].get("rot_rms_deg")), _f(f["calibrated"].get("rot_rms_deg"))] if pose else [])
-                 + ["yes" if f.get("success") else "NO"] for f in folds]
+        frows = []
+        for f in folds:
+            fp = fold_prior.get(f["fold"], f.get("prior") or {})
+            frows.append([f["fold"] + 1, len(f.get("rows", [])), _f(fp.get("sd_mm"), 3), _f(fp.get("sd_deg"), 3),
+                          _f(f["frames_only"]["pos_rms_mm"]), _f(f["calibrated"]["pos_rms_mm"])]
+                         + ([_f(f["frames_only"].get("rot_rms_deg")), _f(f["calibrated"].get("rot_rms_deg"))]
+                            if pose else [])
+                         + ["yes" if f.get("success") else "NO"])
         parts.append("<h3>Cross-validation folds (validation rows of each fold)</h3>")
-        parts.append(_table(["fold", "rows", "prior sd [mm]", "pos RMS frames only [mm]", "pos RMS calibrated [mm]"]
+        parts.append(_table(["fold", "rows", "prior sd [mm]", "prior sd [deg]", "pos RMS frames only [mm]",
+                             "pos RMS calibrated [mm]"]
                             + (["rot RMS frames only [deg]", "rot RMS calibrated [deg]"] if pose else [])
                             + ["converged"], frows, "cv-folds"))
 
-    # ---- predicted vs achieved
-    parts.append('<h2 id="accuracy">Predicted vs achieved accuracy</h2>')
+    # ---- 3. parameters (with the one list of the unidentifiable ones)
+    parts.append('<h2 id="parameters">Parameters</h2>')
+    ident = s.get("identifiability") if isinstance(s.get("identifiability"), dict) else {}
+    records = unidentifiable_records(s)
+    unid = [u["name"] for u in records]
+    fixed = [u["name"] for u in records if u["handled"] == "fixed"]
+    parts.append(_table(["parameters", "free", "rank", "unidentifiable", "fixed by the diagnostic", "prior"],
+                        [[s.get("n_params", len(s["parameters"])), ident.get("n_free", s.get("n_params_free", "-")),
+                          ident.get("rank", s.get("rank", "-")), len(unid), len(fixed), prior.get("mode", "-")]],
+                        "ident-table", left=0))
+
+    def why(u):
+        if u["reason"] == "unobserved":
+            return " (not seen by the data)"
+        return f" (with {', '.join(u['confounded_with'])})" if u["confounded_with"] else ""
+
+    if unid:
+        handled = ("fixed at their start values" if len(fixed) == len(unid) else
+                   "set by the prior alone" if not fixed else f"{len(fixed)} fixed, the others set by the prior")
+        parts.append(f"<p id=\"unidentifiable\">Not identifiable from these data ({len(unid)}, {_e(handled)}; each "
+                     "with the parameters that absorb it): " + ", ".join(
+                         f"<code>{_e(u['name'])}</code>{_e(why(u))}" for u in records) + ".</p>")
+    else:
+        parts.append('<p class="ok">Every free parameter is identifiable from these data.</p>')
+    corr_pairs, flagged = [], set()
+    if cov is not None:
+        _, corr_pairs = correlations(cov)
+        flagged = {n for a, b, _ in corr_pairs for n in (a, b)}
+    has_truth = simulated
+    prow, pcls = [], []
+    fixed_set, unid_set = set(fixed), set(unid)
+    unobserved = {u["name"] for u in records if u["reason"] == "unobserved"}
+    partners = partners_of_unidentifiable(records)
+    for q in s["parameters"]:
+        f, du = display_scale(q.get("unit", ""))
+        std = q.get("std")
+        status = []
+        if q["name"] in fixed_set:
+            status.append("fixed (not seen by the data)" if q["name"] in unobserved else "fixed (unidentifiable)")
+        elif q["name"] in unid_set:
+            status.append("prior only")
+        if q["name"] in partners:
+            absorbed = partners[q["name"]]
+            more = f" +{len(absorbed) - 2}" if len(absorbed) > 2 else ""
+            status.append("absorbs " + ", ".join(absorbed[:2]) + more)
+        if q["name"] in flagged:
+            status.append("correlated")
+        r = [q["name"], du, _f(q.get("nominal", 0) * f), _f(q["estimate"] * f),
+             _f((q["estimate"] - q.get("nominal", 0)) * f), _f(None if std is None else std * f)]
+        if has_truth:
+            err = q["estimate"] - q["truth"]
+            r += [_f(q["truth"] * f), _f(err * f), "-" if not std else f"{abs(err) / std:.2f}"]
+        prow.append(r + ["; ".join(status)])
+        pcls.append("fixed" if q["name"] in fixed_set else ("flag" if q["name"] in flagged else ""))
+    headers = ["name", "unit", "nominal", "estimate", "estimate - nominal", "std"]
+    if has_truth:
+        headers += ["truth", "estimate - truth", "|error| / std"]
+    pf = parameter_figure(s["parameters"])
+    if pf:
+        parts.append(_figure(pf, "Identified deviation from nominal per parameter with 2-std bars"
+                             + (" and the simulated truth" if has_truth else ""), "fig-params"))
+    parts.append(_table(headers + ["status"], prow, "param-table", pcls, left=2, text_last=True))
+    parts.append("<p>Lengths in mm, angles in deg (stored in m and rad). std: the standard error of the estimate "
+                 "from the fit's covariance ('-' where the parameter was fixed; equal to the prior sd where the data "
+                 "do not determine it). 'absorbs X': X is not identifiable and moves together with this parameter "
+                 "(result.json's identifiability record), so this estimate carries X's error too"
+                 + ("; that is why estimate - truth can be many std for such parameters while the predicted poses "
+                    "are right (see the held-out errors)" if has_truth else "") + ".</p>")
+    if cov is None:
+        parts.append('<p class="note" id="corr-note">Correlations not available: this result directory has no '
+                     "<code>covariance.csv</code> (result.json holds only the standard errors), so no correlation "
+                     "between parameters is computed or flagged here.</p>")
+    elif corr_pairs:
+        parts.append(f"<h3>Strongly correlated pairs (|&rho;| &gt; {CORRELATION_FLAG})</h3>")
+        parts.append(_table(["parameter", "parameter", "correlation"],
+                            [[a, b, f"{r:+.4f}"] for a, b, r in corr_pairs[:40]], "corr-table", left=2))
+        if len(corr_pairs) > 40:
+            parts.append(f"<p>... and {len(corr_pairs) - 40} more pairs.</p>")
+    else:
+        parts.append(f'<p class="ok" id="corr-note">No pair of free parameters correlated beyond '
+                     f"|&rho;| = {CORRELATION_FLAG}.</p>")
+
+    # ---- 4. diagnostics: how the fit was made, predicted vs achieved, distributions, residual figures
+    parts.append('<h2 id="diagnostics">Diagnostics</h2>')
+    prior_txt = prior.get("mode", "?")
+    if prior.get("sd_mm") is not None:
+        prior_txt += f" (sd {_f(prior['sd_mm'], 3)} mm on lengths, {_f(prior.get('sd_deg'), 3)} deg on angles)"
+    noise = s.get("noise_estimate") or {}
+    noise_txt = "-" if noise.get("pos_mm") is None else f"{_f(noise['pos_mm'], 3)} mm per position component"
+    if noise.get("rot_deg_per_axis"):
+        noise_txt += ", " + " / ".join(_f(v, 3) for v in noise["rot_deg_per_axis"]) + " deg about x / y / z"
+    parts.append(
+        f'<p class="meta" id="fit-details">result directory <code>{_e(os.path.abspath(result_dir))}</code>; prior: '
+        f"{_e(prior_txt)}; noise estimate: {_e(noise_txt)}; solver status {_e(s.get('status', '?'))} after "
+        f"{_e(s.get('iterations', '?'))} iterations, total {_f(s.get('total_s'), 3)} s.</p>")
+    loss = robust.get("loss", s.get("loss"))
+    if loss not in (None, "l2"):
+        outliers = s.get("outliers") or []
+        wl = [w.get("weight") for w in robust.get("row_weights") or [] if w.get("weight") is not None]
+        spread = (f" (row weights of all {len(wl)} training rows: lowest {_f(min(wl), 3)}, "
+                  f"{sum(w < 1 for w in wl)} below 1)" if wl else "")
+        parts.append(f"<p>Robust loss <code>{_e(loss)}</code>: {len(outliers)} training row(s) down-weighted "
+                     f"below 0.5{spread}.</p>")
+        if outliers:
+            parts.append(_table(["row", "weight"], [[o.get("row"), _f(o.get("weight"), 3)] for o in outliers],
+                                "outlier-table", left=0))
+    # warnings other than the unidentifiable parameters (listed once, above); an older result has no kinds
+    notices = s.get("notices")
+    if isinstance(notices, list):
+        warnings = [n.get("message") for n in notices if isinstance(n, dict)
+                    and n.get("kind") not in ("fixed_unidentifiable", "prior_only")]
+    else:
+        warnings = list(s.get("warnings") or [])
+    if warnings:
+        parts.append("<h3>Warnings</h3><ul class=\"warn\">" + "".join(f"<li>{_e(w)}</li>" for w in warnings)
+                     + "</ul>")
+    grid = prior_grid(prior)
+    if grid:
+        parts.append("<h3>Prior width chosen by inner cross-validation</h3>")
+        parts.append(_table(grid[0], grid[1], "prior-scores", left=0))
+
     pred = predicted_accuracy(s, res)
+    parts.append('<h3 id="accuracy">Predicted vs achieved accuracy</h3>')
     if pred["m"] is None or pred["pos_floor_mm"] is None:
         parts.append('<p class="note" id="no-prediction">No prediction: result.json lacks '
                      + _e(", ".join(pred["missing"]) or "a measured position component") + ".</p>")
@@ -641,108 +1056,27 @@ def render_html(result_dir, result, res, cov):
                          f"{ratio:.2f} ({'held-out rows' if m.get('holdout') else 'cross-validation'}) &mdash; "
                          f"{_e(verdict)}.</p>")
 
-    # ---- identifiability
-    parts.append('<h2 id="identifiability">Identifiability</h2>')
-    ident = s.get("identifiability") if isinstance(s.get("identifiability"), dict) else {}
-    records = unidentifiable_records(s)
-    unid = [u["name"] for u in records]
-    fixed = [u["name"] for u in records if u["handled"] == "fixed"]
-    parts.append(_table(["parameters", "free", "rank", "unidentifiable", "fixed by the diagnostic", "prior"],
-                        [[s.get("n_params", len(s["parameters"])), ident.get("n_free", s.get("n_params_free", "-")),
-                          ident.get("rank", s.get("rank", "-")), len(unid), len(fixed), prior.get("mode", "-")]],
-                        "ident-table", left=0))
-
-    def why(u):
-        if u["reason"] == "unobserved":
-            return " (not seen by the data)"
-        return f" (with {', '.join(u['confounded_with'])})" if u["confounded_with"] else ""
-
-    if unid:
-        parts.append(f"<p id=\"unidentifiable\">Not identifiable from these data ({len(unid)}): " + ", ".join(
-            f"<code>{_e(u['name'])}</code>{_e(why(u))}" for u in records) + ".</p>")
-    else:
-        parts.append('<p class="ok">Every free parameter is identifiable from these data.</p>')
-    warnings = list(s.get("warnings") or [])
-    if warnings:
-        parts.append("<h3>Warnings</h3><ul class=\"warn\">" + "".join(f"<li>{_e(w)}</li>" for w in warnings)
-                     + "</ul>")
-    scores = prior.get("cv_scores")
-    if scores:
-        best = min(scores, key=scores.get)
-        parts.append("<h3>Prior width chosen by inner cross-validation</h3>")
-        parts.append(_table(["prior sd [mm | mrad]", "CV score (normalised squared error)"],
-                            [[k + (" (chosen)" if k == best else ""), _f(v)] for k, v in scores.items()],
-                            "prior-scores"))
-
-    # ---- parameters
-    parts.append('<h2 id="parameters">Parameters</h2>')
-    corr_pairs, flagged = [], set()
-    if cov is not None:
-        _, corr_pairs = correlations(cov)
-        flagged = {n for a, b, _ in corr_pairs for n in (a, b)}
-    has_truth = simulated
-    prow, pcls = [], []
-    fixed_set, unid_set = set(fixed), set(unid)
-    unobserved = {u["name"] for u in records if u["reason"] == "unobserved"}
-    partners = partners_of_unidentifiable(records)
-    for q in s["parameters"]:
-        f, du = display_scale(q.get("unit", ""))
-        std = q.get("std")
-        status = []
-        if q["name"] in fixed_set:
-            status.append("fixed (not seen by the data)" if q["name"] in unobserved else "fixed (unidentifiable)")
-        elif q["name"] in unid_set:
-            status.append("prior only")
-        if q["name"] in partners:
-            absorbed = partners[q["name"]]
-            more = f" +{len(absorbed) - 2}" if len(absorbed) > 2 else ""
-            status.append("absorbs " + ", ".join(absorbed[:2]) + more)
-        if q["name"] in flagged:
-            status.append("correlated")
-        r = [q["name"], du, _f(q.get("nominal", 0) * f), _f(q["estimate"] * f),
-             _f((q["estimate"] - q.get("nominal", 0)) * f), _f(None if std is None else std * f)]
-        if has_truth:
-            err = q["estimate"] - q["truth"]
-            r += [_f(q["truth"] * f), _f(err * f), "-" if not std else f"{abs(err) / std:.2f}"]
-        prow.append(r + ["; ".join(status)])
-        pcls.append("fixed" if q["name"] in fixed_set else ("flag" if q["name"] in flagged else ""))
-    headers = ["name", "unit", "nominal", "estimate", "estimate - nominal", "std"]
-    if has_truth:
-        headers += ["truth", "estimate - truth", "|error| / std"]
-    parts.append(_table(headers + ["status"], prow, "param-table", pcls, left=2, text_last=True))
-    parts.append("<p>Lengths in mm, angles in deg (stored in m and rad). std: the standard error of the estimate "
-                 "from the fit's covariance ('-' where the parameter was fixed; equal to the prior sd where the data "
-                 "do not determine it). 'absorbs X': X is not identifiable and moves together with this parameter "
-                 "(result.json's identifiability record), so this estimate carries X's error too"
-                 + ("; that is why estimate - truth can be many std for such parameters while the predicted poses "
-                    "are right (see the held-out errors)" if has_truth else "") + ".</p>")
-    if cov is None:
-        parts.append('<p class="note" id="corr-note">Correlations not available: this result directory has no '
-                     "<code>covariance.csv</code> (result.json holds only the standard errors), so no correlation "
-                     "between parameters is computed or flagged here.</p>")
-    elif corr_pairs:
-        parts.append(f"<h3>Strongly correlated pairs (|&rho;| &gt; {CORRELATION_FLAG})</h3>")
-        parts.append(_table(["parameter", "parameter", "correlation"],
-                            [[a, b, f"{r:+.4f}"] for a, b, r in corr_pairs[:40]], "corr-table", left=2))
-        if len(corr_pairs) > 40:
-            parts.append(f"<p>... and {len(corr_pairs) - 40} more pairs.</p>")
-    else:
-        parts.append(f'<p class="ok" id="corr-note">No pair of free parameters correlated beyond '
-                     f"|&rho;| = {CORRELATION_FLAG}.</p>")
-    pf = parameter_figure(s["parameters"])
-    if pf:
-        parts.append(_figure(pf, "Identified deviation from nominal per parameter with 2-std bars"
-                             + (" and the simulated truth" if has_truth else ""), "fig-params"))
-
-    # ---- figures
-    parts.append('<h2 id="figures">Residuals</h2>')
+    stats = error_statistics(res)
+    srows = []
+    for r in stats:
+        for q, unit in (("pos", "mm"), ("rot", "deg")):
+            d = r[q]
+            if d is None:
+                continue
+            srows.append([f"{'position' if q == 'pos' else 'rotation'} [{unit}]",
+                          {"train": "training", "holdout": "held-out"}[r["set"]],
+                          r["fit"].replace("_", " "), r["n"], _f(d["rms"]), _f(d["mean"]), _f(d["median"]),
+                          _f(d["p95"]), _f(d["max"])])
+    parts.append("<h3>Distribution per point, from residuals.csv</h3>")
+    parts.append(_table(["error", "rows", "fit", "points", "RMS", "mean", "median", "95th pct", "max"], srows,
+                        "error-stats", left=3))
     parts.append(_figure(histogram_figure(res, f"{robot}: error per measurement, frames only vs calibrated"),
                          "Histograms of the per-point errors, frames-only fit vs calibrated model, "
                          + ("training and held-out rows" if (res["set"] == "holdout").any() else "training rows"),
                          "fig-hist"))
     if all(c in res.columns for c in VECTOR_COLUMNS) and res[list(VECTOR_COLUMNS)].notna().all(axis=1).any():
         parts.append(_figure(vector_figure(res, f"{robot}: residual vectors over the workspace"),
-                             "Calibrated residual vectors at the measured points (base frame)", "fig-3d"))
+                             "Calibrated residual vectors at the measured points (base frame, equal axes)", "fig-3d"))
     else:
         parts.append('<p class="note" id="no-3d">No 3D plot of the residual vectors: residuals.csv holds the '
                      "error magnitudes only, not the measured positions or the error components (columns "
@@ -752,6 +1086,7 @@ def render_html(result_dir, result, res, cov):
         with open(png, "rb") as f:
             parts.append(_figure(base64.b64encode(f.read()).decode("ascii"),
                                  "Per-row errors as written by kinecal calibrate (residuals.png)", "fig-rows"))
+    parts += files_html(result_dir, s, out_html)
     parts += provenance_html(s)
     parts.append("</main></body></html>\n")
     return "".join(parts)
@@ -793,7 +1128,7 @@ def write_report(result_dir, out_html=None):
     out_html = out_html or os.path.join(result_dir, "report.html")
     if os.path.isdir(out_html):
         raise ReportError(f"--out {out_html}: is a directory, expected the HTML file to write")
-    page = render_html(result_dir, result, res, cov)
+    page = render_html(result_dir, result, res, cov, load_cv_rows(result_dir, result), out_html)
     folder = os.path.dirname(os.path.abspath(out_html))
     if not os.path.isdir(folder):
         raise ReportError(f"--out {out_html}: the folder {folder} "

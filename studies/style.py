@@ -41,25 +41,33 @@ def residual_plot(df, title):
         # markers, not bars: a few hundred rows stay readable and cheap to draw
         ax.plot(x, df[f"{q}_{unit}_frames_only"], "o", ms=3.5, label="frames only", color="#999999")
         ax.plot(x, df[f"{q}_{unit}_calibrated"], "s", ms=3.5, label="calibrated", color="#1f77b4")
-        ax.set_ylim(bottom=0)
+        v = df[[f"{q}_{unit}_frames_only", f"{q}_{unit}_calibrated"]].to_numpy(float).ravel()
+        v = v[np.isfinite(v) & (v > 0)]
+        if len(v) > 1 and v.max() > 30 * v.min():  # errors that span decades: a log axis shows both
+            ax.set_yscale("log")
+        else:
+            ax.set_ylim(bottom=0)
         if (df["set"] == "holdout").any():
             ax.axvline(np.flatnonzero(df["set"] == "holdout")[0] - 0.5, color="k", lw=0.8, ls="--")
         ax.set_xlabel("measurement row" + (" (training | held-out)" if (df["set"] == "holdout").any() else ""))
-        ax.set_ylabel(f"{'position' if q == 'pos' else 'rotation'} error [{unit}]")
+        ax.set_ylabel(f"{'position' if q == 'pos' else 'rotation'} error [{unit}]"
+                      + (" (log scale)" if ax.get_yscale() == "log" else ""))
         ax.legend()
     fig.suptitle(title)
     return fig
 
 
-def png_base64(fig, dpi: int = 100) -> str:
-    """The figure as base64 PNG text (for self-contained HTML pages); the figure is closed."""
+def png_base64(fig, dpi: int = 100, tight: bool = True) -> str:
+    """The figure as base64 PNG text (for self-contained HTML pages); the figure is closed. tight: lay it out
+    with tight_layout first (False: the caller already placed its parts)."""
     import base64
     import io
 
     import matplotlib.pyplot as p
 
     buf = io.BytesIO()
-    fig.tight_layout()
+    if tight:
+        fig.tight_layout()
     fig.savefig(buf, format="png", dpi=dpi)
     p.close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")

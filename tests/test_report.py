@@ -11,6 +11,7 @@ import subprocess
 import tempfile
 from argparse import Namespace
 from html.parser import HTMLParser
+from urllib.parse import unquote
 
 import numpy as np
 import pandas as pd
@@ -89,20 +90,26 @@ def browse(chromium, *args):
 
 
 class Dom(HTMLParser):
-    """Tables (by id: number of body rows and their cell texts), images (src) and external references."""
+    """Tables (by id: number of body rows and their cell texts), images (src), external resources (what a browser
+    would fetch: src, <link href>), links (<a href> other than #anchors) and the ids in document order."""
 
     def __init__(self):
         super().__init__()
-        self.tables, self.images, self.external, self.ids = {}, [], [], set()
+        self.tables, self.images, self.external, self.ids, self.links, self.order = {}, [], [], set(), [], []
         self._table, self._row, self._cell = None, None, None
 
     def handle_starttag(self, tag, attrs):
         a = dict(attrs)
         if "id" in a:
             self.ids.add(a["id"])
-        for k in ("src", "href"):
-            if k in a and not str(a[k]).startswith(("data:", "#")):
-                self.external.append(a[k])
+            self.order.append(a["id"])
+        if tag == "a" and "href" in a:
+            if not str(a["href"]).startswith("#"):
+                self.links.append(a["href"])
+        else:
+            for k in ("src", "href"):
+                if k in a and not str(a[k]).startswith(("data:", "#")):
+                    self.external.append(a[k])
         if tag == "table":
             self._table = a.get("id", f"table{len(self.tables)}")
             self.tables[self._table] = []
@@ -154,6 +161,10 @@ def test_browser_dom_has_the_tables_and_embedded_figures(result_dir, report_path
         assert src.startswith("data:image/png;base64,")
         assert base64.b64decode(src.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
     assert dom.external == []  # self-contained: nothing fetched from anywhere
+    # links to the exported files, relative to the page, each to a file of the result directory
+    assert dom.links and all(os.path.isfile(os.path.join(os.path.dirname(report_path), unquote(h)))
+                             for h in dom.links)
+    assert {"result.json", "parameters.csv", "residuals.csv"} <= {os.path.basename(unquote(h)) for h in dom.links}
     # calibrate writes the residual vectors and the covariance: the 3D plot and the correlation check are there
     assert "fig-3d" in dom.ids and "no-3d" not in dom.ids
     assert "corr-note" in dom.ids or "corr-table" in dom.tables
