@@ -617,7 +617,7 @@ def accuracy_figure(result, res, cv_rows, title, png=True):
     quantities = [("pos", "mm", "pos_rms_mm", "position error [mm]")]
     if res["rot_deg_calibrated"].notna().any():
         quantities.append(("rot", "deg", "rot_rms_deg", "rotation error [deg]"))
-    fig, axes = p.subplots(1, len(quantities), figsize=(5.3 * len(quantities), 3.3), squeeze=False)
+    fig, axes = p.subplots(1, len(quantities), figsize=(max(5.3 * len(quantities), 7.5), 3.3), squeeze=False)
     colors = {"frames_only": "#9a9a9a", "calibrated": "#1f77b4"}
     rng = np.random.default_rng(0)  # jitter of the dots only
     for ax, (q, unit, key, label) in zip(axes[0], quantities):
@@ -771,8 +771,12 @@ def prior_grid(prior):
         cells = []
         for k, (_, f) in zip(keys, cols):
             v = r.get(k)
-            cells.append(_f(v * f if f is not None and isinstance(v, (int, float)) else v, 3)
-                         if isinstance(v, (int, float)) and not isinstance(v, bool) else ("-" if v is None else str(v)))
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                cells.append("-" if v is None else str(v))
+            elif f is None and isinstance(v, int):  # a count
+                cells.append(str(v))
+            else:
+                cells.append(_f(v * f if f is not None else v, 3))
         rows.append(cells + (["chosen" if i == chosen else ""]))
     return [h for h, _ in cols] + [""], rows
 

@@ -1,6 +1,7 @@
 """`kinecal report DIR`: the HTML page of a calibration result, checked against the result it reports and rendered
 by a real headless browser (Debian's chromium; installed with apt-get when missing, skipped only if that fails)."""
 import base64
+import re
 import hashlib
 import json
 import math
@@ -419,3 +420,203 @@ def test_not_a_result_directory_is_a_clear_error(result_dir, tmp_path, capsys):
     assert report.run(Namespace(dir=str(tmp_path), out=None)) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "result.json" in err
+
+
+# ------------------------------------------------------------------------------------------------ the answer first
+@pytest.fixture(scope="module")
+def ur10_cv_dir(tmp_path_factory):
+    """The real UR10 data set, 5-fold cross-validation, with an exported URDF (a file the page links to)."""
+    out = tmp_path_factory.mktemp("ur10cv")
+    real = os.path.join(os.path.dirname(__file__), "..", "studies", "data", "real", "ur10")
+    assert main(["calibrate", "--robot", os.path.join(real, "ur10_robot.urdf"), "--data",
+                 os.path.join(real, "ur10_handeye_23.csv"), "--base-frame", "universe", "--tool-frame",
+                 "wrist_3_link", "--measure", "pose", "--cv", "5", "--export-urdf", str(out / "exported" / "c.urdf"),
+                 "--out", str(out / "res")]) == 0
+    return out / "res"
+
+
+def _text(html_fragment):
+    class T(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.out = []
+
+        def handle_data(self, d):
+            self.out.append(d)
+
+    t = T()
+    t.feed(html_fragment)
+    return "".join(t.out)
+
+
+def _element(page, elem_id):
+    """The outer HTML of the element with this id (no nesting of the same tag inside it)."""
+    start = page.index(f'id="{elem_id}"')
+    start = page.rindex("<", 0, start)
+    tag = re.match(r"<(\w+)", page[start:]).group(1)
+    return page[start:page.index(f"</{tag}>", start) + len(tag) + 3]
+
+
+def test_the_first_screen_answers_how_good_the_robot_is_now(ur10_cv_dir, tmp_path, chromium):
+    """Cross-validated accuracy before and after in the first sentence, the figure under it, and both within the
+    first 1000 px of a 1200 px wide window (screenshot); everything else comes after."""
+    from matplotlib.image import imread
+
+    r = json.load(open(ur10_cv_dir / "result.json"))
+    path = report.write_report(str(ur10_cv_dir))
+    page = open(path).read()
+    dom = parse(page)
+    order = [i for i in dom.order if i in ("headline", "fig-answer", "error-table", "rows", "row-table",
+                                          "parameters", "param-table", "diagnostics", "files", "provenance")]
+    assert order == ["headline", "fig-answer", "error-table", "rows", "row-table", "parameters", "param-table",
+                     "diagnostics", "files", "provenance"]
+    text = _text(_element(page, "headline"))
+    cv = r["metrics"]["cv"]
+    assert "5-fold cross-validation" in text
+    for key, unit in (("pos_rms_mm", " mm"), ("rot_rms_deg", "°")):
+        assert (f"{report._f(cv['frames_only'][key], 3)}{unit} → {report._f(cv['calibrated'][key], 3)}{unit}"
+                in text)
+    before, after = cv["frames_only"]["pos_rms_mm"], cv["calibrated"]["pos_rms_mm"]
+    assert f"{100 * (1 - after / before):.0f} % smaller" in text
+    # the screen: the calibrated bars of the answer figure (#1f77b4 at alpha 0.8 on white) are on it
+    png = tmp_path / "first_screen.png"
+    proc = browse(chromium, f"--screenshot={png}", "--window-size=1200,1000", "file://" + os.path.abspath(path))
+    assert png.exists(), proc.stderr[-2000:]
+    img = imread(str(png))[..., :3]
+    bar = 0.8 * np.array([0x1f, 0x77, 0xb4]) / 255 + 0.2
+    on_screen = np.all(np.abs(img - bar) < 0.03, axis=2)
+    assert on_screen.sum() > 3000, f"{on_screen.sum()} pixels of the calibrated bars on the first screen"
+    shutil.copy(png, ur10_cv_dir / "report_first_screen.png")  # for a human to look at
+
+
+def test_the_headline_says_which_rows_it_is_measured_on(result_dir, tmp_path):
+    """Simulated held-out rows: nominal -> calibrated on them; no held-out rows and no CV: training only, said so;
+    a calibration that predicts worse than the nominal model: said so, in red."""
+    r = json.load(open(result_dir / "result.json"))
+    text = _text(_element(open(report.write_report(str(result_dir), str(tmp_path / "a.html"))).read(), "headline"))
+    m = r["metrics"]
+    assert f"{r['n_poses_holdout']} rows not used in the fit" in text
+    assert (f"{report._f(m['nominal']['pos_rms_mm'], 3)} mm → {report._f(m['holdout']['pos_rms_mm'], 3)} mm"
+            in text)
+    assert f"{m['nominal']['pos_rms_mm'] / m['holdout']['pos_rms_mm']:.3g}× smaller" in text
+
+    def training_only(d):
+        d["metrics"]["holdout"] = d["metrics"]["nominal"] = None
+        d["n_poses_holdout"] = 0
+
+    d = edited_copy(result_dir, tmp_path / "train", training_only)
+    res = pd.read_csv(d / "residuals.csv")
+    res[res["set"] == "train"].to_csv(d / "residuals.csv", index=False)
+    page = open(report.write_report(str(d))).read()
+    head = _element(page, "headline")
+    assert 'class="note headline"' in head and "Training accuracy only" in _text(head)
+    assert f"{report._f(m['train']['pos_rms_mm'], 3)} mm" in _text(head) and "no-held-out" in parse(page).ids
+
+    def worse(d):
+        d["metrics"]["holdout"] = {"pos_rms_mm": 2 * m["nominal"]["pos_rms_mm"], "rot_rms_deg": None}
+
+    head = _element(open(report.write_report(str(edited_copy(result_dir, tmp_path / "worse", worse)))).read(),
+                    "headline")
+    assert 'class="bad headline"' in head and "100 % larger" in _text(head) and "worse" in _text(head)
+
+
+def test_per_row_held_out_errors_are_residuals_cv(ur10_cv_dir):
+    """The per-row table is residuals_cv.csv, largest calibrated position error first, folds counted from 1; its
+    pooled RMS is the cross-validated metric of result.json (two records of one computation)."""
+    r = json.load(open(ur10_cv_dir / "result.json"))
+    cvr = pd.read_csv(ur10_cv_dir / "residuals_cv.csv")
+    assert np.sqrt(np.mean(cvr.pos_mm_calibrated ** 2)) == pytest.approx(r["metrics"]["cv"]["calibrated"]["pos_rms_mm"],
+                                                                         rel=1e-9)
+    dom = parse(open(report.write_report(str(ur10_cv_dir))).read())
+    table = dom.tables["row-table"]
+    head = table[0]
+    expect = cvr.sort_values("pos_mm_calibrated", ascending=False, kind="stable")
+    assert len(table) - 1 == len(cvr) == 23
+    assert [int(t[0]) for t in table[1:]] == expect.row.tolist()
+    assert [int(t[head.index("fold")]) for t in table[1:]] == (expect.fold + 1).tolist()
+    col = head.index("position calibrated [mm]")
+    assert [t[col] for t in table[1:]] == [report._f(v) for v in expect.pos_mm_calibrated]
+    weights = {w["row"]: w["weight"] for w in r["robust"]["row_weights"]}
+    wcol = head.index("robust weight (final fit)")
+    assert [t[wcol] for t in table[1:]] == [report._f(weights[i], 3) for i in expect.row]
+    assert "fig-held-out-rows" in dom.ids
+
+
+def test_unidentifiable_parameters_are_listed_once(ur10_cv_dir):
+    r = json.load(open(ur10_cv_dir / "result.json"))
+    page = open(report.write_report(str(ur10_cv_dir))).read()
+    unid = [u["name"] for u in r["identifiability"]["unidentifiable"]]
+    assert len(unid) == 18
+    listed = _text(_element(page, "unidentifiable"))
+    assert all(n in listed for n in unid) and "18, set by the prior alone" in listed
+    prior_only = [n["message"] for n in r["notices"] if n["kind"] == "prior_only"]
+    assert prior_only and not any(html_escape(msg) in page for msg in prior_only)  # not a second time as a warning
+
+
+def html_escape(text):
+    import html
+
+    return html.escape(text)
+
+
+def test_the_prior_grid_is_in_mm_and_degrees_whatever_its_shape(result_dir, tmp_path):
+    """Today's {width: score} (s mm on lengths, s mrad on angles) and a two-dimensional grid of records with a
+    column the report does not know: angles shown in deg (1 mrad = 0.0573 deg), the best score marked."""
+    def legacy(d):
+        d["prior"].update(mode="auto", cv_scores={"0.3": 5.0, "1.0": 2.0, "3.0": 4.0})
+
+    dom = parse(open(report.write_report(str(edited_copy(result_dir, tmp_path / "legacy", legacy)))).read())
+    t = dom.tables["prior-scores"]
+    assert t[0][:3] == ["prior sd, lengths [mm]", "prior sd, angles [deg]", "CV score (normalised squared error)"]
+    assert [row[1] for row in t[1:]] == [report._f(math.degrees(s * 1e-3), 3) for s in (0.3, 1.0, 3.0)]
+    assert [row[-1] for row in t[1:]] == ["", "chosen", ""]
+
+    def two_d(d):
+        d["prior"].update(mode="auto", cv_scores=[
+            {"sd_mm": 1.0, "sd_mrad": 0.3, "score": 3.0, "inner_fits": 25},
+            {"sd_mm": 1.0, "sd_mrad": 3.0, "score": 1.5, "inner_fits": 25},
+            {"sd_mm": 10.0, "sd_mrad": 3.0, "score": 2.5, "inner_fits": 25}])
+
+    page = open(report.write_report(str(edited_copy(result_dir, tmp_path / "two_d", two_d)))).read()
+    t = parse(page).tables["prior-scores"]
+    assert t[0] == ["prior sd, lengths [mm]", "prior sd, angles [deg]", "CV score (normalised squared error)",
+                    "inner_fits", ""]
+    assert [row[:2] for row in t[1:]] == [["1.00", report._f(math.degrees(3e-4), 3)],
+                                         ["1.00", report._f(math.degrees(3e-3), 3)],
+                                         ["10.0", report._f(math.degrees(3e-3), 3)]]
+    assert [row[-1] for row in t[1:]] == ["", "chosen", ""] and [row[3] for row in t[1:]] == ["25"] * 3
+    assert "mrad" not in _text(page)
+
+
+def test_log_axes_where_errors_span_decades_and_the_3d_view_on_equal_axes(result_dir, ur10_cv_dir):
+    """Simulated: frames-only 6 mm against calibrated 0.03 mm, a log axis; the real UR10 (4 mm against 3 mm), a
+    linear one. The 3D view: the same length per mm along x, y and z."""
+    from kinecal.studies.style import plt
+
+    for d, scale in ((result_dir, "log"), (ur10_cv_dir, "linear")):
+        r, res, _ = report.load_result_dir(str(d))
+        fig = report.accuracy_figure(r, res, report.load_cv_rows(str(d), r), "t", png=False)
+        assert [ax.get_yscale() for ax in fig.axes] == [scale, scale]
+        plt().close(fig)
+    _, res, _ = report.load_result_dir(str(ur10_cv_dir))
+    fig = report.vector_figure(res, "t", png=False)
+    ax = fig.axes[0]
+    spans = [hi - lo for lo, hi in (ax.get_xlim(), ax.get_ylim(), ax.get_zlim())]
+    assert spans == pytest.approx([spans[0]] * 3, rel=1e-9)
+    assert ax.get_box_aspect() == pytest.approx(ax.get_box_aspect()[0] * np.ones(3), rel=1e-6)
+    P = res[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    assert spans[0] >= np.ptp(P, axis=0).max()  # the whole workspace is in view
+    plt().close(fig)
+
+
+def test_the_links_reach_the_files_from_wherever_the_page_is_written(ur10_cv_dir, tmp_path):
+    elsewhere = tmp_path / "pages" / "deep"
+    elsewhere.mkdir(parents=True)
+    path = report.write_report(str(ur10_cv_dir), str(elsewhere / "r.html"))
+    links = parse(open(path).read()).links
+    targets = {os.path.realpath(os.path.join(elsewhere, unquote(h))) for h in links}
+    for name in ("result.json", "parameters.csv", "covariance.csv", "residuals.csv", "residuals_cv.csv",
+                 "residuals.png"):
+        assert os.path.realpath(ur10_cv_dir / name) in targets, name
+    assert os.path.realpath(ur10_cv_dir.parent / "exported" / "c.urdf") in targets  # the exported URDF
+    assert all(os.path.isfile(t) for t in targets)
