@@ -1,11 +1,24 @@
 """`kinecal report DIR`: one self-contained HTML page from a result directory of `kinecal calibrate --out DIR`.
 
+The page leads with what a user asks first, "how good is my robot now": one sentence and one figure of the accuracy
+on rows the model was not fitted to, before (frames only: the nominal kinematics with the base and tool frames
+fitted) and after calibration, cross-validated when the result has folds, else on the held-out rows (training rows
+only, and said so, when it has neither). Then the per-row held-out errors (residuals_cv.csv, or result.json's
+cv_rows), the parameters with the one list of unidentifiable ones, the diagnostics (fit details, warnings other
+than that list, the prior-width grid in mm and deg, predicted vs achieved accuracy, distributions, the 3D residual
+vectors on equal axes, calibrate's per-row figure), links to the exported files (relative to the page), and the
+provenance (version, command, date, data checksums) last. Axes are logarithmic where the errors they show span
+more than a factor 30.
+
 Input files: result.json (metrics, parameters with std and truth, identifiability, prior, noise estimate, CV folds,
 robust row weights, the number of training observations, provenance; read as fields, never from warning text, and
 checked against RESULT_SCHEMA first, so that a hand-edited file is told which key is wrong),
 residuals.csv (per measurement row and marker: position error [mm] and rotation angle [deg], frames-only fit and
 calibrated model, training and held-out sets) and, when present, residuals.png (the per-row figure of calibrate).
 Optional inputs, used when present and reported as missing otherwise (nothing is made up in their place):
+  residuals_cv.csv      per row and marker: its fold and held-out errors [mm, deg], frames only and calibrated
+                        -> the per-row held-out table and figure (without it: result.json's cv_rows, else the
+                        held-out rows of residuals.csv);
   covariance.csv        square table over the free parameters (index and header = parameter names, SI units)
                         -> correlation coefficients rho_ij = C_ij / sqrt(C_ii C_jj), pairs with |rho| > 0.95 flagged;
   residuals.csv columns x_mm, y_mm, z_mm (measured point in the base frame) and dx_mm, dy_mm, dz_mm (calibrated
@@ -21,7 +34,8 @@ the training residuals shrink by (1 - r/m) instead. The term r/m is the mean par
 (trace of the hat matrix over m); with a prior (MAP) the effective count is below r, so this is an upper bound.
 Achieved accuracy is what the held-out rows and the cross-validation folds measured.
 
-The page embeds every figure as a base64 PNG and its CSS inline: no external resource, no script.
+The page embeds every figure as a base64 PNG and its CSS inline: no external resource, no script (its only links
+are to the files of the result directory).
 """
 from __future__ import annotations
 
@@ -685,11 +699,10 @@ def row_errors_figure(rows, kind, title, png=True):
         ax.vlines(x, np.minimum(a, b), np.maximum(a, b), color="#cccccc", lw=0.8)
         ax.plot(x, a, "o", ms=3.5, color="#9a9a9a", label="frames only")
         if kind == "cv":
-            sc = ax.scatter(x, b, s=16, marker="s", c=rows["fold"].to_numpy(int) + 1, cmap="tab10", vmin=0.5,
-                            vmax=10.5, label="calibrated (colour: fold)")
+            ax.scatter(x, b, s=16, marker="s", c=rows["fold"].to_numpy(int) + 1, cmap="tab10", vmin=0.5, vmax=10.5,
+                       label="calibrated (colour: fold)")
         else:
-            sc = ax.scatter(x, b, s=16, marker="s", color="#1f77b4", label="calibrated")
-        del sc
+            ax.scatter(x, b, s=16, marker="s", color="#1f77b4", label="calibrated")
         log = _log_scale(np.concatenate([a, b]))
         if log:
             ax.set_yscale("log")
