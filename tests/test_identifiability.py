@@ -60,7 +60,8 @@ def test_identify_command_and_warnings_name_what_absorbs_a_redundant_parameter(c
     out = capsys.readouterr().out
     assert "rank = 28" in out and "expected 4R + 2P + 6 = 30" in out and "wrist_3_joint.d" in out
     assert "with tool.z" in out
-    assert main(["calibrate", "--poses", "20", "--holdout", "5", "--out", str(tmp_path)]) == 0
+    # the calibrate job's warning names them under --verbose (one short line without it, tests/test_terminal.py)
+    assert main(["calibrate", "--poses", "20", "--holdout", "5", "--verbose", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "shoulder_pan_joint.z (with base.z)" in out
 
