@@ -407,8 +407,11 @@ def histogram_figure(res, title):
             lo, hi = both.min(), both.max()
             log = hi > 20 * lo  # log bins only when the errors span orders of magnitude (simulated data)
             bins = np.geomspace(lo * 0.9, hi * 1.1, 30) if log else np.linspace(0, hi * 1.05, 25)
-            ax.hist(a[np.isfinite(a)], bins=bins, alpha=0.6, color="#999999", label="frames only")
-            ax.hist(b[np.isfinite(b)], bins=bins, alpha=0.7, color="#1f77b4", label="calibrated")
+            # stepfilled: one polygon per histogram instead of a patch per bin (half the drawing time)
+            ax.hist(a[np.isfinite(a)], bins=bins, alpha=0.6, color="#999999", label="frames only",
+                    histtype="stepfilled")
+            ax.hist(b[np.isfinite(b)], bins=bins, alpha=0.7, color="#1f77b4", label="calibrated",
+                    histtype="stepfilled")
             if log:
                 ax.set_xscale("log")
             ax.set_xlabel(f"{label} per {'point' if q == 'pos' else 'pose'} [{unit}]" + (" (log scale)" if log else ""))

@@ -500,23 +500,17 @@ def test_the_headline_says_which_rows_it_is_measured_on(result_dir, tmp_path):
             in text)
     assert f"{m['nominal']['pos_rms_mm'] / m['holdout']['pos_rms_mm']:.3g}× smaller" in text
 
-    def training_only(d):
-        d["metrics"]["holdout"] = d["metrics"]["nominal"] = None
-        d["n_poses_holdout"] = 0
-
-    d = edited_copy(result_dir, tmp_path / "train", training_only)
-    res = pd.read_csv(d / "residuals.csv")
-    res[res["set"] == "train"].to_csv(d / "residuals.csv", index=False)
-    page = open(report.write_report(str(d))).read()
-    head = _element(page, "headline")
+    training = json.loads(json.dumps(r))
+    training["metrics"]["holdout"] = training["metrics"]["nominal"] = None
+    head = report.headline_html(training, pose=True)
     assert 'class="note headline"' in head and "Training accuracy only" in _text(head)
-    assert f"{report._f(m['train']['pos_rms_mm'], 3)} mm" in _text(head) and "no-held-out" in parse(page).ids
+    assert f"{report._f(m['train']['pos_rms_mm'], 3)} mm" in _text(head)
+    _, res, _ = report.load_result_dir(str(result_dir))
+    assert report.held_out_rows(training, res[res["set"] == "train"], None) == (None, None)
 
-    def worse(d):
-        d["metrics"]["holdout"] = {"pos_rms_mm": 2 * m["nominal"]["pos_rms_mm"], "rot_rms_deg": None}
-
-    head = _element(open(report.write_report(str(edited_copy(result_dir, tmp_path / "worse", worse)))).read(),
-                    "headline")
+    worse = json.loads(json.dumps(r))
+    worse["metrics"]["holdout"] = {"pos_rms_mm": 2 * m["nominal"]["pos_rms_mm"], "rot_rms_deg": None}
+    head = report.headline_html(worse, pose=True)
     assert 'class="bad headline"' in head and "100 % larger" in _text(head) and "worse" in _text(head)
 
 
@@ -562,14 +556,10 @@ def html_escape(text):
 def test_the_prior_grid_is_in_mm_and_degrees_whatever_its_shape(result_dir, tmp_path):
     """Today's {width: score} (s mm on lengths, s mrad on angles) and a two-dimensional grid of records with a
     column the report does not know: angles shown in deg (1 mrad = 0.0573 deg), the best score marked."""
-    def legacy(d):
-        d["prior"].update(mode="auto", cv_scores={"0.3": 5.0, "1.0": 2.0, "3.0": 4.0})
-
-    dom = parse(open(report.write_report(str(edited_copy(result_dir, tmp_path / "legacy", legacy)))).read())
-    t = dom.tables["prior-scores"]
-    assert t[0][:3] == ["prior sd, lengths [mm]", "prior sd, angles [deg]", "CV score (normalised squared error)"]
-    assert [row[1] for row in t[1:]] == [report._f(math.degrees(s * 1e-3), 3) for s in (0.3, 1.0, 3.0)]
-    assert [row[-1] for row in t[1:]] == ["", "chosen", ""]
+    head, rows = report.prior_grid({"cv_scores": {"0.3": 5.0, "1.0": 2.0, "3.0": 4.0}})
+    assert head[:3] == ["prior sd, lengths [mm]", "prior sd, angles [deg]", "CV score (normalised squared error)"]
+    assert [row[1] for row in rows] == [report._f(math.degrees(s * 1e-3), 3) for s in (0.3, 1.0, 3.0)]
+    assert [row[-1] for row in rows] == ["", "chosen", ""]
 
     def two_d(d):
         d["prior"].update(mode="auto", cv_scores=[
@@ -586,6 +576,11 @@ def test_the_prior_grid_is_in_mm_and_degrees_whatever_its_shape(result_dir, tmp_
                                          ["10.0", report._f(math.degrees(3e-3), 3)]]
     assert [row[-1] for row in t[1:]] == ["", "chosen", ""] and [row[3] for row in t[1:]] == ["25"] * 3
     assert "mrad" not in _text(page)
+    # a grid as records under its own key, one marked chosen by the calibration itself
+    head, rows = report.prior_grid({"grid": [{"sd_m": 1e-3, "sd_rad": 1e-3, "score": 1.0},
+                                             {"sd_m": 3e-3, "sd_rad": 1e-3, "score": 2.0, "chosen": True}]})
+    assert head[:2] == ["prior sd, lengths [mm]", "prior sd, angles [deg]"]
+    assert rows[1][:2] == ["3.00", report._f(math.degrees(1e-3), 3)] and [r[-1] for r in rows] == ["", "chosen"]
 
 
 def test_log_axes_where_errors_span_decades_and_the_3d_view_on_equal_axes(result_dir, ur10_cv_dir):

@@ -40,12 +40,13 @@ def test_the_demo_prints_at_most_15_short_lines(tmp_path, capsys):
     assert "result.json" in warning and "kinecal identify" in warning and "--verbose" in warning
     assert not any(n in warning for n in unid)
 
-    # --verbose: every one of them named, with what absorbs it
-    assert main(args + ["--verbose"]) == 0
+    # --verbose: every one of them named, with what absorbs it (the same warning path on fewer poses)
+    assert main(["calibrate", "--poses", "20", "--holdout", "0", "--verbose", "--out", str(tmp_path / "v")]) == 0
     out = capsys.readouterr().out
     full = next(l for l in out.splitlines() if l.startswith("warning: 18 parameter(s) not identifiable"))
     named = re.findall(r"([\w.]+) \(with ", full)
-    assert named == unid
+    assert named == [u["name"] for u in json.load(open(tmp_path / "v" / "result.json"))["identifiability"]
+                     ["unidentifiable"]]
 
 
 def test_long_notices_are_one_line_that_counts_them_by_reason():
