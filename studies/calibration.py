@@ -74,14 +74,15 @@ def opt(default, help, kind=None, choices=None, metavar=None, parse=None, action
 class CalibrateOptions:
     """Every option of the calibrate job, declared once (the command line and config files are built from it)."""
 
-    robot: str = opt("ur5", "example-robot-data name, URDF file, DH table .csv, or a built-in arm (puma7, "
-                            "stanford) [ur5]")
+    robot: str = opt("ur5", "example-robot-data name, URDF file, DH table .csv, a built-in arm (puma7, "
+                            "stanford), or an installed data set's URDF, kinecal-data:NAME (kinecal data) [ur5]")
     base_frame: str | None = opt(None, "frame the chain starts at [robot default, usually universe]", kind=str)
     tool_frame: str | None = opt(None, "frame the measured marker is attached to [robot default]", kind=str)
     model: str = opt("placement", "model structure: placement|dh|mdh|xdh|poe|complete|complete_shifted or a "
                                   "plugin's [placement]")
     measure: str = opt("pose", "pose | position | a list of components like x,y,z,rz [pose]")
-    data: str | None = opt(None, "measurement table (CSV or Parquet); without it, data are simulated", kind=str)
+    data: str | None = opt(None, "measurement table (CSV or Parquet; kinecal-data:NAME for an installed data set); "
+                                 "without it, data are simulated", kind=str)
     markers: tuple = opt((1,), "markers used together, e.g. 1,2,3 (position data) [1]", parse=_int_tuple,
                          metavar="LIST")
     poses: int = opt(60, "simulated training poses [60]")
@@ -110,7 +111,8 @@ class CalibrateOptions:
     loss: str = opt("default", "l2 | huber[:C] | cauchy[:C] | trim:K - robust losses, C in noise sd, K rows (or a "
                                "fraction) trimmed; the outliers are reported [cauchy for measured data, l2 for "
                                "simulated]")
-    verbose: bool = opt(False, "show Ipopt's own log", action="store_true")
+    verbose: bool = opt(False, "print long warnings in full (every unidentifiable parameter) and Ipopt's own "
+                                "log", action="store_true")
     backend: str = opt("ipopt", "solver back end [ipopt]", choices=("ipopt", "scipy", "gn"))
     plugin: tuple = opt((), "Python file registering models/problems (repeatable)", parse=_name_tuple,
                         action="append", metavar="FILE.py")
@@ -557,6 +559,9 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         except TypeError as e:
             raise OptionError(str(e)) from None
     cfg = options or CalibrateOptions()
+    from .datasets import resolve  # kinecal-data:NAME -> the installed file
+
+    cfg = replace(cfg, robot=resolve(cfg.robot, "robot"), data=resolve(cfg.data, "data"))
     if cfg.mechanism:
         raise OptionError("calibrate() is for serial chains; a closed-loop mechanism is calibrated by "
                           "kinecal.studies.closed_calibration.calibrate_closed")
@@ -587,8 +592,9 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
             return s, scores
         return None, None
 
-    log(f"kinecal calibrate: {chain!r}, {len(train)} training rows"
-        + (f", {len(hold)} held-out" if hold is not None else "") + f", {kind} data, prior: {mode}")
+    held = f" + {len(hold)} held-out" if hold is not None else ""
+    log(f"kinecal calibrate: {chain.name} {chain.skeleton.base_frame} -> {chain.skeleton.tool_frame}, {chain.model} "
+        f"({len(chain.params)} parameters); {len(train)} training{held} {kind} rows; prior {mode}")
     if cfg.data and not cfg.no_plausibility:  # units, before any fit
         from kinecal.problems.measurements import check_plausibility
 
@@ -607,11 +613,12 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     row_weights = cal.row_weights
     outliers = [] if row_weights is None else [
         {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights) if w < 0.5]
+    from .terminal import notice_line, outliers_line  # long lists summarised in one line unless --verbose
+
     if outliers:
-        log(f"{len(outliers)} row(s) down-weighted by the {cal.loss} loss: "
-            + ", ".join(f"{o['row']} ({o['weight']:.2g})" for o in outliers))
-    for w in res.warnings:
-        log("warning: " + w)
+        log(outliers_line(outliers, cal.loss, cfg.verbose))
+    for n in res.notices:
+        log(notice_line(n, cfg.verbose))
     metrics = {"train": rms_metrics(*errors(chain, res.x, train)),
                "train_frames_only": rms_metrics(*errors(chain, fr.x, train))}
     if hold is not None:
@@ -639,6 +646,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "noise_estimate": {"pos_mm": sig[0] * 1e3,
                            "rot_deg_per_axis": np.degrees(np.broadcast_to(sig[1], 3)).tolist() if kind == "pose" else None},
         "metrics": metrics, "warnings": list(res.warnings), "loss": str(cal.loss), "outliers": outliers,
+        "notices": [{"kind": n.kind, "message": n.message} for n in res.notices],  # the warnings with their kind
         "parameters": [{"name": n, "unit": u, "nominal": float(nom), "estimate": float(e),
                         "std": None if not np.isfinite(s) else float(s),
                         **({"truth": float(truth[k])} if truth is not None else {})}
