@@ -34,6 +34,7 @@ NOISE_MM, NOISE_DEG = 0.02, 0.002
 ERRORS = {"small": (0.1, 0.01), "large": (20.0, 7.0)}  # sd of the placement errors: mm on lengths, deg on angles
 ROW_COUNTS = (12, 60)
 KINDS = ("position", "pose")
+QUICK_CASES = ((12, "pose"),)
 BAR = 1.05  # the default's CV error within 5 % of the best alternative
 K = 5
 
@@ -137,6 +138,8 @@ def main(out_dir, quick=False, log=None):
     seeds = range(1) if quick else range(3)
     widths = PRIOR_LADDER[::2] if quick else PRIOR_LADDER  # quick: every other width (0.001, 0.01, ..., 1000)
     cases = [(e, n, k, s) for s in seeds for e in ERRORS for n in ROW_COUNTS for k in KINDS]
+    if quick:  # two of the eight: both error sizes on 12 pose rows (the full run takes minutes per case)
+        cases = [c for c in cases if (c[1], c[2]) in QUICK_CASES]
     records = []
     with tempfile.TemporaryDirectory() as work, Progress(len(cases), "default_method: cases") as bar:
         for case in cases:

@@ -193,8 +193,8 @@ def test_the_default_never_refuses_what_plain_least_squares_solves(tmp_path, cap
     assert f"warning: {len(fixed)} unidentifiable parameters fixed" in out and "--verbose, result.json" in out
     capsys.readouterr()
     assert main(args + ["--verbose", "--out", str(tmp_path / "verbose")]) == 0
-    assert "without a prior not identifiable from these data, fixed at their initial values: base.rz" in \
-        capsys.readouterr().out
+    # (the nested choice may return the frames-only model: then its fit's notice says it)
+    assert "not identifiable from these data, fixed at their initial values: base.rz" in capsys.readouterr().out
     assert a["metrics"]["train"]["pos_rms_mm"] == pytest.approx(b["metrics"]["train"]["pos_rms_mm"], rel=1e-3)
 
 

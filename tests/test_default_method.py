@@ -8,7 +8,7 @@ import pytest
 
 from conftest import REAL
 from kinecal.studies import calibrate
-from kinecal.studies.calibration import FRAMES_ONLY, PRIOR_LADDER, fold_of_rows
+from kinecal.studies.calibration import FRAMES_ONLY, MOVE_GAIN, PRIOR_LADDER, fold_of_rows
 
 UR10 = dict(robot=f"{REAL}/ur10/ur10_robot.urdf", base_frame="universe", tool_frame="wrist_3_link", measure="pose")
 UR10_CSV = f"{REAL}/ur10/ur10_handeye_23.csv"
@@ -63,8 +63,9 @@ def test_large_joint_errors_extend_the_grid_beyond_10(tmp_path):
     mrad = np.radians(prior["sd_deg"]) * 1e3
     assert mrad > 10 or prior["sd_mm"] > 10
     assert FRAMES_ONLY in tried
-    # the choice is the candidate of the smallest recorded score
-    assert min(tried, key=tried.get) == f"{prior['sd_mm']:g} mm, {mrad:g} mrad"
+    # the choice: no candidate tried scores more than MOVE_GAIN below it (the search moves only for that gain)
+    chosen = tried[f"{prior['sd_mm']:g} mm, {mrad:g} mrad"]
+    assert chosen * (1 - MOVE_GAIN) <= min(tried.values())
 
 
 def test_frames_only_is_chosen_where_the_joints_cannot_be_supported(tmp_path):
@@ -89,7 +90,7 @@ def test_default_method_study_quick_meets_its_bar(tmp_path):
     from kinecal.studies import default_method
 
     s = default_method.main(str(tmp_path), quick=True)
-    assert s["cases"] == 8
+    assert s["cases"] == 2
     bad = [(r["errors"], r["rows"], r["kind"], round(r["ratio"], 3)) for r in s["table"] if not r["within_bar"]]
     assert not bad, f"default more than 5 % worse than the best alternative in {bad}"
 
