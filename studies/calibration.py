@@ -97,8 +97,9 @@ class CalibrateOptions:
                                     "i in fold i mod K", kind=int, metavar="SEED")
     free: str | None = opt(None, "parameters to estimate (names or globs, comma separated) [all]", kind=str)
     fix: str | None = opt(None, "parameters to hold at nominal, e.g. 'base.*,*.rz'", kind=str)
-    prior: str = opt("default", "Gaussian prior on the model parameters: auto = width by nested CV (default for "
-                                "measured data), none = plain least squares (default for simulated data)",
+    prior: str = opt("default", "Gaussian prior on the model parameters: auto = widths on lengths and angles by "
+                                "nested CV, 0.001-1000 mm and mrad, or frames only (default for measured data), "
+                                "none = plain least squares (default for simulated data)",
                      choices=("default", "auto", "none"))
     prior_mm: float | None = opt(None, "prior sd on lengths [mm] (sets the width, no CV)", kind=float)
     prior_deg: float | None = opt(None, "prior sd on angles [deg]", kind=float)
