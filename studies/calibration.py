@@ -174,6 +174,8 @@ class CalibrateOptions:
                                   f"got {v}")
         if self.cv == 1:
             raise OptionError("--cv 1 is not a cross-validation: use 0 (off) or K >= 2 folds")
+        if self.cv_seed is not None and not self.cv:
+            raise OptionError("--cv-seed assigns the folds of --cv K: give --cv too")
 
     @classmethod
     def names(cls) -> list[str]:

@@ -116,3 +116,22 @@ def test_a_stalled_ipopt_is_accepted_only_at_the_minimum():
         assert not _at_minimum(f, g, H)
     f, g = fg(z_star + np.array([0, 0, 1e-9, 0]))  # a move along the weakest direction below rounding: still there
     assert _at_minimum(f, g, H)
+
+
+def test_cv_seed_and_rotation_noise_are_checked_options():
+    from kinecal.studies.calibration import CalibrateOptions, OptionError
+
+    with pytest.raises(OptionError, match="give --cv too"):
+        CalibrateOptions(cv_seed=3)
+    with pytest.raises(OptionError, match="--cv-seed must be >= 0"):
+        CalibrateOptions(cv=5, cv_seed=-1)
+    with pytest.raises(OptionError, match="--rotation-noise: 'one' is not one of per-axis, single"):
+        CalibrateOptions(rotation_noise="one")
+
+
+def test_one_rotation_noise_level_is_the_pooled_one(tmp_path):
+    """--rotation-noise single: one level for the three axes, between the per-axis ones (pooled median-based)."""
+    per_axis = calibrate(**UR10, data=UR10_CSV, prior="none").result["noise_estimate"]["rot_deg_per_axis"]
+    single = calibrate(**UR10, data=UR10_CSV, prior="none", rotation_noise="single").result["noise_estimate"]
+    v = single["rot_deg_per_axis"]
+    assert v[0] == v[1] == v[2] and min(per_axis) < v[0] < max(per_axis)
