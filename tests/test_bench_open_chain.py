@@ -28,3 +28,13 @@ def test_bench_open_chain_quick(tmp_path):
         assert isinstance(s["targets"][key], bool)
     assert isinstance(s["estimates_agree"], bool)
     assert s["estimates_agree"]  # both solvers succeed and land on the same estimate
+    # the targets it prints, on what does not depend on the machine: Ipopt with the Gauss-Newton Hessian takes the
+    # plain Gauss-Newton loop's steps (README: 3 iterations; a mis-scaled Hessian takes ten times more), and it
+    # passes over the data fewer times than scipy's LM evaluates residuals (where the speed-up comes from)
+    import pandas as pd
+
+    df = pd.read_csv(tmp_path / "bench.csv")
+    for r in df.itertuples():
+        assert r.kinecal_iter <= r.gn_iter + 1 and r.kinecal_iter <= 4, (r.poses, r.kinecal_iter, r.gn_iter)
+        assert r.kinecal_passes <= r.gn_passes + 1 and r.kinecal_passes < r.scipy_nfev, r
+        assert s["iterations"][str(r.poses)]["kinecal"] == r.kinecal_iter
