@@ -196,6 +196,19 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
     return res
 
 
+def header_unit_columns(df: pd.DataFrame) -> list:
+    """Columns of a read_table result whose unit only a chain can settle: without a suffix, not a measured
+    position, angle or quaternion column, in a table whose header comment declares units other than metres and
+    radians. These are the joint columns (to_arrays applies the header's angle or length unit to each by its joint
+    type); a table written without the chain would hold them in the header's units under names that read as SI."""
+    hu = df.attrs.get("header_units") or {}
+    if hu.get("length", "m") == "m" and hu.get("angle", "rad") == "rad":
+        return []
+    declared = df.attrs.get("units") or {}
+    return [str(c) for c in df.columns if c not in declared and not _LENGTH_COLS.match(str(c))
+            and not _ANGLE_COLS.match(str(c)) and not re.match(r"^q[wxyz]\d*$", str(c))]
+
+
 def write_table(df: pd.DataFrame, path: str):
     """CSV or Parquet by extension, written atomically (a reader never sees half a table)."""
     if path.endswith(".parquet"):

@@ -152,6 +152,14 @@ def main(argv=None) -> int:
             if not args.output.endswith((".csv", ".parquet")):
                 raise _UsageError(f"{args.output}: the output format is chosen by the extension, .csv or .parquet")
             df = read_table(args.input)
+            from kinecal.problems.measurements import header_unit_columns
+
+            unsettled = header_unit_columns(df)
+            if unsettled:  # written as they are, they would read back as radians and metres
+                raise _UsageError(f"{args.input}: the header's units apply to the joint column(s) "
+                                  f"{', '.join(unsettled)}, which convert cannot tell revolute from prismatic without "
+                                  f"a robot: give them a unit suffix ({unsettled[0]}_deg or {unsettled[0]}_mm) and "
+                                  f"convert again")
             write_table(df, args.output)
             print(f"{args.input} -> {args.output}: {len(df)} rows, {df.shape[1]} columns (metres, radians)")
             return 0
