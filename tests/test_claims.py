@@ -259,3 +259,49 @@ def test_loss_through_the_cli_down_weights_gross_errors(tmp_path):
     ref = chain.fk_many(Qn, truth)[:, :3, 3]
     e = {k: np.abs(chain.fk_many(Qn, x)[:, :3, 3] - ref).max() for k, x in est.items()}
     assert e["cauchy"] < 0.5e-3 and e["cauchy"] < e["l2"] / 5, e
+
+
+# ---------------------------------------------------------------------------------------------- robust losses
+def test_cauchy_with_gross_outliers_does_as_well_as_the_oracle_that_drops_them():
+    """README (robustness study): with 10 % gross outliers L2 is ruined and Cauchy stays at the outlier-free error.
+    The study compares means over seeds whose spread (about 20 % per seed) is far above 1 %; paired, the claim is
+    sharp: on the same rows, Cauchy on all of them against L2 on the clean rows only (the oracle that knows the
+    outliers). Measured here: the paired ratio varies by about 2.5 % from seed to seed (Cauchy also down-weights
+    clean rows with large noise); each seed within 8 % (3.5 of those), their mean within 3.5 standard errors of 1;
+    L2 on all rows is at least 50 times worse."""
+    from dataclasses import replace
+
+    from kinecal.models import Chain
+    from kinecal.problems import parse_loss
+    from kinecal.solvers import check_identifiability, solve
+    from kinecal.studies import robustness as rb
+
+    chain = Chain(load_robot("ur5").skeleton, "placement", (1,), None, rb.TOOL_POINT, "ur5")
+    ratios = []
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        Q = simulate.random_configurations(chain, 60, rng)
+        Qt = simulate.random_configurations(chain, 200, rng)
+        truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
+        rows = simulate.measure(chain, Q, truth, "position", rb.NOISE_M, 0, rng)
+        free_mask, _, _ = check_identifiability(open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=rb.NOISE_M)))
+        opts = OpenChainOptions(free=[n for n, f in zip(chain.params.names, free_mask) if f], sigma_pos_m=rb.NOISE_M)
+        bad = rng.choice(len(Q), 6, replace=False)
+        y = rows.y.copy()
+        for i in bad:
+            d = rng.normal(size=3)
+            y[i] += d / np.linalg.norm(d) * rng.uniform(5e-3, 50e-3)
+        dirty = replace(rows, y=y)
+        clean = dirty.subset(np.setdiff1d(np.arange(len(Q)), bad))
+        P = chain.points_many(Qt, truth)
+
+        def held_out(r, loss):
+            x = solve(open_chain_ls(chain, r, opts).with_loss(parse_loss(loss))).x
+            return np.sqrt(np.mean(np.sum((chain.points_many(Qt, x) - P) ** 2, axis=-1)))
+
+        oracle, cauchy, l2 = held_out(clean, "l2"), held_out(dirty, "cauchy"), held_out(dirty, "l2")
+        ratios.append(cauchy / oracle)
+        assert abs(cauchy / oracle - 1) < 0.08, (seed, cauchy, oracle)
+        assert l2 > 50 * oracle, (seed, l2, oracle)
+    se = np.std(ratios, ddof=1) / np.sqrt(len(ratios))
+    assert abs(np.mean(ratios) - 1) < 3.5 * max(se, 0.005), ratios

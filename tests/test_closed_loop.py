@@ -68,8 +68,14 @@ def test_five_bar_calibration_from_the_perturbed_start(mech, table_lagrange):
     assert s.closure_violation < 1e-10
     assert s.rows_on_other_branch == ()
     truth = mech.params.nominal
+    # the start is within 1e-2 of the truth for some parameters (q1, q5 offsets: 0.2, 0.1 deg), so closeness to the
+    # truth alone cannot tell a converged estimate from one that stayed put: the same fit from the truth itself
+    # lands on the same estimate (the minimum of the rounded table's residual, whatever the start)
+    _, sol_t, s_t = _solve(mech, fb.table_data(), Lagrange(), truth)
+    assert sol_t.success
     for n in mech.params.match(fb.FREE):
         assert abs(s.theta[n] - truth[mech.params.index(n)]) < 1e-2, n  # rounding of the table, not the start
+        assert abs(s.theta[n] - s_t.theta[n]) < 1e-7, n
         assert s.theta[n] == sol.value(n)  # the answer reads the Solution by name
     assert len(sol.multipliers) == 45 and "five_bar[10].rz" in sol.multipliers
     assert sol.multiplier("five_bar[10].rz") == sol.multipliers["five_bar[10].rz"]

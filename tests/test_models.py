@@ -33,13 +33,20 @@ def test_placement_chain_matches_pinocchio_at_nominal_and_random_parameters(robo
     p = chain.params.nominal + rng.normal(size=len(chain.params)) * 0.01
     pm2 = pin.Model(pm)
     for j in chain.skeleton.joints:
-        if j.reversed:
-            continue
         k = [chain.params.index(f"{j.name}.{c}") for c in ("x", "y", "z", "rx", "ry", "rz")]
         dT = pin.SE3(tf.mul(tf.trans(*p[k[:3]]), tf.rpy(*p[k[3:]])))
-        pm2.jointPlacements[j.pin_index] = pm2.jointPlacements[j.pin_index] * dT
-    if any(j.reversed for j in chain.skeleton.joints):
-        return  # reversed joints carry the error in the frame of their motion: checked through the DH twin below
+        if not j.reversed:
+            pm2.jointPlacements[j.pin_index] = pm2.jointPlacements[j.pin_index] * dT
+            continue
+        # traversed backwards, the chain meets E before the inverse motion: ... E M(q)^-1 C^-1 ... In pinocchio's
+        # forward direction that is C M(q) E^-1, an error on the child side of the joint: everything the joint
+        # carries (its child joints and frames) moves by E^-1
+        for c in range(1, pm2.njoints):
+            if pm2.parents[c] == j.pin_index:
+                pm2.jointPlacements[c] = dT.inverse() * pm2.jointPlacements[c]
+        for f in pm2.frames:
+            if f.parentJoint == j.pin_index and f.type != pin.FrameType.JOINT:
+                f.placement = dT.inverse() * f.placement
     B = tf.mul(tf.trans(*p[0:3]), tf.rpy(*p[3:6]))
     ti = chain.params.index("tool.x")
     Tt = tf.mul(tf.trans(*p[ti:ti + 3]), tf.rpy(*p[ti + 3:ti + 6]))

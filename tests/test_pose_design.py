@@ -94,13 +94,17 @@ def test_cramer_rao_bound_matches_a_linear_monte_carlo(rng):
 
 
 def test_predicted_heldout_rms_matches_monte_carlo_calibrations(ur5):
+    """README: predicted (Cramer-Rao) vs Monte Carlo held-out accuracy within 2-4 %. 800 nonlinear calibrations
+    (Monte Carlo error of the RMS about 0.9 %, estimated from the draws): within 4 % plus 3 of those errors."""
     Q = ur5.random(12, np.random.default_rng(3))
     Q_test = ur5.random(60, np.random.default_rng(4))
-    mc = study.MonteCarlo(ur5, Q_test, compile=False)
+    mc = study.MonteCarlo(ur5, Q_test, compile=True)
     rng = np.random.default_rng(5)
-    mcr = np.sqrt(np.mean([mc.draw(Q, rng) for _ in range(40)]))
+    mse = np.array([mc.draw(Q, rng) for _ in range(800)])
     assert mc.failed == 0
-    assert mcr / design_predicted_rms(ur5, Q, Q_test, study.NOISE_M) == pytest.approx(1.0, abs=0.2)
+    se = 0.5 * np.std(mse) / np.mean(mse) / np.sqrt(len(mse))  # relative error of sqrt(mean): half that of the mean
+    ratio = np.sqrt(np.mean(mse)) / design_predicted_rms(ur5, Q, Q_test, study.NOISE_M)
+    assert se < 0.015 and abs(ratio - 1) < 0.04 + 3 * se, (ratio, se)
 
 
 # -- the statement ---------------------------------------------------------------------------------------------------
