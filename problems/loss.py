@@ -6,7 +6,7 @@ docstring of kinecal.solvers.robust for the algorithm that minimises them).
     cauchy:C   rho(s) = C^2 / 2 log(1 + (s / C)^2)              weight 1 / (1 + (s / C)^2)
     trim:K     the K rows with the largest s are dropped (K < 1: a fraction of the rows)
 Default constants (no C given) follow the row's chi^2 law: huber C = sqrt(chi2_m quantile 0.95), cauchy
-C = sqrt(chi2_m quantile 0.99) (m = 3: 2.80 and 3.37; m = 6: 3.55 and 4.20).
+C = sqrt(chi2_m quantile 0.99) (m = 3: 2.80 and 3.37; m = 6: 3.55 and 4.10).
 """
 from __future__ import annotations
 
