@@ -305,3 +305,40 @@ def test_cauchy_with_gross_outliers_does_as_well_as_the_oracle_that_drops_them()
         assert l2 > 50 * oracle, (seed, l2, oracle)
     se = np.std(ratios, ddof=1) / np.sqrt(len(ratios))
     assert abs(np.mean(ratios) - 1) < 3.5 * max(se, 0.005), ratios
+
+
+# ---------------------------------------------------------------------------------------------- closed chains
+@pytest.mark.parametrize("enforce", ["lagrange", "eliminate"])
+def test_calibrate_mechanism_through_the_cli_recovers_the_truth_from_a_perturbed_file(tmp_path, enforce):
+    """`kinecal calibrate --mechanism F --data D`: the five-bar's tips computed by closing its loop at the true
+    parameters (no rounding), the mechanism file holding the perturbed start of 002 eq 48-54: the estimates are the
+    truth (to the solver's tolerance), whatever the file said."""
+    from kinecal.models.closed import Mechanism
+    from kinecal.problems.closed_loop import branch_seeds
+    from kinecal.studies import five_bar as fb
+
+    mech = fb.five_bar()
+    truth = mech.params.nominal
+    d = fb.table_data()
+    A = branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])
+    _, meas, _ = mech.functions()
+    tips = np.array([np.asarray(meas(a, q, truth)).ravel() for a, q in zip(A, d["q"])])
+    rows = tmp_path / "rows.csv"
+    pd.DataFrame(np.column_stack([np.degrees(d["q"]), tips]),
+                 columns=["q0_deg", "q1_deg", "q5_deg", "P.x", "P.y", "P.z"]).to_csv(rows, index=False)
+    free = set(mech.params.match(fb.FREE))
+    start = fb.perturbed_start(mech)
+    doc = mech.to_dict()
+    for p in doc["param"]:
+        p["free"] = p["name"] in free
+        p["value"] = float(start[mech.params.index(p["name"])])
+    path = tmp_path / "perturbed.toml"
+    Mechanism.from_dict(doc).to_toml(str(path))
+    out = tmp_path / "out"
+    assert main(["calibrate", "--mechanism", str(path), "--data", str(rows), "--enforce", enforce,
+                 "--out", str(out)]) == 0
+    est = pd.read_csv(out / "parameters.csv").set_index("name")["estimate"]
+    moved = [n for n in free if abs(start[mech.params.index(n)] - truth[mech.params.index(n)]) > 1e-3]
+    assert len(moved) >= 9
+    for n in free:
+        assert abs(est[n] - truth[mech.params.index(n)]) < 1e-8, (n, est[n])
