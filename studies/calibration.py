@@ -392,10 +392,10 @@ class Calibrator:
         except IdentifiabilityError:  # fewer measured components than free parameters: fit a base set of them
             from kinecal.solvers import check_identifiability
 
-            _, ident, _ = check_identifiability(self.spec(rows, prior_sd_m=1.0, prior_sd_rad=1.0, **kw))
-            if rows.mask.sum() - ident.rank < 3:
-                return sig_frames, None
-            try:
+            try:  # (a parameter no prior covers, e.g. a compliance, may itself be unidentifiable: keep the bound)
+                _, ident, _ = check_identifiability(self.spec(rows, prior_sd_m=1.0, prior_sd_rad=1.0, **kw))
+                if rows.mask.sum() - ident.rank < 3:
+                    return sig_frames, None
                 res = solve(self.spec(rows, free=list(ident.identifiable), **kw).with_loss(parse_loss("l2")), method)
             except IdentifiabilityError:
                 return sig_frames, None
@@ -513,8 +513,11 @@ class Calibrator:
                             break
                         cur, moved = tuple(nxt), True
         frames_score = sum(loss_of(fd["frames"][0].x, fd["val"]) for fd in folds)
-        table = {f"{PRIOR_LADDER[i]:g} mm, {PRIOR_LADDER[j]:g} mrad": v for (i, j), v in scores.items()}
-        table[FRAMES_ONLY] = frames_score
+        frames_score = frames_score if np.isfinite(frames_score) else np.inf
+        # result.json is strict JSON: a diverged candidate's score is written as null
+        table = {f"{PRIOR_LADDER[i]:g} mm, {PRIOR_LADDER[j]:g} mrad": (v if np.isfinite(v) else None)
+                 for (i, j), v in scores.items()}
+        table[FRAMES_ONLY] = frames_score if np.isfinite(frames_score) else None
         if frames_score <= scores[cur]:
             return FRAMES_ONLY, table
         return (PRIOR_LADDER[cur[0]] * 1e-3, PRIOR_LADDER[cur[1]] * 1e-3), table
