@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(BIN)/kinecal calibrate --out kinecal-out/demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --durations=15 tests
 
 clean:
 	rm -rf kinecal-out .pytest_cache
