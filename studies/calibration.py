@@ -401,24 +401,21 @@ class Calibrator:
                 return sig_frames, None
         if not res.success or rows.mask.sum() - min(int(res.free.sum()), int(res.rank)) < 3:
             return sig_frames, None  # no redundancy left to measure the noise with
-        sm, sr = self.noise_levels(res, rows)
-        sm = min(sm, sig_frames[0])
-        if isinstance(sig_frames[1], tuple):
-            sr = tuple(float(v) for v in np.minimum(np.broadcast_to(sr, 3), sig_frames[1]))
-        else:
-            sr = float(min(np.min(sr), sig_frames[1])) if np.ndim(sr) else float(min(sr, sig_frames[1]))
-        return (sm, sr), res.estimates
+        sm, sr = self.noise_levels(res, rows)  # same rows and options: sr has the frames-only levels' shape
+        sr = np.minimum(sr, sig_frames[1])
+        sr = tuple(float(v) for v in sr) if isinstance(sig_frames[1], tuple) else float(sr)
+        return (min(sm, sig_frames[0]), sr), res.estimates
 
     def fit(self, rows, prior_scale=None, sig=None, frames=None, backend=None, check=True, omega0=None, tol=1e-3,
             stats=True, start=None):
         """Frames, then the calibrated model. prior_scale: None (plain LS), s (prior sd s mm and s mrad), a
         tuple (sd [m], sd [rad]) or FRAMES_ONLY (the frames-only fit is the model: no joint calibration).
-        `frames` = (frames-only Solution, noise levels) when already computed; `start`: {name: value} to start the
-        calibrated fit from (default: the frames-only estimates)."""
+        `frames`: the Frames of `rows` when already computed; `start`: {name: value} to start the calibrated fit from
+        (default: frames.start, else the frames-only estimates)."""
         frames = frames if frames is not None else self.frames_and_noise(rows, sig, backend)
-        fr, (sig_m, sig_r) = frames[0], frames[1]
-        if start is None and len(frames) > 2:
-            start = frames[2]  # the plain least-squares fit of the noise levels: near the MAP when the errors are large
+        fr, (sig_m, sig_r) = frames.solution, frames.noise
+        if start is None:
+            start = frames.start  # the plain least-squares fit of the noise levels: near the MAP when errors are large
         if prior_scale == FRAMES_ONLY:
             self.row_weights = None
             return fr, fr, (sig_m, sig_r)
