@@ -93,6 +93,23 @@ def test_default_method_study_quick_meets_its_bar(tmp_path):
     assert s["cases"] == 2
     bad = [(r["errors"], r["rows"], r["kind"], round(r["ratio"], 3)) for r in s["table"] if not r["within_bar"]]
     assert not bad, f"default more than 5 % worse than the best alternative in {bad}"
+    # against the truth: the joints at nominal are far off the true robot when its joints carry degrees of error
+    large = next(r for r in s["table"] if r["errors"] == "large")
+    assert large["truth_best_alternative"] != "frames only" and large["default_truth"] < large["truth_oracle"] * 2
+
+
+def test_model_error_is_zero_for_the_truth_and_grows_with_its_distance():
+    from kinecal.models import load_robot
+    from kinecal.problems import simulate
+    from kinecal.studies.default_method import NOISE_MM, model_error
+
+    chain = load_robot("ur5")
+    truth = simulate.perturbed_parameters(chain, 1e-3, 1e-3, np.random.default_rng(0))
+    assert model_error(chain, [truth], truth, "pose", 0) < 1e-9
+    # a pure base translation of d moves every pose by d: the position term is d^2 / (3 sig^2) exactly
+    shifted = truth.copy()
+    shifted[chain.params.index("base.x")] += 3 * NOISE_MM * 1e-3
+    assert abs(model_error(chain, [shifted], truth, "position", 0) - np.sqrt(3.0)) < 1e-9
 
 
 def test_a_stalled_ipopt_is_accepted_only_at_the_minimum():
