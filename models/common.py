@@ -114,3 +114,23 @@ def frozen_mapping(d) -> MappingProxyType:
             v = tuple(v)
         out[k] = v
     return MappingProxyType(out)
+
+
+ZERO_BELOW = 1e-12  # |v| below this is written as 0 (rounding residue of a composed transform, not a value)
+
+
+def number_text(v) -> str:
+    """A float as written in every exported file (URDF, YAML, command lines): the shortest text that reads back to
+    the same double (Python's repr), with |v| < 1e-12 written as 0.0 and an exponent always after a decimal point
+    (``1.0e-05``, not ``1e-05``: YAML 1.1 readers such as PyYAML, which xacro's ``load_yaml`` uses, read a number
+    without a point as a string). Not finite: ValueError."""
+    v = float(v)
+    if not np.isfinite(v):
+        raise ValueError(f"cannot write the non-finite number {v}")
+    if abs(v) < ZERO_BELOW:
+        return "0.0"
+    s = repr(v)
+    if "e" in s and "." not in s:
+        mantissa, exponent = s.split("e")
+        s = f"{mantissa}.0e{exponent}"
+    return s

@@ -45,7 +45,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from . import transforms as tf
-from .common import atomic_write
+from .common import atomic_write, number_text
 from .structures import ExportError, get_model, placement_transform  # ExportError: defined with the structures
 
 WORLD_LINK = "kinecal_world"
@@ -98,8 +98,8 @@ urdf_rpy = tf.rpy_from_matrix  # (roll, pitch, yaw) with R = Rz(yaw) Ry(pitch) R
 
 
 def _fmt(v) -> str:
-    # repr is the shortest string that reads back to the same double
-    return " ".join(repr(float(c) + 0.0) for c in v)
+    # the shortest text that reads back to the same double, |v| < 1e-12 as 0.0 (common.number_text)
+    return " ".join(number_text(c) for c in v)
 
 
 def _se3_log(T) -> np.ndarray:
@@ -662,10 +662,15 @@ def add_export_arguments(parser):
                         help="write the calibrated DH table (dh, mdh, xdh models)")
 
 
-def export_results(chain, x, robot_spec, urdf_out=None, dh_out=None, log=print) -> dict:
-    """Run the requested exports of a successful calibration: {"urdf": report, "dh": path}; ExportError on bad
-    input (nothing written then)."""
+def export_results(chain, x, robot_spec, urdf_out=None, dh_out=None, log=print, ur_out=None, ros_dir=None) -> dict:
+    """Run the requested exports of a successful calibration: {"urdf": report, "dh": path, "ur_kinematics": ...,
+    "ros_frames": ...} (JSON); ExportError on bad input (nothing written then). ``ur_out``: ur_description's
+    kinematics file, ``ros_dir``: the ROS frame files (models.ros_export)."""
     out = {}
+    if ur_out:  # checked before any file is written: a UR file that cannot be made stops them all
+        from .ros_export import calibrated_origins, ur_kinematics
+
+        ur_kinematics(calibrated_origins(chain, x, robot_spec))
     if urdf_out:
         out["urdf"] = export_urdf(chain, x, urdf_path_of(robot_spec), urdf_out)
         log(f"calibrated URDF: {urdf_out} (max check error {out['urdf']['verified_max_position_error_m']:.1e} m), "
@@ -674,4 +679,22 @@ def export_results(chain, x, robot_spec, urdf_out=None, dh_out=None, log=print) 
         export_dh_table(chain, x, dh_out)
         out["dh"] = os.path.abspath(dh_out)
         log(f"calibrated DH table: {dh_out}")
+    if ur_out:
+        from .ros_export import export_ur_kinematics, frame_json
+
+        r = export_ur_kinematics(chain, x, robot_spec, ur_out)
+        out["ur_kinematics"] = {"path": r["path"], "hash": r["hash"], "entries": r["entries"],
+                                "base": frame_json(r["base"]), "tools": [frame_json(t) for t in r["tools"]],
+                                "max_error_m": r["max_error_m"], "max_error_rad": r["max_error_rad"]}
+        log(f"UR kinematics (ur_description's kinematics_params_file): {ur_out} (hash {r['hash']}; max check error "
+            f"{r['max_error_m']:.1e} m); base and tool frames in its header")
+    if ros_dir:
+        from .ros_export import export_ros_frames, frame_json
+
+        r = export_ros_frames(chain, x, robot_spec, ros_dir)
+        out["ros_frames"] = {"files": r["files"], "base": frame_json(r["base"]),
+                             "tools": [frame_json(t) for t in r["tools"]], "method": r["origins"].method,
+                             "max_error_m": r["max_error_m"], "max_error_rad": r["max_error_rad"]}
+        log(f"ROS frames: {ros_dir}/ ({', '.join(os.path.basename(p) for p in r['files'].values())}; max check "
+            f"error {r['max_error_m']:.1e} m)")
     return out
