@@ -1,5 +1,5 @@
 # make demo: create .venv if missing, install kinecal, run the main job (simulated UR5 calibration).
-# make test: create .venv if missing, install kinecal with its test and dask extras, run the whole test suite.
+# make test: create .venv if missing, install kinecal with its test, dask and xacro extras, run the whole test suite.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -12,7 +12,7 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -qq --upgrade pip
-	$(BIN)/python -m pip install -qq -e '.[test,dask]'
+	$(BIN)/python -m pip install -qq -e '.[test,dask,xacro]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -33,7 +33,7 @@ MUTATE ?= solvers/,problems/,studies/calibration.py
 MUTATION_TESTS ?= tests
 .PHONY: mutation
 mutation: $(STAMP)
-	$(BIN)/python -m pip install -q -e '.[test,dask,mutation]'
+	$(BIN)/python -m pip install -q -e '.[test,dask,xacro,mutation]'
 	-KINECAL_CACHE="$${KINECAL_CACHE:-$(CURDIR)/.mutmut-kinecal-cache}" $(BIN)/mutmut run --paths-to-mutate '$(MUTATE)' \
 	    --tests-dir tests --runner '$(BIN)/python -m pytest -x -q -p no:cacheprovider $(MUTATION_TESTS)'
 	$(BIN)/mutmut results

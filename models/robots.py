@@ -2,7 +2,7 @@
 
 ``load_robot(spec, base_frame, tool_frame, model)`` returns a Chain from
   - an example-robot-data name (``ur5``, ``panda``, ``tiago``, ...), with default frames per robot,
-  - a path to a URDF file,
+  - a path to a URDF file, or a xacro file (expanded with the xacro package: xacro_input),
   - a path to a DH table CSV (one row per joint; columns ``joint, type (R|P), theta_deg|theta, d, a,
     alpha_deg|alpha`` and optionally ``lower, upper`` in rad/m; lengths in metres),
   - a built-in DH arm: ``puma7`` (the 7-joint arm of 002 section 2.2), ``stanford`` (000).
@@ -149,11 +149,17 @@ def load_pinocchio_model(spec):
 
 
 def load_robot(spec: str = "ur5", base_frame: str | None = None, tool_frame: str | None = None,
-               model: str = "placement", markers=(1,), compliance=(), warn=None) -> Chain:
+               model: str = "placement", markers=(1,), compliance=(), warn=None, xacro_args=None,
+               package_dirs=None) -> Chain:
     """A Chain for `spec` (see the module docstring). Frames are found by name (skeleton.find_frame): of several
     frames of one name at one placement the link's is taken, with a one-line note to `warn` (if given; the notes
-    are also in chain.skeleton.notes); at different placements, a ChainError listing them."""
+    are also in chain.skeleton.notes); at different placements, a ChainError listing them. A ``.xacro`` spec is
+    expanded first (xacro_input.urdf_from_xacro, with `xacro_args` and `package_dirs` for ``$(find PKG)``)."""
     spec = str(spec)
+    if spec.endswith(".xacro"):
+        from .xacro_input import urdf_from_xacro
+
+        spec = urdf_from_xacro(spec, xacro_args, package_dirs)
     if compliance and (spec in BUILTIN_DH or spec.endswith(".csv")):
         raise ChainError("joint compliance needs a URDF or robot model with inertias, not a DH table")
     if spec in BUILTIN_DH:

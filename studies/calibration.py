@@ -56,6 +56,13 @@ def _int_tuple(text):
         raise OptionError(f"must be a comma list of whole numbers, got '{text}'") from None
 
 
+def _str_tuple(text):
+    """Repeatable texts kept whole (a value may hold commas): a list as it is, one text as one item."""
+    if isinstance(text, (list, tuple)):
+        return tuple(str(v) for v in text)
+    return (str(text),)
+
+
 def _name_tuple(text):
     if isinstance(text, (list, tuple)):
         return tuple(str(v) for v in text)
@@ -74,8 +81,14 @@ def opt(default, help, kind=None, choices=None, metavar=None, parse=None, action
 class CalibrateOptions:
     """Every option of the calibrate job, declared once (the command line and config files are built from it)."""
 
-    robot: str = opt("ur5", "example-robot-data name, URDF file, DH table .csv, a built-in arm (puma7, "
-                            "stanford), or an installed data set's URDF, kinecal-data:NAME (kinecal data) [ur5]")
+    robot: str = opt("ur5", "example-robot-data name, URDF file, xacro file (.xacro: '.[xacro]'), DH table .csv, "
+                            "a built-in arm (puma7, stanford), or an installed data set's URDF, kinecal-data:NAME "
+                            "(kinecal data) [ur5]")
+    xacro_arg: tuple = opt((), "argument of a .xacro --robot, NAME:=VALUE (repeatable)", parse=_str_tuple,
+                           action="append", metavar="NAME:=VALUE")
+    package_dir: tuple = opt((), "folder of a ROS package, PKG=DIR, for $(find PKG) in a .xacro --robot "
+                                 "(repeatable; xacro's own lookup needs ROS)", parse=_str_tuple, action="append",
+                             metavar="PKG=DIR")
     base_frame: str | None = opt(None, "frame the chain starts at [robot default, usually universe]", kind=str)
     tool_frame: str | None = opt(None, "frame the measured marker is attached to [robot default]", kind=str)
     model: str = opt("placement", "model structure: placement|dh|mdh|xdh|poe|complete|complete_shifted or a "
@@ -125,6 +138,14 @@ class CalibrateOptions:
                                         "model, URDF robots", kind=str, metavar="OUT.urdf")
     export_dh: str | None = opt(None, "write the calibrated DH table (dh, mdh, xdh models)", kind=str,
                                 metavar="OUT.csv")
+    export_ur_kinematics: str | None = opt(None, "write the calibrated kinematics as ur_description's kinematics "
+                                                 "parameters file (the driver's kinematics_params_file; UR arms, any "
+                                                 "model; base and tool frames in its header)", kind=str,
+                                           metavar="FILE.yaml")
+    export_ros_frames: str | None = opt(None, "write the calibrated joint origins, base and tool frames for ROS: "
+                                              "joint_origins.yaml, static_transforms.yaml (tf2), "
+                                              "static_transform_publisher.sh, calibrated_frames.urdf", kind=str,
+                                        metavar="DIR")
     out: str | None = opt(None, f"output directory [{DEFAULT_OUT}]", kind=str)
     no_plausibility: bool = opt(False, "skip the plausibility checks of units and frames before and after the "
                                        "frames-only fit (joint values against the limits, positions against the "
@@ -227,6 +248,11 @@ def read_config(path: str) -> dict:
             doc[k] = rel(doc[k])
     if "plugin" in doc:
         doc["plugin"] = [rel(v) for v in (doc["plugin"] if isinstance(doc["plugin"], list) else [doc["plugin"]])]
+    for key in ("package_dir", "package-dir"):  # PKG=DIR: DIR from the file's folder
+        if key in doc:
+            items = doc[key] if isinstance(doc[key], list) else [doc[key]]
+            doc[key] = [f"{v.partition('=')[0]}={rel(v.partition('=')[2])}" if isinstance(v, str) and "=" in v
+                        else v for v in items]
     return doc
 
 
@@ -565,6 +591,15 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     from .datasets import resolve  # kinecal-data:NAME -> the installed file
 
     cfg = replace(cfg, robot=resolve(cfg.robot, "robot"), data=resolve(cfg.data, "data"))
+    xacro_source = None
+    if str(cfg.robot).endswith(".xacro"):  # expanded once; the URDF it gives serves the fit and the exports
+        from kinecal.models.xacro_input import urdf_from_xacro
+
+        xacro_source = {"path": cfg.robot, "sha256": _sha256(cfg.robot) if os.path.isfile(cfg.robot) else None,
+                        "xacro_args": list(cfg.xacro_arg), "package_dirs": list(cfg.package_dir)}
+        cfg = replace(cfg, robot=urdf_from_xacro(cfg.robot, cfg.xacro_arg, cfg.package_dir))
+    elif cfg.xacro_arg or cfg.package_dir:
+        raise OptionError(f"--xacro-arg and --package-dir apply to a .xacro --robot, not {cfg.robot}")
     if cfg.mechanism:
         raise OptionError("calibrate() is for serial chains; a closed-loop mechanism is calibrated by "
                           "kinecal.studies.closed_calibration.calibrate_closed")
@@ -576,6 +611,10 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         load_plugin(plug)
     chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance,
                        warn=log)
+    if cfg.export_ur_kinematics:  # a robot that is not a UR arm: said before the fit, not after
+        from kinecal.models.ros_export import check_ur_joints
+
+        check_ur_joints((j.name, j.kind == "R") for j in chain.skeleton.joints)
     train, hold, truth = load_data(cfg, chain, log)
     kind = train.kind
     cal = Calibrator(chain, kind, cfg, log)
@@ -668,16 +707,19 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
             {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights)]},
         "cv_rows": None if cv is None else _records(cv["rows"]),
     })
+    if xacro_source is not None:  # the robot file above is the expanded URDF; what it was expanded from
+        summary["provenance"]["files"]["xacro"] = xacro_source
     calibration = Calibration(options=cfg, chain=chain, solution=res, frames_solution=fr, train=train, holdout=hold,
                               truth=truth, noise=sig, result=summary, cv_rows=None if cv is None else cv["rows"],
                               cv_parameters=None if cv is None else cv["estimates"])
     if not summary["success"]:
         raise SolveFailed(f"the solve did not converge ({res.status}); nothing written as a result", summary,
                           calibration)
-    if cfg.export_urdf or cfg.export_dh:
+    if cfg.export_urdf or cfg.export_dh or cfg.export_ur_kinematics or cfg.export_ros_frames:
         from kinecal.models.urdf_export import export_results
 
-        summary["exports"] = export_results(chain, res.x, cfg.robot, cfg.export_urdf, cfg.export_dh, log=log)
+        summary["exports"] = export_results(chain, res.x, cfg.robot, cfg.export_urdf, cfg.export_dh, log=log,
+                                            ur_out=cfg.export_ur_kinematics, ros_dir=cfg.export_ros_frames)
     return calibration
 
 
@@ -963,6 +1005,20 @@ class Calibration:
         from kinecal.models.urdf_export import export_results
 
         return export_results(self.chain, self.solution.x, self.options.robot, None, path, log=lambda *a: None)
+
+    def export_ur_kinematics(self, path: str, **kw) -> dict:
+        """ur_description's kinematics parameters file of a calibrated UR arm (models.ros_export), checked: its
+        numbers, composed as ur_description's xacro does, reproduce the calibrated FK to 1e-9 m."""
+        from kinecal.models.ros_export import export_ur_kinematics
+
+        return export_ur_kinematics(self.chain, self.solution.x, self.options.robot, path, **kw)
+
+    def export_ros_frames(self, out_dir: str, **kw) -> dict:
+        """The ROS frame files (joint origins, static transforms of the base and tool frames, URDF snippet) in
+        out_dir (models.ros_export)."""
+        from kinecal.models.ros_export import export_ros_frames
+
+        return export_ros_frames(self.chain, self.solution.x, self.options.robot, out_dir, **kw)
 
     def report(self, path: str) -> str:
         """A self-contained HTML report (the result is saved next to it first when it was not saved yet)."""

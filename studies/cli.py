@@ -310,9 +310,12 @@ def _calibrate_command(args, argv) -> int:
     opts = options_from_args(args, args.config)
     out = opts.out or (os.path.join("kinecal-out", "calibrate_closed") if opts.mechanism else DEFAULT_OUT)
     check_output_dir(out)
-    for flag, path in (("--export-urdf", opts.export_urdf), ("--export-dh", opts.export_dh)):
+    for flag, path in (("--export-urdf", opts.export_urdf), ("--export-dh", opts.export_dh),
+                       ("--export-ur-kinematics", opts.export_ur_kinematics)):
         if path:
             check_output_file(path, flag)
+    if opts.export_ros_frames:
+        check_output_dir(opts.export_ros_frames, "--export-ros-frames")
     if opts.mechanism:
         from .closed_calibration import calibrate_closed
 
