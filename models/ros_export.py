@@ -134,7 +134,7 @@ def static_transform_command(frame: FramePose, rotation: str = "quaternion") -> 
 
 def tf_static_yaml(frames) -> str:
     """The frames as a tf2_msgs/msg/TFMessage in YAML (geometry_msgs/TransformStamped per frame, stamp 0):
-    ``ros2 topic pub --once --qos-durability transient_local /tf_static tf2_msgs/msg/TFMessage "$(cat F)"``."""
+    ``ros2 topic pub --qos-durability transient_local /tf_static tf2_msgs/msg/TFMessage "$(cat F)"``."""
     lines = ["transforms:"]
     for f in frames:
         x, y, z = _pose_text(f.xyz)
@@ -358,12 +358,12 @@ def joint_origins_yaml(o: CalibratedOrigins, chain) -> str:
 
 def _publisher_script(frames, header) -> str:
     lines = ["#!/bin/sh", *[f"# {h}" for h in header],
-             "# one ros2 run per frame (each blocks: run them in separate shells, or with & at the end); the rpy",
-             "# form of each line, commented, gives the same rotation"]
+             "# sh THIS_FILE publishes every frame on /tf_static until interrupted (one static_transform_publisher",
+             "# per frame, in the background); the rpy form of each line, commented, gives the same rotation"]
     for f in frames:
         lines += [f"# {f.parent} -> {f.child}", f"# {static_transform_command(f, 'rpy')}",
-                  static_transform_command(f)]
-    return "\n".join(lines) + "\n"
+                  static_transform_command(f) + " &"]
+    return "\n".join(lines + ["wait"]) + "\n"
 
 
 def export_ros_frames(chain, x, robot, out_dir, world_frame: str = WORLD_LINK, tool_frame: str = TOOL_LINK,
@@ -379,9 +379,9 @@ def export_ros_frames(chain, x, robot, out_dir, world_frame: str = WORLD_LINK, t
     files = {
         "joint_origins": ("joint_origins.yaml", joint_origins_yaml(o, chain)),
         "tf_static": ("static_transforms.yaml", "\n".join(
-            [f"# {h}" for h in head] + ["# tf2_msgs/msg/TFMessage; publish latched with", "#   ros2 topic pub --once "
-             "--qos-durability transient_local --qos-reliability reliable /tf_static tf2_msgs/msg/TFMessage "
-             "\"$(cat static_transforms.yaml)\""]) + "\n" + tf_static_yaml(frames)),
+            [f"# {h}" for h in head] + ["# the frames as a tf2_msgs/msg/TFMessage (what /tf_static carries); publish latched with",
+             "#   ros2 topic pub --qos-durability transient_local --qos-reliability reliable /tf_static "
+             "tf2_msgs/msg/TFMessage \"$(cat static_transforms.yaml)\""]) + "\n" + tf_static_yaml(frames)),
         "static_transform_publisher": ("static_transform_publisher.sh", _publisher_script(frames, head)),
         "urdf_snippet": ("calibrated_frames.urdf", fixed_joints_urdf(
             frames, comment=f"{head[0]}: the base and tool frames as fixed joints; xacro:include this file or paste "

@@ -816,6 +816,13 @@ def files_html(result_dir, result, out_html):
                        (ex.get("dh") if isinstance(ex.get("dh"), str) else None, "calibrated DH table")):
         if isinstance(path, str):
             items.append((path, what))
+    ur = ex.get("ur_kinematics") if isinstance(ex.get("ur_kinematics"), dict) else {}
+    ros = ex.get("ros_frames") if isinstance(ex.get("ros_frames"), dict) else {}
+    ros_files = ros.get("files") if isinstance(ros.get("files"), dict) else {}
+    for path, what in ((ur.get("path"), "UR kinematics file (ur_description's kinematics_params_file)"),
+                       *((p, f"ROS frames: {k.replace('_', ' ')}") for k, p in ros_files.items())):
+        if isinstance(path, str):
+            items.append((path, what))
     links = [f'<li><a href="{_e(quote(os.path.relpath(os.path.abspath(p), here)))}">{_e(os.path.basename(p))}</a> '
              f"&mdash; {_e(what)}</li>" for p, what in items if os.path.isfile(p)]
     return ['<h2 id="files">Files</h2>', '<ul id="file-links">' + "".join(links) + "</ul>"]

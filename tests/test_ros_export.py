@@ -8,6 +8,7 @@ tf2/LinearMath/Quaternion.h), and PyYAML (what xacro's load_yaml and ros2 topic 
 import math
 import os
 import re
+import subprocess
 import sys
 
 import numpy as np
@@ -299,6 +300,7 @@ def test_ros_frames_reproduce_the_calibrated_base_tool_and_fk(ur10_cal, tmp_path
     # the command lines say the same, and their rpy form is tf2's setRPY of the same rotation
     lines = [ln for ln in open(files["static_transform_publisher"]) if "static_transform_publisher --x" in ln]
     assert len(lines) == 4
+    assert subprocess.run(["sh", "-n", files["static_transform_publisher"]]).returncode == 0  # a valid script
     for line in lines:
         v = dict(re.findall(r"--([a-z-]+) (\S+)", line))
         T = frames[(v["frame-id"], v["child-frame-id"])]
@@ -451,6 +453,10 @@ def test_cli_exports_and_help(tmp_path, capsys):
                                                      "static_transform_publisher.sh", "static_transforms.yaml"]
     import json
 
+    from kinecal.studies.report import write_report
+
+    page = open(write_report(str(out), str(out / "report.html"))).read()  # the report links the exported files
+    assert "ur10.yaml" in page and "static_transforms.yaml" in page
     exports = json.load(open(out / "result.json"))["exports"]
     assert exports["ur_kinematics"]["hash"] in open(tmp_path / "ur10.yaml").read()
     assert exports["ros_frames"]["max_error_m"] < 1e-9
