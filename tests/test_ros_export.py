@@ -472,3 +472,15 @@ def test_cli_exports_and_help(tmp_path, capsys):
     h = capsys.readouterr().out
     for flag in ("--export-ur-kinematics", "--export-ros-frames", "--xacro-arg", "--package-dir"):
         assert flag in h
+
+
+def test_a_config_file_names_package_folders_relative_to_itself(tmp_path):
+    from kinecal.studies.calibration import CalibrateOptions, read_config
+
+    top, pkg = _ur10_xacro(tmp_path)
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text('robot = "ur10.urdf.xacro"\npackage_dir = ["ur10_cell=ur10_cell"]\n'
+                   'xacro_arg = ["body:=ur10_body.xacro"]\n')
+    opts = CalibrateOptions.from_mapping(read_config(str(cfg)))
+    assert opts.robot == top and opts.package_dir == (f"ur10_cell={pkg}",)
+    assert opts.xacro_arg == ("body:=ur10_body.xacro",)
