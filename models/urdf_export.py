@@ -695,6 +695,6 @@ def export_results(chain, x, robot_spec, urdf_out=None, dh_out=None, log=print, 
         out["ros_frames"] = {"files": r["files"], "base": frame_json(r["base"]),
                              "tools": [frame_json(t) for t in r["tools"]], "method": r["origins"].method,
                              "max_error_m": r["max_error_m"], "max_error_rad": r["max_error_rad"]}
-        log(f"ROS frames: {ros_dir}/ ({', '.join(os.path.basename(p) for p in r['files'].values())}; max check "
-            f"error {r['max_error_m']:.1e} m)")
+        names = ", ".join(os.path.basename(p) for p in r["files"].values())
+        log(f"ROS frames: {os.path.join(ros_dir, '')} ({names}; max check error {r['max_error_m']:.1e} m)")
     return out
