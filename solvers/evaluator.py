@@ -12,6 +12,7 @@ import os
 import subprocess
 import tempfile
 import time
+import warnings
 
 import casadi as ca
 import numpy as np
@@ -19,6 +20,26 @@ import numpy as np
 from kinecal.models.common import BoundedCache
 
 _COMPILED = BoundedCache(64)  # keyed by the hash of a Function's serialised form
+_WARNED: set = set()  # compile failures already reported in this process (one line each)
+
+
+class CompileWarning(RuntimeWarning):
+    """The C compiler failed: the function is evaluated by CasADi's virtual machine (slower, same numbers)."""
+
+
+def _failure_text(e: BaseException, cc: str) -> str:
+    """One line naming why the compile failed: the compiler's first error line, a missing compiler, a timeout or
+    the operating system's error (a cache folder that cannot be written, say)."""
+    if isinstance(e, subprocess.CalledProcessError):
+        err = (e.stderr or b"").decode(errors="replace") + (e.stdout or b"").decode(errors="replace")
+        lines = [ln.strip() for ln in err.splitlines() if ln.strip()]
+        first = next((ln for ln in lines if "error" in ln.lower()), lines[0] if lines else f"exit status {e.returncode}")
+        return f"{cc}: {first}"
+    if isinstance(e, subprocess.TimeoutExpired):
+        return f"{cc}: no result after {e.timeout:.0f} s"
+    if isinstance(e, FileNotFoundError) and e.filename in (cc, None):
+        return f"compiler '{cc}' not found (set CC)"
+    return f"{type(e).__name__}: {e}"
 
 
 def cache_dir() -> str:
@@ -29,7 +50,10 @@ def cache_dir() -> str:
 
 def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
     """`fun` compiled to a shared library (gcc -O1), cached in memory and on disk by the hash of its serialised
-    form. Falls back to the CasADi virtual machine when no compiler works. Returns (function, info)."""
+    form. The library is built in a temporary folder inside the cache folder and renamed into place (one filesystem:
+    the rename is atomic whatever filesystem the system's temporary folder is on). When the compile fails: a
+    CompileWarning (one line naming the compiler's error), and `fun` itself, evaluated by CasADi's virtual machine.
+    Returns (function, info)."""
     if not enable:
         return fun, {"compiled": False, "compile_s": 0.0}
     key = hashlib.sha256(fun.serialize().encode()).hexdigest()[:24]
@@ -53,8 +77,14 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
                 subprocess.run([cc, "-O1", "-fPIC", "-shared", os.path.join(tmp, name + ".c"), "-o", tmp_so, "-lm"],
                                check=True, capture_output=True, timeout=600)
                 os.replace(tmp_so, so)  # atomic: parallel processes never load a half-written library
-            except (OSError, subprocess.SubprocessError):
-                return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "no compiler"}
+            except (OSError, subprocess.SubprocessError) as e:
+                why = _failure_text(e, cc)
+                if why not in _WARNED:  # one line per distinct failure, not one per function
+                    _WARNED.add(why)
+                    warnings.warn(f"compiling {fun.name()} failed ({why}); evaluating it uncompiled (slower, same "
+                                  f"numbers)", CompileWarning, stacklevel=2)
+                return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "failed",
+                             "error": why}
     ext = ca.external(fun.name(), so)
     _COMPILED.put(key, ext)
     info["compile_s"] = time.perf_counter() - t0

@@ -126,11 +126,29 @@ def _is_input_error(e) -> bool:
     return isinstance(e, (ValueError, KeyError)) and type(e).__module__.startswith("kinecal.")
 
 
+def _one_line_warnings():
+    """kinecal's own warnings (a failed compile) as one line on stderr, without Python's source-line echo."""
+    import warnings
+
+    default = warnings.formatwarning
+    if getattr(default, "kinecal", False):  # installed already (main called again in one process)
+        return
+
+    def fmt(message, category, filename, lineno, line=None):
+        if category.__module__.startswith("kinecal."):
+            return f"kinecal: warning: {message}\n"
+        return default(message, category, filename, lineno, line)
+
+    fmt.kinecal = True
+    warnings.formatwarning = fmt
+
+
 def main(argv=None) -> int:
     import os
 
     p = _parser()
     args = p.parse_args(argv)
+    _one_line_warnings()
     if args.cmd is None:  # the commands on stdout, and a failed exit: a script that forgot the command must notice
         p.print_help()
         error(f"no command given; choose one of {', '.join(p.commands)} (kinecal COMMAND --help)")

@@ -1,0 +1,94 @@
+"""The compiled-code cache (solvers.evaluator.compiled): it works whatever filesystems the cache folder and the
+system's temporary folder are on, and a failed compile is one warning line naming the compiler's error."""
+import errno
+import os
+import subprocess
+import sys
+import tempfile
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from kinecal.solvers import evaluator as ev
+
+
+def _fun(tag):
+    x = ca.SX.sym("x", 3)
+    return ca.Function(f"kc_test_{tag}", [x], [ca.sin(x) * x + ca.dot(x, x)])
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """An empty cache folder and an empty in-memory cache (every compile below is a miss first)."""
+    d = tmp_path / "cache"
+    monkeypatch.setenv("KINECAL_CACHE", str(d))
+    monkeypatch.setattr(ev, "_COMPILED", ev.BoundedCache(8))
+    monkeypatch.setattr(ev, "_WARNED", set())
+    return d
+
+
+def test_second_run_hits_the_cache_when_the_temporary_folder_is_on_another_filesystem(cache, tmp_path, monkeypatch):
+    """The system's temporary folder on "another filesystem": os.replace raises EXDEV (as the kernel does) for any
+    rename that is not inside the cache folder. The library must still land in the cache, and the next process
+    (memory cache empty) must load it from disk instead of compiling again."""
+    other = tmp_path / "other-fs-tmp"
+    other.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(other))
+    real_replace = os.replace
+    root = str(cache)
+
+    def replace(src, dst, *a, **k):
+        inside = [os.path.abspath(p).startswith(root + os.sep) for p in (src, dst)]
+        if not all(inside):
+            raise OSError(errno.EXDEV, "Invalid cross-device link", src)
+        return real_replace(src, dst, *a, **k)
+
+    monkeypatch.setattr(os, "replace", replace)
+    f = _fun("xdev")
+    x = np.array([0.3, -1.2, 2.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ev.CompileWarning)  # a fallback would fail the test
+        g1, info1 = ev.compiled(f)
+        assert info1["compiled"] and info1["cache"] == "miss"
+        ev._COMPILED.clear()  # a new process: only the disk cache is left
+        g2, info2 = ev.compiled(f)
+    assert info2["compiled"] and info2["cache"] == "disk"
+    assert len(os.listdir(cache / "jit")) == 1  # the library, no temporary folder left beside it
+    # the compiled functions are the expression: same values as CasADi's virtual machine, to rounding
+    np.testing.assert_allclose(np.asarray(g2(x)).ravel(), np.asarray(f(x)).ravel(), rtol=1e-14, atol=1e-14)
+
+
+def test_a_missing_compiler_is_one_warning_line_and_the_same_numbers(cache, monkeypatch):
+    monkeypatch.setenv("CC", "kinecal-no-such-compiler")
+    f = _fun("nocc")
+    with pytest.warns(ev.CompileWarning) as rec:
+        g, info = ev.compiled(f)
+        ev.compiled(_fun("nocc2"))  # the same failure again: not repeated
+    assert len(rec) == 1
+    msg = str(rec[0].message)
+    assert "\n" not in msg and "kinecal-no-such-compiler" in msg and "not found" in msg
+    assert not info["compiled"] and info["cache"] == "failed"
+    x = np.array([0.1, 0.2, 0.3])
+    assert np.array_equal(np.asarray(g(x)), np.asarray(f(x)))
+
+
+def test_a_compiler_error_names_the_compilers_message(cache, tmp_path, monkeypatch):
+    cc = tmp_path / "badcc"
+    cc.write_text("#!/bin/sh\necho 'x.c:1:9: error: expected expression before token' >&2\nexit 1\n")
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    with pytest.warns(ev.CompileWarning, match="error: expected expression before token"):
+        _, info = ev.compiled(_fun("badcc"))
+    assert not info["compiled"] and "expected expression" in info["error"]
+    assert not any(p.endswith(".so") for p in os.listdir(cache / "jit"))  # nothing half-built left as a library
+
+
+def test_the_command_line_prints_the_failure_as_one_line(tmp_path):
+    env = {**os.environ, "KINECAL_CACHE": str(tmp_path / "cache"), "CC": "kinecal-no-such-compiler"}
+    p = subprocess.run([sys.executable, "-m", "kinecal.studies.cli", "calibrate", "--poses", "12", "--holdout", "0",
+                        "--out", str(tmp_path / "out")], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    lines = [ln for ln in (p.stdout + p.stderr).splitlines() if "compil" in ln]
+    assert len(lines) == 1 and lines[0].startswith("kinecal: warning: compiling ") and "not found" in lines[0]
