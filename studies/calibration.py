@@ -126,6 +126,8 @@ class CalibrateOptions:
     export_dh: str | None = opt(None, "write the calibrated DH table (dh, mdh, xdh models)", kind=str,
                                 metavar="OUT.csv")
     out: str | None = opt(None, f"output directory [{DEFAULT_OUT}]", kind=str)
+    pdf: bool = opt(False, "write the residual figure as PDF too (PNG only by default: the PDF takes longer to "
+                           "draw than the calibration of a small data set)", action="store_true")
     no_plausibility: bool = opt(False, "skip the plausibility checks of units and frames before and after the "
                                        "frames-only fit (joint values against the limits, positions against the "
                                        "reach, the frames-only residual against the reach): for the rare real case "
@@ -919,9 +921,10 @@ class Calibration:
         return (f"{os.path.basename(self.result['robot'])} ({self.result['model']} model, {self.result['measure']} "
                 f"data, {len(self.train)} training rows): per-row error, frames only vs calibrated")
 
-    def save(self, out_dir: str) -> str:
+    def save(self, out_dir: str, pdf: bool | None = None) -> str:
         """Write result.json (last: its presence means success), parameters.csv, covariance.csv, residuals.csv,
-        residuals_cv.csv (with cross-validation) and the residual figure (PNG, PDF) to out_dir, atomically."""
+        residuals_cv.csv (with cross-validation) and the residual figure (PNG; PDF too with `pdf`, by default the
+        option ``pdf``) to out_dir, atomically."""
         import pandas as pd
 
         from .style import save as save_figure
@@ -941,7 +944,8 @@ class Calibration:
             _atomic(os.path.join(out_dir, "residuals_cv.csv"), lambda t: self.cv_rows.to_csv(t, index=False))
         from .style import residual_plot
 
-        save_figure(residual_plot(df, self._title()), os.path.join(out_dir, "residuals"))
+        pdf = self.options.pdf if pdf is None else pdf
+        save_figure(residual_plot(df, self._title()), os.path.join(out_dir, "residuals"), pdf=bool(pdf))
 
         def dump(t):
             with open(t, "w") as f:
@@ -1029,7 +1033,7 @@ class Calibration:
 
 def remove_stale_results(out_dir):
     """A failed or different rerun must not leave a previous result behind."""
-    for stale in ("result.json", "covariance.csv", "residuals_cv.csv"):
+    for stale in ("result.json", "covariance.csv", "residuals_cv.csv", "residuals.pdf"):
         if os.path.exists(os.path.join(out_dir, stale)):
             os.remove(os.path.join(out_dir, stale))
 

@@ -368,7 +368,7 @@ def _calibrate_command(args, argv) -> int:
     cal.save(out)
     print_table(cal.result)
     print(f"results in {out}/ (result.json, parameters.csv, residuals.csv, residuals.png"
-          + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")
+          + (", residuals.pdf" if opts.pdf else "") + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")
     return 0
 
 

@@ -15,15 +15,16 @@ def plt():
     return p
 
 
-def save(fig, stem):
-    """Write stem.png and stem.pdf; returns the two paths."""
+def save(fig, stem, pdf=True):
+    """Write stem.png and (pdf) stem.pdf; returns the paths written."""
     fig.tight_layout()
-    fig.savefig(stem + ".png")
-    fig.savefig(stem + ".pdf")
+    paths = [stem + ".png"] + ([stem + ".pdf"] if pdf else [])
+    for path in paths:
+        fig.savefig(path)
     import matplotlib.pyplot as p
 
     p.close(fig)
-    return [stem + ".png", stem + ".pdf"]
+    return paths
 
 
 def residual_figure(df, stem, title):

@@ -34,8 +34,9 @@ def test_default_calibrate_writes_the_documented_result(tmp_path, capsys):
     assert r["metrics"]["holdout"]["pos_rms_mm"] < 0.1 < r["metrics"]["nominal"]["pos_rms_mm"]
     p = r["parameters"][0]
     assert set(p) == {"name", "unit", "nominal", "estimate", "std", "truth"}
-    for f in ("parameters.csv", "residuals.csv", "residuals.png", "residuals.pdf"):
+    for f in ("parameters.csv", "residuals.csv", "residuals.png"):
         assert (tmp_path / f).exists()
+    assert not (tmp_path / "residuals.pdf").exists()  # PNG only unless --pdf (test_pdf_on_request)
     assert "calibrated (held-out)" in out
 
 

@@ -92,3 +92,17 @@ def test_the_command_line_prints_the_failure_as_one_line(tmp_path):
     assert p.returncode == 0, p.stderr
     lines = [ln for ln in (p.stdout + p.stderr).splitlines() if "compil" in ln]
     assert len(lines) == 1 and lines[0].startswith("kinecal: warning: compiling ") and "not found" in lines[0]
+
+
+def test_pdf_on_request_and_no_stale_pdf(tmp_path, capsys):
+    """The residual figure is PNG only by default; --pdf adds the PDF, and a later run without it removes the
+    previous run's PDF (no file beside the results that this run did not write)."""
+    from kinecal.studies.cli import main
+
+    args = ["calibrate", "--poses", "12", "--holdout", "0", "--out", str(tmp_path)]
+    assert main(args + ["--pdf"]) == 0
+    pdf = tmp_path / "residuals.pdf"
+    assert pdf.exists() and pdf.read_bytes()[:5] == b"%PDF-"
+    assert main(args) == 0
+    assert (tmp_path / "residuals.png").exists() and not pdf.exists()
+    capsys.readouterr()
