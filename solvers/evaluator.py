@@ -1,9 +1,12 @@
 """Least-squares evaluation in fixed-size chunks: (f, J'r, J'J) of a per-row residual, summed over the rows.
 
-The per-row Function g(x, q, y, w) -> (0.5 |r|^2, J'r, J'J) (J = dr/dx over ALL parameters, so a change of the free
-set needs no rebuild) is generated once, optionally compiled to C and cached on disk keyed by its structure, and
-mapped over chunks of C rows with CasADi's reduction. The expression graph never grows with the number of rows;
-the data are plain arrays that can be swapped between solves (cross-validation folds, Monte Carlo draws).
+The per-row Function (x, q, y, w) -> (r, J') (J = dr/dx over ALL parameters, so a change of the free set needs no
+rebuild) is generated once, optionally compiled to C and cached on disk keyed by its structure, and mapped over
+chunks of C rows. Each chunk's evaluation writes its residuals r_c (C nr) and stacked Jacobian J_c (C nr x nx) into
+numpy buffers in place; f = 0.5 sum_c r_c'r_c, J'r = sum_c J_c'r_c and J'J = sum_c J_c'J_c are then BLAS products.
+(The per-row J'J in generated code cost 2-4x more to evaluate and most of the compile time: nx^2 scalar sums per
+row against one matrix product per chunk.) The expression graph never grows with the number of rows; the data are
+plain arrays that can be swapped between solves (cross-validation folds, Monte Carlo draws, reweighting).
 """
 from __future__ import annotations
 
@@ -105,78 +108,98 @@ class LeastSquaresEvaluator:
         r = residual(x, q, y, w)
         J = ca.jacobian(r, x)
         self.nx, self.nr = nx, r.numel()
-        # dense outputs: the zero-copy buffers below write nonzeros only
-        g = ca.Function("kc_lsq_row", [x, q, y, w], [ca.densify(0.5 * ca.dot(r, r)), ca.densify(ca.mtimes(J.T, r)),
-                                                     ca.densify(ca.mtimes(J.T, J))])
-        rj = ca.Function("kc_rj_row", [x, q, y, w], [r, ca.densify(J)])
-        self.row_fun, info1 = compiled(g, compile)
-        self.rj_fun, info2 = compiled(rj, compile)
+        self.nq, self.ny = residual.size1_in(1), residual.size1_in(2)
+        # dense outputs (the zero-copy buffers below write nonzeros only); J' so that a chunk's output, column-major
+        # nx x (C nr), is the C-ordered stacked Jacobian (C nr) x nx
+        rj = ca.Function("kc_rjt_row", [x, q, y, w], [ca.densify(r), ca.densify(J.T)])
+        self.rj_fun, info = compiled(rj, compile)
         self.chunk = int(chunk)
         self._maps: dict = {}
-        self.info = {"compiled": info1["compiled"], "compile_s": info1["compile_s"] + info2["compile_s"],
-                     "cache": info1.get("cache"), "build_s": time.perf_counter() - t0}
-        self._data = None
+        self.info = {"compiled": info["compiled"], "compile_s": info["compile_s"], "cache": info.get("cache"),
+                     "build_s": time.perf_counter() - t0}
+        self._bufs = None
         self._last_x = None
+        self._x_at = None  # x of the residuals and Jacobians now in the buffers
         self.n_evals = 0
 
-    def _map(self, kind, C):
-        key = (kind, C)
-        if key not in self._maps:
-            if kind == "lsq":
-                self._maps[key] = self.row_fun.map(f"lsq_{C}", "serial", C, [0], [0, 1, 2])
-            else:
-                self._maps[key] = self.rj_fun.map(f"rj_{C}", "serial", C, [0], [])
-        return self._maps[key]
+    def _map(self, C):
+        if C not in self._maps:
+            self._maps[C] = self.rj_fun.map(f"rjt_{C}", "serial", C, [0], [])
+        return self._maps[C]
+
+    def chunk_rows(self, N) -> int:
+        """Rows per chunk for N rows: all of them up to `chunk`, else the chunk count ceil(N / chunk) shared out
+        evenly (at most one padded row per chunk), rounded up to a multiple of 8."""
+        n_chunks = max(1, -(-N // self.chunk))
+        per = -(-N // n_chunks)  # ceil
+        return max(8, -(-per // 8) * 8)
 
     def set_data(self, q, y, w):
-        """Rows as arrays (N x nq, N x ny, N x nr); padded to whole chunks with zero weights."""
-        q, y, w = (np.asarray(a, float) for a in (q, y, w))
+        """Rows as arrays (N x nq, N x ny, N x nr); padded to whole chunks with zero weights (a padded row's
+        residual and Jacobian are zero). New weights for the same q and y (a robust reweighting) are written into
+        the existing buffers."""
+        q, y, w = (np.array(a, dtype=float, copy=True) for a in (q, y, w))  # never alias the caller's arrays
+        if (self._bufs is not None and q.shape == self._q.shape and y.shape == self._y.shape
+                and w.shape == self._w.shape and np.array_equal(q, self._q) and np.array_equal(y, self._y)):
+            if not np.array_equal(w, self._w):
+                self._w = w
+                C = self._C
+                for k, (_, args, _, _) in enumerate(self._bufs):
+                    part = w[k * C:(k + 1) * C]
+                    args[2][: len(part)] = part  # padded rows keep weight zero
+                self._last_x = self._x_at = None
+            return
         N = len(q)
-        C = min(self.chunk, max(8, int(2 ** np.ceil(np.log2(max(N, 1))))))
-        n_chunks = int(np.ceil(N / C))
-        pad = n_chunks * C - N
-
-        def padded(a):
-            return np.vstack([a, np.repeat(a[-1:], pad, axis=0)]) if pad else a
-
-        wp = np.vstack([w, np.zeros((pad, w.shape[1]))]) if pad else w
-        qp, yp = padded(q), padded(y)
-        self._data = [(qp[k * C:(k + 1) * C].T.copy(), yp[k * C:(k + 1) * C].T.copy(), wp[k * C:(k + 1) * C].T.copy())
-                      for k in range(n_chunks)]
+        C = self.chunk_rows(N)
+        n_chunks = max(1, -(-N // C))
         self._C, self._N = C, N
-        self._last_x = None
-        # zero-copy evaluation: CasADi reads the chunk arrays and writes (f, J'r, J'J) in place. A (rows x k)
-        # C-ordered array is the column-major (k x rows) matrix CasADi expects.
-        F = self._map("lsq", C)
-        assert all(F.sparsity_out(i).is_dense() for i in range(3)) and all(
+        self._q, self._y, self._w = q, y, w
+        self._last_x = self._x_at = None
+        # zero-copy evaluation: CasADi reads the chunk arrays and writes r and J' in place. A (rows x k) C-ordered
+        # array is the column-major (k x rows) matrix CasADi expects.
+        F = self._map(C)
+        assert all(F.sparsity_out(i).is_dense() for i in range(2)) and all(
             F.sparsity_in(i).is_dense() for i in range(4)), "buffer evaluation needs dense inputs and outputs"
         self._xbuf = np.zeros(self.nx)
         self._bufs = []
         for k in range(n_chunks):
-            # copies: the buffers must never alias the caller's arrays (an in-place change of the data would
-            # reach evaluate() but not the other evaluations)
-            args = [np.array(a[k * C:(k + 1) * C], dtype=float, order="C", copy=True) for a in (qp, yp, wp)]
-            outs = [np.zeros(1), np.zeros(self.nx), np.zeros((self.nx, self.nx))]
+            lo, hi = k * C, min((k + 1) * C, N)
+            args = [np.zeros((C, a.shape[1])) for a in (q, y, w)]
+            for a, src in zip(args, (q, y, w)):
+                a[: hi - lo] = src[lo:hi]
+            if hi - lo < C:  # padding: the last row's joints and measurement (a valid pose), weight zero
+                args[0][hi - lo:], args[1][hi - lo:] = q[hi - 1], y[hi - 1]
+            outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
             buf, ev = F.buffer()
             buf.set_arg(0, memoryview(self._xbuf))
             for i, a in enumerate(args):
                 buf.set_arg(i + 1, memoryview(a))
             for i, o in enumerate(outs):
                 buf.set_res(i, memoryview(o))
-            self._bufs.append((buf, ev, args, outs))
+            self._bufs.append((ev, args, outs, buf))  # buf kept alive: ev writes through it
+
+    def _fill(self, x):
+        """Residuals and Jacobians of every chunk at x, in the buffers."""
+        x = np.asarray(x, float).ravel()
+        if self._x_at is not None and np.array_equal(x, self._x_at):
+            return
+        self._xbuf[:] = x
+        for ev, *_ in self._bufs:
+            ev()
+        self._x_at = x.copy()
 
     def evaluate(self, x):
         """(f, J'r, J'J) at x (all parameters); cached for repeated calls at the same x."""
         x = np.asarray(x, float).ravel()
         if self._last_x is not None and np.array_equal(x, self._last_x):
             return self._last
-        self._xbuf[:] = x
+        self._fill(x)
         f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
-        for _, ev, _, (a, b, c) in self._bufs:
-            ev()
-            f += a[0]
-            g += b
-            H += c
+        for _, _, (r, J), _ in self._bufs:
+            rv = r.reshape(-1)
+            f += 0.5 * float(rv @ rv)
+            g += J.T @ rv
+            H += J.T @ J
         self.n_evals += 1
         self._last_x, self._last = x.copy(), (f, g, H)
         return self._last
@@ -185,24 +208,18 @@ class LeastSquaresEvaluator:
         """The triangular factor R (nx x nx) of the stacked Jacobian J = Q R, by QR of each chunk's Jacobian and
         a final QR of the stacked factors: J'J = R'R, and rank, column norms and base-parameter selection are
         the same on R as on J, at a memory cost independent of the number of rows."""
-        x = np.asarray(x, float).ravel()
-        F = self._map("rj", self._C)
-        Rs = []
-        for Q, Y, W in self._data:
-            _, J = F(x, Q, Y, W)
-            Jc = np.asarray(J).reshape(self.nr, self._C, self.nx).transpose(1, 0, 2).reshape(-1, self.nx)
-            Rs.append(np.linalg.qr(Jc, mode="r"))
+        self._fill(x)
+        Rs = [np.linalg.qr(J, mode="r") for _, _, (_, J), _ in self._bufs]
         return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
 
+    def residuals(self, x) -> np.ndarray:
+        """Residuals (N x nr), rows in data order."""
+        self._fill(x)
+        return np.vstack([r for _, _, (r, _), _ in self._bufs])[: self._N]
+
     def residuals_and_jacobian(self, x):
-        """Residuals (N x nr) and the stacked Jacobian (N*nr x nx), rows in data order."""
-        x = np.asarray(x, float).ravel()
-        F = self._map("rj", self._C)
-        rs, Js = [], []
-        for Q, Y, W in self._data:
-            r, J = F(x, Q, Y, W)
-            rs.append(np.asarray(r).T)
-            Js.append(np.asarray(J).reshape(self.nr, self._C, self.nx).transpose(1, 0, 2))
-        r = np.vstack(rs)[: self._N]
-        J = np.concatenate(Js, axis=0)[: self._N].reshape(-1, self.nx)
+        """Residuals (N x nr) and the stacked Jacobian (N*nr x nx), rows in data order (copies)."""
+        self._fill(x)
+        r = np.vstack([r for _, _, (r, _), _ in self._bufs])[: self._N]
+        J = np.vstack([J for _, _, (_, J), _ in self._bufs])[: self._N * self.nr]
         return r, J

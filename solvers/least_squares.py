@@ -165,6 +165,11 @@ class LeastSquaresBackend:
         self._load(spec)
         return self.evaluator.residuals_and_jacobian(spec.x0 if x is None else x)
 
+    def residuals(self, spec, x=None):
+        """Residuals (N x nr) of `spec`'s rows at x (default x0)."""
+        self._load(spec)
+        return self.evaluator.residuals(spec.x0 if x is None else x)
+
     def check_identifiability(self, spec, tol=1e-8, preference=None, fix_unprior=False):
         """(free mask to use, Identifiability of the free columns, notices) at the initial guess. With a prior,
         an unidentifiable parameter that the prior does not cover is an error, or with `fix_unprior` fixed at its
@@ -304,7 +309,7 @@ class LeastSquaresBackend:
                             rank=ident.rank if ident else int(free.sum()), identifiability=ident,
                             unidentifiable=tuple(ident.unidentifiable) if ident else (), notices=tuple(warns),
                             n_rows=spec.n_rows)
-        r, _ = self.evaluator.residuals_and_jacobian(x)
+        r = self.evaluator.residuals(x)
         w = spec.w
         m = int(np.count_nonzero(w))
         nfree = int(free.sum())

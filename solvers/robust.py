@@ -50,7 +50,7 @@ def solve_robust(backend, problem, backend_name="ipopt", max_rounds: int = 30, c
         return replace(res, notices=res.notices + (note,), row_weights=np.ones(N))
     cur = replace(cur, free=first.free)  # later rounds keep the free set the identifiability check chose
     for _ in range(max_rounds):
-        r, _ = backend.jacobian(problem, res.x)  # residuals with the original weights (noise sd units)
+        r = backend.residuals(problem, res.x)  # residuals with the original weights (noise sd units)
         s = row_norms(r, w0)
         if loss.kind == "trim":
             k = int(round(loss.c * N)) if loss.c < 1 else int(loss.c)

@@ -29,6 +29,7 @@ STUDIES = {
     "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
     "model_study": "model structures x robots x measurements: rank against N = 4R + 2P + 6 (002 section 2.4)",
     "bench_open_chain": "build and solve times against scipy least_squares at 100, 1000, 10000 poses",
+    "bench_end_to_end": "the whole calibrate process: UR10 --cv 5 against FIGAROH, a 400-row TIAGo head-to-hand case",
     "default_method": "the measured-data default on simulated data it was not tuned on: within 5 % of the best",
     "real_data_uncertainty": "real-data CV numbers over 20 fold assignments, bootstrap intervals, paired vs FIGAROH",
 }

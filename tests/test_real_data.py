@@ -18,6 +18,12 @@ def _run(tmp_path, args):
     return json.load(open(tmp_path / "result.json"))
 
 
+def _widths(result):
+    """The prior widths chosen in each CV fold, (mm on lengths, mrad on angles), rounded to the ladder's digits."""
+    return [(round(f["sd_mm"], 6), round(f["sd_deg"] * 3.141592653589793 / 0.18, 6)) for f in
+            result["prior"]["per_fold"]]
+
+
 def _paired(tmp_path, dataset):
     """kinecal's per-row CV errors (residuals_cv.csv) merged on the row with FIGAROH's committed ones."""
     from kinecal.studies.real_data_uncertainty import FIGAROH_ROWS
@@ -38,6 +44,11 @@ def test_tiago_beats_frames_only_and_figaroh(tmp_path):
     assert cv["calibrated"]["pos_rms_mm"] < cv["frames_only"]["pos_rms_mm"]
     assert cv["calibrated"]["pos_rms_mm"] < 3.99  # FIGAROH's best on these folds
     assert cv["calibrated"]["pos_rms_mm"] == pytest.approx(3.54, rel=0.01)  # the README's number
+    # issue 17 (speed): faster code gives the same result as the code it started from (commit f042d8a): pooled
+    # CV RMS to 1e-6 mm and the same prior widths in every fold [mm, mrad]
+    assert cv["calibrated"]["pos_rms_mm"] == pytest.approx(3.5407653289752146, abs=1e-6)
+    assert cv["frames_only"]["pos_rms_mm"] == pytest.approx(4.455330432068522, abs=1e-6)
+    assert _widths(r) == [(3.0, 10.0), (3.0, 1.0), (3.0, 10.0), (30.0, 0.3), (10.0, 10.0)]
     m = _paired(tmp_path, "tiago")
     assert np.sqrt(np.mean(m.pos_mm ** 2)) == pytest.approx(3.99, abs=0.005)
     assert (m.pos_mm_calibrated < m.pos_mm).sum() == 26  # README: kinecal better on 26 of 34 rows
@@ -54,6 +65,11 @@ def test_ur10_beats_frames_only_and_figaroh(tmp_path):
     assert cv["calibrated"]["pos_rms_mm"] < 4.20 and cv["calibrated"]["rot_rms_deg"] < 0.433  # FIGAROH's best
     assert cv["calibrated"]["pos_rms_mm"] == pytest.approx(3.81, rel=0.01)  # the README's numbers
     assert cv["calibrated"]["rot_rms_deg"] == pytest.approx(0.404, rel=0.01)
+    # issue 17: the numbers of the code the speed work started from (commit f042d8a), to 1e-6 mm / deg
+    assert cv["calibrated"]["pos_rms_mm"] == pytest.approx(3.8128680543585705, abs=1e-6)
+    assert cv["calibrated"]["rot_rms_deg"] == pytest.approx(0.40363635858877156, abs=1e-6)
+    assert cv["frames_only"]["pos_rms_mm"] == pytest.approx(4.179155252439531, abs=1e-6)
+    assert _widths(r) == [(10.0, 10.0), (10.0, 10.0), (1000.0, 1000.0), (0.3, 3.0), (0.3, 3.0)]
     # paired with FIGAROH: the README's claim that the position gain is outside the rows' noise
     from kinecal.studies.real_data_uncertainty import bootstrap_interval
 

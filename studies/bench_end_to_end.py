@@ -1,0 +1,157 @@
+"""Benchmark: what a user waits for, the whole ``kinecal calibrate`` process (interpreter start included).
+
+Target 1 (issue 17): ``kinecal calibrate --cv 5`` on the UR10 file (the README's command), wall clock of the whole
+process with the compiled-code cache warm, median of R runs, against FIGAROH's ``cv.py ur10 full_map on`` (the
+side-by-side driver of the shared tools: the same file and folds), run alternately with kinecal's runs in the same
+session. FIGAROH runs only when its venv exists ($FIGAROH_PYTHON, else ~/.cache/kinecal-figaroh/venv; this study
+never creates it); otherwise kinecal alone is reported.
+
+Target 2: a simulated data set of the shape of a real 401-row case: the TIAGo of example-robot-data, from the head
+camera frame (xtion_rgb_optical_frame) up through the head joints and down the arm to a hand frame
+(wrist_ft_tool_link), 9 joints, 66 placement parameters, 400 rows of 6D poses, joint placement errors of a
+centimetre (sd 10 mm / 0.5 deg) and millimetre noise (1 mm / 0.05 deg), calibrated with the measured-data method
+(``--prior auto --loss cauchy``) and ``--cv 5``. Printed: its warm whole process against the UR10 run's (target
+<= 2.5x) and its first run with an empty compiled-code cache ($KINECAL_CACHE a new folder) against its warm run
+(target <= 1.5x).
+
+Every run is a fresh ``python -m kinecal.studies.cli calibrate ...`` process; times are wall clock [s]; the peak
+memory of each process is its max RSS [MB] (getrusage of the children). ``quick=True`` (tests): kinecal alone, one
+run each, a 60-row TIAGo set with --cv 2 and no cold run.
+
+    python -m kinecal.studies.bench_end_to_end      # kinecal-out/bench_end_to_end/{summary.json,runs.csv}
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+UR10 = ["--robot", "kinecal-data:ur10", "--data", "kinecal-data:ur10", "--base-frame", "universe", "--tool-frame",
+        "wrist_3_link", "--measure", "pose", "--cv", "5"]
+FIGAROH_UR10 = ["ur10", "full_map", "on"]
+
+
+def tiago_head_args(rows=400, cv=5):
+    """The simulated 6D head-camera-to-hand case (module docstring)."""
+    return ["--robot", "tiago", "--base-frame", "xtion_rgb_optical_frame", "--tool-frame", "wrist_ft_tool_link",
+            "--measure", "pose", "--poses", str(rows), "--holdout", "0", "--error-mm", "10", "--error-deg", "0.5",
+            "--noise-mm", "1", "--noise-deg", "0.05", "--prior", "auto", "--loss", "cauchy", "--cv", str(cv),
+            "--seed", "1"]
+
+
+def figaroh_python() -> str | None:
+    """FIGAROH's venv python when it exists (never made here)."""
+    py = os.environ.get("FIGAROH_PYTHON") or os.path.join(os.path.expanduser("~"), ".cache", "kinecal-figaroh",
+                                                          "venv", "bin", "python")
+    return py if os.path.exists(py) else None
+
+
+def _child_maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # Linux: kB
+
+
+def timed(cmd, env=None, cwd=None) -> dict:
+    """Wall clock [s] of one process; its peak RSS [MB] when it raised the children's maximum (else None: the
+    maximum over all children so far is all getrusage tells)."""
+    before = _child_maxrss_mb()
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({p.returncode}): {p.stderr.strip()[-2000:]}")
+    after = _child_maxrss_mb()
+    return {"wall_s": wall, "maxrss_mb": after if after > before else None, "stdout": p.stdout}
+
+
+def kinecal_cmd(args, out):
+    return [sys.executable, "-m", "kinecal.studies.cli", "calibrate", *args, "--out", out]
+
+
+def _median(v):
+    v = sorted(v)
+    n = len(v)
+    return None if not n else (v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2]))
+
+
+def main(out_dir, quick=False, repeats=None):
+    import pandas as pd
+
+    os.makedirs(out_dir, exist_ok=True)
+    R = repeats or (1 if quick else 3)
+    work = tempfile.mkdtemp(prefix="kinecal-e2e-")
+    env = dict(os.environ)
+    runs = []
+
+    def run(label, cmd, env=env, cwd=None):
+        r = timed(cmd, env, cwd)
+        runs.append({"case": label, "wall_s": r["wall_s"], "maxrss_mb": r["maxrss_mb"]})
+        return r
+
+    fig_py = None if quick else figaroh_python()
+    from .figaroh_rows import default_tools
+
+    tools = default_tools()
+    if fig_py and not os.path.exists(os.path.join(tools, "cv.py")):
+        fig_py = None
+    tiago = tiago_head_args(60, 2) if quick else tiago_head_args()
+    try:
+        # warm-up (untimed): fills the compiled-code cache of both structures
+        timed(kinecal_cmd(UR10, os.path.join(work, "ur10")), env)
+        timed(kinecal_cmd(tiago, os.path.join(work, "tiago")), env)
+        fenv = dict(os.environ, FIGAROH_WORK=os.path.join(work, "figaroh"))
+        for _ in range(R):  # alternating: the machine's load hits both alike
+            run("kinecal_ur10", kinecal_cmd(UR10, os.path.join(work, "ur10")))
+            if fig_py:
+                run("figaroh_ur10", [fig_py, os.path.join(tools, "cv.py"), *FIGAROH_UR10], env=fenv, cwd=tools)
+        for _ in range(R):
+            run("kinecal_tiago_head_warm", kinecal_cmd(tiago, os.path.join(work, "tiago")))
+        if not quick:
+            for k in range(R):
+                cold = dict(env, KINECAL_CACHE=os.path.join(work, f"cold-cache-{k}"))  # empty: codegen + gcc
+                run("kinecal_tiago_head_cold", kinecal_cmd(tiago, os.path.join(work, "tiago-cold")), env=cold)
+        with open(os.path.join(work, "ur10", "result.json")) as f:
+            ur10_cv = json.load(f)["metrics"]["cv"]
+        with open(os.path.join(work, "tiago", "result.json")) as f:
+            tiago_res = json.load(f)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    df = pd.DataFrame(runs)
+    df.to_csv(os.path.join(out_dir, "runs.csv"), index=False)
+    med = {c: _median(list(g["wall_s"])) for c, g in df.groupby("case")}
+    peak = {c: (None if g["maxrss_mb"].isna().all() else float(g["maxrss_mb"].max())) for c, g in df.groupby("case")}
+    k_ur10, f_ur10 = med["kinecal_ur10"], med.get("figaroh_ur10")
+    t_warm, t_cold = med["kinecal_tiago_head_warm"], med.get("kinecal_tiago_head_cold")
+    summary = {
+        "quick": bool(quick), "repeats": R, "median_wall_s": med, "peak_rss_mb": peak,
+        "figaroh": fig_py is not None,
+        "target1_kinecal_over_figaroh": None if f_ur10 is None else k_ur10 / f_ur10,
+        "target2_tiago_warm_over_ur10": t_warm / k_ur10,
+        "target2_tiago_cold_over_warm": None if t_cold is None else t_cold / t_warm,
+        "targets": {"t1_le_one_third": None if f_ur10 is None else bool(k_ur10 <= f_ur10 / 3),
+                    "t2_warm_le_2.5x_ur10": bool(t_warm <= 2.5 * k_ur10),
+                    "t2_cold_le_1.5x_warm": None if t_cold is None else bool(t_cold <= 1.5 * t_warm)},
+        "ur10_cv": ur10_cv, "tiago_head": {"rows": tiago_res["n_poses_train"], "n_params": tiago_res["n_params"],
+                                           "rank": tiago_res["rank"], "cv": tiago_res["metrics"]["cv"]},
+    }
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    print(f"whole process, wall clock, median of {R} [s]:")
+    for c in sorted(med):
+        print(f"  {c:28s} {med[c]:8.2f}" + (f"   peak {peak[c]:.0f} MB" if peak.get(c) else ""))
+    if f_ur10 is not None:
+        print(f"target 1: kinecal / FIGAROH on the UR10 file = {k_ur10 / f_ur10:.3f} (target <= 0.333)")
+    else:
+        print("target 1: FIGAROH's venv not found: kinecal alone")
+    print(f"target 2: TIAGo head-to-hand {tiago_res['n_poses_train']} rows warm / UR10 = {t_warm / k_ur10:.2f} "
+          f"(target <= 2.5)" + ("" if t_cold is None else f"; cold cache / warm = {t_cold / t_warm:.2f} "
+                                                         f"(target <= 1.5)"))
+    return summary
+
+
+if __name__ == "__main__":
+    main("kinecal-out/bench_end_to_end")
