@@ -165,15 +165,23 @@ class Chain:
         """Poses for each row of Q (N x n): array N x 4 x 4."""
         Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
-        out = np.asarray(self._fk.map(len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
+        out = np.asarray(self._mapped("fk", len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
         return out.reshape(4, len(Q), 4).transpose(1, 0, 2)
+
+    def _mapped(self, which, n):
+        """self._fk or self._points mapped over n rows, built once per n (cross-validation asks for the same few
+        fold sizes hundreds of times)."""
+        from .common import BoundedCache
+
+        cache = self.__dict__.setdefault("_maps", BoundedCache(16))
+        return cache.get_or_build((which, n), lambda: (self._fk if which == "fk" else self._points).map(n))
 
     def points_many(self, Q, p=None) -> np.ndarray:
         """Marker positions for each row of Q: array N x K x 3 (K markers)."""
         Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
         K = len(self.markers)
-        out = np.asarray(self._points.map(len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
+        out = np.asarray(self._mapped("points", len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
         return out.reshape(3, len(Q), K).transpose(1, 2, 0)
 
     def with_structure(self, model: str) -> "Chain":

@@ -205,6 +205,29 @@ def rotation_angle(R) -> float:
     return float(np.arctan2(np.linalg.norm(v), c))
 
 
+def rotation_angles(R) -> np.ndarray:
+    """``rotation_angle`` of each of N rotation matrices (N x 3 x 3) [rad], vectorised (numeric only)."""
+    R = np.asarray(R, float)
+    v = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1)
+    return np.arctan2(np.linalg.norm(v, axis=1), c)
+
+
+def rotation_logs(R) -> np.ndarray:
+    """``rotation_log`` of each of N rotation matrices (N x 3 x 3): N x 3 rotation vectors [rad], vectorised
+    (numeric only; the rare rotation by pi row by row)."""
+    R = np.asarray(R, float)
+    v = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    c = np.clip(0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1), -1.0, 1.0)
+    s = np.linalg.norm(v, axis=1)
+    small = s < 1e-12
+    out = np.arctan2(s, c)[:, None] / np.where(small, 1.0, s)[:, None] * v
+    out[small] = v[small]
+    for i in np.flatnonzero(small & (c <= 0)):
+        out[i] = rotation_log(R[i])
+    return out
+
+
 def pose_error(T_meas, T_est):
     """6-vector error of an estimated pose against a measured one:
     (p_est - p_meas [m], log(R_meas' R_est) [rad], the rotation vector in the measured frame)."""

@@ -10,6 +10,7 @@ C = sqrt(chi2_m quantile 0.99) (m = 3: 2.80 and 3.37; m = 6: 3.55 and 4.10).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +22,15 @@ class LossError(ValueError):
     pass
 
 
+@functools.lru_cache(maxsize=64)
+def _chi_quantile(m: float, q: float) -> float:
+    """sqrt of the chi^2_m quantile q = 2 P^-1(m/2, q) (a robust loss's default constant, asked for at every
+    reweighting round)."""
+    from scipy.special import gammaincinv  # lighter than scipy.stats
+
+    return float(np.sqrt(2.0 * gammaincinv(m / 2.0, q)))
+
+
 @dataclass(frozen=True)
 class Loss:
     kind: str  # l2 | huber | cauchy | trim
@@ -29,9 +39,9 @@ class Loss:
     def constant(self, m):
         if self.c is not None:
             return np.full(np.shape(m), self.c, float)
-        from scipy.special import gammaincinv  # chi2_m quantile q = 2 P^-1(m/2, q); lighter than scipy.stats
-
-        return np.sqrt(2.0 * gammaincinv(np.maximum(m, 1) / 2.0, DEFAULT_QUANTILE[self.kind]))
+        m = np.maximum(np.asarray(m), 1)
+        values = {k: _chi_quantile(float(k), DEFAULT_QUANTILE[self.kind]) for k in np.unique(m)}  # a few m per call
+        return np.vectorize(values.__getitem__, otypes=[float])(m) if m.ndim else np.float64(values[m.item()])
 
     def weights(self, s, m=3):
         s = np.asarray(s, float)

@@ -18,7 +18,7 @@ def pose_distance(T, T_ref):
     single = T.ndim == 2
     T, T_ref = T.reshape(-1, 4, 4), T_ref.reshape(-1, 4, 4)
     pos = np.linalg.norm(T[:, :3, 3] - T_ref[:, :3, 3], axis=1)
-    rot = np.array([float(tf.rotation_angle(T_ref[i, :3, :3].T @ T[i, :3, :3])) for i in range(len(T))])
+    rot = tf.rotation_angles(np.matmul(T_ref[:, :3, :3].transpose(0, 2, 1), T[:, :3, :3]))
     return (float(pos[0]), float(rot[0])) if single else (pos, rot)
 
 
@@ -30,10 +30,11 @@ def row_errors(chain, x, rows):
         T = chain.fk_many(rows.q, x)
         pos = np.linalg.norm((T[:, :3, 3] - rows.y[:, :3]) * m[:, :3], axis=1)
         Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
+        dR = np.matmul(Rm.transpose(0, 2, 1), T[:, :3, :3])  # R_meas' R_est per row
         if m[:, 3:].all():
-            rot = np.array([tf.rotation_angle(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
+            rot = tf.rotation_angles(dR)
         elif m[:, 3:].any():
-            rot = np.array([np.linalg.norm(tf.rotation_log(Rm[i].T @ T[i, :3, :3]) * m[i, 3:]) for i in range(len(T))])
+            rot = np.linalg.norm(tf.rotation_logs(dR) * m[:, 3:], axis=1)
         else:
             rot = np.full(len(T), np.nan)
         return pos, rot

@@ -10,6 +10,7 @@ plain arrays that can be swapped between solves (cross-validation folds, Monte C
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import subprocess
@@ -92,6 +93,28 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
     _COMPILED.put(key, ext)
     info["compile_s"] = time.perf_counter() - t0
     return ext, info
+
+
+_BLAS = None  # threadpoolctl's controller, made on first use (False: not installed)
+_THREADED_FLOPS = 1 << 18  # OpenBLAS runs a product of fewer multiply-adds (m n k) on one thread anyway
+
+
+def one_blas_thread():
+    """A context in which BLAS runs on one thread (threadpoolctl; a no-op without it). The chunk products are
+    small (a few thousand rows by tens of parameters): threads gain little on an idle machine and lose several
+    times on a loaded one, where OpenBLAS's threads wait for cores; one thread also gives the same rounding on
+    every machine and executor."""
+    global _BLAS
+    if _BLAS is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            _BLAS = ThreadpoolController()
+        except ImportError:
+            _BLAS = False
+    if _BLAS is False:
+        return contextlib.nullcontext()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 class LeastSquaresEvaluator:
@@ -195,11 +218,12 @@ class LeastSquaresEvaluator:
             return self._last
         self._fill(x)
         f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
-        for _, _, (r, J), _ in self._bufs:
-            rv = r.reshape(-1)
-            f += 0.5 * float(rv @ rv)
-            g += J.T @ rv
-            H += J.T @ J
+        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+            for _, _, (r, J), _ in self._bufs:
+                rv = r.reshape(-1)
+                f += 0.5 * float(rv @ rv)
+                g += J.T @ rv
+                H += J.T @ J
         self.n_evals += 1
         self._last_x, self._last = x.copy(), (f, g, H)
         return self._last
@@ -209,8 +233,9 @@ class LeastSquaresEvaluator:
         a final QR of the stacked factors: J'J = R'R, and rank, column norms and base-parameter selection are
         the same on R as on J, at a memory cost independent of the number of rows."""
         self._fill(x)
-        Rs = [np.linalg.qr(J, mode="r") for _, _, (_, J), _ in self._bufs]
-        return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
+        with one_blas_thread():
+            Rs = [np.linalg.qr(J, mode="r") for _, _, (_, J), _ in self._bufs]
+            return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
 
     def residuals(self, x) -> np.ndarray:
         """Residuals (N x nr), rows in data order."""

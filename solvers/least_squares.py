@@ -31,6 +31,10 @@ class _Problem:
         self.ev, self.free = ev, np.asarray(free, bool)
         self.x_full = np.array(spec.x0, float)
         self.prec, self.mu = spec.prior_precision()
+        self._has_prec = self.prec > 0
+        self._diag_prec = np.diag(self.prec)
+        self._all_free = bool(self.free.all())
+        self._ix = None if self._all_free else np.ix_(self.free, self.free)
 
     def full(self, z):
         x = self.x_full.copy()
@@ -41,11 +45,12 @@ class _Problem:
         x = self.full(z)
         f, g, H = self.ev.evaluate(x)
         d = x - self.mu
-        f = f + 0.5 * np.sum(np.where(self.prec > 0, self.prec * d * d, 0.0))
+        f = f + 0.5 * np.sum(np.where(self._has_prec, self.prec * d * d, 0.0))
         g = g + self.prec * d
-        H = H + np.diag(self.prec)
-        fr = self.free
-        return f, g[fr], H[np.ix_(fr, fr)]
+        H = H + self._diag_prec
+        if self._all_free:
+            return f, g, H
+        return f, g[self.free], H[self._ix]
 
 
 def _at_minimum(f, g, H, rel=1e-10) -> bool:

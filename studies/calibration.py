@@ -358,7 +358,7 @@ class Calibrator:
             return sm, 1.0
         T = self.chain.fk_many(rows.q, res.x)
         Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
-        rv = np.array([tf.rotation_log(Rm[i].T @ T[i, :3, :3]) for i in range(len(T))])
+        rv = tf.rotation_logs(np.matmul(Rm.transpose(0, 2, 1), T[:, :3, :3]))
         if not rows.mask[:, 3:].any():
             return sm, 1.0
         if self.cfg.rotation_noise == "single":  # one level for the three axes (pooled)

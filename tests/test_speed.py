@@ -1,5 +1,6 @@
-"""The compiled-code cache (solvers.evaluator.compiled): it works whatever filesystems the cache folder and the
-system's temporary folder are on, and a failed compile is one warning line naming the compiler's error."""
+"""Issue 17 (speed): the compiled-code cache works whatever filesystems the cache folder and the system's temporary
+folder are on, a failed compile is one warning line naming the compiler's error; PNG-only figures by default; the
+vectorised rotation metrics equal the row-by-row ones."""
 import errno
 import os
 import subprocess
@@ -106,3 +107,22 @@ def test_pdf_on_request_and_no_stale_pdf(tmp_path, capsys):
     assert main(args) == 0
     assert (tmp_path / "residuals.png").exists() and not pdf.exists()
     capsys.readouterr()
+
+
+def test_vectorised_rotation_angles_and_logs_equal_the_row_by_row_ones():
+    """rotation_angles / rotation_logs (vectorised, used on every row of the error metrics) against the scalar
+    rotation_angle / rotation_log, and against the angle-axis the rotations were made from, over angles from 1e-14
+    to pi - 1e-9 and the identity and pi itself (the special branches)."""
+    from kinecal.models import transforms as tf
+
+    rng = np.random.default_rng(5)
+    angles = np.concatenate([[0.0, 1e-14, 1e-7, np.pi - 1e-9, np.pi], rng.uniform(0, np.pi, 60)])
+    axes = rng.normal(size=(len(angles), 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    R = np.array([np.asarray(tf.axis_angle(a, t), float)[:3, :3] for a, t in zip(axes, angles)])  # Rodrigues
+    np.testing.assert_allclose(tf.rotation_angles(R), [tf.rotation_angle(r) for r in R], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(tf.rotation_angles(R), angles, rtol=1e-9, atol=1e-12)
+    logs = tf.rotation_logs(R)
+    np.testing.assert_allclose(logs, [tf.rotation_log(r) for r in R], rtol=1e-12, atol=1e-15)
+    ok = angles < np.pi - 1e-6  # at pi the axis sign is a choice
+    np.testing.assert_allclose(logs[ok], (axes * angles[:, None])[ok], rtol=1e-9, atol=1e-12)
