@@ -165,23 +165,35 @@ class Chain:
         """Poses for each row of Q (N x n): array N x 4 x 4."""
         Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
-        out = np.asarray(self._mapped("fk", len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
+        out = np.asarray(self._mapped("fk", len(Q))(Q.T, p))
         return out.reshape(4, len(Q), 4).transpose(1, 0, 2)
+
+    COMPILE_ROWS = 2000  # from this many rows the kinematics are evaluated by compiled code (models.codegen)
 
     def _mapped(self, which, n):
         """self._fk or self._points mapped over n rows, built once per n (cross-validation asks for the same few
-        fold sizes hundreds of times)."""
+        fold sizes hundreds of times). From COMPILE_ROWS rows on, the compiled function (cached on disk by its
+        structure; CasADi's virtual machine costs ~20 us a row, 0.4 s per call at 20000 rows)."""
         from .common import BoundedCache
 
         cache = self.__dict__.setdefault("_maps", BoundedCache(16))
-        return cache.get_or_build((which, n), lambda: (self._fk if which == "fk" else self._points).map(n))
+
+        def build():
+            f = self._fk if which == "fk" else self._points
+            if n >= self.COMPILE_ROWS:
+                from .codegen import compiled
+
+                f = cache.get_or_build((which, "compiled"), lambda: compiled(f)[0])
+            return f.map(f"{which}_{n}", "serial", n, [1], [])  # p shared by the rows, not repeated
+
+        return cache.get_or_build((which, n), build)
 
     def points_many(self, Q, p=None) -> np.ndarray:
         """Marker positions for each row of Q: array N x K x 3 (K markers)."""
         Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
         K = len(self.markers)
-        out = np.asarray(self._mapped("points", len(Q))(Q.T, np.tile(p[:, None], (1, len(Q)))))
+        out = np.asarray(self._mapped("points", len(Q))(Q.T, p))
         return out.reshape(3, len(Q), K).transpose(1, 2, 0)
 
     def with_structure(self, model: str) -> "Chain":

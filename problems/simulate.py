@@ -41,9 +41,21 @@ def measure(chain, Q, p_true, kind: str = "pose", noise_m: float = 0.0, noise_ra
     rng = rng if rng is not None else np.random.default_rng(0)
     if kind == "pose":
         T = chain.fk_many(Q, p_true).copy()
-        for i in range(len(T)):
-            T[i, :3, 3] += rng.normal(size=3) * noise_m
-            T[i, :3, :3] = _rotate_noise(T[i, :3, :3], noise_rad, rng)
+        # per row: 3 position draws, then 3 rotation draws (the order of the row-by-row loop this replaces, so a
+        # seed gives the same data); the rotation noise is R @ exp([v]x), by Rodrigues' formula as in axis_angle
+        d = rng.normal(size=(len(T), 6))
+        T[:, :3, 3] += d[:, :3] * noise_m
+        v = d[:, 3:] * noise_rad
+        ang = np.linalg.norm(v, axis=1)
+        turn = ang != 0
+        if turn.any():
+            u = v[turn] / ang[turn, None]
+            z = np.zeros(len(u))
+            W = np.stack([np.stack([z, -u[:, 2], u[:, 1]], 1), np.stack([u[:, 2], z, -u[:, 0]], 1),
+                          np.stack([-u[:, 1], u[:, 0], z], 1)], 1)
+            a = ang[turn, None, None]
+            dR = np.eye(3) + np.sin(a) * W + (1 - np.cos(a)) * np.matmul(W, W)
+            T[turn, :3, :3] = np.matmul(T[turn, :3, :3], dR)
         return rows_from_arrays(Q, T, "pose")
     P = chain.points_many(Q, p_true)
     P = P + rng.normal(size=P.shape) * noise_m

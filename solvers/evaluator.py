@@ -11,89 +11,13 @@ plain arrays that can be swapped between solves (cross-validation folds, Monte C
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import os
-import subprocess
-import tempfile
 import time
-import warnings
 
 import casadi as ca
 import numpy as np
 
-from kinecal.models.common import BoundedCache
-
-_COMPILED = BoundedCache(64)  # keyed by the hash of a Function's serialised form
-_WARNED: set = set()  # compile failures already reported in this process (one line each)
-
-
-class CompileWarning(RuntimeWarning):
-    """The C compiler failed: the function is evaluated by CasADi's virtual machine (slower, same numbers)."""
-
-
-def _failure_text(e: BaseException, cc: str) -> str:
-    """One line naming why the compile failed: the compiler's first error line, a missing compiler, a timeout or
-    the operating system's error (a cache folder that cannot be written, say)."""
-    if isinstance(e, subprocess.CalledProcessError):
-        err = (e.stderr or b"").decode(errors="replace") + (e.stdout or b"").decode(errors="replace")
-        lines = [ln.strip() for ln in err.splitlines() if ln.strip()]
-        first = next((ln for ln in lines if "error" in ln.lower()), lines[0] if lines else f"exit status {e.returncode}")
-        return f"{cc}: {first}"
-    if isinstance(e, subprocess.TimeoutExpired):
-        return f"{cc}: no result after {e.timeout:.0f} s"
-    if isinstance(e, FileNotFoundError) and e.filename in (cc, None):
-        return f"compiler '{cc}' not found (set CC)"
-    return f"{type(e).__name__}: {e}"
-
-
-def cache_dir() -> str:
-    d = os.environ.get("KINECAL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "kinecal")
-    os.makedirs(os.path.join(d, "jit"), exist_ok=True)
-    return os.path.join(d, "jit")
-
-
-def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
-    """`fun` compiled to a shared library (gcc -O1), cached in memory and on disk by the hash of its serialised
-    form. The library is built in a temporary folder inside the cache folder and renamed into place (one filesystem:
-    the rename is atomic whatever filesystem the system's temporary folder is on). When the compile fails: a
-    CompileWarning (one line naming the compiler's error), and `fun` itself, evaluated by CasADi's virtual machine.
-    Returns (function, info)."""
-    if not enable:
-        return fun, {"compiled": False, "compile_s": 0.0}
-    key = hashlib.sha256(fun.serialize().encode()).hexdigest()[:24]
-    hit = _COMPILED.get(key)
-    if hit is not None:
-        return hit, {"compiled": True, "compile_s": 0.0, "cache": "memory"}
-    so = os.path.join(cache_dir(), f"kc_{key}.so")
-    t0 = time.perf_counter()
-    info = {"compiled": True, "cache": "disk"}
-    if not os.path.exists(so):
-        info["cache"] = "miss"
-        # built next to the cache (one filesystem: the final rename is atomic and cannot fail across devices)
-        with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
-            name = f"kc_{key}"
-            cg = ca.CodeGenerator(name + ".c", {"with_header": False})
-            cg.add(fun)
-            cg.generate(tmp + os.sep)
-            tmp_so = os.path.join(tmp, name + ".so")
-            cc = os.environ.get("CC", "gcc")
-            try:
-                subprocess.run([cc, "-O1", "-fPIC", "-shared", os.path.join(tmp, name + ".c"), "-o", tmp_so, "-lm"],
-                               check=True, capture_output=True, timeout=600)
-                os.replace(tmp_so, so)  # atomic: parallel processes never load a half-written library
-            except (OSError, subprocess.SubprocessError) as e:
-                why = _failure_text(e, cc)
-                if why not in _WARNED:  # one line per distinct failure, not one per function
-                    _WARNED.add(why)
-                    warnings.warn(f"compiling {fun.name()} failed ({why}); evaluating it uncompiled (slower, same "
-                                  f"numbers)", CompileWarning, stacklevel=2)
-                return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "failed",
-                             "error": why}
-    ext = ca.external(fun.name(), so)
-    _COMPILED.put(key, ext)
-    info["compile_s"] = time.perf_counter() - t0
-    return ext, info
-
+# the compiled-code cache lives with the models (the chain's kinematics use it too); its names stay importable here
+from kinecal.models.codegen import CompileWarning, cache_dir, compiled  # noqa: F401
 
 _BLAS = None  # threadpoolctl's controller, made on first use (False: not installed)
 _THREADED_FLOPS = 1 << 18  # OpenBLAS runs a product of fewer multiply-adds (m n k) on one thread anyway

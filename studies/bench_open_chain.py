@@ -47,7 +47,7 @@ def _build(problem):
     """(back end, seconds) of building the solver of `problem` with every in-memory cache cleared (the compiled
     library then comes from the disk cache, or from gcc when that is empty)."""
     from kinecal.solvers import clear_caches
-    from kinecal.solvers import evaluator as _ev
+    from kinecal.models import codegen as _ev
     from kinecal.solvers.methods import least_squares_backend
 
     clear_caches()

@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kinecal.solvers import evaluator as ev
+from kinecal.models import codegen as ev
 
 
 def _fun(tag):
