@@ -63,7 +63,16 @@ def _at_minimum(f, g, H, rel=1e-10) -> bool:
     return bool(np.isfinite(dec) and dec <= rel * max(abs(f), 1e-300))
 
 
-def _callbacks(prob: _Problem, n: int):
+class _Current:
+    """The problem a cached Ipopt instance's callbacks evaluate (set before each solve)."""
+
+    prob: "_Problem | None" = None
+
+    def fgh(self, z):
+        return self.prob.fgh(z)
+
+
+def _callbacks(prob, n: int):
     """CasADi Callbacks: f(x) whose Jacobian callback gives the gradient and whose Hessian callback gives J'J."""
 
     class Hess(ca.Callback):
@@ -162,6 +171,9 @@ class LeastSquaresBackend:
     def __init__(self, problem, compile: bool = True, chunk: int = 512):
         t0 = time.perf_counter()
         self.evaluator = LeastSquaresEvaluator(problem.residual, chunk=chunk, compile=compile)
+        from kinecal.models.common import BoundedCache
+
+        self._ipopt = BoundedCache(16)  # built Ipopt instances by (free count, options)
         self.build_s = time.perf_counter() - t0
         self.fingerprint = problem.fingerprint
 
@@ -273,18 +285,30 @@ class LeastSquaresBackend:
             z, status, iters, ok = z0, "nothing to estimate", 0, True
         elif backend == "ipopt":
             tb = time.perf_counter()
-            f = _callbacks(prob, n)
-            x = ca.MX.sym("x", n)
-            p = ca.MX.sym("p", 0, 1)
-            nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
             opts = {**DEFAULT_IPOPT, **(ipopt_options or {})}
             # f is a sum over rows: scaled by 1/rows, Ipopt's tolerances hold per row, and the rounding noise of a
             # sum over 10^4 rows no longer keeps it iterating past the solution
             opts.setdefault("ipopt.obj_scaling_factor", 1.0 / max(1, spec.n_rows))
-            S = ca.nlpsol("kc_ls", "ipopt", nlp, opts)
+            # one Ipopt instance per (free count, options), its callbacks pointed at this solve's problem: the
+            # cross-validation solves hundreds of problems of a few shapes (an instance keeps no state between
+            # solves: no warm start is configured)
+            key = (n, tuple(sorted((k, repr(v)) for k, v in opts.items())))
+            built = self._ipopt.get(key)
+            if built is None:
+                current = _Current()
+                f = _callbacks(current, n)
+                x = ca.MX.sym("x", n)
+                p = ca.MX.sym("p", 0, 1)
+                nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
+                built = self._ipopt.put(key, (ca.nlpsol("kc_ls", "ipopt", nlp, opts), current, f))
+            S, current, _ = built
+            current.prob = prob
             build = time.perf_counter() - tb
             t0 = time.perf_counter()
-            sol = S(x0=z0)
+            try:
+                sol = S(x0=z0)
+            finally:
+                current.prob = None  # the instance holds no problem between solves
             st = S.stats()
             z, status, iters = np.asarray(sol["x"]).ravel(), st["return_status"], st["iter_count"]
             ok = status in IPOPT_OK
