@@ -1,4 +1,5 @@
-"""Benchmark: open-chain pose calibration of a UR5 (placement model, 48 parameters) with 100 / 1000 / 10000 poses.
+"""Benchmark: open-chain pose calibration of a UR5 (placement model, 48 parameters) with 100 / 1000 / 10000 poses
+(and 10^5 in the full run: one repeat each, memory bounded by the chunk size).
 
 Compared on the same compiled residual and Jacobian, the same data and the same free set (identifiability checked
 once, untimed, then ``check=False``):
@@ -107,14 +108,15 @@ def _figure(df, out_dir):
     return save(fig, os.path.join(out_dir, "bench"))
 
 
-def main(out_dir, quick=False):
+def main(out_dir, quick=False, large=True):
+    """quick: 100 and 1000 poses, one repeat (tests); large: add 10^5 poses to the full run (scipy once)."""
     import pandas as pd
 
     from kinecal.models import load_robot
     from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM, check_identifiability
 
     os.makedirs(out_dir, exist_ok=True)
-    Ns = (100, 1000) if quick else (100, 1000, 10000)
+    Ns = (100, 1000) if quick else ((100, 1000, 10000, 100000) if large else (100, 1000, 10000))
     chain = load_robot("ur5", model="placement")
 
     old_cache = os.environ.get("KINECAL_CACHE")
@@ -123,7 +125,7 @@ def main(out_dir, quick=False):
     rows, cold_s = [], None
     try:
         for N in Ns:
-            reps = 1 if quick else 3
+            reps = 1 if (quick or N > 10000) else 3
             problem, truth, spec_s = _problem(chain, N, seed=N)
             if cold_s is None:  # empty disk cache, empty memory cache: generate C code and compile
                 _, cold_s = _build(problem)
@@ -135,7 +137,7 @@ def main(out_dir, quick=False):
 
             k_s, k_res, k_passes = _best(backend, problem2, IpoptGaussNewton(), reps)
             g_s, g_res, g_passes = _best(backend, problem2, GaussNewton(), reps)
-            s_reps = reps if (N < 10000 or quick) else 2
+            s_reps = reps if (N < 10000 or quick) else (2 if N == 10000 else 1)
             s_s, s_res, _ = _best(backend, problem2, ScipyLM(), s_reps)
             peak = _peak_mb(backend, problem2)
 
@@ -175,7 +177,8 @@ def main(out_dir, quick=False):
         growth[f"build_{a}_to_{b}"] = ratio("build_warm_s", a, b)
         growth[f"total_{a}_to_{b}"] = ratio("total_s", a, b)
         growth[f"scipy_{a}_to_{b}"] = ratio("scipy_s", a, b)
-    big, (ga, gb) = Ns[-1], (Ns[-2], Ns[-1])
+    big = 10000 if 10000 in by else Ns[-1]
+    ga, gb = (1000, 10000) if 10000 in by else (Ns[-2], Ns[-1])
     agree = bool(all(r.kinecal_ok and r.scipy_ok and r.max_abs_dx_vs_scipy <= AGREE_TOL for r in df.itertuples()))
     summary = {
         "poses": list(Ns), "quick": bool(quick),
@@ -194,7 +197,13 @@ def main(out_dir, quick=False):
             "never_slower_at_100": bool(by[Ns[0]].kinecal_s <= by[Ns[0]].scipy_s),
             "linear_growth_le_12x": bool(ratio("kinecal_s", ga, gb) <= 1.2 * gb / ga),
             "evaluated_at": {"speedup": big, "growth": f"{ga}_to_{gb}"},
+            # issue 17, targets 3 and 4 (evaluated at the largest N up to 10^4 measured)
+            "check_le_solve": bool(by[big].check_s <= by[big].kinecal_s),
+            "total_5x_faster_than_scipy_solve": bool(by[big].scipy_s >= 5 * by[big].total_s),
+            "speedup_ge_15_at_10000": bool(by[big].speedup_vs_scipy >= 15),
+            "speedup_ge_5_at_100": bool(by[Ns[0]].speedup_vs_scipy >= 5),
         },
+        "check_s": col("check_s"), "scipy_over_total": {str(N): float(by[N].scipy_s / by[N].total_s) for N in Ns},
         "estimates_agree": agree, "agree_tol": AGREE_TOL,
         "all_succeeded": bool(df[["kinecal_ok", "scipy_ok", "gn_ok"]].all().all()),
     }
@@ -202,11 +211,14 @@ def main(out_dir, quick=False):
         json.dump(summary, f, indent=2)
     _figure(df, out_dir)
 
-    show = df[["poses", "kinecal_s", "scipy_s", "gn_s", "speedup_vs_scipy", "build_warm_s", "total_s",
-               "kinecal_iter", "scipy_nfev", "gn_iter", "peak_mem_mb", "max_abs_dx_vs_scipy"]]
+    show = df[["poses", "kinecal_s", "scipy_s", "gn_s", "speedup_vs_scipy", "build_warm_s", "check_s", "total_s",
+               "kinecal_iter", "scipy_nfev", "gn_iter", "peak_mem_mb", "maxrss_mb", "max_abs_dx_vs_scipy"]]
     print(f"build cold (codegen + gcc, once): {cold_s:.2f} s")
     print(show.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     print("targets:", summary["targets"], "| estimates agree:", agree)
+    print(f"at {big} poses: check {by[big].check_s:.3f} s vs solve {by[big].kinecal_s:.3f} s; scipy's solve / kinecal's "
+          f"total (spec+build+check+solve) = {by[big].scipy_s / by[big].total_s:.1f}x; speed-up {by[big].speedup_vs_scipy:.1f}x "
+          f"(at {Ns[0]}: {by[Ns[0]].speedup_vs_scipy:.1f}x)")
     return summary
 
 
