@@ -14,9 +14,12 @@ centimetre (sd 10 mm / 0.5 deg) and millimetre noise (1 mm / 0.05 deg), calibrat
 <= 2.5x) and its first run with an empty compiled-code cache ($KINECAL_CACHE a new folder) against its warm run
 (target <= 1.5x).
 
+Target 5: ``kinecal calibrate --poses 20000`` (simulated UR5, the default job at scale): the whole process against
+its own solve time (``solve_s`` of result.json; target <= 3x) and its peak memory (max RSS; target <= 300 MB).
+
 Every run is a fresh ``python -m kinecal.studies.cli calibrate ...`` process; times are wall clock [s]; the peak
 memory of each process is its max RSS [MB] (getrusage of the children). ``quick=True`` (tests): kinecal alone, one
-run each, a 60-row TIAGo set with --cv 2 and no cold run.
+run each without warm-up, a 30-row TIAGo set with --cv 2, 500 UR5 poses and no cold run.
 
     python -m kinecal.studies.bench_end_to_end      # kinecal-out/bench_end_to_end/{summary.json,runs.csv}
 """
@@ -98,11 +101,11 @@ def main(out_dir, quick=False, repeats=None):
     tools = default_tools()
     if fig_py and not os.path.exists(os.path.join(tools, "cv.py")):
         fig_py = None
-    tiago = tiago_head_args(60, 2) if quick else tiago_head_args()
+    tiago = tiago_head_args(30, 2) if quick else tiago_head_args()
     try:
-        # warm-up (untimed): fills the compiled-code cache of both structures
-        timed(kinecal_cmd(UR10, os.path.join(work, "ur10")), env)
-        timed(kinecal_cmd(tiago, os.path.join(work, "tiago")), env)
+        if not quick:  # warm-up (untimed): fills the compiled-code cache of both structures
+            timed(kinecal_cmd(UR10, os.path.join(work, "ur10")), env)
+            timed(kinecal_cmd(tiago, os.path.join(work, "tiago")), env)
         fenv = dict(os.environ, FIGAROH_WORK=os.path.join(work, "figaroh"))
         for _ in range(R):  # alternating: the machine's load hits both alike
             run("kinecal_ur10", kinecal_cmd(UR10, os.path.join(work, "ur10")))
@@ -114,6 +117,11 @@ def main(out_dir, quick=False, repeats=None):
             for k in range(R):
                 cold = dict(env, KINECAL_CACHE=os.path.join(work, f"cold-cache-{k}"))  # empty: codegen + gcc
                 run("kinecal_tiago_head_cold", kinecal_cmd(tiago, os.path.join(work, "tiago-cold")), env=cold)
+        big = ["--poses", "500" if quick else "20000"]
+        for _ in range(R):
+            run("kinecal_ur5_20000" if not quick else "kinecal_ur5_500", kinecal_cmd(big, os.path.join(work, "big")))
+        with open(os.path.join(work, "big", "result.json")) as f:
+            big_solve_s = json.load(f)["solve_s"]
         with open(os.path.join(work, "ur10", "result.json")) as f:
             ur10_cv = json.load(f)["metrics"]["cv"]
         with open(os.path.join(work, "tiago", "result.json")) as f:
@@ -126,15 +134,20 @@ def main(out_dir, quick=False, repeats=None):
     peak = {c: (None if g["maxrss_mb"].isna().all() else float(g["maxrss_mb"].max())) for c, g in df.groupby("case")}
     k_ur10, f_ur10 = med["kinecal_ur10"], med.get("figaroh_ur10")
     t_warm, t_cold = med["kinecal_tiago_head_warm"], med.get("kinecal_tiago_head_cold")
+    big_case = "kinecal_ur5_500" if quick else "kinecal_ur5_20000"
+    t_big = med[big_case]
     summary = {
         "quick": bool(quick), "repeats": R, "median_wall_s": med, "peak_rss_mb": peak,
         "figaroh": fig_py is not None,
         "target1_kinecal_over_figaroh": None if f_ur10 is None else k_ur10 / f_ur10,
         "target2_tiago_warm_over_ur10": t_warm / k_ur10,
         "target2_tiago_cold_over_warm": None if t_cold is None else t_cold / t_warm,
+        "target5_whole_over_solve": t_big / big_solve_s, "target5_solve_s": big_solve_s,
         "targets": {"t1_le_one_third": None if f_ur10 is None else bool(k_ur10 <= f_ur10 / 3),
                     "t2_warm_le_2.5x_ur10": bool(t_warm <= 2.5 * k_ur10),
-                    "t2_cold_le_1.5x_warm": None if t_cold is None else bool(t_cold <= 1.5 * t_warm)},
+                    "t2_cold_le_1.5x_warm": None if t_cold is None else bool(t_cold <= 1.5 * t_warm),
+                    "t5_whole_le_3x_solve": bool(t_big <= 3 * big_solve_s),
+                    "t5_peak_le_300mb": None if peak.get(big_case) is None else bool(peak[big_case] <= 300)},
         "ur10_cv": ur10_cv, "tiago_head": {"rows": tiago_res["n_poses_train"], "n_params": tiago_res["n_params"],
                                            "rank": tiago_res["rank"], "cv": tiago_res["metrics"]["cv"]},
     }
@@ -150,6 +163,9 @@ def main(out_dir, quick=False, repeats=None):
     print(f"target 2: TIAGo head-to-hand {tiago_res['n_poses_train']} rows warm / UR10 = {t_warm / k_ur10:.2f} "
           f"(target <= 2.5)" + ("" if t_cold is None else f"; cold cache / warm = {t_cold / t_warm:.2f} "
                                                          f"(target <= 1.5)"))
+    print(f"target 5: --poses {big[1]} whole process {t_big:.2f} s = {t_big / big_solve_s:.1f}x its solve "
+          f"({big_solve_s:.2f} s; target <= 3)" + (f", peak {peak[big_case]:.0f} MB (target <= 300)" if peak.get(big_case)
+                                                  else ""))
     return summary
 
 

@@ -11,7 +11,7 @@ def test_bench_end_to_end_quick(tmp_path, capsys):
     s = main(str(tmp_path), quick=True)
     out = capsys.readouterr().out
     assert json.load(open(tmp_path / "summary.json")) == json.loads(json.dumps(s))
-    assert set(s["median_wall_s"]) == {"kinecal_ur10", "kinecal_tiago_head_warm"}  # quick: kinecal alone
+    assert set(s["median_wall_s"]) == {"kinecal_ur10", "kinecal_tiago_head_warm", "kinecal_ur5_500"}  # kinecal alone
     assert s["target1_kinecal_over_figaroh"] is None and "target 1: FIGAROH" in out
     assert s["median_wall_s"]["kinecal_ur10"] > 0.5  # a whole process: interpreter, imports, pinocchio, the fits
     assert s["target2_tiago_warm_over_ur10"] == pytest.approx(
@@ -19,5 +19,6 @@ def test_bench_end_to_end_quick(tmp_path, capsys):
     # the UR10 run is the README's calibration (its pooled CV numbers, test_real_data holds them exactly)
     assert s["ur10_cv"]["calibrated"]["pos_rms_mm"] == pytest.approx(3.8128680543585705, abs=1e-6)
     # the head-camera chain: 9 joints up the head and down the arm, 66 placement parameters + the two frames
-    assert s["tiago_head"]["rows"] == 60 and s["tiago_head"]["cv"]["calibrated"]["pos_rms_mm"] < \
+    assert s["tiago_head"]["rows"] == 30 and s["tiago_head"]["cv"]["calibrated"]["pos_rms_mm"] < \
         s["tiago_head"]["cv"]["frames_only"]["pos_rms_mm"]
+    assert s["target5_whole_over_solve"] == pytest.approx(s["median_wall_s"]["kinecal_ur5_500"] / s["target5_solve_s"])
