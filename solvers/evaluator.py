@@ -84,14 +84,14 @@ class LeastSquaresEvaluator:
     def set_data(self, q, y, w):
         """Rows as arrays (N x nq, N x ny, N x nr); padded to whole chunks with zero weights (a padded row's
         residual and Jacobian are zero). New weights for the same q and y (a robust reweighting) are written into
-        the existing buffers."""
+        the existing chunk arrays."""
         q, y, w = (np.array(a, dtype=float, copy=True) for a in (q, y, w))  # never alias the caller's arrays
         if (self._bufs is not None and q.shape == self._q.shape and y.shape == self._y.shape
                 and w.shape == self._w.shape and np.array_equal(q, self._q) and np.array_equal(y, self._y)):
             if not np.array_equal(w, self._w):
                 self._w = w
                 C = self._C
-                for k, (_, args, _, _) in enumerate(self._bufs):
+                for k, args in enumerate(self._chunks):
                     part = w[k * C:(k + 1) * C]
                     args[2][: len(part)] = part  # padded rows keep weight zero
                 self._last_x = self._x_at = None
@@ -102,13 +102,8 @@ class LeastSquaresEvaluator:
         self._C, self._N = C, N
         self._q, self._y, self._w = q, y, w
         self._last_x = self._x_at = None
-        # zero-copy evaluation: CasADi reads the chunk arrays and writes r and J' in place. A (rows x k) C-ordered
-        # array is the column-major (k x rows) matrix CasADi expects.
-        F = self._map(C)
-        assert all(F.sparsity_out(i).is_dense() for i in range(2)) and all(
-            F.sparsity_in(i).is_dense() for i in range(4)), "buffer evaluation needs dense inputs and outputs"
-        self._xbuf = np.zeros(self.nx)
-        self._bufs = []
+        # the chunks' inputs: a (rows x k) C-ordered array is the column-major (k x rows) matrix CasADi expects
+        self._chunks = []
         for k in range(n_chunks):
             lo, hi = k * C, min((k + 1) * C, N)
             args = [np.zeros((C, a.shape[1])) for a in (q, y, w)]
@@ -116,34 +111,46 @@ class LeastSquaresEvaluator:
                 a[: hi - lo] = src[lo:hi]
             if hi - lo < C:  # padding: the last row's joints and measurement (a valid pose), weight zero
                 args[0][hi - lo:], args[1][hi - lo:] = q[hi - 1], y[hi - 1]
-            outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
-            buf, ev = F.buffer()
-            buf.set_arg(0, memoryview(self._xbuf))
-            for i, a in enumerate(args):
-                buf.set_arg(i + 1, memoryview(a))
-            for i, o in enumerate(outs):
-                buf.set_res(i, memoryview(o))
-            self._bufs.append((ev, args, outs, buf))  # buf kept alive: ev writes through it
+            self._chunks.append(args)
+        # zero-copy evaluation: CasADi reads a chunk's arrays and writes its r and J' into ONE pair of output arrays
+        # (memory bounded by the chunk size whatever the number of rows)
+        F = self._map(C)
+        assert all(F.sparsity_out(i).is_dense() for i in range(2)) and all(
+            F.sparsity_in(i).is_dense() for i in range(4)), "buffer evaluation needs dense inputs and outputs"
+        self._xbuf = np.zeros(self.nx)
+        self._outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
+        buf, ev = F.buffer()
+        buf.set_arg(0, memoryview(self._xbuf))
+        for i, o in enumerate(self._outs):
+            buf.set_res(i, memoryview(o))
+        self._bufs = (buf, ev)  # buf kept alive: ev writes through it
 
-    def _fill(self, x):
-        """Residuals and Jacobians of every chunk at x, in the buffers."""
+    def _chunk_passes(self, x):
+        """For each chunk, its residuals r (C x nr) and stacked Jacobian J (C nr x nx) at x (the same two arrays,
+        overwritten chunk after chunk: consume them before the next)."""
         x = np.asarray(x, float).ravel()
-        if self._x_at is not None and np.array_equal(x, self._x_at):
+        buf, ev = self._bufs
+        if len(self._chunks) == 1 and self._x_at is not None and np.array_equal(x, self._x_at):
+            yield self._outs  # a single chunk already evaluated at x
             return
         self._xbuf[:] = x
-        for ev, *_ in self._bufs:
+        self._x_at = None
+        for args in self._chunks:
+            for i, a in enumerate(args):
+                buf.set_arg(i + 1, memoryview(a))
             ev()
-        self._x_at = x.copy()
+            yield self._outs
+        if len(self._chunks) == 1:
+            self._x_at = x.copy()
 
     def evaluate(self, x):
         """(f, J'r, J'J) at x (all parameters); cached for repeated calls at the same x."""
         x = np.asarray(x, float).ravel()
         if self._last_x is not None and np.array_equal(x, self._last_x):
             return self._last
-        self._fill(x)
         f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
         with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
-            for _, _, (r, J), _ in self._bufs:
+            for r, J in self._chunk_passes(x):
                 rv = r.reshape(-1)
                 f += 0.5 * float(rv @ rv)
                 g += J.T @ rv
@@ -156,19 +163,18 @@ class LeastSquaresEvaluator:
         """The triangular factor R (nx x nx) of the stacked Jacobian J = Q R, by QR of each chunk's Jacobian and
         a final QR of the stacked factors: J'J = R'R, and rank, column norms and base-parameter selection are
         the same on R as on J, at a memory cost independent of the number of rows."""
-        self._fill(x)
         with one_blas_thread():
-            Rs = [np.linalg.qr(J, mode="r") for _, _, (_, J), _ in self._bufs]
+            Rs = [np.linalg.qr(J, mode="r") for _, J in self._chunk_passes(x)]
             return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
 
     def residuals(self, x) -> np.ndarray:
         """Residuals (N x nr), rows in data order."""
-        self._fill(x)
-        return np.vstack([r for _, _, (r, _), _ in self._bufs])[: self._N]
+        return np.vstack([r.copy() for r, _ in self._chunk_passes(x)])[: self._N]
 
     def residuals_and_jacobian(self, x):
         """Residuals (N x nr) and the stacked Jacobian (N*nr x nx), rows in data order (copies)."""
-        self._fill(x)
-        r = np.vstack([r for _, _, (r, _), _ in self._bufs])[: self._N]
-        J = np.vstack([J for _, _, (_, J), _ in self._bufs])[: self._N * self.nr]
-        return r, J
+        rs, Js = [], []
+        for r, J in self._chunk_passes(x):
+            rs.append(r.copy())
+            Js.append(J.copy())
+        return np.vstack(rs)[: self._N], np.vstack(Js)[: self._N * self.nr]
