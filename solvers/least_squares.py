@@ -397,6 +397,10 @@ def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
             fn, gn, Hn = prob.fgh(z + step)
             if fn <= f or lam > 1e12:
                 break
+            if lam <= 1e-6 and -(g @ step + 0.5 * step @ H @ step) <= tol * max(f, 1e-300):
+                # the undamped step's predicted decrease is at rounding level and f rose by rounding: z is the
+                # minimum (raising the damping would only make steps that rounding decides, pass after pass)
+                return z, "converged", it, True
             lam *= 10
         if not fn <= f:  # NaN included
             return z, "no descent", it, False
