@@ -168,6 +168,12 @@ class Chain:
         out = np.asarray(self._mapped("fk", len(Q))(Q.T, p))
         return out.reshape(4, len(Q), 4).transpose(1, 0, 2)
 
+    def __getstate__(self):
+        # the mapped (possibly compiled, process-local) kinematics are a cache: a copy in another process rebuilds it
+        state = self.__dict__.copy()
+        state.pop("_maps", None)
+        return state
+
     COMPILE_ROWS = 2000  # from this many rows the kinematics are evaluated by compiled code (models.codegen)
 
     def _mapped(self, which, n):

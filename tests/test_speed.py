@@ -126,3 +126,21 @@ def test_vectorised_rotation_angles_and_logs_equal_the_row_by_row_ones():
     np.testing.assert_allclose(logs, [tf.rotation_log(r) for r in R], rtol=1e-12, atol=1e-15)
     ok = angles < np.pi - 1e-6  # at pi the axis sign is a choice
     np.testing.assert_allclose(logs[ok], (axes * angles[:, None])[ok], rtol=1e-9, atol=1e-12)
+
+
+def test_compiled_kinematics_over_many_rows_equal_the_virtual_machines_and_pickle():
+    """From Chain.COMPILE_ROWS rows on, fk_many / points_many run compiled code: the same numbers as CasADi's
+    virtual machine (same operations, no reordering), and a pickled chain (an executor's task) rebuilds its cache."""
+    import pickle
+
+    from kinecal.models import load_robot
+
+    chain = load_robot("ur5")
+    Q = np.random.default_rng(2).uniform(-3, 3, size=(chain.COMPILE_ROWS, 6))
+    p = chain.params.nominal + np.random.default_rng(3).normal(size=len(chain.params)) * 1e-3
+    fast = chain.fk_many(Q, p)
+    vm = np.array([chain.fk(q, p) for q in Q[:50]])  # one row at a time: the virtual machine
+    np.testing.assert_array_equal(fast[:50], vm)
+    copy = pickle.loads(pickle.dumps(chain))
+    np.testing.assert_array_equal(copy.fk_many(Q, p), fast)
+    np.testing.assert_array_equal(copy.points_many(Q[:3], p)[:, 0], fast[:3, :3, 3])
