@@ -31,6 +31,10 @@ class _Problem:
         self.ev, self.free = ev, np.asarray(free, bool)
         self.x_full = np.array(spec.x0, float)
         self.prec, self.mu = spec.prior_precision()
+        self._has_prec = self.prec > 0
+        self._diag_prec = np.diag(self.prec)
+        self._all_free = bool(self.free.all())
+        self._ix = None if self._all_free else np.ix_(self.free, self.free)
 
     def full(self, z):
         x = self.x_full.copy()
@@ -41,11 +45,12 @@ class _Problem:
         x = self.full(z)
         f, g, H = self.ev.evaluate(x)
         d = x - self.mu
-        f = f + 0.5 * np.sum(np.where(self.prec > 0, self.prec * d * d, 0.0))
+        f = f + 0.5 * np.sum(np.where(self._has_prec, self.prec * d * d, 0.0))
         g = g + self.prec * d
-        H = H + np.diag(self.prec)
-        fr = self.free
-        return f, g[fr], H[np.ix_(fr, fr)]
+        H = H + self._diag_prec
+        if self._all_free:
+            return f, g, H
+        return f, g[self.free], H[self._ix]
 
 
 def _at_minimum(f, g, H, rel=1e-10) -> bool:
@@ -58,7 +63,16 @@ def _at_minimum(f, g, H, rel=1e-10) -> bool:
     return bool(np.isfinite(dec) and dec <= rel * max(abs(f), 1e-300))
 
 
-def _callbacks(prob: _Problem, n: int):
+class _Current:
+    """The problem a cached Ipopt instance's callbacks evaluate (set before each solve)."""
+
+    prob: "_Problem | None" = None
+
+    def fgh(self, z):
+        return self.prob.fgh(z)
+
+
+def _callbacks(prob, n: int):
     """CasADi Callbacks: f(x) whose Jacobian callback gives the gradient and whose Hessian callback gives J'J."""
 
     class Hess(ca.Callback):
@@ -157,6 +171,9 @@ class LeastSquaresBackend:
     def __init__(self, problem, compile: bool = True, chunk: int = 512):
         t0 = time.perf_counter()
         self.evaluator = LeastSquaresEvaluator(problem.residual, chunk=chunk, compile=compile)
+        from kinecal.models.common import BoundedCache
+
+        self._ipopt = BoundedCache(16)  # built Ipopt instances by (free count, options)
         self.build_s = time.perf_counter() - t0
         self.fingerprint = problem.fingerprint
 
@@ -164,6 +181,11 @@ class LeastSquaresBackend:
     def jacobian(self, spec, x=None):
         self._load(spec)
         return self.evaluator.residuals_and_jacobian(spec.x0 if x is None else x)
+
+    def residuals(self, spec, x=None):
+        """Residuals (N x nr) of `spec`'s rows at x (default x0)."""
+        self._load(spec)
+        return self.evaluator.residuals(spec.x0 if x is None else x)
 
     def check_identifiability(self, spec, tol=1e-8, preference=None, fix_unprior=False):
         """(free mask to use, Identifiability of the free columns, notices) at the initial guess. With a prior,
@@ -263,18 +285,30 @@ class LeastSquaresBackend:
             z, status, iters, ok = z0, "nothing to estimate", 0, True
         elif backend == "ipopt":
             tb = time.perf_counter()
-            f = _callbacks(prob, n)
-            x = ca.MX.sym("x", n)
-            p = ca.MX.sym("p", 0, 1)
-            nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
             opts = {**DEFAULT_IPOPT, **(ipopt_options or {})}
             # f is a sum over rows: scaled by 1/rows, Ipopt's tolerances hold per row, and the rounding noise of a
             # sum over 10^4 rows no longer keeps it iterating past the solution
             opts.setdefault("ipopt.obj_scaling_factor", 1.0 / max(1, spec.n_rows))
-            S = ca.nlpsol("kc_ls", "ipopt", nlp, opts)
+            # one Ipopt instance per (free count, options), its callbacks pointed at this solve's problem: the
+            # cross-validation solves hundreds of problems of a few shapes (an instance keeps no state between
+            # solves: no warm start is configured)
+            key = (n, tuple(sorted((k, repr(v)) for k, v in opts.items())))
+            built = self._ipopt.get(key)
+            if built is None:
+                current = _Current()
+                f = _callbacks(current, n)
+                x = ca.MX.sym("x", n)
+                p = ca.MX.sym("p", 0, 1)
+                nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
+                built = self._ipopt.put(key, (ca.nlpsol("kc_ls", "ipopt", nlp, opts), current, f))
+            S, current, _ = built
+            current.prob = prob
             build = time.perf_counter() - tb
             t0 = time.perf_counter()
-            sol = S(x0=z0)
+            try:
+                sol = S(x0=z0)
+            finally:
+                current.prob = None  # the instance holds no problem between solves
             st = S.stats()
             z, status, iters = np.asarray(sol["x"]).ravel(), st["return_status"], st["iter_count"]
             ok = status in IPOPT_OK
@@ -304,7 +338,7 @@ class LeastSquaresBackend:
                             rank=ident.rank if ident else int(free.sum()), identifiability=ident,
                             unidentifiable=tuple(ident.unidentifiable) if ident else (), notices=tuple(warns),
                             n_rows=spec.n_rows)
-        r, _ = self.evaluator.residuals_and_jacobian(x)
+        r = self.evaluator.residuals(x)
         w = spec.w
         m = int(np.count_nonzero(w))
         nfree = int(free.sum())
@@ -363,6 +397,10 @@ def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
             fn, gn, Hn = prob.fgh(z + step)
             if fn <= f or lam > 1e12:
                 break
+            if lam <= 1e-6 and -(g @ step + 0.5 * step @ H @ step) <= tol * max(f, 1e-300):
+                # the undamped step's predicted decrease is at rounding level and f rose by rounding: z is the
+                # minimum (raising the damping would only make steps that rounding decides, pass after pass)
+                return z, "converged", it, True
             lam *= 10
         if not fn <= f:  # NaN included
             return z, "no descent", it, False

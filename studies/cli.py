@@ -29,6 +29,7 @@ STUDIES = {
     "redundant_7dof": "the 7-joint arm of 002 section 2.2: noise-free calibration and N = 4R + 2P + 6",
     "model_study": "model structures x robots x measurements: rank against N = 4R + 2P + 6 (002 section 2.4)",
     "bench_open_chain": "build and solve times against scipy least_squares at 100, 1000, 10000 poses",
+    "bench_end_to_end": "the whole calibrate process: UR10 --cv 5 against FIGAROH, a 400-row TIAGo head-to-hand case",
     "default_method": "the measured-data default on simulated data it was not tuned on: within 5 % of the best",
     "real_data_uncertainty": "real-data CV numbers over 20 fold assignments, bootstrap intervals, paired vs FIGAROH",
 }
@@ -126,11 +127,29 @@ def _is_input_error(e) -> bool:
     return isinstance(e, (ValueError, KeyError)) and type(e).__module__.startswith("kinecal.")
 
 
+def _one_line_warnings():
+    """kinecal's own warnings (a failed compile) as one line on stderr, without Python's source-line echo."""
+    import warnings
+
+    default = warnings.formatwarning
+    if getattr(default, "kinecal", False):  # installed already (main called again in one process)
+        return
+
+    def fmt(message, category, filename, lineno, line=None):
+        if category.__module__.startswith("kinecal."):
+            return f"kinecal: warning: {message}\n"
+        return default(message, category, filename, lineno, line)
+
+    fmt.kinecal = True
+    warnings.formatwarning = fmt
+
+
 def main(argv=None) -> int:
     import os
 
     p = _parser()
     args = p.parse_args(argv)
+    _one_line_warnings()
     if args.cmd is None:  # the commands on stdout, and a failed exit: a script that forgot the command must notice
         p.print_help()
         error(f"no command given; choose one of {', '.join(p.commands)} (kinecal COMMAND --help)")
@@ -353,7 +372,7 @@ def _calibrate_command(args, argv) -> int:
     cal.save(out)
     print_table(cal.result)
     print(f"results in {out}/ (result.json, parameters.csv, residuals.csv, residuals.png"
-          + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")
+          + (", residuals.pdf" if opts.pdf else "") + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")
     return 0
 
 
