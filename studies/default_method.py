@@ -182,13 +182,38 @@ def _choice(prior_json):
     return prior_json["sd_mm"] * 1e-3, np.radians(prior_json["sd_deg"])
 
 
+def plot(records, out_dir, n_seeds) -> list:
+    """The figure: every method's CV error per case (top); the default's ratio to the best alternative by CV error
+    and by model error against the truth, with the 5 % bar (bottom)."""
+    from .style import plt, save
+
+    p = plt()
+    fig, (ax, ax2) = p.subplots(2, 1, figsize=(7.5, 6.4), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    labels = [f"{r['errors']}\n{r['rows']} {r['kind'][:3]}\ns{r['seed']}" for r in records]
+    x = np.arange(len(records))
+    for name, key, mk in (("default", "default", "o"), ("frames only", "frames_only", "s"),
+                          ("plain least squares", "plain_ls", "^"), ("best fixed width (hindsight)", "best_fixed", "x")):
+        ax.semilogy(x, [np.nan if r[key] is None else r[key] for r in records], mk, label=name, ms=5)
+    ax.set_ylabel("CV error / noise level")
+    ax.set_title(f"UR5 placement, simulated: default vs alternatives ({n_seeds} seed(s))")
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.01), frameon=False)
+    ax2.plot(x, [r["ratio"] for r in records], "o", label="by CV error", ms=5)
+    ax2.plot(x, [r["truth_ratio"] for r in records], "D", mfc="none", label="by model error vs truth", ms=5)
+    ax2.axhline(BAR, color="0.4", ls="--", lw=1)
+    ax2.axhline(1.0, color="0.7", lw=0.8)
+    ax2.set_ylabel("default / best alternative")
+    ax2.set_xticks(x, labels, fontsize=6)
+    ax2.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return save(fig, os.path.join(out_dir, "default_method"))
+
+
 def main(out_dir, quick=False, log=None):
     log = log or (lambda m: print(m, flush=True))
     import pandas as pd
 
     from .calibration import PRIOR_LADDER
     from .progress import Progress
-    from .style import plt, save
 
     t0 = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
@@ -210,27 +235,7 @@ def main(out_dir, quick=False, log=None):
     df.to_csv(os.path.join(out_dir, "default_method.csv"), index=False)
     with open(os.path.join(out_dir, "cases.json"), "w") as f:
         json.dump(records, f, indent=1)
-    # figure: the default's CV error over the best alternative's, per case
-    p = plt()
-    fig, (ax, ax2) = p.subplots(2, 1, figsize=(7, 6.4), sharex=True)
-    labels = [f"{r['errors']}\n{r['rows']} {r['kind'][:3]}\ns{r['seed']}" for r in records]
-    x = np.arange(len(records))
-    for name, key, mk in (("default", "default", "o"), ("frames only", "frames_only", "s"),
-                          ("plain least squares", "plain_ls", "^"), ("best fixed width (hindsight)", "best_fixed", "x")):
-        ax.semilogy(x, [np.nan if r[key] is None else r[key] for r in records], mk, label=name, ms=5)
-    ax.set_ylabel("CV error / noise level")
-    ax.set_title(f"UR5 placement, simulated: default vs alternatives ({len(seeds)} seed(s))")
-    ax.legend(fontsize=7)
-    for name, key, mk in (("default", "default", "o"), ("frames only", "frames only", "s"),
-                          ("plain least squares", "plain least squares", "^")):
-        ax2.semilogy(x, [r["truth"].get(key, np.nan) for r in records], mk, label=name, ms=5)
-    ax2.semilogy(x, [next(v for k, v in r["truth"].items() if k.endswith("(hindsight)")) for r in records], "x",
-                 label="best fixed width (hindsight, by CV)", ms=5)
-    ax2.semilogy(x, [r["truth_oracle"] for r in records], "+", label="best fixed width by model error", ms=6)
-    ax2.set_ylabel("model error vs truth / noise")
-    ax2.set_xticks(x, labels, fontsize=6)
-    ax2.legend(fontsize=7)
-    figs = save(fig, os.path.join(out_dir, "default_method"))
+    figs = plot(records, out_dir, len(seeds))
     worst = max(records, key=lambda r: r["ratio"])
     summary = {"cases": len(records), "within_bar": int(sum(r["within_bar"] for r in records)), "bar": BAR,
                "all_within_bar": all(r["within_bar"] for r in records), "worst_ratio": worst["ratio"],
