@@ -1,6 +1,7 @@
 """The ``kinecal`` command: a thin layer that parses arguments and calls the library.
 
     kinecal calibrate [options]       calibrate a robot (default: simulated UR5, see --help)
+    kinecal check --reference DIR --data NEW.csv   has a joint sensor moved? (exit 0 no, 4 yes)
     kinecal data                      the measured data sets installed with kinecal (kinecal-data:NAME)
     kinecal problems                  list the registered problems and model structures
     kinecal solve NAME [--data CSV]   build a registered problem (a plugin's too) and solve it
@@ -62,7 +63,11 @@ def _parser():
     cv = sub.add_parser("convert", help="convert a measurement table between CSV and Parquet (units to m, rad)")
     cv.add_argument("input", help="CSV or Parquet file")
     cv.add_argument("output", help="CSV or Parquet file (by extension)")
-    from . import compensation_maps, pose_design, report
+    from . import check, compensation_maps, pose_design, report
+
+    check.add_arguments(sub.add_parser(
+        "check", help="which joint sensor has moved? new rows against a reference calibration (exit 4: moved)",
+        description=check.__doc__.split("\n\n")[1]))
 
     compensation_maps.add_arguments(sub.add_parser(
         "compensate", help="joint commands that make the calibrated robot reach the nominal poses"))
@@ -152,10 +157,11 @@ def main(argv=None) -> int:
                 return 0
             print("\n".join(listing()))
             return 0
-        if args.cmd in ("compensate", "design", "report"):
+        if args.cmd in ("compensate", "design", "report", "check"):
             import importlib
 
-            mod = {"compensate": "compensation_maps", "design": "pose_design", "report": "report"}[args.cmd]
+            mod = {"compensate": "compensation_maps", "design": "pose_design", "report": "report",
+                   "check": "check"}[args.cmd]
             return importlib.import_module(f"kinecal.studies.{mod}").run(args)
         if args.cmd == "calibrate":
             return _calibrate_command(args, sys.argv[1:] if argv is None else list(argv))
