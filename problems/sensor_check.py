@@ -156,6 +156,9 @@ class SensorCheckProblem(LeastSquaresProblem):
         object.__setattr__(self, "s_cov", frozen_array(self.s_cov))
         object.__setattr__(self, "tested", tuple(self.tested))
         object.__setattr__(self, "s_names", tuple(self.s_names))
+        if self.s_cov is not None and len(self.s_names):  # L with L L' = Sigma_s, once (eigh: Sigma_s may be singular)
+            ev, Q = np.linalg.eigh(self.s_cov)
+            object.__setattr__(self, "_s_sqrt", Q * np.sqrt(np.clip(ev, 0, None)))
 
     def answer(self, solution):
         """The final model's tests at a solution of this problem with the free set of that model (every selected
@@ -225,8 +228,7 @@ def model_tests(problem: SensorCheckProblem, x, r, J, free):
         Js = J[:, [names.index(n) for n in problem.s_names]]
         A = Hinv @ (Jc.T @ Js)
         V = Hinv + A @ problem.s_cov @ A.T
-        ev, Q = np.linalg.eigh(problem.s_cov)
-        B = Js @ (Q * np.sqrt(np.clip(ev, 0, None)))  # Js L with L L' = Sigma_s
+        B = Js @ problem._s_sqrt  # Js L with L L' = Sigma_s
         extra = float(np.sum((B - U @ (U.T @ B)) ** 2))
     s = float(np.sqrt(np.sum(r ** 2) / (nu + extra)))
     free_idx = list(np.flatnonzero(free))
@@ -344,11 +346,19 @@ def linearised_fit(problem: SensorCheckProblem, x0=None):
     return fit, J0
 
 
+_CHAIN_CACHE = BoundedCache(8)
+
+
 def check_chain(chain):
-    """The reference chain with the linear joint model on every joint (offset and scale per joint)."""
+    """The reference chain with the linear joint model on every joint (offset and scale per joint); built once
+    per chain structure and frames' nominal values (a Monte Carlo states thousands of checks of one chain)."""
     if chain.joint_models:
         raise DataError("the reference chain already has joint models; the check adds its own on every joint")
-    return chain.with_joint_models({j: "linear" for j in chain.joint_names})
+    key = (chain.fingerprint, tuple(chain.params.nominal))
+    hit = _CHAIN_CACHE.get(key)
+    if hit is not None:
+        return hit
+    return _CHAIN_CACHE.put(key, chain.with_joint_models({j: "linear" for j in chain.joint_names}))
 
 
 def frame_names(chain) -> list[str]:

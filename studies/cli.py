@@ -32,6 +32,7 @@ STUDIES = {
     "bench_open_chain": "build and solve times against scipy least_squares at 100, 1000, 10000 poses",
     "default_method": "the measured-data default on simulated data it was not tuned on: within 5 % of the best",
     "real_data_uncertainty": "real-data CV numbers over 20 fold assignments, bootstrap intervals, paired vs FIGAROH",
+    "fault_isolation": "kinecal check on simulated sensor faults: false alarms, detection vs size, poses needed",
 }
 
 

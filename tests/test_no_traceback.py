@@ -408,6 +408,16 @@ CASES = [
     and not (cmd == "report" and name in ("result_no_robot", "result_unknown_robot", "result_unknown_model",
                                           "result_unknown_frame", "result_robot_number", "result_old"))
 ] + [
+    # check (a reference folder and a new table)
+    ("check-reference-missing", lambda f: R("check", "--reference", f["missing_dir"], "--data", f["targets"])),
+    ("check-reference-is-file", lambda f: R("check", "--reference", f["targets"], "--data", f["targets"])),
+    ("check-reference-bad-json", lambda f: R("check", "--reference", f["result_bad_json"], "--data", f["targets"])),
+    ("check-reference-no-params", lambda f: R("check", "--reference", f["result_no_params"], "--data",
+                                              f["targets"])),
+    ("check-data-missing", lambda f: R("check", "--reference", f["ur10_result"], "--data", f["missing"])),
+    ("check-data-no-measurements", lambda f: R("check", "--reference", f["ur10_result"], "--data", f["targets"])),
+    ("check-alpha-out-of-range", lambda f: R("check", "--reference", f["ur10_result"], "--data", f["targets"],
+                                             "--alpha", "2")),
     ("report-missing-dir", lambda f: R("report", f["missing_dir"])),
     ("report-dir-is-file", lambda f: R("report", f["targets"])),
     ("report-out-no-folder", lambda f: R("report", f["result_good"], "--out",
