@@ -10,8 +10,8 @@ the reference's noise levels: exactly as open_chain_ls): the frames (base.*, too
 have been moved since) and the tested changes d = offset_j [rad or m] and scale_j - 1 [1] of the joints asked,
 starting from the reference (frames registered in closed form on the new rows, at the reference's structure).
 
-The test (``problem.answer(solution)``; ``change_tests`` for any estimate x, e.g. one Gauss-Newton step from the
-reference). Linearised at x, with J_c the weighted Jacobian of the estimated parameters (m measured components,
+The test of one model (``model_tests`` for any estimate x: a solve, or one Gauss-Newton step from the reference,
+``linearised_fit``; ``problem.answer(solution)`` at a solution). Linearised at x, with J_c the weighted Jacobian of the estimated parameters (m measured components,
 rank p) and J_s that of the reference's estimated structural parameters, whose covariance Sigma_s is the reference's
 (its covariance.csv):
 
@@ -150,6 +150,10 @@ class SensorCheckProblem(LeastSquaresProblem):
     alpha: float = 0.01
     level: float = 0.95
     joint_of: tuple = ()  # the joint of each tested parameter
+    # 't' (default, module docstring); the naive tests that the study fault_isolation compares it with: 'z' (the
+    # reference's noise levels taken as exact, s = 1, normal law), 'z-residual' (s from the residuals as for t, but
+    # the normal law: blind to the few dof)
+    statistic: str = "t"
 
     def __post_init__(self):
         super().__post_init__()
@@ -230,7 +234,8 @@ def model_tests(problem: SensorCheckProblem, x, r, J, free):
         V = Hinv + A @ problem.s_cov @ A.T
         B = Js @ problem._s_sqrt  # Js L with L L' = Sigma_s
         extra = float(np.sum((B - U @ (U.T @ B)) ** 2))
-    s = float(np.sqrt(np.sum(r ** 2) / (nu + extra)))
+    s = 1.0 if problem.statistic == "z" else float(np.sqrt(np.sum(r ** 2) / (nu + extra)))
+    law = stats.t(nu) if problem.statistic == "t" else stats.norm()
     free_idx = list(np.flatnonzero(free))
     out = {}
     for name in problem.tested:
@@ -241,7 +246,7 @@ def model_tests(problem: SensorCheckProblem, x, r, J, free):
         change = float(x[k] - (1.0 if name.endswith(".scale") else 0.0))
         sd = s * float(np.sqrt(max(V[j, j], 0.0)))
         t = change / sd if sd > 0 else np.inf
-        out[name] = (change, sd, float(t), float(2 * stats.t.sf(abs(t), nu)))
+        out[name] = (change, sd, float(t), float(2 * law.sf(abs(t))))
     return out, nu, s
 
 

@@ -2,8 +2,8 @@
 
 A quick calibration for a technician (002 section 1.4.4): the new rows are fitted with the reference calibration
 as start and prior, estimating only the frames and each joint's offset and scale change (problems.sensor_check
-states the model and the test: t with the check's residual dof, the reference's covariance propagated, Holm over
-joints x {offset, scale}). The robot, frames, measurement kind, markers and compliance default to the reference's
+states the model and the test: t with the check's residual dof, the reference's covariance propagated, the
+changes that explain the rows selected forward with Holm's thresholds over joints x {offset, scale}). The robot, frames, measurement kind, markers and compliance default to the reference's
 (its result.json); the weights to its noise estimate.
 
 Exit status: 0 nothing moved, 4 a sensor moved (named, with its change and interval), 2 bad input (reference folder

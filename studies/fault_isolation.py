@@ -14,7 +14,10 @@ One trial (random stream from (SEED, trial index): every executor gives the same
   3. n_check new poses: readings q uniform within the limits, the robot at theta, measured with the same noise;
   4. the check of problems.sensor_check (frames refitted, every joint's offset and scale tested, alpha = 1 %
      family-wise), each candidate model fitted by one Gauss-Newton step from the reference (``linearised_fit``:
-     the changes enter linearly; tests/test_check.py compares it with the full solve).
+     the changes enter linearly; tests/test_check.py compares it with the full solve). Fault-free trials also
+     run the naive tests on the same rows: z with the reference's noise levels taken as exact (right here,
+     where they are the true noise; on the UR10 file the new rows' noise is 1.3 x the reference's estimate), z with
+     the check's own residual noise (the normal law instead of t), and t without the reference's covariance.
 Counted: a false alarm (any change selected without a fault), a detection (every faulted change selected), an
 isolation (exactly the faulted changes selected).
 
@@ -113,9 +116,16 @@ def run_trial(task: Trial, rng) -> dict:
     """One trial (module docstring): its row of the table."""
     from kinecal.problems.sensor_check import isolate, linearised_fit
 
+    from dataclasses import replace
+
     problem = trial_problem(task, rng)
     fit, J0 = linearised_fit(problem)
     ans = isolate(problem, fit, J0)
+    naive = {}
+    if not task.faults:  # the same rows through the naive tests: what the t law and the reference covariance buy
+        for label, pb in (("z", replace(problem, statistic="z")), ("z_residual", replace(problem, statistic="z-residual")),
+                          ("t_no_ref_cov", replace(problem, s_cov=None, s_names=()))):
+            naive[f"false_alarm_{label}"] = bool(isolate(pb, *linearised_fit(pb)).tests)
     selected = sorted(t.parameter for t in ans.tests)
     faulted = sorted(n for n, _ in task.faults)
     est = {t.parameter: t for t in ans.tests}
@@ -127,13 +137,13 @@ def run_trial(task: Trial, rng) -> dict:
             "estimate": float(est[first].change) if first in est else np.nan,
             # the change's interval holds the true change (offset; scale - 1)
             "covered": bool(first in est and est[first].interval[0] <= dict(task.faults)[first] <= est[first].interval[1]),
-            "dof": ans.nu, "noise_scale": ans.scale}
+            "dof": ans.nu, "noise_scale": ans.scale, **naive}
 
 
 def plan(quick: bool) -> tuple[Design, list[Trial], dict]:
     """The trials of the study (quick: a few of each scenario)."""
     ds = Design()
-    n_none, n_each = (200, 12) if quick else (2000, 200)
+    n_none, n_each = (100, 8) if quick else (2000, 200)
     offsets = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)  # deg
     scales = (10, 30, 100, 300, 1000, 3000)  # ppm
     two = (0.01, 0.02, 0.05, 0.1, 0.2)  # deg on each of two joints
@@ -230,7 +240,12 @@ def main(out_dir, quick=False, executor="auto"):
     summary = {
         "design": asdict(ds), "plan": {k: list(v) if isinstance(v, tuple) else v for k, v in info.items()},
         "seed": SEED, "executor": used, "wall_s": st.wall_s, "n_trials": len(df),
-        "false_alarm": {**fa, "nominal": ds.alpha, "within_0.5_2_percent": bool(0.005 <= fa["rate"] <= 0.02)},
+        "false_alarm": {**fa, "nominal": ds.alpha, "within_0.5_2_percent": bool(0.005 <= fa["rate"] <= 0.02),
+                        # the same fault-free rows through the naive tests (the reference's noise levels as exact
+                        # with the normal law; the t test without the reference's covariance)
+                        "z_reference_noise": _rates(none, "false_alarm_z"),
+                        "z_residual_noise": _rates(none, "false_alarm_z_residual"),
+                        "t_without_reference_covariance": _rates(none, "false_alarm_t_no_ref_cov")},
         "detection": det,
         "smallest_detected_95": {s: _first_at([(r["size"], r["detected"]) for r in det[s]], "detected")
                                  for s in det},
@@ -242,8 +257,12 @@ def main(out_dir, quick=False, executor="auto"):
         json.dump(summary, f, indent=1)
     _figure(summary, out_dir)
     print(f"fault_isolation: {len(df)} trials on {used} in {st.wall_s:.1f} s")
+    fa = summary["false_alarm"]
     print(f"  false alarms: {100 * fa['rate']:.2f} % of {fa['n']} fault-free trials (95 % {100 * fa['ci95'][0]:.2f}-"
-          f"{100 * fa['ci95'][1]:.2f} %; nominal {100 * ds.alpha:g} %)")
+          f"{100 * fa['ci95'][1]:.2f} %; nominal {100 * ds.alpha:g} %); naive tests: z with the reference's "
+          f"(here: the true) noise {100 * fa['z_reference_noise']['rate']:.2f} %, z with the residuals' noise "
+          f"{100 * fa['z_residual_noise']['rate']:.2f} %, t without the reference's covariance "
+          f"{100 * fa['t_without_reference_covariance']['rate']:.2f} %")
     for scen, unit in (("offset", "deg"), ("scale", "ppm"), ("two", "deg each")):
         print(f"  {scen:6s} " + ", ".join(f"{r['size']:g} {unit}: {r['detected']['rate']:.2f}" for r in det[scen]))
     print(f"  poses to find a 0.05 deg slip with 95 %: {needed} ("

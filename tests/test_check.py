@@ -127,9 +127,9 @@ def test_fault_isolation_quick(tmp_path):
 
     s = fi.main(str(tmp_path), quick=True, executor="serial")
     fa = s["false_alarm"]
-    assert fa["n"] == 200
-    # at a 1 % nominal rate, 10 or more alarms in 200 fault-free trials has probability 3e-5
-    assert fa["k"] < 10
+    assert fa["n"] == 100
+    # at a 1 % nominal rate, 7 or more alarms in 100 fault-free trials has probability 8e-5
+    assert fa["k"] < 7
     big = s["detection"]["offset"][-1]
     assert big["size"] == 0.5 and big["detected"]["rate"] == 1.0 and big["isolated"]["rate"] >= 0.9
     small = s["detection"]["offset"][0]
