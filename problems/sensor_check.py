@@ -11,9 +11,9 @@ have been moved since) and the tested changes d = offset_j [rad or m] and scale_
 starting from the reference (frames registered in closed form on the new rows, at the reference's structure).
 
 The test of one model (``model_tests`` for any estimate x: a solve, or one Gauss-Newton step from the reference,
-``linearised_fit``; ``problem.answer(solution)`` at a solution). Linearised at x, with J_c the weighted Jacobian of the estimated parameters (m measured components,
-rank p) and J_s that of the reference's estimated structural parameters, whose covariance Sigma_s is the reference's
-(its covariance.csv):
+``linearised_fit``; ``problem.answer(solution)`` at a solution). Linearised at x, with J_c the weighted
+Jacobian of the estimated parameters (m measured components, rank p) and J_s that of the reference's estimated
+structural parameters, whose covariance Sigma_s is the reference's (its covariance.csv):
 
     H = J_c' J_c,   A = H^-1 J_c' J_s,   V = H^-1 + A Sigma_s A'       Cov(c_hat) = k^2 V
 
@@ -409,7 +409,8 @@ def sensor_check(chain, data: SensorCheckData, options: SensorCheckOptions | Non
     if m - n_free < MIN_DOF:
         per_row = max(1, m // max(1, base.n_rows))
         need = int(np.ceil((n_free + MIN_DOF) / per_row))
-        raise DataError(f"{base.n_rows} rows give {m} measured components for {n_free} parameters ({n_free - len(tested)} "
+        raise DataError(f"{base.n_rows} rows give {m} measured components for {n_free} parameters "
+                        f"({n_free - len(tested)} "
                         f"of the frames, {len(tested)} tested changes) and {MIN_DOF} residual degrees of freedom: "
                         f"at least {need} rows are needed, or test fewer changes (joints, offsets only)")
     s_names, s_cov = (), None

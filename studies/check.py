@@ -3,7 +3,8 @@
 A quick calibration for a technician (002 section 1.4.4): the new rows are fitted with the reference calibration
 as start and prior, estimating only the frames and each joint's offset and scale change (problems.sensor_check
 states the model and the test: t with the check's residual dof, the reference's covariance propagated, the
-changes that explain the rows selected forward with Holm's thresholds over joints x {offset, scale}). The robot, frames, measurement kind, markers and compliance default to the reference's
+changes that explain the rows selected forward with Holm's thresholds over joints x {offset, scale}). The
+robot, frames, measurement kind, markers and compliance default to the reference's
 (its result.json); the weights to its noise estimate.
 
 Exit status: 0 nothing moved, 4 a sensor moved (named, with its change and interval), 2 bad input (reference folder
@@ -114,7 +115,8 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
                        markers or ref["markers"], ref["compliance"], warn=log)
     unknown = [n for n in chain.params.names if n not in ref["estimates"]]
     if unknown:
-        raise DataError(f"--reference {reference}: the chain of {os.path.basename(robot)} ({chain.skeleton.base_frame} -> "
+        raise DataError(f"--reference {reference}: the chain of {os.path.basename(robot)} "
+                        f"({chain.skeleton.base_frame} -> "
                         f"{chain.skeleton.tool_frame}, {ref['model']}) has {len(unknown)} parameter(s) the reference "
                         f"does not, e.g. {', '.join(unknown[:4])}: not the reference's robot or frames")
     measure = measure or ref["measure"]
@@ -150,7 +152,8 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
         "robot": robot, "base_frame": chain.skeleton.base_frame, "tool_frame": chain.skeleton.tool_frame,
         "model": ref["model"], "measure": measure, "n_rows": len(rows), "rows": [int(i) for i in rows.index],
         "n_observations": int(np.count_nonzero(problem.w)), "n_estimated": int(sol.free.sum()),
-        "frames": frames, "frames_estimated": nf if frames == "refit" else 0, "alpha": alpha, "level": level, "correction": "holm", "statistic": "t",
+        "frames": frames, "frames_estimated": nf if frames == "refit" else 0, "alpha": alpha, "level": level,
+        "selection": "forward, Holm's thresholds alpha / (F - k + 1)", "statistic": "t",
         "dof": ans.nu, "noise_scale": ans.scale,
         "noise_reference": {"pos_mm": ref["sigma_pos_m"] * 1e3,
                             "rot_deg_per_axis": None if rows.kind != "pose" else

@@ -3,7 +3,8 @@
 The robot and the reference (once per design, seed SEED): a UR5 (placement model) whose true parameters carry
 errors of sd 1 mm / 0.1 deg; a reference calibration from 60 simulated 6D poses with sensor noise 0.5 mm per
 position component and 0.05 deg per rotation component (a hand-eye camera; the bundled UR10 camera's rows show
-1.8 mm / 0.08-0.19 deg), plain least squares (kinecal.solvers.solve), giving the estimate x_R and its covariance Sigma_R.
+1.8 mm / 0.08-0.19 deg), plain least squares (kinecal.solvers.solve), giving the estimate x_R and its
+covariance Sigma_R.
 
 One trial (random stream from (SEED, trial index): every executor gives the same numbers):
   1. the robot as it is now: x_T = x_R - L z with L L' = Sigma_R, z ~ N(0, I) (given the reference, the truth
@@ -123,7 +124,8 @@ def run_trial(task: Trial, rng) -> dict:
     ans = isolate(problem, fit, J0)
     naive = {}
     if not task.faults:  # the same rows through the naive tests: what the t law and the reference covariance buy
-        for label, pb in (("z", replace(problem, statistic="z")), ("z_residual", replace(problem, statistic="z-residual")),
+        for label, pb in (("z", replace(problem, statistic="z")),
+                          ("z_residual", replace(problem, statistic="z-residual")),
                           ("t_no_ref_cov", replace(problem, s_cov=None, s_names=()))):
             naive[f"false_alarm_{label}"] = bool(isolate(pb, *linearised_fit(pb)).tests)
     selected = sorted(t.parameter for t in ans.tests)
@@ -136,7 +138,8 @@ def run_trial(task: Trial, rng) -> dict:
             "isolated": bool(faulted) and selected == faulted,
             "estimate": float(est[first].change) if first in est else np.nan,
             # the change's interval holds the true change (offset; scale - 1)
-            "covered": bool(first in est and est[first].interval[0] <= dict(task.faults)[first] <= est[first].interval[1]),
+            "covered": bool(first in est
+                            and est[first].interval[0] <= dict(task.faults)[first] <= est[first].interval[1]),
             "dof": ans.nu, "noise_scale": ans.scale, **naive}
 
 
