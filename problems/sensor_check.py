@@ -212,7 +212,7 @@ def model_tests(problem: SensorCheckProblem, x, r, J, free):
     """({tested parameter in `free`: (change, sd, t, p)}, nu, s) of the model whose estimated parameters are `free`,
     at estimate x with weighted residual r and Jacobian J (every parameter's column) there (module docstring).
     Pure linear algebra: the solve and one Gauss-Newton step from the reference get the same statistics."""
-    from scipy import stats
+    from scipy import special  # (scipy.stats costs seconds to import; the two laws are one call each here)
 
     free = np.asarray(free, bool)
     names = problem.x_names
@@ -235,7 +235,9 @@ def model_tests(problem: SensorCheckProblem, x, r, J, free):
         B = Js @ problem._s_sqrt  # Js L with L L' = Sigma_s
         extra = float(np.sum((B - U @ (U.T @ B)) ** 2))
     s = 1.0 if problem.statistic == "z" else float(np.sqrt(np.sum(r ** 2) / (nu + extra)))
-    law = stats.t(nu) if problem.statistic == "t" else stats.norm()
+    def tail2(t):  # two-sided tail probability of |t| under the test's law
+        return 2 * (special.stdtr(nu, -abs(t)) if problem.statistic == "t" else special.ndtr(-abs(t)))
+
     free_idx = list(np.flatnonzero(free))
     out = {}
     for name in problem.tested:
@@ -246,7 +248,7 @@ def model_tests(problem: SensorCheckProblem, x, r, J, free):
         change = float(x[k] - (1.0 if name.endswith(".scale") else 0.0))
         sd = s * float(np.sqrt(max(V[j, j], 0.0)))
         t = change / sd if sd > 0 else np.inf
-        out[name] = (change, sd, float(t), float(2 * law.sf(abs(t))))
+        out[name] = (change, sd, float(t), float(tail2(t)))
     return out, nu, s
 
 
@@ -281,7 +283,7 @@ def isolate(problem: SensorCheckProblem, fit, J0) -> CheckAnswer:
     F the number of testable changes, else the selection stops. With no sensor moved, the chance of selecting
     any is at most alpha (Bonferroni at step 1). The answer's tests are those of the final model (frames + the
     selected changes: estimates, sd, intervals); ``screen`` the step-1 test of every candidate alone."""
-    from scipy import stats
+    from scipy import special
 
     untestable = untestable_changes(problem, J0)
     cand = [n for n in problem.tested if n not in untestable]
@@ -314,7 +316,7 @@ def isolate(problem: SensorCheckProblem, fit, J0) -> CheckAnswer:
     else:
         x, r, J, free = final
     tests, nu, s = model_tests(problem, x, r, J, free)
-    tq = float(stats.t.ppf(0.5 + problem.level / 2, nu))
+    tq = float(special.stdtrit(nu, 0.5 + problem.level / 2))
     joint_of = dict(zip(problem.tested, problem.joint_of))
     unit = dict(zip(problem.x_names, problem.units))
 
@@ -324,7 +326,7 @@ def isolate(problem: SensorCheckProblem, fit, J0) -> CheckAnswer:
                           moved=moved, interval=(change - tq * sd, change + tq * sd))
 
     final_tests = tuple(record(n, *tests[n], True) for n in chosen)
-    tq1 = {c: float(stats.t.ppf(0.5 + problem.level / 2, v[4])) for c, v in screen.items()}
+    tq1 = {c: float(special.stdtrit(v[4], 0.5 + problem.level / 2)) for c, v in screen.items()}
     screen_tests = tuple(ChangeTest(parameter=c, joint=joint_of[c], kind=c.rsplit(".", 1)[1], unit=unit[c],
                                     change=v[0], std=v[1], t=v[2], p=v[3], p_holm=min(1.0, F * v[3]),
                                     moved=c in chosen, interval=(v[0] - tq1[c] * v[1], v[0] + tq1[c] * v[1]))

@@ -134,8 +134,14 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
 
     solutions = {}
 
+    from kinecal.solvers import GaussNewton
+
+    # the candidates' fits: the Gauss-Newton loop on the same compiled functions (the model is nearly linear in the
+    # changes and frames: a few iterations), statistics computed by model_tests, not by the solver
+    method = GaussNewton(stats=False)
+
     def fit(free):  # the solve of one candidate model (same residual Function: the built solver is reused)
-        sol = solve(problem.with_free(free))
+        sol = solve(problem.with_free(free), method)
         if not sol.success:
             raise SolveFailed(f"the check's solve did not converge ({sol.status}); nothing written")
         solutions["last"] = sol

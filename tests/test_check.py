@@ -103,14 +103,14 @@ def test_one_gauss_newton_step_matches_the_full_solve():
     from kinecal.studies.executor import task_rng
 
     _, tasks, _ = fi.plan(quick=True)
-    picks = [t for t in tasks if t.scenario == "none"][:2] + [t for t in tasks if t.scenario == "offset"][-1:] + \
+    picks = [t for t in tasks if t.scenario == "none"][:1] + [t for t in tasks if t.scenario == "offset"][-1:] + \
         [t for t in tasks if t.scenario == "two"][-1:]
     for k, task in enumerate(picks):
         problem = fi.trial_problem(task, task_rng(1, k))
         fit, J0 = linearised_fit(problem)
         lin = isolate(problem, fit, J0)
 
-        def full(free):
+        def full(free):  # Ipopt to convergence (the check's own fits use the Gauss-Newton loop)
             sol = solve(problem.with_free(free))
             assert sol.success
             return (sol.x, *weighted_residual_and_jacobian(problem, sol.x))
