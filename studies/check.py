@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 
 import numpy as np
 
@@ -166,6 +167,7 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
                             np.degrees(np.broadcast_to(ref["sigma_rot_rad"], 3)).tolist()},
         "reference_covariance": bool(problem.s_names), "moved": ans.moved,
         "changes": [_record(t) for t in ans.tests], "screen": [_record(t) for t in ans.screen],
+        "detectable": detectable_changes(ans),
         "steps": list(ans.steps),
         "untestable": [{"parameter": n, "confounded_with": list(c)} for n, c in ans.untestable.items()],
         "frame_estimates": {n: float(sol.value(n)) for n in problem.info["frames"]},
@@ -173,6 +175,18 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
         "status": EXIT_MOVED if ans.moved else 0, "kinecal_version": kinecal_version(),
     }
     return ans, doc, sol
+
+
+def detectable_changes(ans) -> dict:
+    """{tested parameter: the smallest change these rows would have named at step 1 (rad, m or unitless)}: t* sd,
+    t* the two-sided Bonferroni t quantile at alpha / F with the step-1 models' residual dof (one more parameter
+    than the frames-only model). A check that names nothing says how small a slip it could have seen."""
+    from scipy import special
+
+    F = max(1, len(ans.screen))
+    nu = max(1, ans.nu - (0 if ans.moved else 1))
+    t_star = float(special.stdtrit(nu, 1 - ans.alpha / (2 * F)))
+    return {t.parameter: t_star * t.std for t in ans.screen}
 
 
 def print_answer(ans, doc, log=print):
@@ -199,6 +213,15 @@ def print_answer(ans, doc, log=print):
     else:
         log(f"nothing moved (no change significant at family-wise alpha {ans.alpha:g}; noise {ans.scale:.3g} x the "
             f"reference's levels, {ans.nu} dof)")
+        offsets = [(_display(replace(t, change=doc["detectable"][t.parameter]))[0], t) for t in ans.screen
+                   if t.kind == "offset"]
+        if offsets:
+            (lo, tlo), (hi, thi) = min(offsets, key=lambda o: o[0]), max(offsets, key=lambda o: o[0])
+            unit = _display(tlo)[3]
+            log(f"smallest offset change these rows would have named: {lo:.3g} {unit} ({tlo.joint}) to {hi:.3g} "
+                f"{unit} ({thi.joint})" + ("; holding the frames at the reference's (--frames reference, when the "
+                                           "measuring set-up has not moved) sees smaller ones"
+                                           if doc["frames"] == "refit" else ""))
 
 
 def add_arguments(parser):

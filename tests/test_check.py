@@ -135,3 +135,19 @@ def test_fault_isolation_quick(tmp_path):
     small = s["detection"]["offset"][0]
     assert small["detected"]["rate"] < big["detected"]["rate"]
     assert (tmp_path / "summary.json").exists() and (tmp_path / "fault_isolation.png").exists()
+
+
+def test_a_check_that_names_nothing_says_how_small_a_slip_it_could_have_seen(real_case, capsys):
+    """TIAGo, 14 position rows, frames refitted: the 0.5 deg slip is not named, and the check says it could not have
+    been (its detectable offset change for that joint is larger); holding the frames makes every one smaller."""
+    c, d = real_case
+    if c is not TIAGO:
+        pytest.skip("the TIAGo rows are the ones too few to refit the frames and see 0.5 deg")
+    capsys.readouterr()
+    code, refit = _check(d, "moved.csv", (), "out_refit")
+    assert code == 0 and refit["moved"] == []
+    assert refit["detectable"][f"{c['joint']}.offset"] > np.radians(0.5)
+    assert "smallest offset change these rows would have named" in capsys.readouterr().out
+    _, held = _check(d, "moved.csv", c["frames"], "out_held")
+    offsets = [n for n in refit["detectable"] if n.endswith(".offset") and n in held["detectable"]]
+    assert offsets and all(held["detectable"][n] < refit["detectable"][n] for n in offsets)
