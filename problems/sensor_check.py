@@ -101,7 +101,7 @@ class ChangeTest:
     std: float
     t: float
     p: float
-    p_holm: float
+    p_holm: float  # selected changes: Holm-adjusted (monotone over the steps); screen: Bonferroni F p
     moved: bool
     interval: tuple
 
@@ -322,9 +322,12 @@ def isolate(problem: SensorCheckProblem, fit, J0) -> CheckAnswer:
 
     def record(n, change, sd, t, p, moved):
         return ChangeTest(parameter=n, joint=joint_of[n], kind=n.rsplit(".", 1)[1], unit=unit[n], change=change,
-                          std=sd, t=t, p=p, p_holm=min(1.0, steps[chosen.index(n)]["p"] * (F - chosen.index(n))),
+                          std=sd, t=t, p=p, p_holm=holm_selected[chosen.index(n)],
                           moved=moved, interval=(change - tq * sd, change + tq * sd))
 
+    # Holm-adjusted p of the k-th selected change: the running maximum of (F - i + 1) p_i over the steps up to k
+    holm_selected = np.minimum(1.0, np.maximum.accumulate(
+        [steps[i]["p"] * (F - i) for i in range(len(chosen))])) if chosen else []
     final_tests = tuple(record(n, *tests[n], True) for n in chosen)
     tq1 = {c: float(special.stdtrit(v[4], 0.5 + problem.level / 2)) for c, v in screen.items()}
     screen_tests = tuple(ChangeTest(parameter=c, joint=joint_of[c], kind=c.rsplit(".", 1)[1], unit=unit[c],
@@ -385,7 +388,8 @@ def sensor_check(chain, data: SensorCheckData, options: SensorCheckOptions | Non
         raise DataError(f"frames: '{opts.frames}' is not one of refit, reference")
     if not 0 < opts.alpha < 1 or not 0 < opts.level < 1:
         raise DataError(f"alpha ({opts.alpha}) and level ({opts.level}) must lie strictly between 0 and 1")
-    joints = chain.joint_names if opts.joints is None else tuple(opts.joints)
+    # a joint named twice is tested once (F counts distinct changes: a repeat would tighten every threshold)
+    joints = chain.joint_names if opts.joints is None else tuple(dict.fromkeys(opts.joints))
     unknown = [j for j in joints if j not in chain.joint_names]
     if unknown or not joints:
         raise DataError(f"joints: {', '.join(unknown) or '(none)'} not a joint of the reference chain "

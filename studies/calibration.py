@@ -702,6 +702,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     summary["prior"]["per_fold"] = None if cv is None else [{"fold": f["fold"], **f["prior"]} for f in cv["folds"]]
     summary.update({
         "kinecal_version": kinecal_version(),
+        "skeleton_sha256": skeleton_digest(chain),
         "provenance": provenance(cfg, command, config),
         "identifiability": identifiability_record(res),
         "n_observations": int(np.count_nonzero(train.mask)),
@@ -782,6 +783,20 @@ def provenance(cfg: CalibrateOptions, command=None, config=None) -> dict:
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "files": {"data": file_record(cfg.data), "robot": file_record(cfg.robot)},
             "options": cfg.to_json()}
+
+
+def skeleton_digest(chain) -> str:
+    """sha256 of the chain's nominal geometry (joint names, kinds and axes, the constant transforms between them,
+    rounded to 1e-12): what a later `kinecal check` compares so that corrections are never read against another
+    robot's nominal model (a UR5 description and a UR10 one share every joint and frame name)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for j in chain.skeleton.joints:
+        h.update(repr((j.name, j.kind, tuple(np.round(np.asarray(j.axis, float), 12).tolist()))).encode())
+    for T in chain.skeleton.constants:
+        h.update((np.round(np.asarray(T, float), 12) + 0.0).tobytes())  # + 0.0: -0.0 and 0.0 hash alike
+    return h.hexdigest()
 
 
 def identifiability_record(res) -> dict:

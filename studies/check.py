@@ -33,7 +33,7 @@ def _schema():
             "tool_frame": Opt(STR), "problem": Opt(STR),
             "noise_estimate": Req({"pos_mm": Req(NUM), "rot_deg_per_axis": Opt([NUM])}),
             "parameters": Req([{"name": Req(STR), "estimate": Req(NUM)}]),
-            "provenance": Opt({"options": Opt({"*": ANY})})}
+            "provenance": Opt({"options": Opt({"*": ANY})}), "skeleton_sha256": Opt(STR)}
 
 
 def load_reference(result_dir) -> dict:
@@ -67,12 +67,10 @@ def load_reference(result_dir) -> dict:
             "estimates": {p["name"]: float(p["estimate"]) for p in res["parameters"]},
             "sigma_pos_m": float(ne["pos_mm"]) * 1e-3,
             "sigma_rot_rad": tuple(float(np.radians(v)) for v in rot) if rot else 1.0,
-            "covariance_names": names, "covariance": cov, "path": path}
+            "covariance_names": names, "covariance": cov, "path": path, "skeleton_sha256": res.get("skeleton_sha256")}
 
 
 def _final_free(problem, ans):
-    import numpy as np
-
     return np.asarray(problem.free, bool) & ~np.isin(problem.x_names, [n for n in problem.tested if n not in
                                                                        {t.parameter for t in ans.tests}])
 
@@ -110,8 +108,12 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
 
     log = log or (lambda *a, **k: None)
     ref = load_reference(reference)
+    robot_given = robot is not None
     robot = resolve(robot, "robot") if robot else ref["robot"]
     data = resolve(data, "data")
+    if not robot_given and robot.lower().endswith((".urdf", ".xacro", ".csv")) and not os.path.exists(robot):
+        raise DataError(f"--reference {reference}: its robot {robot} is not there any more (moved, or an expanded "
+                        f"xacro in a cleared cache): give it with --robot")
     chain = load_robot(robot, base_frame or ref["base_frame"], tool_frame or ref["tool_frame"], ref["model"],
                        markers or ref["markers"], ref["compliance"], warn=log)
     unknown = [n for n in chain.params.names if n not in ref["estimates"]]
@@ -120,6 +122,17 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
                         f"({chain.skeleton.base_frame} -> "
                         f"{chain.skeleton.tool_frame}, {ref['model']}) has {len(unknown)} parameter(s) the reference "
                         f"does not, e.g. {', '.join(unknown[:4])}: not the reference's robot or frames")
+    # the changes are read against the reference's nominal model: another robot with the same joint and frame names
+    # (a UR5 description against a UR10 reference) would put the reference's corrections on other link lengths
+    from .calibration import skeleton_digest
+
+    if ref["skeleton_sha256"] and skeleton_digest(chain) != ref["skeleton_sha256"]:
+        raise DataError(f"--robot {os.path.basename(robot)}: its nominal geometry ({chain.skeleton.base_frame} -> "
+                        f"{chain.skeleton.tool_frame}) is not the one the reference was calibrated from "
+                        f"({os.path.basename(ref['robot'])}): the check reads changes against the reference's model")
+    if ref["covariance"] is None:
+        log("notice: the reference has no covariance.csv: its estimates are taken as exact, so the tests are "
+            "somewhat too eager (false alarms above alpha)")
     measure = measure or ref["measure"]
     df = read_table(data, warn=log)
     rows = naming_file(data, to_arrays, df, chain, measure, markers or ref["markers"], warn=log)
@@ -133,8 +146,6 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
                                               frames=frames))
     from kinecal.problems.sensor_check import isolate, weighted_residual_and_jacobian
 
-    solutions = {}
-
     from kinecal.solvers import GaussNewton
 
     # the candidates' fits: the Gauss-Newton loop on the same compiled functions (the model is nearly linear in the
@@ -145,7 +156,6 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
         sol = solve(problem.with_free(free), method)
         if not sol.success:
             raise SolveFailed(f"the check's solve did not converge ({sol.status}); nothing written")
-        solutions["last"] = sol
         return (sol.x, *weighted_residual_and_jacobian(problem, sol.x))
 
     _, J0 = weighted_residual_and_jacobian(problem, problem.x0)
@@ -165,7 +175,9 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
         "noise_reference": {"pos_mm": ref["sigma_pos_m"] * 1e3,
                             "rot_deg_per_axis": None if rows.kind != "pose" else
                             np.degrees(np.broadcast_to(ref["sigma_rot_rad"], 3)).tolist()},
-        "reference_covariance": bool(problem.s_names), "moved": ans.moved,
+        "reference_covariance": bool(problem.s_names),
+        "reference_covariance_note": None if ref["covariance"] is not None else
+        "no covariance.csv in the reference: its estimates taken as exact", "moved": ans.moved,
         "changes": [_record(t) for t in ans.tests], "screen": [_record(t) for t in ans.screen],
         "detectable": detectable_changes(ans),
         "steps": list(ans.steps),
@@ -177,15 +189,17 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
     return ans, doc, sol
 
 
-def detectable_changes(ans) -> dict:
-    """{tested parameter: the smallest change these rows would have named at step 1 (rad, m or unitless)}: t* sd,
-    t* the two-sided Bonferroni t quantile at alpha / F with the step-1 models' residual dof (one more parameter
-    than the frames-only model). A check that names nothing says how small a slip it could have seen."""
+def detectable_changes(ans, power=0.95) -> dict:
+    """{tested parameter: the change that step 1 names with probability `power` (rad, m or unitless)}:
+    (t* + t_power) sd, t* the two-sided Bonferroni t quantile at alpha / F and t_power the `power` quantile, both
+    with the step-1 models' residual dof (frames + that change alone: the final model's dof + its selected changes
+    - 1). A change of t* sd itself is named only half the time. A check that names nothing says how large a slip
+    it would have caught."""
     from scipy import special
 
     F = max(1, len(ans.screen))
-    nu = max(1, ans.nu - (0 if ans.moved else 1))
-    t_star = float(special.stdtrit(nu, 1 - ans.alpha / (2 * F)))
+    nu = max(1, ans.nu + len(ans.tests) - 1)
+    t_star = float(special.stdtrit(nu, 1 - ans.alpha / (2 * F))) + float(special.stdtrit(nu, power))
     return {t.parameter: t_star * t.std for t in ans.screen}
 
 
@@ -218,10 +232,10 @@ def print_answer(ans, doc, log=print):
         if offsets:
             (lo, tlo), (hi, thi) = min(offsets, key=lambda o: o[0]), max(offsets, key=lambda o: o[0])
             unit = _display(tlo)[3]
-            log(f"smallest offset change these rows would have named: {lo:.3g} {unit} ({tlo.joint}) to {hi:.3g} "
-                f"{unit} ({thi.joint})" + ("; holding the frames at the reference's (--frames reference, when the "
-                                           "measuring set-up has not moved) sees smaller ones"
-                                           if doc["frames"] == "refit" else ""))
+            hint = ("; holding the frames at the reference's (--frames reference, when the measuring set-up has not "
+                    "moved) sees smaller ones" if doc["frames"] == "refit" else "")
+            log(f"offset changes these rows name with 95 % probability: from {lo:.3g} {unit} ({tlo.joint}) to "
+                f"{hi:.3g} {unit} ({thi.joint}){hint}")
 
 
 def add_arguments(parser):

@@ -137,6 +137,30 @@ def test_fault_isolation_quick(tmp_path):
     assert (tmp_path / "summary.json").exists() and (tmp_path / "fault_isolation.png").exists()
 
 
+def test_another_robot_a_repeated_joint_and_a_missing_covariance(real_case, tmp_path, capsys):
+    """A UR5 description against the UR10 reference (same joint names, other nominal lengths) is refused; a joint
+    named twice is tested once; without covariance.csv the check says its reference is taken as exact."""
+    import shutil
+
+    c, d = real_case
+    if c is not UR10:
+        pytest.skip("the input checks do not depend on the robot")
+    capsys.readouterr()
+    assert main(["check", "--reference", str(d / "reference"), "--data", str(d / "new.csv"), "--robot", "ur5",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "nominal geometry" in capsys.readouterr().err
+    _, doc = _check(d, "new.csv", ["--joints", "elbow_joint,elbow_joint", "--test", "offset"], "out_twice")
+    assert [t["parameter"] for t in doc["screen"]] == ["elbow_joint.offset"]
+    ref = tmp_path / "ref_nocov"
+    shutil.copytree(d / "reference", ref)
+    (ref / "covariance.csv").unlink()
+    capsys.readouterr()
+    assert main(["check", "--reference", str(ref), "--data", str(d / "new.csv"), "--out", str(tmp_path / "o2")]) == 0
+    assert "no covariance.csv" in capsys.readouterr().out
+    doc = json.load(open(tmp_path / "o2" / "check.json"))
+    assert doc["reference_covariance"] is False and doc["reference_covariance_note"]
+
+
 def test_a_check_that_names_nothing_says_how_small_a_slip_it_could_have_seen(real_case, capsys):
     """TIAGo, 14 position rows, frames refitted: the 0.5 deg slip is not named, and the check says it could not have
     been (its detectable offset change for that joint is larger); holding the frames makes every one smaller."""
@@ -147,7 +171,7 @@ def test_a_check_that_names_nothing_says_how_small_a_slip_it_could_have_seen(rea
     code, refit = _check(d, "moved.csv", (), "out_refit")
     assert code == 0 and refit["moved"] == []
     assert refit["detectable"][f"{c['joint']}.offset"] > np.radians(0.5)
-    assert "smallest offset change these rows would have named" in capsys.readouterr().out
+    assert "these rows name with 95 % probability" in capsys.readouterr().out
     _, held = _check(d, "moved.csv", c["frames"], "out_held")
     offsets = [n for n in refit["detectable"] if n.endswith(".offset") and n in held["detectable"]]
     assert offsets and all(held["detectable"][n] < refit["detectable"][n] for n in offsets)
