@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -46,6 +48,23 @@ def cache_dir() -> str:
     return os.path.join(d, "jit")
 
 
+def _build_key(fun: ca.Function, cc: str) -> str:
+    """The cache key: the Function's serialised form and what the library's binary depends on besides it (the
+    platform, the machine architecture, CasADi's version: its generated C and calling convention, the compiler), so
+    that a cache folder shared by different machines (a network drive of cluster workers) never hands one a library
+    built for another."""
+    env = f"{sys.platform}|{platform.machine()}|casadi {ca.__version__}|{cc}|-O1"
+    return hashlib.sha256((env + "\n" + fun.serialize()).encode()).hexdigest()[:24]
+
+
+def _load(fun: ca.Function, so: str):
+    """ca.external of the library, or None when it cannot be loaded (a truncated file, another machine's build)."""
+    try:
+        return ca.external(fun.name(), so)
+    except RuntimeError:
+        return None
+
+
 def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
     """`fun` compiled to a shared library (gcc -O1), cached in memory and on disk by the hash of its serialised
     form. The library is built in a temporary folder inside the cache folder and renamed into place (one filesystem:
@@ -54,14 +73,18 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
     Returns (function, info)."""
     if not enable:
         return fun, {"compiled": False, "compile_s": 0.0}
-    key = hashlib.sha256(fun.serialize().encode()).hexdigest()[:24]
+    cc = os.environ.get("CC", "gcc")
+    key = _build_key(fun, cc)
     hit = _COMPILED.get(key)
     if hit is not None:
         return hit, {"compiled": True, "compile_s": 0.0, "cache": "memory"}
     so = os.path.join(cache_dir(), f"kc_{key}.so")
     t0 = time.perf_counter()
     info = {"compiled": True, "cache": "disk"}
-    if not os.path.exists(so):
+    ext = _load(fun, so) if os.path.exists(so) else None
+    if ext is None and os.path.exists(so):  # unloadable: built again below, replacing it
+        info["replaced_unloadable"] = True
+    if ext is None:
         info["cache"] = "miss"
         # built next to the cache (one filesystem: the final rename is atomic and cannot fail across devices)
         with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
@@ -70,7 +93,6 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
             cg.add(fun)
             cg.generate(tmp + os.sep)
             tmp_so = os.path.join(tmp, name + ".so")
-            cc = os.environ.get("CC", "gcc")
             try:
                 subprocess.run([cc, "-O1", "-fPIC", "-shared", os.path.join(tmp, name + ".c"), "-o", tmp_so, "-lm"],
                                check=True, capture_output=True, timeout=600)
@@ -83,7 +105,14 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
                                   f"numbers)", CompileWarning, stacklevel=2)
                 return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "failed",
                              "error": why}
-    ext = ca.external(fun.name(), so)
+        ext = _load(fun, so)
+        if ext is None:  # built but not loadable (a broken toolchain): say so once and evaluate uncompiled
+            why = f"{cc}: the library it built cannot be loaded"
+            if why not in _WARNED:
+                _WARNED.add(why)
+                warnings.warn(f"compiling {fun.name()} failed ({why}); evaluating it uncompiled (slower, same "
+                              f"numbers)", CompileWarning, stacklevel=2)
+            return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "failed", "error": why}
     _COMPILED.put(key, ext)
     info["compile_s"] = time.perf_counter() - t0
     return ext, info

@@ -61,6 +61,32 @@ def test_second_run_hits_the_cache_when_the_temporary_folder_is_on_another_files
     np.testing.assert_allclose(np.asarray(g2(x)).ravel(), np.asarray(f(x)).ravel(), rtol=1e-14, atol=1e-14)
 
 
+def test_an_unloadable_library_in_the_cache_is_built_again(cache):
+    """A truncated library, or one built on another machine, at the key's path (a cache folder shared by cluster
+    workers): rebuilt and loaded, never a traceback and never a silent fallback."""
+    f = _fun("broken")
+    lib = os.path.join(ev.cache_dir(), f"kc_{ev._build_key(f, os.environ.get('CC', 'gcc'))}.so")
+    with open(lib, "wb") as fh:  # before any load: a library already loaded in this process is reused by path
+        fh.write(b"\x7fELF not a library")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ev.CompileWarning)
+        g, info = ev.compiled(f)
+    assert info["compiled"] and info["cache"] == "miss" and info["replaced_unloadable"]
+    x = np.array([0.1, 0.2, -0.7])
+    np.testing.assert_allclose(np.asarray(g(x)).ravel(), np.asarray(f(x)).ravel(), rtol=1e-14, atol=1e-14)
+
+
+def test_the_cache_key_names_the_platform_the_casadi_version_and_the_compiler(monkeypatch):
+    f = _fun("key")
+    k = ev._build_key(f, "gcc")
+    assert ev._build_key(f, "clang") != k
+    monkeypatch.setattr(ca, "__version__", ca.__version__ + ".other")
+    assert ev._build_key(f, "gcc") != k
+    monkeypatch.undo()
+    monkeypatch.setattr(ev.platform, "machine", lambda: "another-arch")
+    assert ev._build_key(f, "gcc") != k
+
+
 def test_a_missing_compiler_is_one_warning_line_and_the_same_numbers(cache, monkeypatch):
     monkeypatch.setenv("CC", "kinecal-no-such-compiler")
     f = _fun("nocc")
