@@ -164,7 +164,10 @@ def test_compiled_kinematics_over_many_rows_equal_the_virtual_machines_and_pickl
     chain = load_robot("ur5")
     Q = np.random.default_rng(2).uniform(-3, 3, size=(chain.COMPILE_ROWS, 6))
     p = chain.params.nominal + np.random.default_rng(3).normal(size=len(chain.params)) * 1e-3
-    fast = chain.fk_many(Q, p)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ev.CompileWarning)  # a silent fallback to the virtual machine fails here
+        fast = chain.fk_many(Q, p)
+    assert chain._maps.get(("fk", "compiled")).is_a("External")  # the compiled library, not the virtual machine
     vm = np.array([chain.fk(q, p) for q in Q[:50]])  # one row at a time: the virtual machine
     np.testing.assert_array_equal(fast[:50], vm)
     copy = pickle.loads(pickle.dumps(chain))
