@@ -67,7 +67,8 @@ def load_reference(result_dir) -> dict:
             "estimates": {p["name"]: float(p["estimate"]) for p in res["parameters"]},
             "sigma_pos_m": float(ne["pos_mm"]) * 1e-3,
             "sigma_rot_rad": tuple(float(np.radians(v)) for v in rot) if rot else 1.0,
-            "covariance_names": names, "covariance": cov, "path": path, "skeleton_sha256": res.get("skeleton_sha256")}
+            "covariance_names": names, "covariance": cov, "path": path, "skeleton_sha256": res.get("skeleton_sha256"),
+            "xacro": ((res.get("provenance") or {}).get("files") or {}).get("xacro")}
 
 
 def _final_free(problem, ans):
@@ -93,7 +94,8 @@ def _display(t):
 
 
 def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure=None, markers=None, joints=None,
-          test=("offset", "scale"), alpha=0.01, level=0.95, frames="refit", log=None):
+          test=("offset", "scale"), alpha=0.01, level=0.95, frames="refit", log=None, xacro_args=(),
+          package_dirs=()):
     """Run the check; returns (CheckAnswer, check.json document, Solution). Options left None are the
     reference's. Raises SolveFailed (studies.calibration) when the solve does not converge."""
     from kinecal.models import load_robot
@@ -110,12 +112,21 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
     ref = load_reference(reference)
     robot_given = robot is not None
     robot = resolve(robot, "robot") if robot else ref["robot"]
+    xacro = ref.get("xacro") or {}
+    if not robot_given and xacro.get("path") and not os.path.exists(robot):
+        # the reference was calibrated from a xacro whose expanded URDF (in the cache) is gone: expand it again
+        robot = xacro["path"]
+        xacro_args = tuple(xacro_args) or tuple(xacro.get("xacro_args") or ())
+        package_dirs = tuple(package_dirs) or tuple(xacro.get("package_dirs") or ())
     data = resolve(data, "data")
     if not robot_given and robot.lower().endswith((".urdf", ".xacro", ".csv")) and not os.path.exists(robot):
         raise DataError(f"--reference {reference}: its robot {robot} is not there any more (moved, or an expanded "
                         f"xacro in a cleared cache): give it with --robot")
+    if (xacro_args or package_dirs) and not str(robot).endswith(".xacro"):
+        raise DataError(f"--xacro-arg and --package-dir apply to a .xacro robot, not {robot}")
     chain = load_robot(robot, base_frame or ref["base_frame"], tool_frame or ref["tool_frame"], ref["model"],
-                       markers or ref["markers"], ref["compliance"], warn=log)
+                       markers or ref["markers"], ref["compliance"], warn=log, xacro_args=tuple(xacro_args),
+                       package_dirs=tuple(package_dirs))
     unknown = [n for n in chain.params.names if n not in ref["estimates"]]
     if unknown:
         raise DataError(f"--reference {reference}: the chain of {os.path.basename(robot)} "
@@ -243,7 +254,12 @@ def add_arguments(parser):
                         help="the --out folder of a `kinecal calibrate` of this robot (result.json, covariance.csv)")
     parser.add_argument("--data", required=True, metavar="NEW.csv",
                         help="the new measurement table (CSV or Parquet; kinecal-data:NAME), as for calibrate")
-    parser.add_argument("--robot", help="robot (as for calibrate) [the reference's]")
+    parser.add_argument("--robot", help="robot (as for calibrate; a .xacro too) [the reference's]")
+    parser.add_argument("--xacro-arg", action="append", default=[], metavar="NAME:=VALUE",
+                        help="argument of a .xacro --robot (repeatable) [the reference's, for its own xacro]")
+    parser.add_argument("--package-dir", action="append", default=[], metavar="PKG=DIR",
+                        help="folder of a ROS package for $(find PKG) in a .xacro --robot (repeatable) "
+                             "[the reference's]")
     parser.add_argument("--base-frame", help="[the reference's]")
     parser.add_argument("--tool-frame", help="[the reference's]")
     parser.add_argument("--measure", help="pose | position | x,y,z,rz ... [the reference's]")
@@ -275,7 +291,8 @@ def run(args) -> int:
         ans, doc, _ = check(args.reference, args.data, robot=args.robot, base_frame=args.base_frame,
                             tool_frame=args.tool_frame, measure=args.measure, markers=markers, joints=joints,
                             test=_name_tuple(args.test), alpha=args.alpha, level=args.level,
-                            frames=args.frames, log=print)
+                            frames=args.frames, log=print, xacro_args=tuple(args.xacro_arg),
+                            package_dirs=tuple(args.package_dir))
     except SolveFailed as e:
         error(e)
         return 3

@@ -6,6 +6,7 @@ the offset, so the elbow offset estimated from the edited rows minus the one fro
 model, frames + elbow offset) is exactly -0.5 deg; Holm's procedure against its definition worked by hand; the
 one-step Gauss-Newton fit of the study against the full solve; the false-alarm rate against its binomial bound."""
 import json
+import os
 
 import numpy as np
 import pandas as pd
@@ -175,3 +176,24 @@ def test_a_check_that_names_nothing_says_how_small_a_slip_it_could_have_seen(rea
     _, held = _check(d, "moved.csv", c["frames"], "out_held")
     offsets = [n for n in refit["detectable"] if n.endswith(".offset") and n in held["detectable"]]
     assert offsets and all(held["detectable"][n] < refit["detectable"][n] for n in offsets)
+
+
+def test_a_xacro_reference_whose_expanded_urdf_is_gone_is_expanded_again(tmp_path, monkeypatch):
+    """A reference calibrated from a xacro (its result.json names the URDF expanded into the cache): with that file
+    gone (a cleared cache), the check expands the xacro again with the recorded arguments and package folders."""
+    pytest.importorskip("xacro")
+    from test_ros_export import _ur10_xacro
+
+    monkeypatch.setenv("KINECAL_CACHE", str(tmp_path / "cache"))
+    top, pkg = _ur10_xacro(tmp_path)
+    df = pd.read_csv(UR10["data"])
+    df.iloc[:15].to_csv(tmp_path / "ref.csv", index=False)
+    df.iloc[15:].to_csv(tmp_path / "new.csv", index=False)
+    assert main(["calibrate", "--robot", top, "--xacro-arg", "body:=ur10_body.xacro", "--package-dir",
+                 f"ur10_cell={pkg}", "--data", str(tmp_path / "ref.csv"), "--base-frame", "universe",
+                 "--tool-frame", "wrist_3_link", "--measure", "pose", "--out", str(tmp_path / "reference")]) == 0
+    expanded = json.load(open(tmp_path / "reference" / "result.json"))["robot"]
+    os.remove(expanded)
+    assert main(["check", "--reference", str(tmp_path / "reference"), "--data", str(tmp_path / "new.csv"),
+                 "--out", str(tmp_path / "out")]) == 0
+    assert os.path.isfile(expanded)  # the same content: the same cache path
