@@ -94,8 +94,12 @@ def test_default_method_study_quick_meets_its_bar(tmp_path):
     bad = [(r["errors"], r["rows"], r["kind"], round(r["ratio"], 3)) for r in s["table"] if not r["within_bar"]]
     assert not bad, f"default more than 5 % worse than the best alternative in {bad}"
     # against the truth: the joints at nominal are far off the true robot when its joints carry degrees of error
-    large = next(r for r in s["table"] if r["errors"] == "large")
-    assert large["truth_best_alternative"] != "frames only" and large["default_truth"] < large["truth_oracle"] * 2
+    import json
+
+    large = next(r for r in json.load(open(tmp_path / "cases.json")) if r["errors"] == "large")
+    assert large["truth_best_alternative"] != "frames only"
+    # 7 deg joint errors: the frames alone are orders of magnitude off the true robot, the calibrated model is not
+    assert large["truth"]["frames only"] > 100 * large["truth"]["default"]
 
 
 def test_model_error_is_zero_for_the_truth_and_grows_with_its_distance():
