@@ -14,7 +14,10 @@ nominal. For each N from the smallest that identifies them up to 100 and each me
 Checks: Monte Carlo / predicted within 0.9-1.15; NLP predicted RMS >= 30% below random at equal N; the 20-pose NLP
 design beats random 60-pose sets. Writes summary.json, pose_design.csv, heldout_rms.{png,pdf}, observability.{png,pdf}.
 
-    python -m kinecal.studies.pose_design [OUT_DIR]        kinecal study pose_design [--quick]
+Each (robot, N, method) cell (its design and its Monte Carlo draws, from its own seeded stream) is a task of
+studies/executor.py: the same numbers on every executor, a progress line on a terminal.
+
+    python -m kinecal.studies.pose_design [OUT_DIR] [EXECUTOR]   kinecal study pose_design [--quick] [--executor SPEC]
     kinecal design --robot ur5 --model dh --poses 20 --method nlp --out DIR      (add_arguments / run)
 """
 from __future__ import annotations
@@ -23,6 +26,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -107,51 +111,89 @@ def design(ctx, method, N, rng, candidates=None, starts=4):
     return problem.answer(sol), time.perf_counter() - t0
 
 
-def run_robot(robot, model, label, ns, designed_ns, draws, n_test, starts, seed, log=print):
+@dataclass(frozen=True)
+class Setting:
+    """What a worker needs to rebuild a robot's design context (the worker cache key)."""
+    robot: str
+    model: str
+    n_test: int
+    seed: int
+    compile: bool
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (robot, N, method) cell of the study (the executor's payload): its design and Monte Carlo draws."""
+    setting: Setting
+    label: str
+    N: int
+    method: str
+    draws: int
+    starts: int
+
+
+def build_setting(st: Setting):
+    """(PoseDesign context, test poses, MonteCarlo) of a setting, built once per process."""
     from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+
+    ctx = PoseDesign(chain_for(st.robot, st.model), PoseDesignOptions(seed=st.seed))
+    Q_test = ctx.random(st.n_test, np.random.default_rng(st.seed + 1000))
+    return ctx, Q_test, MonteCarlo(ctx, Q_test, compile=st.compile)
+
+
+def run_cell(cell: Cell, _rng=None) -> dict:
+    """One cell's row. Its numbers come from np.random.default_rng(seed + 7919 N + method index), the study's
+    stream per cell since its first version, not from the executor's generator: they depend on the payload only,
+    so every executor returns them (failed_calibrations: this cell's failed Monte Carlo calibrations)."""
+    from .executor import worker_cached
     from kinecal.solvers.observability import design_criteria, design_predicted_rms
 
-    chain = chain_for(robot, model)
-    ctx = PoseDesign(chain, PoseDesignOptions(seed=seed))
-    Q_test = ctx.random(n_test, np.random.default_rng(seed + 1000))
-    mc = MonteCarlo(ctx, Q_test, compile=draws >= 100)
-    rows, designs = [], {}
+    st, N, method, draws = cell.setting, cell.N, cell.method, cell.draws
+    ctx, Q_test, mc = worker_cached(st, build_setting)
+    failed0 = mc.failed
+    rng = np.random.default_rng(st.seed + 7919 * N + METHODS.index(method))
+    mse, pred2, crit, design_s = [], [], [], 0.0
+    Q = None
+    if method != "random":
+        Q, design_s = design(ctx, method, N, rng, starts=cell.starts)
+    t0 = time.perf_counter()
+    for d in range(draws):
+        Qd = ctx.random(N, rng) if method == "random" else Q
+        if method == "random" or d == 0:
+            pr = design_predicted_rms(ctx, Qd, Q_test, NOISE_M)
+            c = design_criteria(ctx, Qd)
+        pred2.append(pr ** 2)
+        crit.append(c.as_dict())
+        mse.append(mc.draw(Qd, rng))
+    mc_s = time.perf_counter() - t0
+    if method == "random":
+        design_s = 0.0  # a random set costs nothing to design
+    pred = float(np.sqrt(np.mean(pred2)))
+    mcr = float(np.sqrt(np.mean(mse)))
+    med = {k: float(np.median([c[k] for c in crit])) for k in crit[0] if k not in ("n_poses", "n_params")}
+    return {"robot": st.robot, "label": cell.label, "model": st.model, "method": method, "N": N, "m": ctx.m,
+            "predicted_rms_mm": pred * 1e3, "monte_carlo_rms_mm": mcr * 1e3, "ratio_mc_pred": mcr / pred,
+            "design_s": design_s, "monte_carlo_s": mc_s, "draws": draws, **med,
+            "failed_calibrations": mc.failed - failed0}
+
+
+def robot_cells(robot, model, label, ns, designed_ns, draws, n_test, starts, seed):
+    """(cells of one robot in the study's order, its Setting, its context)."""
+    from .executor import worker_cached
+
+    st = Setting(robot, model, n_test, seed, draws >= 100)  # compiled residuals pay off over hundreds of draws
+    ctx = worker_cached(st, build_setting)[0]  # the serial executor reuses it
     ns = sorted({ctx.min_poses if n == "min" else int(n) for n in ns})
     designed_ns = sorted({ctx.min_poses if n == "min" else int(n) for n in designed_ns})
-    for N in ns:
-        for method in METHODS:
-            if method != "random" and N not in designed_ns:
-                continue
-            rng = np.random.default_rng(seed + 7919 * N + METHODS.index(method))
-            mse, pred2, crit, design_s = [], [], [], 0.0
-            Q = None
-            if method != "random":
-                Q, design_s = design(ctx, method, N, rng, starts=starts)
-                designs[(method, N)] = Q
-            t0 = time.perf_counter()
-            for d in range(draws):
-                Qd = ctx.random(N, rng) if method == "random" else Q
-                if method == "random" or d == 0:
-                    pr = design_predicted_rms(ctx, Qd, Q_test, NOISE_M)
-                    c = design_criteria(ctx, Qd)
-                pred2.append(pr ** 2)
-                crit.append(c.as_dict())
-                mse.append(mc.draw(Qd, rng))
-            mc_s = time.perf_counter() - t0
-            if method == "random":
-                design_s = 0.0  # a random set costs nothing to design
-            pred = float(np.sqrt(np.mean(pred2)))
-            mcr = float(np.sqrt(np.mean(mse)))
-            med = {k: float(np.median([c[k] for c in crit])) for k in crit[0] if k not in ("n_poses", "n_params")}
-            row = {"robot": robot, "label": label, "model": model, "method": method, "N": N, "m": ctx.m,
-                   "predicted_rms_mm": pred * 1e3, "monte_carlo_rms_mm": mcr * 1e3, "ratio_mc_pred": mcr / pred,
-                   "design_s": design_s, "monte_carlo_s": mc_s, "draws": draws, **med}
-            rows.append(row)
-            log(f"{label:12s} N={N:3d} {method:8s} pred {pred * 1e3:.4f} mm  MC {mcr * 1e3:.4f} mm  "
-                f"ratio {mcr / pred:.3f}  logdet {med['log_det']:.1f}  cond {med['condition_number']:.1f}  "
-                f"design {design_s:.2f} s")
-    return rows, {"identifiable": list(ctx.names), "m": ctx.m, "min_poses": ctx.min_poses,
-                  "failed_calibrations": mc.failed}
+    cells = [Cell(st, label, N, method, draws, starts) for N in ns for method in METHODS
+             if method == "random" or N in designed_ns]
+    return cells, st, ctx
+
+
+def _log_row(row, log=print):
+    log(f"{row['label']:12s} N={row['N']:3d} {row['method']:8s} pred {row['predicted_rms_mm']:.4f} mm  MC "
+        f"{row['monte_carlo_rms_mm']:.4f} mm  ratio {row['ratio_mc_pred']:.3f}  logdet {row['log_det']:.1f}  "
+        f"cond {row['condition_number']:.1f}  design {row['design_s']:.2f} s")
 
 
 def _figures(df, out_dir):
@@ -226,7 +268,9 @@ def _checks(df):
     return out
 
 
-def main(out_dir, quick=False, seed=0):
+def main(out_dir, quick=False, seed=0, executor="serial"):
+    """The study; its (robot, N, method) cells run on `executor` (spec string, Executor or dask Client: the same
+    numbers on every one)."""
     import pandas as pd
 
     os.makedirs(out_dir, exist_ok=True)
@@ -236,10 +280,23 @@ def main(out_dir, quick=False, seed=0):
     else:
         ns, designed, draws, n_test, starts = ["min", 12, 20, 30, 60, 100], ["min", 12, 20, 30, 60, 100], 200, 200, 4
     rows, info = [], {}
-    for robot, model, label in ROBOTS:
-        r, i = run_robot(robot, model, label, ns, designed, draws, n_test, starts, seed)
-        rows += r
-        info[robot] = i
+    cells, robots = [], []
+    for robot, model, label in ROBOTS:  # every robot's cells in one map: the long NLP designs balance out
+        c, st, ctx = robot_cells(robot, model, label, ns, designed, draws, n_test, starts, seed)
+        cells += c
+        robots.append((robot, ctx))
+    from .progress import map_tasks
+
+    cell_rows = map_tasks(executor, run_cell, cells, "pose_design: cells", chunk_size=1).to_dict(orient="records")
+    for robot, ctx in robots:
+        failed = 0
+        for r in cell_rows:
+            if r["robot"] == robot:
+                failed += int(r.pop("failed_calibrations"))
+                rows.append(r)
+                _log_row(r)
+        info[robot] = {"identifiable": list(ctx.names), "m": ctx.m, "min_poses": ctx.min_poses,
+                       "failed_calibrations": failed}
     df = pd.DataFrame(rows)
     df.to_csv(os.path.join(out_dir, "pose_design.csv"), index=False)
     figures = _figures(df, out_dir)
@@ -357,4 +414,5 @@ def run(args) -> int:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "kinecal-out/pose_design")
+    main(sys.argv[1] if len(sys.argv) > 1 else "kinecal-out/pose_design",
+         executor=sys.argv[2] if len(sys.argv) > 2 else "serial")

@@ -7,8 +7,10 @@ the same built solver; held-out RMS = position error of the calibrated model aga
 over 200 test poses, i.e. the accuracy a user gets. The claim checked: robust losses stay within 20 % of the
 outlier-free error up to 10 % outliers, L2 does not.
 Real: the TIAGo file with the default pipeline of ``kinecal calibrate`` and each loss: the down-weighted rows.
+The simulated seeds are tasks of studies/executor.py (one per seed, each drawing from its own
+np.random.default_rng(seed)): the same numbers on every executor, a progress line on a terminal.
 
-    python -m kinecal.studies.robustness [OUT_DIR]        kinecal study robustness [--quick]
+    python -m kinecal.studies.robustness [OUT_DIR] [EXECUTOR]   kinecal study robustness [--quick] [--executor SPEC]
 """
 from __future__ import annotations
 
@@ -16,8 +18,11 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
+
+from .executor import worker_cached
 
 LOSSES = ("l2", "huber", "cauchy", "trim:0.2")
 FRACTIONS = (0.0, 0.05, 0.10, 0.20)
@@ -76,42 +81,79 @@ def real_tiago(log=print):
     return out
 
 
-def main(out_dir, quick=False):
-    import pandas as pd
-
+def study_chain():
+    """The study's chain: UR5, full placement model, one measured point TOOL_POINT off the flange."""
     from kinecal.models import Chain, load_robot
+
+    c0 = load_robot("ur5")
+    return Chain(c0.skeleton, "placement", (1,), None, TOOL_POINT, "ur5")
+
+
+CHAIN_KEY = ("robustness", "ur5", "placement", tuple(TOOL_POINT))  # the worker cache key of study_chain()
+
+
+def _chain(_key):
+    return study_chain()
+
+
+@dataclass(frozen=True)
+class SeedTask:
+    """One simulated seed: its poses, true robot, and every outlier fraction x loss (the executor's payload)."""
+    seed: int
+    fractions: tuple
+    free: tuple  # the parameters estimated (identifiable from seed 0's poses)
+
+
+def seed_poses(chain, rng):
+    """(training poses, test poses, true parameters), drawn in this order from the seed's stream."""
+    from kinecal.problems import simulate
+
+    Q = simulate.random_configurations(chain, 60, rng)
+    Qtest = simulate.random_configurations(chain, 200, rng)
+    truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
+    return Q, Qtest, truth
+
+
+def estimated_parameters(chain, seed=0) -> tuple:
+    """The parameters estimated in every seed: those identifiable from the first seed's training poses."""
     from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
     from kinecal.solvers import check_identifiability
 
+    Q0, _, _ = seed_poses(chain, np.random.default_rng(seed))
+    nominal = simulate.measure(chain, Q0, chain.params.nominal, "position", 0, 0)
+    spec = open_chain_ls(chain, nominal, OpenChainOptions(sigma_pos_m=NOISE_M))
+    free_mask, _, _ = check_identifiability(spec)
+    return tuple(n for n, f in zip(spec.x_names, free_mask) if f)
+
+
+def run_seed(task: SeedTask, _rng=None) -> list[dict]:
+    """The rows of one seed. Its numbers come from np.random.default_rng(seed) (the study's stream since its first
+    version), not from the executor's generator: they depend on the payload only, so every executor returns them."""
+    chain = worker_cached(CHAIN_KEY, _chain)
+    rng = np.random.default_rng(task.seed)
+    Q, Qtest, truth = seed_poses(chain, rng)
+    out = []
+    for frac in task.fractions:
+        for loss, r in simulate_case(chain, list(task.free), truth, Q, Qtest, frac, rng).items():
+            out.append({"seed": task.seed, "outlier_fraction": frac, "loss": loss, **r})
+    return out
+
+
+def main(out_dir, quick=False, executor="serial"):
+    """The study; the simulated seeds run on `executor` (spec string, Executor or dask Client: same numbers)."""
+    import pandas as pd
+
+    from .progress import map_tasks
     from .style import plt, save
 
     t0 = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
-    c0 = load_robot("ur5")
-    chain = Chain(c0.skeleton, "placement", (1,), None, TOOL_POINT, "ur5")
+    chain = worker_cached(CHAIN_KEY, _chain)
     seeds = range(2) if quick else range(10)
     fracs = (0.0, 0.10) if quick else FRACTIONS
-    rows_out = []
-    free = None
-    from .progress import Progress
-
-    bar = Progress(len(seeds), "robustness: seeds")
-    for seed in seeds:
-        rng = np.random.default_rng(seed)
-        Q = simulate.random_configurations(chain, 60, rng)
-        Qtest = simulate.random_configurations(chain, 200, rng)
-        truth = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
-        if free is None:
-            nominal = simulate.measure(chain, Q, chain.params.nominal, "position", 0, 0)
-            spec = open_chain_ls(chain, nominal, OpenChainOptions(sigma_pos_m=NOISE_M))
-            free_mask, ident, _ = check_identifiability(spec)
-            free = [n for n, f in zip(spec.x_names, free_mask) if f]
-        for frac in fracs:
-            for loss, r in simulate_case(chain, free, truth, Q, Qtest, frac, rng).items():
-                rows_out.append({"seed": seed, "outlier_fraction": frac, "loss": loss, **r})
-        bar.step()
-    bar.close()
-    df = pd.DataFrame(rows_out)
+    free = estimated_parameters(chain, seeds[0])
+    df = map_tasks(executor, run_seed, [SeedTask(s, tuple(fracs), free) for s in seeds], "robustness: seeds",
+                   chunk_size=1)
     df.to_csv(os.path.join(out_dir, "robustness.csv"), index=False)
     table = df.groupby(["outlier_fraction", "loss"])[["holdout_rms_mm", "param_error", "flagged_true",
                                                       "flagged_false"]].mean().reset_index()
@@ -147,4 +189,5 @@ def main(out_dir, quick=False):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else os.path.join("kinecal-out", "robustness"))
+    main(sys.argv[1] if len(sys.argv) > 1 else os.path.join("kinecal-out", "robustness"),
+         executor=sys.argv[2] if len(sys.argv) > 2 else "serial")

@@ -18,7 +18,11 @@
    positions and the fixture unknowns in one NLP, against two steps (calibrate the arm, then the fixture from the
    calibrated wT_s). Tool (fixture) pose error at held-out configurations.
 
-Run: ``python -m kinecal.studies.single_point [out_dir]``; writes summary.json, single_point_tables.csv,
+The Monte Carlo runs (tables, design sweep) and the combined study's seeds are tasks of studies/executor.py: each
+run's touches are drawn here, in the original order, from the table's seeded stream, and the solves run on the
+executor, so every executor gives the same numbers; a progress line on a terminal.
+
+Run: ``python -m kinecal.studies.single_point [out_dir] [executor]`` or ``kinecal study single_point --executor SPEC``; writes summary.json, single_point_tables.csv,
 single_point_design.csv, single_point_combined.csv and the figure single_point_design.png/pdf.
 """
 from __future__ import annotations
@@ -27,6 +31,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,6 +39,8 @@ from kinecal.problems import single_point as sp
 from kinecal.problems.metrics import pose_distance, rms_metrics
 from kinecal.solvers import solve
 from kinecal.solvers.root_solve import FourTouchRoot
+
+from .progress import map_tasks
 
 D2R = np.pi / 180
 # 002 eq 82-86
@@ -114,15 +121,28 @@ def fixture_problem(data):
     return sp.single_point_fixture(None, data, sp.FixtureOptions(sigma=NOISE["translation_sd_in"], length_unit="in"))
 
 
-def monte_carlo(spacing, n_runs, seed=0, ls_sizes=LS_SIZES, spread_deg=EXTRA_SPREAD_DEG, first_four="report"):
-    """Per-run errors (pandas DataFrame). first_four='report' uses eq 85's orientations for the first four touches;
-    'random' draws them too (fixture-design sweep)."""
-    import pandas as pd
+@dataclass(frozen=True, eq=False)
+class FixtureRun:
+    """One Monte Carlo run of the fixture problem (the executor's payload): the noisy touches drawn in the parent
+    from the group's stream, so the run itself is deterministic and every executor returns the same row."""
+    group: int  # which monte_carlo call of a batch
+    run: int
+    spacing: float
+    ls_sizes: tuple
+    T4: np.ndarray  # the four noise-free touches (the input error's reference)
+    N4: np.ndarray  # the same touches with the report's noise
+    Nx: np.ndarray  # touches 5.. (noisy), touching S[kx]
+    kx: np.ndarray
 
+
+def draw_runs(spacing, n_runs, seed=0, ls_sizes=LS_SIZES, spread_deg=EXTRA_SPREAD_DEG, first_four="report",
+              group=0):
+    """The runs' touches from np.random.default_rng(seed), drawn run after run in the study's original order
+    (first four touches' orientations when random, their noise, the extra touches' orientations, their noise)."""
     rng = np.random.default_rng(seed)
     S, sT = fixture_points(spacing), true_sT_o()
     nmax = max(ls_sizes) if ls_sizes else 4
-    rows = []
+    runs = []
     for run in range(n_runs):
         screws4 = TOUCH_SCREWS if first_four == "report" else random_screws(4, spread_deg, rng)
         T4 = np.stack([touch_pose(X_TRUE, sT, S[i], ax, an) for i, (ax, an) in enumerate(screws4)])
@@ -132,29 +152,56 @@ def monte_carlo(spacing, n_runs, seed=0, ls_sizes=LS_SIZES, spread_deg=EXTRA_SPR
         Tx = np.stack([touch_pose(X_TRUE, sT, S[k], ax, an) for k, (ax, an) in zip(kx, extra)]) \
             if nmax > 4 else np.zeros((0, 4, 4))
         Nx = noisy_touches(extra, Tx, rng) if nmax > 4 else Tx
-        row = {"run": run, "spacing_in": spacing}
-        inp = [sp.matrix_error(a, b) for a, b in zip(N4, T4)]
-        row.update({f"input_error_touch{i}": e for i, e in enumerate(inp)})
-        p4 = fixture_problem(sp.FixtureData(N4, np.arange(4), S))
-        root = solve(p4, FourTouchRoot())
-        rr = p4.answer(root)
-        row["root_error"] = sp.matrix_error(rr.sT_o, sT) if np.all(np.isfinite(rr.sT_o)) else np.nan
-        row["root_converged"] = root.extra["converged"]
-        row["root_nfev"] = root.extra["nfev"]
-        row["root_rot_deg"], row["root_pos_in"] = split_error(rr.sT_o, sT) if np.isfinite(row["root_error"]) \
-            else (np.nan, np.nan)
-        row["root_X_error_in"] = float(np.linalg.norm(rr.X - X_TRUE))
-        allT = np.concatenate([N4, Nx])
-        allk = np.concatenate([np.arange(4), kx])
-        for n in ls_sizes:
-            problem = p4 if n == 4 else fixture_problem(sp.FixtureData(allT[:n], allk[:n], S))
-            est = problem.answer(solve(problem))
-            row[f"ls{n}_error"] = sp.matrix_error(est.sT_o, sT)
-            row[f"ls{n}_rot_deg"], row[f"ls{n}_pos_in"] = split_error(est.sT_o, sT)
-            row[f"ls{n}_X_error_in"] = float(np.linalg.norm(est.X - X_TRUE))
-            row[f"ls{n}_success"] = bool(est.solution.success)
-        rows.append(row)
-    return pd.DataFrame(rows)
+        runs.append(FixtureRun(group, run, float(spacing), tuple(ls_sizes), T4, N4, Nx, kx))
+    return runs
+
+
+def run_fixture(task: FixtureRun, _rng=None) -> dict:
+    """Errors of one run: the report's four-touch root solve and least squares on the first n touches."""
+    S, sT = fixture_points(task.spacing), true_sT_o()
+    N4, T4, Nx, kx = task.N4, task.T4, task.Nx, task.kx
+    row = {"group": task.group, "run": task.run, "spacing_in": task.spacing}
+    inp = [sp.matrix_error(a, b) for a, b in zip(N4, T4)]
+    row.update({f"input_error_touch{i}": e for i, e in enumerate(inp)})
+    p4 = fixture_problem(sp.FixtureData(N4, np.arange(4), S))
+    root = solve(p4, FourTouchRoot())
+    rr = p4.answer(root)
+    row["root_error"] = sp.matrix_error(rr.sT_o, sT) if np.all(np.isfinite(rr.sT_o)) else np.nan
+    row["root_converged"] = root.extra["converged"]
+    row["root_nfev"] = root.extra["nfev"]
+    row["root_rot_deg"], row["root_pos_in"] = split_error(rr.sT_o, sT) if np.isfinite(row["root_error"]) \
+        else (np.nan, np.nan)
+    row["root_X_error_in"] = float(np.linalg.norm(rr.X - X_TRUE))
+    allT = np.concatenate([N4, Nx])
+    allk = np.concatenate([np.arange(4), kx])
+    for n in task.ls_sizes:
+        problem = p4 if n == 4 else fixture_problem(sp.FixtureData(allT[:n], allk[:n], S))
+        est = problem.answer(solve(problem))
+        row[f"ls{n}_error"] = sp.matrix_error(est.sT_o, sT)
+        row[f"ls{n}_rot_deg"], row[f"ls{n}_pos_in"] = split_error(est.sT_o, sT)
+        row[f"ls{n}_X_error_in"] = float(np.linalg.norm(est.X - X_TRUE))
+        row[f"ls{n}_success"] = bool(est.solution.success)
+    return row
+
+
+def monte_carlo_batch(groups, executor="serial", label="single_point: runs"):
+    """Several monte_carlo calls in one executor map (load balance across them): groups = a list of keyword
+    dicts of monte_carlo; returns their tables in order."""
+    runs = [r for g, kw in enumerate(groups) for r in draw_runs(group=g, **kw)]
+    df = map_tasks(executor, run_fixture, runs, label)
+    out = []
+    for g in range(len(groups)):
+        part = df[df["group"] == g] if len(df) else df
+        out.append(part.drop(columns="group").reset_index(drop=True))
+    return out
+
+
+def monte_carlo(spacing, n_runs, seed=0, ls_sizes=LS_SIZES, spread_deg=EXTRA_SPREAD_DEG, first_four="report",
+                executor="serial"):
+    """Per-run errors (pandas DataFrame). first_four='report' uses eq 85's orientations for the first four touches;
+    'random' draws them too (fixture-design sweep). The runs go to `executor` (same table on every executor)."""
+    return monte_carlo_batch([dict(spacing=spacing, n_runs=n_runs, seed=seed, ls_sizes=ls_sizes,
+                                   spread_deg=spread_deg, first_four=first_four)], executor)[0]
 
 
 def table_summary(df, ls_sizes=LS_SIZES):
@@ -182,16 +229,16 @@ SPACINGS = (2.5, 5.0, 10.0, 20.0, 40.0)
 SPREADS = (5.0, 10.0, 20.0, 35.0, 50.0, 70.0, 90.0)
 
 
-def design_sweep(n_runs, seed=1, spacings=SPACINGS, spreads=SPREADS, ls_sizes=(4, 16)):
+def design_sweep(n_runs, seed=1, spacings=SPACINGS, spreads=SPREADS, ls_sizes=(4, 16), executor="serial"):
     import pandas as pd
 
-    out = []
-    for d in spacings:
-        df = monte_carlo(d, n_runs, seed, ls_sizes, EXTRA_SPREAD_DEG, first_four="report")
-        out.append(_design_row(df, "spacing", d, EXTRA_SPREAD_DEG, ls_sizes))
-    for s in spreads:
-        df = monte_carlo(10.0, n_runs, seed, ls_sizes, s, first_four="random")
-        out.append(_design_row(df, "spread", 10.0, s, ls_sizes))
+    groups = [dict(spacing=d, n_runs=n_runs, seed=seed, ls_sizes=ls_sizes, spread_deg=EXTRA_SPREAD_DEG,
+                   first_four="report") for d in spacings]
+    groups += [dict(spacing=10.0, n_runs=n_runs, seed=seed, ls_sizes=ls_sizes, spread_deg=s, first_four="random")
+               for s in spreads]
+    dfs = monte_carlo_batch(groups, executor, "single_point: design runs")
+    out = [_design_row(df, "spacing", d, EXTRA_SPREAD_DEG, ls_sizes) for d, df in zip(spacings, dfs)]
+    out += [_design_row(df, "spread", 10.0, s, ls_sizes) for s, df in zip(spreads, dfs[len(spacings):])]
     return pd.DataFrame(out)
 
 
@@ -348,39 +395,68 @@ def solve_two_step(case, sigma_pos=1e-4, sigma_touch=1e-4):
     return res.x, res, fixture.answer(solve(fixture))
 
 
-def combined_study(seeds, n_rows=30, noise_pos_m=1e-4, noise_touch_m=1e-4, log=print):
-    import pandas as pd
+@dataclass(frozen=True)
+class CombinedCase:
+    """One seed of the combined study (the executor's payload); its numbers come from the seed's own streams."""
+    seed: int
+    n_rows: int = 30
+    noise_pos_m: float = 1e-4
+    noise_touch_m: float = 1e-4
 
+
+def run_combined(task: CombinedCase, _rng=None) -> list[dict]:
+    """Combined and two-step estimates of one seed: tool pose errors at 50 held-out configurations."""
     from kinecal.problems import simulate
 
+    seed, noise_pos_m, noise_touch_m = task.seed, task.noise_pos_m, task.noise_touch_m
+    case = simulate_combined(seed, n_rows=task.n_rows, noise_pos_m=noise_pos_m, noise_touch_m=noise_touch_m)
+    chain = case["chain"]
+    Qh = simulate.random_configurations(chain, 50, np.random.default_rng(1000 + seed))
+    t0 = time.perf_counter()
+    ec = solve_combined(case, sigma_pos=max(noise_pos_m, 1e-6), sigma_touch=max(noise_touch_m, 1e-6))
+    tc = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    p2, arm, e2 = solve_two_step(case, sigma_pos=max(noise_pos_m, 1e-6), sigma_touch=max(noise_touch_m, 1e-6))
+    t2 = time.perf_counter() - t0
     out = []
+    for name, (p, X, sT, ok, dt) in {
+            "combined": (ec.params, ec.X, ec.sT_o, ec.solution.success, tc),
+            "two_step": (p2, e2.X, e2.sT_o, arm.success and e2.solution.success, t2)}.items():
+        err = tool_pose_errors(chain, Qh, p, sT, case["p_true"], case["sT_o"])
+        out.append({"seed": seed, "method": name, "success": bool(ok), "time_s": dt,
+                    "tool_pos_rms_mm": err["pos_rms_mm"], "tool_rot_rms_deg": err["rot_rms_deg"],
+                    "X_error_mm": float(np.linalg.norm(X - case["X"])) * 1e3,
+                    "sTo_pos_error_mm": float(np.linalg.norm(sT[:3, 3] - case["sT_o"][:3, 3])) * 1e3,
+                    "sTo_rot_error_deg": split_error(sT, case["sT_o"])[0]})
+    return out
+
+
+def combined_study(seeds, n_rows=30, noise_pos_m=1e-4, noise_touch_m=1e-4, log=print, executor="serial"):
+    """Per seed and method (combined, two_step): tool pose errors; the seeds run on `executor`."""
+    df = map_tasks(executor, run_combined, [CombinedCase(s, n_rows, noise_pos_m, noise_touch_m) for s in seeds],
+                   "single_point: combined seeds", chunk_size=1)
     for seed in seeds:
-        case = simulate_combined(seed, n_rows=n_rows, noise_pos_m=noise_pos_m, noise_touch_m=noise_touch_m)
-        chain = case["chain"]
-        Qh = simulate.random_configurations(chain, 50, np.random.default_rng(1000 + seed))
-        t0 = time.perf_counter()
-        ec = solve_combined(case, sigma_pos=max(noise_pos_m, 1e-6), sigma_touch=max(noise_touch_m, 1e-6))
-        tc = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        p2, arm, e2 = solve_two_step(case, sigma_pos=max(noise_pos_m, 1e-6), sigma_touch=max(noise_touch_m, 1e-6))
-        t2 = time.perf_counter() - t0
-        for name, (p, X, sT, ok, dt) in {
-                "combined": (ec.params, ec.X, ec.sT_o, ec.solution.success, tc),
-                "two_step": (p2, e2.X, e2.sT_o, arm.success and e2.solution.success, t2)}.items():
-            err = tool_pose_errors(chain, Qh, p, sT, case["p_true"], case["sT_o"])
-            out.append({"seed": seed, "method": name, "success": bool(ok), "time_s": dt,
-                        "tool_pos_rms_mm": err["pos_rms_mm"], "tool_rot_rms_deg": err["rot_rms_deg"],
-                        "X_error_mm": float(np.linalg.norm(X - case["X"])) * 1e3,
-                        "sTo_pos_error_mm": float(np.linalg.norm(sT[:3, 3] - case["sT_o"][:3, 3])) * 1e3,
-                        "sTo_rot_error_deg": split_error(sT, case["sT_o"])[0]})
-        log(f"  combined seed {seed}: tool pos rms combined {out[-2]['tool_pos_rms_mm']:.4f} mm, two-step "
-            f"{out[-1]['tool_pos_rms_mm']:.4f} mm; rot {out[-2]['tool_rot_rms_deg']:.4f} / "
-            f"{out[-1]['tool_rot_rms_deg']:.4f} deg")
-    return pd.DataFrame(out)
+        c, t = (df[(df["seed"] == seed) & (df["method"] == m)].iloc[0] for m in ("combined", "two_step"))
+        log(f"  combined seed {seed}: tool pos rms combined {c['tool_pos_rms_mm']:.4f} mm, two-step "
+            f"{t['tool_pos_rms_mm']:.4f} mm; rot {c['tool_rot_rms_deg']:.4f} / {t['tool_rot_rms_deg']:.4f} deg")
+    return df
 
 
 # ---------------------------------------------------------------------------------------------- main
-def main(out_dir, quick=False):
+def main(out_dir, quick=False, executor="serial"):
+    """The study; its Monte Carlo runs and seeds go to `executor` (spec string, Executor or dask Client: the same
+    numbers on every one, each run's touches drawn here from the study's seeded streams)."""
+    from .executor import make_executor
+
+    ex = make_executor(executor)  # one pool for the three batches
+    try:
+        return _main(out_dir, quick, ex)
+    finally:
+        if ex is not executor:
+            ex.close()
+
+
+def _main(out_dir, quick, executor):
     t0 = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
     print("002 section 2.5: single point sensor + orientation fixture")
@@ -396,9 +472,9 @@ def main(out_dir, quick=False):
                    "seeds": "tables 1-3 all use seed 0 (the report says tables 1 and 3 used the same random "
                             "numbers; table 2's first 100 runs are table 1's)"}}
     frames = []
-    for key, (n, spacing) in TABLES.items():
-        n_use = min(n, 20) if quick else n
-        df = monte_carlo(spacing, n_use, seed=0)
+    tables = monte_carlo_batch([dict(spacing=spacing, n_runs=min(n, 20) if quick else n, seed=0)
+                                for n, spacing in TABLES.values()], executor, "single_point: table runs")
+    for key, df in zip(TABLES, tables):
         df.insert(0, "table", key)
         frames.append(df)
         s = table_summary(df)
@@ -419,7 +495,7 @@ def main(out_dir, quick=False):
 
     n_design = 6 if quick else 200
     dd = design_sweep(n_design, spacings=(5.0, 10.0, 20.0) if quick else SPACINGS,
-                      spreads=(10.0, 50.0) if quick else SPREADS)
+                      spreads=(10.0, 50.0) if quick else SPREADS, executor=executor)
     dd.to_csv(os.path.join(out_dir, "single_point_design.csv"), index=False)
     summary["design"] = dd.to_dict(orient="records")
     summary["design_figure"] = design_figure(dd, out_dir, n_design)
@@ -428,7 +504,7 @@ def main(out_dir, quick=False):
               "ls16_rot_deg_median", "ls16_pos_in_median"]].to_string(index=False, float_format="%.4f"))
     print("advice:", summary["design_advice"])
 
-    cdf = combined_study([0] if quick else [0, 1, 2, 3, 4], n_rows=20 if quick else 30)
+    cdf = combined_study([0] if quick else [0, 1, 2, 3, 4], n_rows=20 if quick else 30, executor=executor)
     cdf.to_csv(os.path.join(out_dir, "single_point_combined.csv"), index=False)
     summary["combined"] = {"per_seed": cdf.to_dict(orient="records"),
                            "mean": cdf.groupby("method")[["tool_pos_rms_mm", "tool_rot_rms_deg", "X_error_mm",
@@ -469,4 +545,5 @@ def design_advice(dd):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "kinecal-out/single_point")
+    main(sys.argv[1] if len(sys.argv) > 1 else "kinecal-out/single_point",
+         executor=sys.argv[2] if len(sys.argv) > 2 else "serial")

@@ -334,3 +334,17 @@ def test_study_quick_writes_summary_and_resumes(tmp_path):
     assert s2["run"]["chunks_resumed"] == s2["run"]["n_chunks"] and s2["run"]["chunks_run"] == 0
     pd.testing.assert_frame_equal(first, pd.read_csv(tmp_path / "mc_open_chain_draws.csv"), check_exact=True)
     assert s1["by_kind"] == s2["by_kind"]
+
+
+def test_study_tasks_identical_on_dask(dask_client):
+    """A study's own task function (robustness: one simulated seed, every loss) returns the same rows on dask as in
+    this process: the task draws from the seed in its payload, never from where it runs."""
+    from kinecal.studies import robustness as rb
+    from kinecal.studies.progress import map_tasks
+
+    free = rb.estimated_parameters(rb.study_chain())
+    tasks = [rb.SeedTask(s, (0.1,), free) for s in (0, 1)]
+    serial = map_tasks("serial", rb.run_seed, tasks, "seeds")
+    assert len(serial) == 2 * len(rb.LOSSES) and serial["outliers"].eq(6).all()
+    pd.testing.assert_frame_equal(serial, map_tasks(dask_client, rb.run_seed, tasks, "seeds", chunk_size=1),
+                                  check_exact=True)

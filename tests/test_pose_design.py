@@ -251,8 +251,9 @@ def test_design_command_writes_poses_and_prediction(tmp_path, capsys):
     assert 0 < info["predicted_rms_mm"] < 1 and "predicted held-out position RMS" in capsys.readouterr().out
 
 
-def test_quick_pose_design_study(tmp_path):
+def test_quick_pose_design_study(tmp_path, same_on_processes):
     s = study.main(str(tmp_path), quick=True)
+    same_on_processes(study.main, tmp_path, tmp_path / "processes")
     for robot in ("ur5", "puma7"):
         for method in ("random", "greedy", "exchange", "nlp"):
             r = s["results"][robot][method]["20"]

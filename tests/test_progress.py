@@ -26,3 +26,19 @@ def test_progress_on_a_terminal_and_silent_in_ci(monkeypatch):
     with Progress(3, "draws", stream=pipe) as p:
         p.step()
     assert pipe.getvalue() == ""
+
+
+def square(payload, rng):
+    return {"x": payload, "x2": payload * payload}
+
+
+def test_map_tasks_counts_finished_tasks_per_chunk(monkeypatch):
+    """map_tasks: the progress line counts tasks (chunks of 3 over 7 tasks: 3, 6, 7), the table is in task order."""
+    from kinecal.studies.progress import map_tasks
+
+    monkeypatch.delenv("CI", raising=False)
+    tty = _Tty()
+    df = map_tasks("serial", square, list(range(7)), "runs", chunk_size=3, stream=tty)
+    assert list(df.columns) == ["x", "x2"] and df["x2"].tolist() == [i * i for i in range(7)]
+    shown = [s.split()[1] for s in tty.getvalue().strip().split("\r") if s]
+    assert shown == ["3/7", "6/7", "7/7"]

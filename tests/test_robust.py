@@ -68,9 +68,10 @@ def test_bad_loss_names(text, msg):
         parse_loss(text)
 
 
-def test_robustness_study_quick(tmp_path):
+def test_robustness_study_quick(tmp_path, same_on_processes):
     from kinecal.studies import robustness
 
-    s = robustness.main(str(tmp_path), quick=True)
+    s = robustness.main(str(tmp_path / "serial"), quick=True)
+    same_on_processes(robustness.main, tmp_path / "serial", tmp_path / "processes")
     assert s["claims"]["huber"]["within_20pct"] and s["claims"]["cauchy"]["within_20pct"]
     assert not s["claims"]["l2"]["within_20pct"]

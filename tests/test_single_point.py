@@ -272,8 +272,9 @@ def test_same_approach_orientation_everywhere_is_rejected():
         sp.single_point_fixture(None, sp.FixtureData(T, np.arange(8) % 4, S))
 
 
-def test_study_quick(tmp_path):
+def test_study_quick(tmp_path, same_on_processes):
     s = study.main(str(tmp_path), quick=True)
+    same_on_processes(study.main, tmp_path, tmp_path / "processes")
     with open(os.path.join(tmp_path, "summary.json")) as fh:
         js = json.load(fh)
     assert "inches" in js["units"] and "unitless" in js["units"]
