@@ -36,9 +36,22 @@ def one_blas_thread():
             _BLAS = ThreadpoolController()
         except ImportError:
             _BLAS = False
-    if _BLAS is False:
+    if _BLAS is False or _ONE_THREAD[0]:  # inside a one-thread scope already: entering costs ~20 us a call
         return contextlib.nullcontext()
-    return _BLAS.limit(limits=1, user_api="blas")
+    return _one_thread_scope()
+
+
+_ONE_THREAD = [0]  # depth of nested one_blas_thread scopes in this process
+
+
+@contextlib.contextmanager
+def _one_thread_scope():
+    with _BLAS.limit(limits=1, user_api="blas"):
+        _ONE_THREAD[0] += 1
+        try:
+            yield
+        finally:
+            _ONE_THREAD[0] -= 1
 
 
 class LeastSquaresEvaluator:

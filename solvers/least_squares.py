@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from .diagnostics import IdentifiabilityError, identifiability
-from .evaluator import LeastSquaresEvaluator
+from .evaluator import LeastSquaresEvaluator, one_blas_thread
 from .solution import Notice, ParameterNote, Solution
 
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -27,10 +27,11 @@ IPOPT_STALLED = ("Search_Direction_Becomes_Too_Small", "Maximum_Iterations_Excee
 class _Problem:
     """f, gradient and GN Hessian over the free parameters, with the Gaussian prior, from the evaluator."""
 
-    def __init__(self, ev: LeastSquaresEvaluator, spec, free):
+    def __init__(self, ev: LeastSquaresEvaluator, spec, free, x0=None, prior=None):
+        """x0 and prior = (precision, mean) default to the spec's (the lean inner fits pass them, computed once)."""
         self.ev, self.free = ev, np.asarray(free, bool)
-        self.x_full = np.array(spec.x0, float)
-        self.prec, self.mu = spec.prior_precision()
+        self.x_full = np.array(spec.x0 if x0 is None else x0, float)
+        self.prec, self.mu = spec.prior_precision() if prior is None else prior
         self._has_prec = self.prec > 0
         self._diag_prec = np.diag(self.prec)
         self._all_free = bool(self.free.all())
@@ -262,6 +263,34 @@ class LeastSquaresBackend:
         if loaded is None or any(a is not b for a, b in zip(arrays, loaded)):
             self.evaluator.set_data(*arrays)
             self._loaded = arrays
+
+    # -- lean Gauss-Newton estimate (inner fits) -------------------------------------------------------
+    def gn_estimate(self, spec, w, x0, free, prior):
+        """(x, success) of ``solve(spec with weights w and start x0, backend='gn', check=False, stats=False)``
+        over the free mask `free`, prior = (precision, mean) as spec.prior_precision() gives them for that start,
+        without the problem copy, the Solution and its diagnostics: the same arithmetic, so the same x and
+        success bit for bit (the cross-validation's ~10^3 small solves are bounded by that per-solve overhead)."""
+        if spec.fingerprint != self.fingerprint:
+            raise ValueError("this back end was built for another residual function")
+        arrays = (spec.q, spec.y, w)
+        loaded = getattr(self, "_loaded", None)
+        if loaded is None or any(a is not b for a, b in zip(arrays, loaded)):
+            self.evaluator.set_data(*arrays)  # compares by value: new weights only rewrite the weight column
+            self._loaded = arrays
+        prob = _Problem(self.evaluator, spec, free, x0=x0, prior=prior)
+        z0 = prob.x_full[prob.free]
+        # one BLAS-thread scope for the whole loop, not one per evaluation (the evaluator's products run on one
+        # thread either way)
+        with one_blas_thread():
+            if not prob.free.any():
+                z, ok = z0, True
+            else:
+                z, _, _, ok = _gauss_newton(prob, z0)
+            x = prob.full(z)
+            f = prob.fgh(z)[0]
+        if not np.all(np.isfinite(x)) or not np.isfinite(f):  # as _result (GN never returns an Ipopt status)
+            ok = False
+        return x, bool(ok)
 
     # -- solve -------------------------------------------------------------------------------------------
     def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None,

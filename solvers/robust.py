@@ -74,3 +74,47 @@ def solve_robust(backend, problem, backend_name="ipopt", max_rounds: int = 30, c
                    fixed_by_diagnostic=first.fixed_by_diagnostic,
                    notices=first.notices + tuple(w for w in res.notices if w not in first.notices),
                    row_weights=omega)
+
+
+def robust_gn_estimate(backend, problem, max_rounds: int = 30, change_tol: float = 1e-3, omega0=None):
+    """(x, success, row weights) of ``solve_robust(backend, problem, 'gn', check=False, stats=False, ...)``
+    without building problems or Solutions per round (LeastSquaresBackend.gn_estimate): the same rounds, the same
+    weights, the same numbers; for the inner fits of a cross-validation. Row weights: None for l2 (as
+    Solution.row_weights), ones when the first reweighted solve failed (the plain fit is returned, as
+    solve_robust does)."""
+    loss: Loss = problem.loss
+    w0 = problem.w
+    free = np.asarray(problem.free, bool)
+    prec, mean = problem.prior_precision()
+    own_mean = problem.prior_mean is not None  # else the prior mean is each solve's start (prior_precision)
+
+    def gn(w, x_start):
+        return backend.gn_estimate(problem, w, x_start, free, (prec, mean if own_mean else np.array(x_start)))
+
+    x0 = np.array(problem.x0, float)
+    if loss.kind == "l2":
+        x, ok = gn(w0, x0)
+        return x, ok, None
+    N = len(w0)
+    omega = np.ones(N) if omega0 is None or len(omega0) != N else np.asarray(omega0, float)
+    x, ok = gn(w0 * np.sqrt(omega)[:, None], x0)
+    if not ok:  # solve_robust's plain least-squares fit, never silent (the caller sees success and the weights)
+        x, ok = gn(w0, x0)
+        return x, ok, np.ones(N)
+    for _ in range(max_rounds):
+        r = backend.residuals(problem, x)  # residuals with the original weights (noise sd units)
+        s = row_norms(r, w0)
+        if loss.kind == "trim":
+            k = int(round(loss.c * N)) if loss.c < 1 else int(loss.c)
+            if k >= N - 1:
+                raise LossError(f"trim:{loss.c:g} would drop {k} of {N} rows")
+            new = np.ones(N)
+            new[np.argsort(-s)[:k]] = 0.0
+        else:
+            new = loss.weights(s, np.count_nonzero(w0, axis=1))
+        change = np.max(np.abs(new - omega))
+        omega = new
+        x, ok = gn(w0 * np.sqrt(omega)[:, None], x)
+        if not ok or change < change_tol:
+            break
+    return x, ok, omega

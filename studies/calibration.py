@@ -456,6 +456,27 @@ class Calibrator:
         res = self._solve(spec, backend, check, omega0, tol, stats)
         return fr, res, (sig_m, sig_r)
 
+    def inner_fit(self, fold, sd_m, sd_rad):
+        """(x, success, parameter names) of ``fit(fold["train"], (sd_m, sd_rad), frames=fold["frames"],
+        backend="gn", check=False, omega0=fold["omega"], tol=1e-2, stats=False, start=fold["x"])``: the same
+        problem and the same Gauss-Newton rounds without the Solution and its diagnostics
+        (solvers.robust.robust_gn_estimate); the nested prior choice makes ~10^3 such solves of a few dozen rows,
+        bounded by per-solve overhead. Sets row_weights. sd_m [m] on lengths, sd_rad [rad] on angles."""
+        from kinecal.solvers.methods import GaussNewton, least_squares_backend
+        from kinecal.solvers.robust import robust_gn_estimate
+
+        frames, start = fold["frames"], fold["x"]
+        fr, (sig_m, sig_r) = frames.solution, frames.noise
+        if start is None:
+            start = frames.start
+        x0 = fr.estimates if start is None else start
+        problem = self.spec(fold["train"], x0=x0, sigma_pos_m=sig_m, sigma_rot_rad=sig_r, prior_sd_m=sd_m,
+                            prior_sd_rad=sd_rad).with_loss(self.loss)
+        gn = GaussNewton()  # its back-end settings (chunk, compiled) and reweighting rounds, as fit() uses
+        x, ok, self.row_weights = robust_gn_estimate(least_squares_backend(problem, gn.chunk, gn.compile), problem,
+                                                     gn.robust_rounds, 1e-2, fold["omega"])
+        return x, ok, problem.x_names
+
     def choose_prior(self, rows, sig, k=None):
         """The prior widths by K-fold cross-validation inside `rows`; returns (choice, scores).
 
@@ -499,12 +520,10 @@ class Calibrator:
                 total = 0.0
                 for fd in folds:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
                     # robust losses: each fit starts from the fold's previous row weights and estimates
-                    _, res, _ = self.fit(fd["train"], (PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3),
-                                         frames=fd["frames"], backend="gn", check=False, omega0=fd["omega"],
-                                         tol=1e-2, stats=False, start=fd["x"])
+                    x, ok, names = self.inner_fit(fd, PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3)
                     # the next candidate starts where this one ended (neighbouring widths: a few iterations)
-                    fd["omega"], fd["x"] = self.row_weights, (res.estimates if res.success else None)
-                    total += loss_of(res.x, fd["val"])
+                    fd["omega"], fd["x"] = self.row_weights, ({n: float(v) for n, v in zip(names, x)} if ok else None)
+                    total += loss_of(x, fd["val"])
                 scores[(i, j)] = total if np.isfinite(total) else np.inf  # a diverged inner fit is never chosen
             return scores[(i, j)]
 

@@ -75,3 +75,25 @@ def test_robustness_study_quick(tmp_path, same_on_processes):
     same_on_processes(robustness.main, tmp_path / "serial", tmp_path / "processes")
     assert s["claims"]["huber"]["within_20pct"] and s["claims"]["cauchy"]["within_20pct"]
     assert not s["claims"]["l2"]["within_20pct"]
+
+
+@pytest.mark.parametrize("name", ["l2", "huber", "cauchy", "trim:0.1"])
+def test_lean_inner_fit_equals_the_full_solve_bit_for_bit(name, rng):
+    """robust_gn_estimate (the cross-validation's inner fits: no problem copies, no Solution) returns the x, the
+    success flag and the row weights of solve(GaussNewton(check=False, stats=False)) exactly, with a prior, from
+    given row weights and from none."""
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.solvers.robust import robust_gn_estimate
+
+    chain, spec, truth, bad = _case(rng)
+    problem = open_chain_ls(chain, simulate.measure(chain, spec.q, truth, "position", 2e-5, 0, rng),
+                            OpenChainOptions(sigma_pos_m=2e-5, prior_sd_m=3e-3, prior_sd_rad=3e-3))
+    for p in (spec, problem):
+        p = p.with_loss(parse_loss(name))
+        omega = None
+        for _ in range(2):  # the second from the first fit's weights, as the nested prior choice does
+            ref = solve(p, GaussNewton(check=False, stats=False, robust_tol=1e-2, omega0=omega))
+            x, ok, w = robust_gn_estimate(least_squares_backend(p), p, 30, 1e-2, omega)
+            assert ok == ref.success and np.array_equal(x, ref.x)
+            assert (w is None and ref.row_weights is None) or np.array_equal(w, ref.row_weights)
+            omega = w

@@ -144,3 +144,22 @@ def test_compiled_kinematics_over_many_rows_equal_the_virtual_machines_and_pickl
     copy = pickle.loads(pickle.dumps(chain))
     np.testing.assert_array_equal(copy.fk_many(Q, p), fast)
     np.testing.assert_array_equal(copy.points_many(Q[:3], p)[:, 0], fast[:3, :3, 3])
+
+
+def test_nested_one_blas_thread_scopes_keep_one_thread_until_the_outer_ends():
+    """one_blas_thread inside one_blas_thread costs nothing and must not lift the limit when the inner one ends
+    (the lean inner fits hold one scope around the whole Gauss-Newton loop)."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    from kinecal.solvers.evaluator import one_blas_thread
+
+    def blas_threads():
+        return {i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"}
+
+    before = blas_threads()
+    if not before:
+        pytest.skip("no BLAS library that threadpoolctl controls")
+    with one_blas_thread():
+        with one_blas_thread():
+            assert blas_threads() == {1}
+        assert blas_threads() == {1}
+    assert blas_threads() == before
