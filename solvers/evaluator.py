@@ -78,6 +78,7 @@ class LeastSquaresEvaluator:
         self.info = {"compiled": info["compiled"], "compile_s": info["compile_s"], "cache": info.get("cache"),
                      "build_s": time.perf_counter() - t0}
         self._bufs = None
+        self._bound = None  # the buffer whose inputs are the single chunk's arrays
         self._last_x = None
         self._x_at = None  # x of the residuals and Jacobians now in the buffers
         self.n_evals = 0
@@ -156,18 +157,44 @@ class LeastSquaresEvaluator:
         if len(self._chunks) == 1:
             self._x_at = x.copy()
 
+    def _single_pass(self, x):
+        """_chunk_passes for one chunk: its inputs stay bound to the buffer after the first call (set_data makes a
+        new buffer when the data change)."""
+        buf, ev = self._bufs
+        if self._x_at is not None and np.array_equal(x, self._x_at):
+            return self._outs  # already evaluated at x (the residuals of a reweighting, then the solve's start)
+        self._x_at = None
+        self._xbuf[:] = x
+        if self._bound is not buf:
+            for i, a in enumerate(self._chunks[0]):
+                buf.set_arg(i + 1, memoryview(a))
+            self._bound = buf
+        ev()
+        self._x_at = x.copy()
+        return self._outs
+
     def evaluate(self, x):
         """(f, J'r, J'J) at x (all parameters); cached for repeated calls at the same x."""
         x = np.asarray(x, float).ravel()
         if self._last_x is not None and np.array_equal(x, self._last_x):
             return self._last
-        f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
         with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
-            for r, J in self._chunk_passes(x):
+            if len(self._chunks) == 1:  # small data (cross-validation folds): no accumulators, no generator
+                r, J = self._single_pass(x)
                 rv = r.reshape(-1)
-                f += 0.5 * float(rv @ rv)
-                g += J.T @ rv
-                H += J.T @ J
+                # + 0.0: the sums below start from +0.0, which turns a -0.0 entry into +0.0; the same bits here
+                f = 0.0 + 0.5 * float(rv @ rv)
+                g = J.T @ rv
+                g += 0.0
+                H = J.T @ J
+                H += 0.0
+            else:
+                f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
+                for r, J in self._chunk_passes(x):
+                    rv = r.reshape(-1)
+                    f += 0.5 * float(rv @ rv)
+                    g += J.T @ rv
+                    H += J.T @ J
         self.n_evals += 1
         self._last_x, self._last = x.copy(), (f, g, H)
         return self._last
