@@ -166,8 +166,23 @@ DEFAULT_IPOPT = {
 METHOD_NAMES = {"ipopt": "ipopt-gn", "scipy": "scipy-lm", "gn": "gn"}
 
 
+def _serialised(method):
+    """One call at a time per back end: its evaluator's data buffers and its Ipopt instances (whose callbacks read
+    the current problem) are shared by every solve of one structure, so two threads (a Dask worker runs several)
+    must not interleave; other back ends (other structures) still run in parallel."""
+    import functools
+
+    @functools.wraps(method)
+    def locked(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return locked
+
+
 class LeastSquaresBackend:
-    """Built once per residual Function; ``solve(problem, backend)`` with backend 'ipopt', 'scipy' or 'gn'."""
+    """Built once per residual Function; ``solve(problem, backend)`` with backend 'ipopt', 'scipy' or 'gn'.
+    Thread-safe: its public methods run one at a time (``_serialised``)."""
 
     def __init__(self, problem, compile: bool = True, chunk: int = 512):
         t0 = time.perf_counter()
@@ -175,19 +190,25 @@ class LeastSquaresBackend:
         from kinecal.models.common import BoundedCache
 
         self._ipopt = BoundedCache(16)  # built Ipopt instances by (free count, options)
+        import threading
+
+        self._lock = threading.RLock()
         self.build_s = time.perf_counter() - t0
         self.fingerprint = problem.fingerprint
 
     # -- identifiability -------------------------------------------------------------------------------
+    @_serialised
     def jacobian(self, spec, x=None):
         self._load(spec)
         return self.evaluator.residuals_and_jacobian(spec.x0 if x is None else x)
 
+    @_serialised
     def residuals(self, spec, x=None):
         """Residuals (N x nr) of `spec`'s rows at x (default x0)."""
         self._load(spec)
         return self.evaluator.residuals(spec.x0 if x is None else x)
 
+    @_serialised
     def check_identifiability(self, spec, tol=1e-8, preference=None, fix_unprior=False):
         """(free mask to use, Identifiability of the free columns, notices) at the initial guess. With a prior,
         an unidentifiable parameter that the prior does not cover is an error, or with `fix_unprior` fixed at its
@@ -265,6 +286,7 @@ class LeastSquaresBackend:
             self._loaded = arrays
 
     # -- lean Gauss-Newton estimate (inner fits) -------------------------------------------------------
+    @_serialised
     def gn_estimate(self, spec, w, x0, free, prior):
         """(x, success) of ``solve(spec with weights w and start x0, backend='gn', check=False, stats=False)``
         over the free mask `free`, prior = (precision, mean) as spec.prior_precision() gives them for that start,
@@ -293,6 +315,7 @@ class LeastSquaresBackend:
         return x, bool(ok)
 
     # -- solve -------------------------------------------------------------------------------------------
+    @_serialised
     def solve(self, spec, backend: str = "ipopt", check: bool = True, tol: float = 1e-8, preference=None,
               stats: bool = True, ipopt_options: dict | None = None, fix_unprior: bool = False) -> Solution:
         """Solve `spec` (same residual Function, any data) with the l2 loss. check: identifiability first (fixing

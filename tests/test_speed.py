@@ -192,3 +192,27 @@ def test_nested_one_blas_thread_scopes_keep_one_thread_until_the_outer_ends():
             assert blas_threads() == {1}
         assert blas_threads() == {1}
     assert blas_threads() == before
+
+
+def test_two_threads_solving_one_structure_get_their_own_answers():
+    """Two threads solve problems of one structure (one shared back end: its evaluator buffers and Ipopt instance)
+    with different data: each answer equals that problem's answer solved alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from kinecal.models import load_robot
+    from kinecal.problems import open_chain_ls, simulate
+    from kinecal.solvers import solve
+
+    chain = load_robot("ur5")
+    specs = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        truth = simulate.perturbed_parameters(chain, 1e-3, 1e-3, rng)
+        rows = simulate.measure(chain, simulate.random_configurations(chain, 40 + 10 * seed, rng), truth, "pose",
+                                2e-5, 3e-5, rng)
+        specs.append(open_chain_ls(chain, rows))
+    alone = [solve(s).x for s in specs]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda s: solve(s).x, specs * 3))
+    for i, x in enumerate(together):
+        np.testing.assert_allclose(x, alone[i % 4], rtol=0, atol=1e-10)
