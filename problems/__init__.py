@@ -11,7 +11,7 @@ from .open_chain_ls import OpenChainOptions, open_chain_ls, residual_function
 from .frames import register_frames
 from . import simulate
 # every problem module registers itself on import: `kinecal problems` lists them all
-from . import closed_loop, inverse_compensation, perturbation_evaluation, pose_design, single_point  # noqa: E402,F401
+from . import closed_loop, hand_eye, inverse_compensation, perturbation_evaluation, pose_design, single_point  # noqa: E402,F401,E501
 
 __all__ = ["register", "register_example", "build", "example", "get_problem", "problem_names", "summary", "describe",
            "UnknownProblemError", "LeastSquaresProblem", "NlpProblem", "ProblemError", "Loss", "LossError",

@@ -70,6 +70,10 @@ def _parser():
     pose_design.add_arguments(sub.add_parser(
         "design", help="choose the poses to measure (NLP, greedy, exchange) and predict the accuracy"))
     report.add_arguments(sub.add_parser("report", help="self-contained HTML report of a calibration result"))
+    from . import hand_eye_job
+
+    hand_eye_job.add_arguments(sub.add_parser(
+        "handeye", help="hand-eye calibration: camera and marker/board frames, eye-to-hand or eye-in-hand"))
     d = sub.add_parser("data", help="the measured data sets installed with kinecal, their paths and commands",
                        description="List the data sets installed with kinecal. Each is named kinecal-data:NAME "
                                    "wherever a robot or a data file is expected (--robot kinecal-data:ur10 is its "
@@ -171,10 +175,11 @@ def main(argv=None) -> int:
                 return 0
             print("\n".join(listing()))
             return 0
-        if args.cmd in ("compensate", "design", "report"):
+        if args.cmd in ("compensate", "design", "report", "handeye"):
             import importlib
 
-            mod = {"compensate": "compensation_maps", "design": "pose_design", "report": "report"}[args.cmd]
+            mod = {"compensate": "compensation_maps", "design": "pose_design", "report": "report",
+                   "handeye": "hand_eye_job"}[args.cmd]
             return importlib.import_module(f"kinecal.studies.{mod}").run(args)
         if args.cmd == "calibrate":
             return _calibrate_command(args, sys.argv[1:] if argv is None else list(argv))

@@ -1,0 +1,118 @@
+"""Hand-eye calibration (problems/hand_eye.py, studies/hand_eye_job.py, kinecal handeye).
+
+References: the transforms that generated the simulated data (truth, independent of the fit), a Monte Carlo of the
+fit against its reported standard errors, pinocchio-free composition of the written URDF origins
+(Trans(xyz) RPY(rpy) from the text) and the other formulation (absolute poses against A X = X B)."""
+import json
+import re
+
+import numpy as np
+import pytest
+
+from kinecal.models import transforms as tf
+from kinecal.models.ros_export import pose_from_text
+from kinecal.problems import DataError, frame_from_rows
+from kinecal.problems.hand_eye import (HandEyeOptions, _example_setup, hand_eye, hand_eye_motion, inverse_poses,
+                                       poses_from_y)
+from kinecal.solvers import solve
+from kinecal.studies.cli import main
+from kinecal.studies.hand_eye_job import hand_eye_calibrate
+
+
+@pytest.mark.parametrize("setup", ["eye_to_hand", "eye_in_hand"])
+def test_absolute_recovers_truth_noise_free(setup):
+    chain, rows, _, _, truth = _example_setup(setup, noise_m=0, noise_rad=0)
+    p = hand_eye(chain, rows, HandEyeOptions(setup=setup))
+    sol = solve(p)
+    assert sol.success
+    frames = p.answer(sol).frames
+    assert set(frames) == set(truth)
+    for k in truth:
+        assert np.abs(frames[k] - truth[k]).max() < 1e-9, k
+
+
+def test_motion_form_recovers_truth_and_agrees_with_absolute():
+    chain, rows, F, C, truth = _example_setup("eye_in_hand", noise_m=0, noise_rad=0)
+    p = hand_eye_motion(F, C)
+    sol = solve(p)
+    assert sol.success and np.abs(p.answer(sol).frames["T_flange_camera"] - truth["T_flange_camera"]).max() < 1e-9
+    # with noise the two formulations estimate the same frame to within its standard error
+    chain, rows, F, C, truth = _example_setup("eye_in_hand", n=25, seed=3)
+    he_a = hand_eye_calibrate("ur5", frame_from_rows(rows, chain.joint_names), "eye_in_hand", "absolute")
+    he_m = hand_eye_calibrate("ur5", frame_from_rows(rows, chain.joint_names), "eye_in_hand", "motion")
+    d = np.linalg.norm(he_a.frames["T_flange_camera"][:3, 3] - he_m.frames["T_flange_camera"][:3, 3])
+    sd = np.linalg.norm(he_m.result["frames"]["T_flange_camera"]["std"]["xyz_m"])
+    assert d < 3 * sd
+
+
+def test_standard_errors_match_monte_carlo():
+    """The solver's sd of each of the 12 frame parameters against their spread over 60 noise draws on the same
+    poses (known noise, so the weights are right): a 60-draw sd is within 9 % of the truth at 1 sigma, the bounds
+    are about 3 sigma."""
+    from kinecal.problems import rows_from_arrays
+    from kinecal.problems.hand_eye import noisy_poses
+
+    chain, rows, _, C0, _ = _example_setup("eye_to_hand", n=15, seed=0, noise_m=0, noise_rad=0)
+    rng = np.random.default_rng(7)
+    est, sds = [], []
+    for _ in range(60):
+        Cn = noisy_poses(C0, rng.normal(0, 2e-4, (len(C0), 3)), rng.normal(0, np.radians(0.02), (len(C0), 3)))
+        p = hand_eye(chain, rows_from_arrays(rows.q, Cn, "pose"),
+                     HandEyeOptions(sigma_pos_m=2e-4, sigma_rot_rad=np.radians(0.02)))
+        sol = solve(p)
+        free = np.asarray(sol.free)
+        est.append(np.asarray(sol.x)[free])
+        sds.append(np.asarray(sol.std_errors)[free])
+    # the solver's sd is scaled by each draw's residual variance factor: compare with its RMS over the draws
+    ratio = np.std(est, axis=0, ddof=1) / np.sqrt(np.mean(np.square(sds), axis=0))
+    assert len(ratio) == 12 and np.all((ratio > 0.7) & (ratio < 1.3)), ratio
+
+
+def test_errors_named():
+    chain, rows, F, C, _ = _example_setup("eye_to_hand")
+    df = frame_from_rows(rows, chain.joint_names)
+    with pytest.raises(DataError, match="at least 3 poses"):
+        hand_eye_calibrate("ur5", df.iloc[:2], "eye_to_hand")
+    q = np.tile(rows.q[:1], (8, 1))
+    q[:, 5] = np.linspace(-2, 2, 8)  # only wrist 3 turns: one rotation axis
+    from kinecal.problems import rows_from_arrays
+    Fq = chain.fk_many(q, chain.params.nominal)
+    with pytest.raises(DataError, match="parallel axes only"):
+        hand_eye(chain, rows_from_arrays(q, Fq, "pose"))
+    with pytest.raises(DataError, match="orientation"):
+        hand_eye_calibrate("ur5", df.drop(columns=["roll", "pitch", "yaw"]), "eye_to_hand")
+    with pytest.raises(DataError, match="try --setup eye-to-hand"):  # eye-to-hand data read as eye-in-hand
+        hand_eye_calibrate("ur5", df, "eye_in_hand")
+    with pytest.raises(DataError, match="eye-in-hand"):
+        hand_eye_calibrate("ur5", df, "eye_to_hand", "motion")
+    with pytest.raises(DataError, match="missing joint column"):
+        hand_eye_calibrate("ur5", df.drop(columns=[chain.joint_names[2]]), "eye_to_hand")
+
+
+def test_cli_outputs(tmp_path, capsys):
+    chain, rows, _, _, truth = _example_setup("eye_in_hand", n=20, seed=1)
+    csv = tmp_path / "board.csv"
+    frame_from_rows(rows, chain.joint_names).to_csv(csv, index=False)
+    out = tmp_path / "out"
+    assert main(["handeye", "--setup", "eye-in-hand", "--data", str(csv), "--cv", "4", "--out", str(out)]) == 0
+    r = json.loads((out / "result.json").read_text())
+    assert set(r["frames"]) == {"T_flange_camera", "T_base_board"}
+    for name, f in r["frames"].items():
+        T = np.array(f["matrix"])
+        # within a few sd of the truth that generated the data (noise 0.2 mm / 0.02 deg)
+        assert np.linalg.norm(T[:3, 3] - truth[name][:3, 3]) < 5 * np.linalg.norm(f["std"]["xyz_m"]) + 1e-6
+    assert [c["fold"] for c in r["cv_rows"]] == [i % 4 for i in range(20)]
+    assert r["metrics"]["cv"]["pos_rms_mm"] > r["metrics"]["train"]["pos_rms_mm"] * 0.8
+    assert len(r["rows"]) == 20
+    # the URDF snippet's origins, composed from their text, are the frames to 1e-12
+    urdf = (out / "calibrated_frames.urdf").read_text()
+    origins = re.findall(r'<parent link="([^"]+)"/>\s*<child link="([^"]+)"/>\s*<origin xyz="([^"]+)" rpy="([^"]+)"',
+                         urdf)
+    assert len(origins) == 2
+    by_child = {f["child"]: np.array(f["matrix"]) for f in r["frames"].values()}
+    for parent, child, xyz, rpy in origins:
+        assert np.abs(pose_from_text(xyz.split(), rpy.split()) - by_child[child]).max() < 1e-12
+    assert f"--frame-id {chain.skeleton.tool_frame} --child-frame-id camera" in (out / "static_transform_publisher.sh").read_text()
+    # bad input: one line, status 2
+    assert main(["handeye", "--setup", "eye-to-hand", "--data", str(csv), "--out", str(out)]) == 2
+    assert "try --setup eye-in-hand" in capsys.readouterr().err
