@@ -1,5 +1,5 @@
 # make demo: create .venv if missing, install kinecal, run the main job (simulated UR5 calibration).
-# make test: create .venv if missing, install kinecal with its test, dask and xacro extras, run the whole test suite.
+# make test: create .venv if missing, install kinecal with its test, dask, xacro and handeye extras, run the whole test suite.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -12,7 +12,7 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -qq --upgrade pip
-	$(BIN)/python -m pip install -qq -e '.[test,dask,xacro]'
+	$(BIN)/python -m pip install -qq -e '.[test,dask,xacro,handeye]'
 	touch $(STAMP)
 
 demo: $(STAMP)

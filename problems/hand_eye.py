@@ -137,6 +137,15 @@ class HandEyeProblem(LeastSquaresProblem):
         return HandEyeAnswer(self.setup, _frames_of(self.setup, base, tool))
 
 
+def flange_poses(chain, Q) -> np.ndarray:
+    """F_i = T_base_flange of each row: the chain's nominal kinematics with its base and tool blocks at identity."""
+    p = np.array(chain.params.nominal, float)
+    names = list(chain.params.names)
+    for n in frame_names(chain):
+        p[names.index(n)] = 0.0
+    return chain.fk_many(Q, p)
+
+
 def frame_names(chain) -> list[str]:
     return [f"{b}.{c}" for b in ("base", "tool") for c in FRAME_COMPONENTS]
 
@@ -154,6 +163,41 @@ def chain_rows(rows: Rows, setup: str) -> Rows:
                 rows.info)
 
 
+def frames_start(F, T) -> tuple:
+    """(X, Z) of T_i = X F_i Z in closed form: Z from the motions, (F_i^-1 F_j) Z = Z (T_i^-1 T_j) (Park-Martin over
+    consecutive rows), then X = mean_i T_i Z^-1 F_i^-1 (rotation projected onto SO(3))."""
+    from .frames import _project_so3
+
+    A, B, _ = motions(F, inverse_poses(T))  # B_k = T_i^-1 T_j: motions() forms C_i C_j^-1 with C = T^-1
+    Z = park_martin(A, B)
+    Xs = np.matmul(np.matmul(T, tf.inv(Z)), inverse_poses(F))
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = _project_so3(Xs[:, :3, :3].sum(0)), Xs[:, :3, 3].mean(0)
+    return X, Z
+
+
+def closed_form_start(chain, rows, F) -> dict:
+    """The start of the frames fit: of register_frames (alternating means; it can stall when the tool frame turns
+    the marker far from the flange's axes) and frames_start (from the motions), the one whose poses are closer to
+    the measured ones (sum of |dp|^2 [m^2] + |log dR|^2 [rad^2])."""
+    from .frames import register_frames
+
+    T = poses_from_y(rows.y)
+    X, Z = frames_start(F, T)
+    cand = [register_frames(chain, rows), {**{f"base.{c}": v for c, v in zip(FRAME_COMPONENTS, vector_from_pose(X))},
+                                           **{f"tool.{c}": v for c, v in zip(FRAME_COMPONENTS, vector_from_pose(Z))}}]
+
+    def cost(x0):
+        Xc = pose_from_vector([x0[f"base.{c}"] for c in FRAME_COMPONENTS])
+        Zc = pose_from_vector([x0[f"tool.{c}"] for c in FRAME_COMPONENTS])
+        P = np.matmul(np.matmul(Xc, F), Zc)
+        dp = P[:, :3, 3] - T[:, :3, 3]
+        rv = tf.rotation_logs(np.matmul(T[:, :3, :3].transpose(0, 2, 1), P[:, :3, :3]))
+        return float(np.sum(dp ** 2) + np.sum(rv ** 2))
+
+    return min(cand, key=cost)
+
+
 @register("hand_eye")
 def hand_eye(chain, rows: Rows, options: HandEyeOptions | None = None) -> HandEyeProblem:
     """Hand-eye / robot-world calibration from absolute poses: the two frames, the joints at nominal."""
@@ -164,8 +208,9 @@ def hand_eye(chain, rows: Rows, options: HandEyeOptions | None = None) -> HandEy
     if len(chain.markers) != 1:
         raise DataError("hand-eye calibration reads one marker (or board) pose per row")
     r = chain_rows(rows, opts.setup)
-    check_motions(chain.fk_many(r.q, chain.params.nominal))
-    x0 = opts.x0 if opts.x0 is not None else register_frames(chain, r)
+    F = flange_poses(chain, r.q)
+    check_motions(F)
+    x0 = opts.x0 if opts.x0 is not None else closed_form_start(chain, r, F)
     base = open_chain_ls(chain, r, OpenChainOptions(free=tuple(frame_names(chain)), x0=x0,
                                                     sigma_pos_m=opts.sigma_pos_m, sigma_rot_rad=opts.sigma_rot_rad,
                                                     loss=opts.loss))
@@ -267,7 +312,7 @@ def _example_setup(setup, n=15, seed=0, noise_m=2e-4, noise_rad=np.radians(0.02)
     chain = load_robot("ur5", model="placement")
     rng = np.random.default_rng(seed)
     Q = simulate.random_configurations(chain, n, rng)
-    F = chain.fk_many(Q, chain.params.nominal)  # base/tool blocks at nominal (identity)
+    F = flange_poses(chain, Q)
     X = pose_from_vector([1.2, -0.3, 0.8, 0.3, -2.0, 0.5])  # camera <- base / board <- base
     Z = pose_from_vector([0.01, 0.03, 0.12, 0.2, -0.1, 1.0])  # flange <- marker / flange <- camera
     T = np.matmul(np.matmul(X, F), Z)

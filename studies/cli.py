@@ -32,6 +32,7 @@ STUDIES = {
     "bench_end_to_end": "the whole calibrate process: UR10 --cv 5 against FIGAROH, a 400-row TIAGo head-to-hand case",
     "default_method": "the measured-data default on simulated data it was not tuned on: within 5 % of the best",
     "real_data_uncertainty": "real-data CV numbers over 20 fold assignments, bootstrap intervals, paired vs FIGAROH",
+    "hand_eye": "hand-eye calibration: kinecal against OpenCV's solvers on the UR10 file, and under flipped detections",
 }
 
 

@@ -109,20 +109,20 @@ def noise_from_residuals(chain, rows, sol, robust: bool):
 
 
 def fit_absolute(chain, rows, setup, loss, sig=None):
-    """(problem, solution, noise) of the hand_eye problem on `rows` (as measured), weighted by `sig` or by the
-    noise levels of a first fit at 1 mm / 1 mrad."""
+    """(problem, solution, noise levels) of the hand_eye problem on `rows` (as measured), weighted by `sig` or by
+    the noise levels of a first fit at 1 mm / 1 mrad with the same loss (medians for a robust loss, so that outliers
+    do not set them). The levels hold the joints' unmodelled errors too: for the frames-only model they are noise."""
     from kinecal.problems.hand_eye import HandEyeOptions, chain_rows, hand_eye
     from kinecal.solvers import solve
 
+    x0 = None
     if sig is None:
-        p0 = hand_eye(chain, rows, HandEyeOptions(setup=setup))
+        p0 = hand_eye(chain, rows, HandEyeOptions(setup=setup, loss=loss))
         s0 = solve(p0)
         sig = noise_from_residuals(chain, chain_rows(rows, setup), s0, loss.kind != "l2")
-        x0 = dict(zip(s0.names, s0.x))
-    else:
-        x0 = None
+        x0 = {k: v for k, v in zip(s0.names, s0.x) if k in p0.free_names}
     p = hand_eye(chain, rows, HandEyeOptions(setup=setup, sigma_pos_m=sig[0], sigma_rot_rad=sig[1], loss=loss,
-                                             x0=None if x0 is None else {k: x0[k] for k in p0.free_names}))
+                                             x0=x0))
     return p, solve(p), sig
 
 
@@ -131,7 +131,8 @@ def _camera_poses_absolute(chain, frames, setup, Q):
     from kinecal.models import transforms as tf
     from kinecal.problems.hand_eye import inverse_poses
 
-    F = chain.fk_many(Q, chain.params.nominal)
+    from kinecal.problems.hand_eye import flange_poses
+    F = flange_poses(chain, Q)
     if setup == "eye_to_hand":
         return np.matmul(np.matmul(tf.inv(frames["T_base_camera"]), F), frames["T_flange_marker"])
     return inverse_poses(np.matmul(np.matmul(tf.inv(frames["T_base_board"]), F), frames["T_flange_camera"]))
@@ -220,7 +221,8 @@ def _fit(chain, rows, setup, form, loss):
                 self.names, self.x = sol.names, x
 
         return p.answer(sol).frames, sol, sig, lambda x: p.answer(_S(x)).frames
-    F = chain.fk_many(rows.q, chain.params.nominal)
+    from kinecal.problems.hand_eye import flange_poses
+    F = flange_poses(chain, rows.q)
     C = poses_from_y(rows.y)
     p, sol, sig = fit_motion(F, C, loss)
     X = pose_from_vector(sol.x)

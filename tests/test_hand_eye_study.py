@@ -1,0 +1,61 @@
+"""The hand_eye study (studies/hand_eye.py): OpenCV's conventions, the UR10 comparison, robustness (quick).
+
+References: OpenCV's solvers (an independent implementation) on noise-free data with a known truth; the refined
+results from seven different starts (each OpenCV method) must reach one least-squares minimum, and so must kinecal's
+own closed-form start; the study's fold loop against ``kinecal handeye --cv 5`` (checked inside the study)."""
+import numpy as np
+import pytest
+
+from kinecal.studies import hand_eye as study
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    pytest.importorskip("cv2")  # the '.[handeye]' extra (make test installs it)
+    return study.main(str(tmp_path_factory.mktemp("hand_eye")), quick=True)
+
+
+def test_conventions_reproduced(quick):
+    assert len(quick["conventions_max_error"]) == 7
+    assert max(quick["conventions_max_error"].values()) < 1e-9
+
+
+def test_ur10_table(quick):
+    t = {r["method"]: r for r in quick["ur10_cv"]}
+    assert all(r["n_rows"] == 23 for r in t.values())
+    refined = [r for m, r in t.items() if m.endswith("+ LS")]
+    assert len(refined) == 7
+    # seven starts, one minimum of the unweighted problem
+    assert np.ptp([r["pos_rms_mm"] for r in refined]) < 1e-6 and np.ptp([r["rot_rms_deg"] for r in refined]) < 1e-6
+    # kinecal's noise-weighted fit has the lowest held-out position RMS of all (issue 20's claim)
+    assert quick["ur10_claims"]["lowest_position"] == study.PATH
+    assert t[study.PATH]["pos_rms_mm"] < min(r["pos_rms_mm"] for m, r in t.items() if m.startswith("OpenCV"))
+
+
+def test_robust_losses_resist_flipped_detections(quick):
+    r = {(x["method"], x["outlier_fraction"]): x for x in quick["robustness"]}
+    for loss in ("cauchy", "trim:0.2"):
+        # flipped detections ruin the plain fit's marker rotation; a robust loss stays near its clean error
+        assert r[(f"kinecal {loss}", 0.10)]["Z_rot_deg"] < 0.2 * r[("kinecal l2", 0.10)]["Z_rot_deg"]
+        assert r[(f"kinecal {loss}", 0.10)]["Z_rot_deg"] < 3 * r[(f"kinecal {loss}", 0.0)]["Z_rot_deg"]
+
+
+def test_wrong_convention_fails_loudly(monkeypatch):
+    cv2 = pytest.importorskip("cv2")
+    real = study.opencv_frames
+
+    def swapped(cv2_, method, F, Tm):  # the camera frame returned the wrong way round
+        X, Z = real(cv2_, method, F, Tm)
+        return np.linalg.inv(X), Z
+
+    monkeypatch.setattr(study, "opencv_frames", swapped)
+    with pytest.raises(RuntimeError, match="conventions are not reproduced"):
+        study.check_conventions(cv2)
+
+
+def test_without_opencv_the_study_says_so(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(study, "opencv", lambda: None)
+    monkeypatch.setattr(study, "FRACTIONS", (0.0, 0.1))
+    s = study.main(str(tmp_path), quick=True)
+    assert "OpenCV not installed" in capsys.readouterr().out
+    assert s["opencv"] is None and all(not r["method"].startswith("OpenCV") for r in s["ur10_cv"])
