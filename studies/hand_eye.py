@@ -39,6 +39,7 @@ FRACTIONS = (0.0, 0.05, 0.10, 0.20)
 LOSSES = ("l2", "huber", "cauchy", "trim:0.2")
 NOISE_M, NOISE_RAD = 2e-4, np.radians(0.02)
 PATH = "kinecal handeye (noise-weighted)"
+CHAIN = "kinecal calibrate: calibrated chain (default)"
 UR10 = dict(robot="kinecal-data:ur10", data="kinecal-data:ur10", base_frame="universe", tool_frame="wrist_3_link")
 
 
@@ -186,7 +187,7 @@ def real_ur10(cv2, quick, log=print):
 
         cal = calibrate(**UR10, measure="pose", cv=5)
         for label, key in (("kinecal calibrate: frames only (noise from the full model)", "frames_only"),
-                           ("kinecal calibrate: calibrated chain (default)", "calibrated")):
+                           (CHAIN, "calibrated")):
             d = cal.cv_rows
             per_row += [{"method": label, "row": int(r), "pos_mm": float(a), "rot_deg": float(b)}
                         for r, a, b in zip(d["row"], d[f"pos_mm_{key}"], d[f"rot_deg_{key}"])]
@@ -288,11 +289,12 @@ def main(out_dir="kinecal-out/hand_eye", quick=False):
     loop = next(r for r in table if r["method"] == PATH)
     if abs(loop["pos_rms_mm"] - path_cv["pos_rms_mm"]) > 1e-9 or abs(loop["rot_rms_deg"] - path_cv["rot_rms_deg"]) > 1e-9:
         raise RuntimeError(f"the study's folds and kinecal handeye --cv 5 disagree: {loop} vs {path_cv}")
-    best_pos = min(table, key=lambda r: r["pos_rms_mm"])
-    best_rot = min(table, key=lambda r: r["rot_rms_deg"])
+    frames_only = [r for r in table if r["method"] != CHAIN]  # the two frames alone (the chain row adds joints)
+    best_pos = min(frames_only, key=lambda r: r["pos_rms_mm"])
+    best_rot = min(frames_only, key=lambda r: r["rot_rms_deg"])
     real_claims = {"lowest_position": best_pos["method"], "lowest_rotation": best_rot["method"],
                    "path_rotation_over_best_deg": loop["rot_rms_deg"] - best_rot["rot_rms_deg"]}
-    print(f"lowest position RMS: {best_pos['method']}; lowest rotation RMS: {best_rot['method']} "
+    print(f"frames only: lowest position RMS {best_pos['method']}; lowest rotation RMS {best_rot['method']} "
           f"({best_rot['rot_rms_deg']:.3f} deg; the path {real_claims['path_rotation_over_best_deg']:+.3f} deg)")
     draws = 4 if quick else 200
     rob = robustness(cv2, draws)

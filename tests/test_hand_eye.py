@@ -116,3 +116,19 @@ def test_cli_outputs(tmp_path, capsys):
     # bad input: one line, status 2
     assert main(["handeye", "--setup", "eye-to-hand", "--data", str(csv), "--out", str(out)]) == 2
     assert "try --setup eye-in-hand" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--cv", "40"], "--cv 40: need 2 <= K <= 23"),
+    (["--loss", "foo"], "unknown loss 'foo'"),
+    (["--tool-frame", "nolink"], "unknown tool frame 'nolink'"),
+    (["--setup", "eye-in-hand", "--form", "motion", "--loss", "trim:2"], "not available for the motion form"),
+    (["--setup", "eye-to-hand", "--form", "motion"], "--form motion .* is for --setup eye-in-hand"),
+])
+def test_cli_bad_input_one_line(extra, message, capsys, tmp_path):
+    argv = ["handeye", "--setup", "eye-to-hand", "--robot", "kinecal-data:ur10", "--data", "kinecal-data:ur10",
+            "--base-frame", "universe", "--tool-frame", "wrist_3_link", "--out", str(tmp_path)] + extra
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("kinecal: error:") and re.search(message, err), err
+    assert not (tmp_path / "result.json").exists()
