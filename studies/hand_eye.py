@@ -242,7 +242,7 @@ def robustness(cv2, draws, log=print):
                 try:
                     fr, sol, _, _ = _fit(chain, rows, "eye_to_hand", "absolute", parse_loss(loss))
                     res[f"kinecal {loss}"] = (tf.inv(fr["T_base_camera"]), fr["T_flange_marker"], sol.success)
-                except Exception as e:  # a failed fit is recorded as such, not dropped
+                except (ValueError, RuntimeError) as e:  # a failed fit is counted as failed, never dropped
                     res[f"kinecal {loss}"] = (None, None, f"{type(e).__name__}: {e}")
             for name in methods_of(cv2):
                 Xc, Zc = _cv_method(cv2, name, F, T)

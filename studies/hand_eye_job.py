@@ -191,7 +191,6 @@ def _frame_std(frame_fn, sol, names):
     free = np.flatnonzero(sol.free)
     x = np.asarray(sol.x, float)
     out = {}
-    base = frame_fn(x)
     for n in names:
         J = np.zeros((6, len(free)))
         for k, i in enumerate(free):
@@ -205,7 +204,6 @@ def _frame_std(frame_fn, sol, names):
         cov = J @ np.asarray(sol.covariance, float) @ J.T
         sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
         out[n] = {"xyz_m": sd[:3].tolist(), "rpy_rad": sd[3:].tolist()}
-    del base
     return out
 
 
@@ -216,11 +214,10 @@ def _fit(chain, rows, setup, form, loss):
     if form == "absolute":
         p, sol, sig = fit_absolute(chain, rows, setup, loss)
 
-        class _S:  # a Solution-like view with another x (answer reads names and x)
-            def __init__(self, x):
-                self.names, self.x = sol.names, x
+        from types import SimpleNamespace  # answer() reads a Solution's names and x only
 
-        return p.answer(sol).frames, sol, sig, lambda x: p.answer(_S(x)).frames
+        return (p.answer(sol).frames, sol, sig,
+                lambda x: p.answer(SimpleNamespace(names=sol.names, x=x)).frames)
     from kinecal.problems.hand_eye import flange_poses
     F = flange_poses(chain, rows.q)
     C = poses_from_y(rows.y)
