@@ -34,6 +34,7 @@ STUDIES = {
     "default_method": "the measured-data default on simulated data it was not tuned on: within 5 % of the best",
     "real_data_uncertainty": "real-data CV numbers over 20 fold assignments, bootstrap intervals, paired vs FIGAROH",
     "fault_isolation": "kinecal check on simulated sensor faults: false alarms, detection vs size, poses needed",
+    "hand_eye": "hand-eye calibration: kinecal against OpenCV's solvers on the UR10 file, and under flipped detections",
 }
 
 
@@ -76,6 +77,10 @@ def _parser():
     pose_design.add_arguments(sub.add_parser(
         "design", help="choose the poses to measure (NLP, greedy, exchange) and predict the accuracy"))
     report.add_arguments(sub.add_parser("report", help="self-contained HTML report of a calibration result"))
+    from . import hand_eye_job
+
+    hand_eye_job.add_arguments(sub.add_parser(
+        "handeye", help="hand-eye calibration: camera and marker/board frames, eye-to-hand or eye-in-hand"))
     d = sub.add_parser("data", help="the measured data sets installed with kinecal, their paths and commands",
                        description="List the data sets installed with kinecal. Each is named kinecal-data:NAME "
                                    "wherever a robot or a data file is expected (--robot kinecal-data:ur10 is its "
@@ -177,11 +182,11 @@ def main(argv=None) -> int:
                 return 0
             print("\n".join(listing()))
             return 0
-        if args.cmd in ("compensate", "design", "report", "check"):
+        if args.cmd in ("compensate", "design", "report", "check", "handeye"):
             import importlib
 
             mod = {"compensate": "compensation_maps", "design": "pose_design", "report": "report",
-                   "check": "check"}[args.cmd]
+                   "check": "check", "handeye": "hand_eye_job"}[args.cmd]
             return importlib.import_module(f"kinecal.studies.{mod}").run(args)
         if args.cmd == "calibrate":
             return _calibrate_command(args, sys.argv[1:] if argv is None else list(argv))
