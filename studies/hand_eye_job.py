@@ -154,9 +154,13 @@ def fit_motion(F, C, loss, sig=None):
     from kinecal.problems.hand_eye import HandEyeOptions, hand_eye_motion, pose_from_vector
     from kinecal.solvers import solve
 
+    x0 = None
     if sig is None:
-        p0 = hand_eye_motion(F, C, HandEyeOptions(setup="eye_in_hand"))
+        # the first fit with the same loss: a plain least-squares one would let flipped detections set the noise
+        # levels (tens of mm), and the robust loss of the second fit would then down-weight nothing
+        p0 = hand_eye_motion(F, C, HandEyeOptions(setup="eye_in_hand", loss=loss))
         s0 = solve(p0)
+        x0 = dict(zip(s0.names, s0.x))
         X = pose_from_vector(s0.x)
         A, B = p0.q, p0.y
         from kinecal.problems.hand_eye import poses_from_y
@@ -171,7 +175,7 @@ def fit_motion(F, C, loss, sig=None):
         sr = (np.median(np.abs(rv), axis=0) / 0.6745 if robust else np.sqrt(np.mean(rv ** 2, axis=0))) / np.sqrt(dof)
         sig = (max(float(sm), 1e-7), tuple(float(v) for v in np.maximum(sr, 1e-8)))
     p = hand_eye_motion(F, C, HandEyeOptions(setup="eye_in_hand", sigma_pos_m=sig[0], sigma_rot_rad=sig[1],
-                                             loss=loss))
+                                             loss=loss, x0=x0))
     return p, solve(p), sig
 
 
@@ -271,6 +275,11 @@ def hand_eye_calibrate(robot="ur5", data=None, setup="eye_to_hand", form="absolu
     rows = to_arrays(df, chain, "pose", warn=log)
     if cv and (cv < 2 or cv > len(rows)):
         raise DataError(f"--cv {cv}: need 2 <= K <= {len(rows)} (the number of rows)")
+    from kinecal.problems.hand_eye import MIN_POSES
+
+    if cv and len(rows) - -(-len(rows) // cv) < MIN_POSES:  # the largest fold held out: its training rows
+        raise DataError(f"--cv {cv}: {len(rows)} rows leave {len(rows) - -(-len(rows) // cv)} training rows in a fold; "
+                        f"a hand-eye fit needs at least {MIN_POSES}: fewer folds (or more rows)")
     T_meas = poses_from_y(rows.y)
     frames, sol, sig, frame_fn = _fit(chain, rows, setup, form, L)
     if not sol.success:

@@ -132,3 +132,25 @@ def test_cli_bad_input_one_line(extra, message, capsys, tmp_path):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("kinecal: error:") and re.search(message, err), err
     assert not (tmp_path / "result.json").exists()
+
+
+def test_motion_form_with_a_robust_loss_resists_flipped_detections():
+    """Eye-in-hand, motion form, 2 of 20 detections flipped (as the hand_eye study flips them): with the Huber loss
+    the camera frame stays near the truth. Its noise levels come from a first fit with the same loss: with a plain
+    least-squares first fit the flips set them (tens of mm) and the robust loss down-weighted nothing."""
+    from kinecal.studies.hand_eye import _flip
+
+    chain, rows, _, _, truth = _example_setup("eye_in_hand", n=20, seed=4)
+    from kinecal.problems import rows_from_arrays
+
+    rng = np.random.default_rng(1)
+    T = poses_from_y(rows.y)
+    for i in (5, 13):
+        T[i, :3, :3] = _flip(T[i, :3, :3], rng)
+    flipped = rows_from_arrays(rows.q, T, "pose")
+    assert np.abs(poses_from_y(flipped.y)[5] - T[5]).max() < 1e-12  # the flip is in the table
+    df = frame_from_rows(flipped, chain.joint_names)
+    robust = hand_eye_calibrate("ur5", df, "eye_in_hand", "motion", loss="huber").frames["T_flange_camera"]
+    plain = hand_eye_calibrate("ur5", df, "eye_in_hand", "motion", loss="l2").frames["T_flange_camera"]
+    err = lambda Tf: np.linalg.norm(Tf[:3, 3] - truth["T_flange_camera"][:3, 3])  # noqa: E731
+    assert err(robust) < 2e-3 and err(plain) > 5 * err(robust)
