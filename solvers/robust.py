@@ -50,16 +50,8 @@ def solve_robust(backend, problem, backend_name="ipopt", max_rounds: int = 30, c
         return replace(res, notices=res.notices + (note,), row_weights=np.ones(N))
     cur = replace(cur, free=first.free)  # later rounds keep the free set the identifiability check chose
     for _ in range(max_rounds):
-        r = backend.residuals(problem, res.x)  # residuals with the original weights (noise sd units)
-        s = row_norms(r, w0)
-        if loss.kind == "trim":
-            k = int(round(loss.c * N)) if loss.c < 1 else int(loss.c)
-            if k >= N - 1:
-                raise LossError(f"trim:{loss.c:g} would drop {k} of {N} rows")
-            new = np.ones(N)
-            new[np.argsort(-s)[:k]] = 0.0
-        else:
-            new = loss.weights(s, np.count_nonzero(w0, axis=1))
+        # residuals with the original weights (noise sd units)
+        new = reweighted(loss, row_norms(backend.residuals(problem, res.x), w0), w0)
         change = np.max(np.abs(new - omega))
         omega = new
         cur = replace(cur, x0=res.x, w=w0 * np.sqrt(omega)[:, None])
@@ -74,6 +66,20 @@ def solve_robust(backend, problem, backend_name="ipopt", max_rounds: int = 30, c
                    fixed_by_diagnostic=first.fixed_by_diagnostic,
                    notices=first.notices + tuple(w for w in res.notices if w not in first.notices),
                    row_weights=omega)
+
+
+def reweighted(loss: Loss, s, w0) -> np.ndarray:
+    """The next round's row weights from the row norms s of the residuals (noise sd units): trim drops the
+    round(c N) (c < 1) or c largest rows, the other losses weigh each row by loss.weights."""
+    N = len(s)
+    if loss.kind == "trim":
+        k = int(round(loss.c * N)) if loss.c < 1 else int(loss.c)
+        if k >= N - 1:
+            raise LossError(f"trim:{loss.c:g} would drop {k} of {N} rows")
+        new = np.ones(N)
+        new[np.argsort(-s)[:k]] = 0.0
+        return new
+    return loss.weights(s, np.count_nonzero(w0, axis=1))
 
 
 def robust_gn_estimate(backend, problem, max_rounds: int = 30, change_tol: float = 1e-3, omega0=None):
@@ -102,16 +108,8 @@ def robust_gn_estimate(backend, problem, max_rounds: int = 30, change_tol: float
         x, ok = gn(w0, x0)
         return x, ok, np.ones(N)
     for _ in range(max_rounds):
-        r = backend.residuals(problem, x)  # residuals with the original weights (noise sd units)
-        s = row_norms(r, w0)
-        if loss.kind == "trim":
-            k = int(round(loss.c * N)) if loss.c < 1 else int(loss.c)
-            if k >= N - 1:
-                raise LossError(f"trim:{loss.c:g} would drop {k} of {N} rows")
-            new = np.ones(N)
-            new[np.argsort(-s)[:k]] = 0.0
-        else:
-            new = loss.weights(s, np.count_nonzero(w0, axis=1))
+        # residuals with the original weights (noise sd units)
+        new = reweighted(loss, row_norms(backend.residuals(problem, x), w0), w0)
         change = np.max(np.abs(new - omega))
         omega = new
         x, ok = gn(w0 * np.sqrt(omega)[:, None], x)
