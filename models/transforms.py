@@ -123,6 +123,17 @@ def inv(T):
     return out
 
 
+def inv_many(T) -> np.ndarray:
+    """Rigid inverses of a stack of transforms (N x 4 x 4): [R_i', -R_i' p_i]."""
+    T = np.asarray(T, float)
+    out = np.zeros_like(T)
+    Rt = T[:, :3, :3].transpose(0, 2, 1)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1
+    return out
+
+
 def skew(w):
     return matrix([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], *w)
 

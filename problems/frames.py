@@ -27,16 +27,6 @@ def kabsch(A, B):
     return R, cb - R @ ca_
 
 
-def _inv_many(T):
-    """Rigid inverses of a stack of transforms (N x 4 x 4)."""
-    out = np.zeros_like(T)
-    Rt = T[:, :3, :3].transpose(0, 2, 1)
-    out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    out[:, 3, 3] = 1
-    return out
-
-
 def _T(R, t):
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
@@ -59,7 +49,7 @@ def register_frames(chain, rows, p=None, iterations: int = 30) -> dict:
         Tm[:, :3, 3] = rows.y[:, :3]
         Tm[:, :3, :3] = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
         B, Tt = np.eye(4), np.eye(4)
-        Finv = _inv_many(F)
+        Finv = tf.inv_many(F)
         for _ in range(iterations):
             Bs = Tm @ tf.inv(Tt) @ Finv
             B = _T(_project_so3(Bs[:, :3, :3].sum(0)), Bs[:, :3, 3].mean(0))

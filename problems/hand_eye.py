@@ -79,13 +79,8 @@ def y_from_poses(T) -> np.ndarray:
 
 
 def inverse_poses(T) -> np.ndarray:
-    T = np.asarray(T, float)
-    out = np.zeros_like(T)
-    Rt = T[:, :3, :3].transpose(0, 2, 1)
-    out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    out[:, 3, 3] = 1
-    return out
+    """Rigid inverses of a stack of poses (transforms.inv_many)."""
+    return tf.inv_many(T)
 
 
 def check_motions(F, what="the robot's flange poses"):
