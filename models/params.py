@@ -15,6 +15,12 @@ import numpy as np
 UNITS = ("m", "rad", "1", "rad/(N m)", "m/N")
 
 
+def _drift_unit(unit: str) -> bool:
+    """A coefficient of a drift model (models.drift): a unit of UNITS per the covariate's unit (m/K, rad/s^2)."""
+    head, sep, _ = unit.partition("/")
+    return bool(sep) and head in ("m", "rad", "1")
+
+
 class ParameterError(ValueError):
     """A parameter name, value or selection that does not fit the model."""
 
@@ -36,7 +42,7 @@ class ParamVector:
         for p in params:
             if p.name in seen:
                 raise ParameterError(f"duplicate parameter name '{p.name}'")
-            if p.unit not in UNITS:
+            if p.unit not in UNITS and not _drift_unit(p.unit):
                 raise ParameterError(f"parameter '{p.name}' has unit '{p.unit}'; expected one of {', '.join(UNITS)}")
             seen.add(p.name)
         self._params = params

@@ -58,7 +58,7 @@ def parse_measure(measure: str, markers=(1,)):
 
 @dataclass(frozen=True)
 class Rows:
-    """Arrays of one data set. q: N x n [rad|m]; y: N x ny measured values (pose: position then the rotation
+    """Arrays of one data set. q: N x n [rad|m] (for a drift model: the joints, then its covariate columns); y: N x ny measured values (pose: position then the rotation
     matrix, column-major; position: 3 per marker); mask: N x nr (1 = measured)."""
 
     q: np.ndarray
@@ -293,8 +293,32 @@ def _numeric(df, col):
     return v
 
 
-def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn=print) -> Rows:
-    """Validate a measurement table against a chain and return its Rows."""
+def covariate_values(df: pd.DataFrame, column: str) -> np.ndarray:
+    """A covariate column of a table (temperature_C, time_s, load_kg, ...: models.drift) as floats, in its own unit.
+    Missing column, non-numeric, NaN or infinite values: a DataError naming the column and the rows."""
+    if column not in df.columns:
+        raise DataError(f"--drift: no column '{column}' in the table and no joint of that name (columns: "
+                        f"{_names_text([str(c) for c in df.columns])})")
+    s = pd.to_numeric(df[column], errors="coerce")
+    bad = s.isna() & df[column].notna()
+    if bad.any():
+        i = int(np.flatnonzero(bad.to_numpy())[0])
+        raise DataError(f"covariate column '{column}' is not numeric (row {i + 1}: {df[column].iloc[i]!r})")
+    v = s.to_numpy(float)
+    nonfinite = ~np.isfinite(v)
+    if nonfinite.any():
+        raise DataError(f"covariate column '{column}' has NaN, missing or infinite values (row(s) "
+                        f"{_rows_text(np.flatnonzero(nonfinite) + 1)}): a drift model needs its value in every row; "
+                        f"drop or fix those rows")
+    return v
+
+
+def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn=print, covariates=None) -> Rows:
+    """Validate a measurement table against a chain and return its Rows.
+
+    covariates: table columns read after the joints (Rows.q = joints, then these columns in their own units), for
+    a drift model (models.drift); default: the chain's own ``covariate_columns`` (none for a constant chain)."""
+    covariates = tuple(getattr(chain, "covariate_columns", ()) if covariates is None else covariates)
     markers = tuple(markers or chain.markers)
     kind, comp_mask = parse_measure(measure, markers)
     if not isinstance(df, pd.DataFrame):
@@ -316,6 +340,9 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
             if jt.name not in suffixed:
                 q[:, k] *= ju["angle"] if jt.kind == "R" else ju["length"]
     used = set(joints)
+    if covariates:
+        q = np.column_stack([q] + [covariate_values(df, c) for c in covariates])
+        used |= set(covariates)
     ys = []
     position_columns, angles_max = [], {}
     for m in markers:
@@ -337,7 +364,7 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
     y = np.column_stack(ys)
     # joint limits: a warning, the data may still be right
     lo, hi = chain.skeleton.limits
-    out = (q < lo - 1e-9) | (q > hi + 1e-9)
+    out = (q[:, :len(joints)] < lo - 1e-9) | (q[:, :len(joints)] > hi + 1e-9)
     out[:, [not j.limited for j in chain.skeleton.joints]] = False  # default limits (continuous joints, DH tables)
     for k in np.flatnonzero(out.any(axis=0)):
         rows = np.flatnonzero(out[:, k])[:5] + 1
@@ -360,7 +387,7 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
                             for j in chain.skeleton.joints},
             "position_columns": position_columns,
             "length_units": {c: units.get(c, hu.get("length")) for pc in position_columns for c in pc},
-            "angles_max": angles_max,
+            "angles_max": angles_max, "covariates": list(covariates),
             "angle_units": {c: units.get(c, hu.get("angle")) for c in angles_max}}
     return Rows(q, y, kind, mask, df.index.to_numpy(), info)
 

@@ -119,6 +119,11 @@ class CalibrateOptions:
     compliance: tuple = opt((), "joints that bend under gravity: adds <joint>.k [rad/(N m)], with gravity torques "
                                 "from the URDF inertias (e.g. shoulder_lift_joint,elbow_joint)", parse=_name_tuple,
                             metavar="JOINTS")
+    drift: tuple = opt((), "parameters that vary with a covariate column of --data (temperature_C, time_s, load_kg) "
+                           "or a joint: p = p0 + sum_d a_d (c - mean c)^d, adds <param>@<column>^<d> [m/K, rad/K, "
+                           "m/rad^2 ...], e.g. 'temperature_C:*.z' or 'shoulder_lift_joint:elbow_joint.*:2' "
+                           "(repeatable; DEGREE default 1; :REF after it sets c_ref)", parse=_str_tuple,
+                       action="append", metavar="COLUMN:GLOB[:DEGREE]")
     rotation_noise: str = opt("per-axis", "pose data: one rotation noise level per axis of the measured frame "
                                           "(estimated from the residuals) or a single one [per-axis]",
                               choices=("per-axis", "single"))
@@ -199,6 +204,11 @@ class CalibrateOptions:
             raise OptionError("--cv 1 is not a cross-validation: use 0 (off) or K >= 2 folds")
         if self.cv_seed is not None and not self.cv:
             raise OptionError("--cv-seed assigns the folds of --cv K: give --cv too")
+        if self.drift:
+            from kinecal.models.drift import parse_drift
+
+            for t in self.drift:
+                parse_drift(t)  # the form COLUMN:GLOB[:DEGREE[:REF]] and the degree, before any work
 
     @classmethod
     def names(cls) -> list[str]:
@@ -321,7 +331,8 @@ class Calibrator:
         from kinecal.problems import OpenChainOptions
 
         self.chain, self.kind, self.cfg, self.log = chain, kind, cfg, log
-        self.frame_names = [n for n in chain.params.names if n.split(".")[0] == "base" or n.startswith("tool")]
+        self.frame_names = [n for n in chain.params.names if (n.split(".")[0] == "base" or n.startswith("tool"))
+                            and "@" not in n]  # (a frame's drift coefficients are not part of the frames)
         from kinecal.problems import parse_loss
 
         self.base_opts = OpenChainOptions(free=cfg.free, fix=cfg.fix)
@@ -568,8 +579,9 @@ class Calibrator:
 
 
 # -------------------------------------------------------------------------------------------------------------
-def load_data(cfg: CalibrateOptions, chain, log=print):
-    """(train rows, held-out rows or None, truth or None, simulation info)."""
+def load_data(cfg: CalibrateOptions, chain, log=print, covariates=()):
+    """(train rows, held-out rows or None, truth or None, simulation info). covariates: table columns read after
+    the joints (a drift model's, models.drift)."""
     from kinecal.problems import simulate, to_arrays
     from kinecal.problems.measurements import parse_measure
 
@@ -577,8 +589,11 @@ def load_data(cfg: CalibrateOptions, chain, log=print):
     if cfg.data:
         from kinecal.problems.measurements import read_table
 
-        rows = to_arrays(read_table(cfg.data), chain, cfg.measure, cfg.markers, warn=log)
+        rows = to_arrays(read_table(cfg.data), chain, cfg.measure, cfg.markers, warn=log, covariates=covariates)
         return rows, None, None
+    if covariates:
+        raise OptionError(f"--drift {', '.join(covariates)}: simulated data have joint columns only; give --data with "
+                          f"the column(s), or drift with a joint")
     rng = np.random.default_rng(cfg.seed)
     Q = simulate.random_configurations(chain, cfg.poses + cfg.holdout, rng)
     truth = simulate.perturbed_parameters(chain, cfg.error_mm * 1e-3, cfg.error_deg * D2R, rng)
@@ -636,7 +651,20 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         from kinecal.models.ros_export import check_ur_joints
 
         check_ur_joints((j.name, j.kind == "R") for j in chain.skeleton.joints)
-    train, hold, truth = load_data(cfg, chain, log)
+    if cfg.drift:
+        from kinecal.models.drift import covariate_columns, parse_drift, with_drift
+
+        if cfg.export_urdf or cfg.export_dh or cfg.export_ur_kinematics or cfg.export_ros_frames:
+            raise OptionError("--drift: the calibrated parameters vary with a covariate, the exports hold constants; "
+                              "calibrate without --drift to export")
+        terms = [parse_drift(t) for t in cfg.drift]
+        train, hold, truth = load_data(cfg, chain, log, covariates=covariate_columns(chain, terms))
+        base = chain
+        chain = with_drift(chain, terms, train.q)  # c_ref: the training rows' mean of each covariate
+        if truth is not None:  # simulated with a constant robot: its coefficients are zero
+            truth = np.concatenate([truth, np.zeros(len(chain.params) - len(base.params))])
+    else:
+        train, hold, truth = load_data(cfg, chain, log)
     kind = train.kind
     cal = Calibrator(chain, kind, cfg, log)
     sim_sig = None if cfg.data else (max(cfg.noise_mm * 1e-3, 1e-6), max(cfg.noise_deg * D2R, 1e-7))
@@ -729,6 +757,8 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
             {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights)]},
         "cv_rows": None if cv is None else _records(cv["rows"]),
     })
+    if cfg.drift:  # the terms with their reference values (the coefficients are among the parameters)
+        summary["drift"] = chain.record()
     if xacro_source is not None:  # the robot file above is the expanded URDF; what it was expanded from
         summary["provenance"]["files"]["xacro"] = xacro_source
     calibration = Calibration(options=cfg, chain=chain, solution=res, frames_solution=fr, train=train, holdout=hold,
