@@ -18,8 +18,10 @@ polynomials of one degree span the same space), only the meaning of p_k0 and the
 The gravity-compliance block of models.chain is a model of the same family: one constant (the joint's zero) made a
 linear function of a per-row input (the gravity torque of the nominal model), with coefficient ``<joint>.k``.
 
-Per-row inputs of a DriftChain: those of its base chain (joints, then gravity torques), then the covariates that are
-not joints, in ``covariate_columns`` order. Its row arrays Q hold the joints, then those columns (``inputs``).
+Row arrays Q of a DriftChain hold the joints, then the covariates that are not joints, in ``covariate_columns``
+order. Its per-row inputs (``inputs``) are those of its base chain (joints, then gravity torques), then each
+covariate minus its c_ref: the references live in the inputs, not in the expression graph, so chains that differ
+only in c_ref (cross-validation folds, data sets) share one built solver.
 """
 from __future__ import annotations
 
@@ -132,12 +134,10 @@ class DriftChain(Chain):
         self.covariate_columns = covariate_columns(base, terms)
         n, nb = base.n_joints, base.n_inputs
         resolved, self._terms, coefs, seen = [], [], [], {}
+        self._centred = []  # (column of the row arrays, c_ref): one per-row input c - c_ref each
         for t in terms:
-            if t.column in base.joint_names:
-                col_q, src = base.joint_names.index(t.column), base.joint_names.index(t.column)
-            else:
-                k = self.covariate_columns.index(t.column)
-                col_q, src = n + k, nb + k
+            col_q = (base.joint_names.index(t.column) if t.column in base.joint_names
+                     else n + self.covariate_columns.index(t.column))
             ref = t.ref
             if ref is None:
                 if Q is None:
@@ -150,6 +150,9 @@ class DriftChain(Chain):
                 ref = float(np.mean(Qa[:, col_q]))
             t = replace(t, ref=ref)
             resolved.append(t)
+            if (col_q, ref) not in self._centred:
+                self._centred.append((col_q, ref))
+            src = nb + self._centred.index((col_q, ref))
             hits = [p for p in base.params if fnmatch.fnmatchcase(p.name, t.pattern)]
             if not hits:
                 some = ", ".join(base.params.names[6:12] + base.params.names[-2:])
@@ -165,15 +168,15 @@ class DriftChain(Chain):
                     seen[name] = t.text()
                     idx.append(len(base.params) + len(coefs))
                     coefs.append(Param(name, 0.0, f"{p.unit}/{cu}" + (f"^{d}" if d > 1 else ""), p.free))
-                self._terms.append((base.params.index(p.name), src, ref, tuple(idx)))
+                self._terms.append((base.params.index(p.name), src, tuple(idx)))
         self.terms = tuple(resolved)
         self.params = ParamVector(list(base.params) + coefs)
         self._build()
 
     @property
     def n_inputs(self) -> int:
-        """Per-row inputs: the base chain's (joints, gravity torques), then the non-joint covariates."""
-        return self.base.n_inputs + len(self.covariate_columns)
+        """Per-row inputs: the base chain's (joints, gravity torques), then each covariate centred, c - c_ref."""
+        return self.base.n_inputs + len(self._centred)
 
     @property
     def n_covariates(self) -> int:
@@ -184,8 +187,8 @@ class DriftChain(Chain):
         Symbolic or numeric."""
         nb0 = len(self.base.params)
         pe = [p[i] for i in range(nb0)]
-        for i, src, ref, idx in self._terms:
-            dc = q[src] - ref
+        for i, src, idx in self._terms:
+            dc = q[src]  # the centred covariate, c - c_ref (an input: one built solver serves any c_ref)
             for d, ci in enumerate(idx, 1):
                 pe[i] = pe[i] + p[ci] * dc ** d
         return ca.vertcat(*pe) if any(isinstance(v, (ca.SX, ca.MX)) for v in pe) else np.array(pe, float)
@@ -197,14 +200,14 @@ class DriftChain(Chain):
 
     def inputs(self, Q) -> np.ndarray:
         """Per-row inputs from rows Q (joints, then the covariate columns): the base chain's inputs of the joints
-        (gravity torques appended), then the covariates."""
+        (gravity torques appended), then each covariate minus its reference value."""
         Q = np.atleast_2d(np.asarray(Q, float))
         n, m = self.n_joints, self.n_covariates
         if Q.shape[1] != n + m:
             raise DriftError(f"{self.name} with a drift model: rows need {n + m} columns, the {n} joints then the "
                              f"covariate(s) {', '.join(self.covariate_columns)}; got {Q.shape[1]}"
                              if m else f"{self.name}: rows need the {n} joints, got {Q.shape[1]} columns")
-        return np.hstack([self.base.inputs(Q[:, :n]), Q[:, n:]])
+        return np.hstack([self.base.inputs(Q[:, :n])] + [Q[:, [k]] - ref for k, ref in self._centred])
 
     def gravity_torques(self, Q) -> np.ndarray:
         return self.base.gravity_torques(np.atleast_2d(np.asarray(Q, float))[:, :self.n_joints])

@@ -35,6 +35,7 @@ STUDIES = {
     "real_data_uncertainty": "real-data CV numbers over 20 fold assignments, bootstrap intervals, paired vs FIGAROH",
     "fault_isolation": "kinecal check on simulated sensor faults: false alarms, detection vs size, poses needed",
     "hand_eye": "hand-eye calibration: kinecal against OpenCV's solvers on the UR10 file, and under flipped detections",
+    "thermal_drift": "a UR5 warming up 15 K: constant vs --drift models, cold->warm held-out; a link bending with an angle",
 }
 
 

@@ -110,10 +110,10 @@ def fit(chain, train_df, test_df, drift=(), fix=None):
     te = to_arrays(test_df, chain, "pose", covariates=cols, warn=quiet)
     ch = with_drift(chain, drift, tr.q)
     x0 = register_frames(ch, tr)
-    sol = solve(open_chain_ls(ch, tr, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, x0=x0,
-                                                       fix=fix)))
+    problem = open_chain_ls(ch, tr, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, x0=x0, fix=fix))
+    sol = solve(problem)
     pos, rot = row_errors(ch, sol.x, te)
-    return ch, sol, rms_metrics(pos, rot), pos
+    return problem, sol, rms_metrics(pos, rot), pos
 
 
 def splits(df):
@@ -124,10 +124,14 @@ def splits(df):
             "interleaved": (df[idx % 2 == 0], df[idx % 2 == 1])}
 
 
-def separability(chain, sol, slopes_true):
-    """Slopes kept and fixed by the rank diagnostics, and the kept ones against the truth (z = (est - true) / SE;
-    a kept slope whose parameter is confounded in the constant model carries a combination, so z is reported only
-    for those whose truth is the parameter's own)."""
+def separability(problem, sol, slopes_true):
+    """Slopes kept and fixed by the rank diagnostics, and the kept ones against the truth, z = (est - true) / SE.
+    A kept slope can carry the slope of a parameter it is confounded with (base.z absorbs shoulder_pan_joint.z): its
+    truth is the true slopes' effect on the data written in the kept slopes, the least-squares solution of
+    J_kept a = J_all s_true over the training rows' Jacobian at the estimate (exact when the fixed columns are
+    combinations of the kept ones, as the rank test found)."""
+    from kinecal.solvers.solve import residuals_and_jacobian
+
     names = [n for n in sol.names if "@" in n]
     fixed = [n for n in names if n in set(sol.unidentifiable) or not sol.free[sol.names.index(n)]]
     kept = [n for n in names if n not in fixed]
@@ -136,10 +140,13 @@ def separability(chain, sol, slopes_true):
         for p in note.parameters:
             if "@" in p.name:
                 conf[p.name] = list(p.confounded_with)
-    rows = []
-    for n in kept:
-        base = n.split("@")[0]
-        rows.append({"slope": n, "estimate": sol.value(n), "std": sol.std(n), "truth": slopes_true.get(base, 0.0)})
+    _, J = residuals_and_jacobian(problem, sol.x)
+    J = np.asarray(J, float)
+    col = {n: sol.names.index(n) for n in names}
+    s_all = np.array([slopes_true.get(n.split("@")[0], 0.0) for n in names])
+    equiv = np.linalg.lstsq(J[:, [col[n] for n in kept]], J[:, [col[n] for n in names]] @ s_all, rcond=None)[0]
+    rows = [{"slope": n, "estimate": sol.value(n), "std": sol.std(n), "own_truth": slopes_true.get(n.split("@")[0], 0.0),
+             "truth": float(e)} for n, e in zip(kept, equiv)]
     return {"n_slopes": len(names), "kept": kept, "fixed": fixed, "confounded_with": conf, "recovered": rows}
 
 
@@ -174,7 +181,7 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
     os.makedirs(out_dir, exist_ok=True)
     rng = np.random.default_rng(seed)
     chain = load_robot("ur5", model="placement")
-    n = 80 if quick else 240
+    n = 60 if quick else 240
     df, p0, s_true = warmup_table(chain, n, rng)
     slopes_true = thermal_slopes(chain)
     df.to_csv(os.path.join(out_dir, "warmup_rows.csv"), index=False)
@@ -182,7 +189,7 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
     fits = DRIFT_FITS if not quick else {k: DRIFT_FITS[k] for k in ("constant", "temperature", "time")}
     for split, (tr, te) in splits(df).items():
         for name, drift in fits.items():
-            ch, sol, m, pos = fit(chain, tr, te, drift)
+            problem, sol, m, pos = fit(chain, tr, te, drift)
             records.append({"split": split, "model": name, "drift": ";".join(drift), "n_train": len(tr),
                             "n_test": len(te), "success": bool(sol.success), "rank": int(sol.rank),
                             "n_params_free": int(sol.free.sum()), **m})
@@ -190,7 +197,7 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
                 per_row.append(pd.DataFrame({"model": name, "temperature_C": te["temperature_C"].to_numpy(),
                                              "pos_mm": pos * 1e3}))
             if name == "temperature":
-                sep[split] = separability(ch, sol, slopes_true)
+                sep[split] = separability(problem, sol, slopes_true)
     table = pd.DataFrame(records)
     table.to_csv(os.path.join(out_dir, "holdout.csv"), index=False)
     rows_cw = pd.concat(per_row, ignore_index=True)
@@ -202,7 +209,7 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
     rec.to_csv(os.path.join(out_dir, "slopes.csv"), index=False)
 
     # part 2: a link that bends with the shoulder angle
-    nb = 80 if quick else 240
+    nb = 60 if quick else 240
     bdf = bend_table(chain, nb, rng)
     idx = np.arange(nb)
     tr, te = bdf[idx % 2 == 0], bdf[idx % 2 == 1]

@@ -1,0 +1,180 @@
+"""The drift model (models.drift, --drift): parameters as polynomials of a per-row covariate."""
+import json
+import numpy as np
+import pandas as pd
+import pinocchio as pin
+import pytest
+
+from kinecal.models import load_pinocchio_model, load_robot, pinocchio_configuration
+from kinecal.models import transforms as tf
+from kinecal.models.drift import DriftChain, DriftError, DriftTerm, parse_drift
+from kinecal.problems import DataError, OpenChainOptions, open_chain_ls, simulate, to_arrays
+from kinecal.problems.measurements import frame_from_rows, rows_from_arrays
+from kinecal.solvers import solve
+
+NOISE_M, NOISE_RAD = 2e-5, np.radians(0.002)
+
+
+@pytest.fixture(scope="module")
+def ur5():
+    return load_robot("ur5", model="placement")
+
+
+def _table(chain, n, rng, slopes, column="temperature_C", values=None, ref=20.0):
+    """Measured poses of the constant chain at p0 + sum_k slope_k (c - ref) per row (row by row, no drift model),
+    normal noise; returns (table, p0)."""
+    Q = simulate.random_configurations(chain, n, rng)
+    c = np.linspace(20.0, 35.0, n) if values is None else values
+    p0 = simulate.perturbed_parameters(chain, 1e-3, np.radians(0.1), rng)
+    T = []
+    for q, ci in zip(Q, c):
+        p = p0.copy()
+        for name, s in slopes.items():
+            p[chain.params.index(name)] += s * (ci - ref)
+        Ti = chain.fk(q, p)
+        Ti[:3, 3] += rng.normal(size=3) * NOISE_M
+        v = rng.normal(size=3) * NOISE_RAD
+        Ti[:3, :3] = Ti[:3, :3] @ tf.axis_angle(v / np.linalg.norm(v), np.linalg.norm(v))[:3, :3]
+        T.append(Ti)
+    df = frame_from_rows(rows_from_arrays(Q, np.array(T), "pose"), chain.joint_names)
+    df[column] = c
+    return df, p0
+
+
+def test_fk_with_drift_matches_pinocchio_at_each_rows_parameters(ur5, rng):
+    """DriftChain.fk_many against pinocchio's FK with the placement errors p(c) = p0 + a1 (c - ref) + a2 (c - ref)^2
+    evaluated here for each row and written into the model's joint placements."""
+    terms = ["temperature_C:*.z", "shoulder_lift_joint:elbow_joint.r?:2"]
+    n = 6
+    Q = rng.uniform(-3, 3, (n, 6))
+    temp = rng.uniform(15, 40, n)
+    ch = DriftChain(ur5, terms, np.column_stack([Q, temp]))
+    ref_t, ref_q = temp.mean(), Q[:, 1].mean()
+    x = ch.params.nominal + np.r_[rng.normal(size=len(ur5.params)) * 0.01, np.zeros(len(ch.params) - 48)]
+    coef = {}
+    for nm in ch.params.names[48:]:
+        coef[nm] = rng.normal() * (1e-4 if "temperature" in nm else 1e-2)
+        x[ch.params.index(nm)] = coef[nm]
+    T = ch.fk_many(np.column_stack([Q, temp]), x)
+    pm = load_pinocchio_model("ur5")
+    for r in range(n):
+        p = x[:48].copy()
+        for nm, a in coef.items():
+            par, rest = nm.split("@")
+            col, d = rest.split("^")
+            dc = temp[r] - ref_t if col == "temperature_C" else Q[r, 1] - ref_q
+            p[ur5.params.index(par)] += a * dc ** int(d)
+        pm2 = pin.Model(pm)
+        for j in ur5.skeleton.joints:
+            k = [ur5.params.index(f"{j.name}.{c}") for c in ("x", "y", "z", "rx", "ry", "rz")]
+            pm2.jointPlacements[j.pin_index] = pm2.jointPlacements[j.pin_index] * pin.SE3(
+                tf.mul(tf.trans(*p[k[:3]]), tf.rpy(*p[k[3:]])))
+        d = pm2.createData()
+        pin.framesForwardKinematics(pm2, d, pinocchio_configuration(pm2, ur5, Q[r]))
+        F = np.linalg.inv(d.oMf[pm2.getFrameId(ur5.skeleton.base_frame)].homogeneous) @ \
+            d.oMf[pm2.getFrameId(ur5.skeleton.tool_frame)].homogeneous
+        B = tf.mul(tf.trans(*p[0:3]), tf.rpy(*p[3:6]))
+        Tt = tf.mul(tf.trans(*p[42:45]), tf.rpy(*p[45:48]))
+        assert np.abs(T[r] - B @ F @ Tt).max() < 1e-12
+    # names and units of the coefficients
+    assert "elbow_joint.z@temperature_C^1" in ch.params
+    assert ch.params["elbow_joint.z@temperature_C^1"].unit == "m/K"
+    assert ch.params["elbow_joint.rx@shoulder_lift_joint^2"].unit == "rad/rad^2"
+
+
+def test_slope_recovered_within_its_standard_error(ur5):
+    """A 60-row session warming 15 K with elbow_joint.z growing 5 um/K: over 30 seeds the estimates' z-scores
+    (estimate - truth) / reported SE have mean ~ 0 and sd ~ 1 (30 draws: sd within 0.7-1.35, mean within 0.6)."""
+    true = 5e-6
+    z = []
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        df, p0 = _table(ur5, 60, rng, {"elbow_joint.z": true})
+        rows = to_arrays(df, ur5, covariates=("temperature_C",), warn=lambda *a: None)
+        ch = DriftChain(ur5, ["temperature_C:elbow_joint.z"], rows.q)
+        x0 = dict(zip(ur5.params.names, p0))  # start at the truth's constants: the test is of the SE, not the start
+        sol = solve(open_chain_ls(ch, rows, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, x0=x0)))
+        assert sol.success
+        name = "elbow_joint.z@temperature_C^1"
+        z.append((sol.value(name) - true) / sol.std(name))
+    z = np.array(z)
+    assert abs(z.mean()) < 0.6 and 0.7 < z.std(ddof=1) < 1.35, z
+
+
+def test_drift_with_its_coefficients_fixed_is_todays_fit(ur5, rng):
+    """Coefficients fixed at zero (--fix '*@*'): the same estimates as the constant chain, to rounding."""
+    df, p0 = _table(ur5, 40, rng, {"elbow_joint.z": 5e-6})
+    rows0 = to_arrays(df, ur5, warn=lambda *a: None)
+    rows = to_arrays(df, ur5, covariates=("temperature_C",), warn=lambda *a: None)
+    ch = DriftChain(ur5, ["temperature_C:*.[xyz]"], rows.q)
+    opts = OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD)
+    s0 = solve(open_chain_ls(ur5, rows0, opts))
+    s1 = solve(open_chain_ls(ch, rows, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, fix="*@*")))
+    assert np.allclose(s1.x[:48], s0.x, rtol=0, atol=1e-10)
+    assert np.all(s1.x[48:] == 0)
+    assert np.allclose(s1.std_errors[:48][s0.free], s0.std_errors[s0.free], rtol=1e-7)
+    # without --drift the covariate column stays an unrecognised column, warned and ignored as before
+    said = []
+    to_arrays(df, ur5, warn=said.append)
+    assert any("temperature_C" in s and "ignored" in s for s in said)
+
+
+def test_parse_and_errors(ur5):
+    assert parse_drift("temperature_C:*.z") == DriftTerm("temperature_C", "*.z", 1, None)
+    assert parse_drift("shoulder_lift_joint:elbow_joint.*:2:0") == DriftTerm("shoulder_lift_joint",
+                                                                             "elbow_joint.*", 2, 0.0)
+    for bad, msg in (("temperature_C", "COLUMN:GLOB"), ("temperature_C:*.z:0", "degree"),
+                     ("temperature_C:*.z:two", "degree"), ("a:b:1:x", "reference")):
+        with pytest.raises(DriftError, match=msg):
+            parse_drift(bad)
+    with pytest.raises(DriftError, match=r"'\*\.nope' matches no parameter.*elbow_joint|shoulder"):
+        DriftChain(ur5, ["temperature_C:*.nope:1:20"])
+    df = pd.DataFrame({j: [0.1, 0.2] for j in ur5.joint_names} | {"x": [0.1, 0.1], "y": [0.2, 0.2], "z": [0.3, 0.3],
+                                                                  "roll": 0.0, "pitch": 0.0, "yaw": 0.0,
+                                                                  "temperature_C": [20.0, np.nan]})
+    with pytest.raises(DataError, match=r"'temperature_C'.*row\(s\) 2"):
+        to_arrays(df, ur5, covariates=("temperature_C",), warn=lambda *a: None)
+    with pytest.raises(DataError, match="no column 'temp_C'"):
+        to_arrays(df, ur5, covariates=("temp_C",), warn=lambda *a: None)
+
+
+def test_cli_drift_and_its_errors(ur5, tmp_path, capsys):
+    """kinecal calibrate --drift on a warming table: the slope of a growing link estimated and reported with its
+    unit and the reference temperature; bad terms are one-line errors, exit status 2."""
+    from kinecal.studies.cli import main
+
+    rng = np.random.default_rng(3)
+    df, _ = _table(ur5, 60, rng, {"elbow_joint.z": 5e-6})
+    data = tmp_path / "warm.csv"
+    df.to_csv(data, index=False)
+    base = ["calibrate", "--data", str(data), "--prior", "none", "--loss", "l2"]
+    assert main(base + ["--drift", "temperature_C:elbow_joint.z", "--out", str(tmp_path / "o")]) == 0
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert res["drift"][0]["ref"] == pytest.approx(27.5) and res["drift"][0]["covariate_unit"] == "K"
+    p = {q["name"]: q for q in res["parameters"]}["elbow_joint.z@temperature_C^1"]
+    assert p["unit"] == "m/K" and abs(p["estimate"] - 5e-6) < 4 * p["std"] and p["std"] < 1e-6
+    capsys.readouterr()
+    for args, msg in ((["--drift", "temp_C:*.z"], "no column 'temp_C'"),
+                      (["--drift", "temperature_C:*.nope"], "matches no parameter"),
+                      (["--drift", "temperature_C:*.z:0"], "degree must be a whole number >= 1"),
+                      (["--drift", "temperature_C:*.z", "--export-urdf", str(tmp_path / "c.urdf")], "exports hold")):
+        assert main(base + args + ["--out", str(tmp_path / "e")]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+    sim = ["calibrate", "--poses", "20", "--holdout", "5", "--out", str(tmp_path / "s")]
+    assert main(sim + ["--drift", "temperature_C:*.z"]) == 2
+    assert "simulated data have joint columns only" in capsys.readouterr().err
+    assert main(sim + ["--drift", "shoulder_lift_joint:elbow_joint.ry:2"]) == 0
+
+
+def test_study_quick(tmp_path):
+    from kinecal.studies.thermal_drift import main
+
+    s = main(str(tmp_path), quick=True)
+    h = s["holdout"]
+    # the temperature model beats the constant one where the slopes are interpolated
+    assert h["interleaved"]["temperature"]["pos_rms_mm"] < h["interleaved"]["constant"]["pos_rms_mm"]
+    assert 0 < s["rank"]["slopes_identifiable"] < s["separability"]["n_slopes"]
+    bend = {b["model"]: b for b in s["bend"]["holdout"]}
+    assert bend["series q_lift^2"]["pos_rms_mm"] < 0.5 * bend["constant"]["pos_rms_mm"]
+    assert (tmp_path / "thermal_drift.png").exists()
