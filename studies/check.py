@@ -68,7 +68,8 @@ def load_reference(result_dir) -> dict:
             "sigma_pos_m": float(ne["pos_mm"]) * 1e-3,
             "sigma_rot_rad": tuple(float(np.radians(v)) for v in rot) if rot else 1.0,
             "covariance_names": names, "covariance": cov, "path": path, "skeleton_sha256": res.get("skeleton_sha256"),
-            "xacro": ((res.get("provenance") or {}).get("files") or {}).get("xacro")}
+            "xacro": ((res.get("provenance") or {}).get("files") or {}).get("xacro"),
+            "drift": tuple(res.get("drift") or ())}  # a --drift reference: its terms with their c_ref
 
 
 def _final_free(problem, ans):
@@ -127,6 +128,11 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
     chain = load_robot(robot, base_frame or ref["base_frame"], tool_frame or ref["tool_frame"], ref["model"],
                        markers or ref["markers"], ref["compliance"], warn=log, xacro_args=tuple(xacro_args),
                        package_dirs=tuple(package_dirs))
+    if ref["drift"]:  # the reference's drift model, at its own reference values; the new table has the columns
+        from kinecal.models.drift import DriftChain, DriftTerm
+
+        chain = DriftChain(chain, [DriftTerm(str(t["column"]), str(t["glob"]), int(t["degree"]), float(t["ref"]))
+                                   for t in ref["drift"]])
     unknown = [n for n in chain.params.names if n not in ref["estimates"]]
     if unknown:
         raise DataError(f"--reference {reference}: the chain of {os.path.basename(robot)} "

@@ -100,7 +100,7 @@ def fit(chain, train_df, test_df, drift=(), fix=None):
     from kinecal.models.drift import covariate_columns, with_drift
     from kinecal.problems import OpenChainOptions, open_chain_ls, register_frames, to_arrays
     from kinecal.problems.metrics import rms_metrics, row_errors
-    from kinecal.solvers import solve
+    from kinecal.solvers import IpoptGaussNewton, solve
 
     def quiet(*a, **k):
         return None
@@ -111,7 +111,7 @@ def fit(chain, train_df, test_df, drift=(), fix=None):
     ch = with_drift(chain, drift, tr.q)
     x0 = register_frames(ch, tr)
     problem = open_chain_ls(ch, tr, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, x0=x0, fix=fix))
-    sol = solve(problem)
+    sol = solve(problem, IpoptGaussNewton(compile=False))  # a few hundred rows: compiling would cost more than it saves
     pos, rot = row_errors(ch, sol.x, te)
     return problem, sol, rms_metrics(pos, rot), pos
 
@@ -130,7 +130,7 @@ def separability(problem, sol, slopes_true):
     truth is the true slopes' effect on the data written in the kept slopes, the least-squares solution of
     J_kept a = J_all s_true over the training rows' Jacobian at the estimate (exact when the fixed columns are
     combinations of the kept ones, as the rank test found)."""
-    from kinecal.solvers.solve import residuals_and_jacobian
+    from kinecal.solvers.methods import least_squares_backend
 
     names = [n for n in sol.names if "@" in n]
     fixed = [n for n in names if n in set(sol.unidentifiable) or not sol.free[sol.names.index(n)]]
@@ -140,7 +140,7 @@ def separability(problem, sol, slopes_true):
         for p in note.parameters:
             if "@" in p.name:
                 conf[p.name] = list(p.confounded_with)
-    _, J = residuals_and_jacobian(problem, sol.x)
+    _, J = least_squares_backend(problem, compile=False).jacobian(problem, sol.x)
     J = np.asarray(J, float)
     col = {n: sol.names.index(n) for n in names}
     s_all = np.array([slopes_true.get(n.split("@")[0], 0.0) for n in names])
@@ -148,6 +148,45 @@ def separability(problem, sol, slopes_true):
     rows = [{"slope": n, "estimate": sol.value(n), "std": sol.std(n), "own_truth": slopes_true.get(n.split("@")[0], 0.0),
              "truth": float(e)} for n, e in zip(kept, equiv)]
     return {"n_slopes": len(names), "kept": kept, "fixed": fixed, "confounded_with": conf, "recovered": rows}
+
+
+def slope_monte_carlo(chain, n, seeds, slopes_true):
+    """z = (estimate - truth) / SE of every kept slope of the temperature model, pooled over fresh sessions
+    (interleaved split, seeds 1000 + k): the reported standard errors against the scatter they claim."""
+    z = []
+    for k in range(seeds):
+        df, _, _ = warmup_table(chain, n, np.random.default_rng(1000 + k))
+        tr, te = splits(df)["interleaved"]
+        problem, sol, _, _ = fit(chain, tr, te, DRIFT_FITS["temperature"])
+        rec = separability(problem, sol, slopes_true)["recovered"]
+        z += [(r["estimate"] - r["truth"]) / r["std"] for r in rec]
+    z = np.array(z)
+    return {"sessions": seeds, "n": int(len(z)), "mean": float(z.mean()), "rms": float(np.sqrt(np.mean(z ** 2))),
+            "mc_error_rms": float(1 / np.sqrt(2 * len(z)))}
+
+
+def rank_table(chain, df):
+    """Rank and condition number (the rank test of solvers.check_identifiability, column-scaled Jacobian at the start) of the constant,
+    temperature, time and temperature + time models on the session's rows, and on the same rows with a linear
+    temperature ramp, where a slope per kelvin and one per second are the same column up to a factor."""
+    from kinecal.models.drift import covariate_columns, with_drift
+    from kinecal.problems import OpenChainOptions, open_chain_ls, to_arrays
+    from kinecal.solvers.methods import least_squares_backend
+
+    out = []
+    ramp = df.copy()
+    ramp["temperature_C"] = T0 + DT * ramp["time_s"] / SESSION_S
+    for session, d in (("exponential warm-up", df), ("linear ramp", ramp)):
+        for name, drift in (("constant", ()), ("temperature", DRIFT_FITS["temperature"]),
+                            ("time", DRIFT_FITS["time"]),
+                            ("temperature+time", DRIFT_FITS["temperature"] + DRIFT_FITS["time"])):
+            rows = to_arrays(d, chain, "pose", covariates=covariate_columns(chain, drift), warn=lambda *a: None)
+            ch = with_drift(chain, drift, rows.q)
+            problem = open_chain_ls(ch, rows, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD))
+            _, ident, _ = least_squares_backend(problem, compile=False).check_identifiability(problem)
+            out.append({"session": session, "model": name, "rank": int(ident.rank), "n_params": int(ident.n_params),
+                        "condition_number": float(ident.condition_number)})
+    return out
 
 
 def bend_table(chain, n, rng, bend=BEND):
@@ -208,12 +247,20 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
     rec["z"] = (rec["estimate"] - rec["truth"]) / rec["std"]
     rec.to_csv(os.path.join(out_dir, "slopes.csv"), index=False)
 
+    ranks = rank_table(chain, df)
+    pd.DataFrame(ranks).to_csv(os.path.join(out_dir, "ranks.csv"), index=False)
+    mc = slope_monte_carlo(chain, n, 2 if quick else 20, slopes_true)
+
     # part 2: a link that bends with the shoulder angle
     nb = 60 if quick else 240
     bdf = bend_table(chain, nb, rng)
     idx = np.arange(nb)
     tr, te = bdf[idx % 2 == 0], bdf[idx % 2 == 1]
-    comp = load_robot("ur5", model="placement", compliance=("shoulder_lift_joint", "elbow_joint"))
+    from kinecal.models import Chain
+
+    # the same robot with the compliance block (as load_robot(..., compliance=...) builds it, without reloading)
+    comp = Chain(chain.skeleton, "placement", chain.markers, name=chain.name, pin_model=chain.pin_model,
+                 compliance=("shoulder_lift_joint", "elbow_joint"))
     bend = []
     for name, ch, drift in (("constant", chain, ()), ("series q_lift^2", chain, BEND_FITS[:1]),
                             ("series q_lift^3", chain, BEND_FITS[1:]), ("compliance", comp, ())):
@@ -238,6 +285,7 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
         "noise_floor_pos_mm": float(NOISE_M * 1e3 * np.sqrt(3)),
         "rank": {"constant": rank_const, "temperature": rank_temp, "slopes_identifiable": rank_temp - rank_const},
         "separability": sep["interleaved"],
+        "ranks": ranks, "slope_z_monte_carlo": mc,
         "slope_z": {"n": int(len(rec)), "mean": float(rec["z"].mean()) if len(rec) else None,
                     "rms": float(np.sqrt(np.mean(rec["z"] ** 2))) if len(rec) else None},
         "bend": {"bend_rad": BEND, "holdout": bend},
@@ -267,13 +315,15 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
     ax[2].set_title(f"upper arm sagging {BEND * 1e3:g} mrad x cos(shoulder): interleaved split")
     fig.suptitle(f"UR5, simulated {n} poses (placement model, noise 0.02 mm / 0.002 deg): the drift model "
                  "(--drift) against the constant model and the compliance block")
-    summary["figures"] = save(fig, os.path.join(out_dir, "thermal_drift"))
+    summary["figures"] = [os.path.basename(f) for f in save(fig, os.path.join(out_dir, "thermal_drift"), pdf=not quick)]
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     print(f"thermal_drift -> {out_dir}")
     print(table[["split", "model", "rank", "pos_rms_mm", "rot_rms_deg"]].to_string(index=False))
     print(f"slopes identifiable: {rank_temp - rank_const} of {sep['interleaved']['n_slopes']}; recovered slopes "
-          f"z rms {summary['slope_z']['rms']}")
+          f"z rms {summary['slope_z']['rms']:.3f} (this session), {mc['rms']:.3f} +- {mc['mc_error_rms']:.3f} over "
+          f"{mc['sessions']} sessions ({mc['n']} slopes)")
+    print(pd.DataFrame(ranks).to_string(index=False))
     print(bend_t.to_string(index=False))
     return summary
 

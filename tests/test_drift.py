@@ -10,7 +10,9 @@ from kinecal.models import transforms as tf
 from kinecal.models.drift import DriftChain, DriftError, DriftTerm, parse_drift
 from kinecal.problems import DataError, OpenChainOptions, open_chain_ls, simulate, to_arrays
 from kinecal.problems.measurements import frame_from_rows, rows_from_arrays
-from kinecal.solvers import solve
+from kinecal.solvers import IpoptGaussNewton, solve
+
+IPOPT = IpoptGaussNewton(compile=False)  # tens of rows: interpreted evaluation, no compiler run per structure
 
 NOISE_M, NOISE_RAD = 2e-5, np.radians(0.002)
 
@@ -93,7 +95,8 @@ def test_slope_recovered_within_its_standard_error(ur5):
         rows = to_arrays(df, ur5, covariates=("temperature_C",), warn=lambda *a: None)
         ch = DriftChain(ur5, ["temperature_C:elbow_joint.z"], rows.q)
         x0 = dict(zip(ur5.params.names, p0))  # start at the truth's constants: the test is of the SE, not the start
-        sol = solve(open_chain_ls(ch, rows, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, x0=x0)))
+        sol = solve(open_chain_ls(ch, rows, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, x0=x0)),
+                    IPOPT)
         assert sol.success
         name = "elbow_joint.z@temperature_C^1"
         z.append((sol.value(name) - true) / sol.std(name))
@@ -108,8 +111,9 @@ def test_drift_with_its_coefficients_fixed_is_todays_fit(ur5, rng):
     rows = to_arrays(df, ur5, covariates=("temperature_C",), warn=lambda *a: None)
     ch = DriftChain(ur5, ["temperature_C:*.[xyz]"], rows.q)
     opts = OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD)
-    s0 = solve(open_chain_ls(ur5, rows0, opts))
-    s1 = solve(open_chain_ls(ch, rows, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, fix="*@*")))
+    s0 = solve(open_chain_ls(ur5, rows0, opts), IPOPT)
+    s1 = solve(open_chain_ls(ch, rows, OpenChainOptions(sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD, fix="*@*")),
+               IPOPT)
     assert np.allclose(s1.x[:48], s0.x, rtol=0, atol=1e-10)
     assert np.all(s1.x[48:] == 0)
     assert np.allclose(s1.std_errors[:48][s0.free], s0.std_errors[s0.free], rtol=1e-7)
@@ -148,11 +152,16 @@ def test_cli_drift_and_its_errors(ur5, tmp_path, capsys):
     data = tmp_path / "warm.csv"
     df.to_csv(data, index=False)
     base = ["calibrate", "--data", str(data), "--prior", "none", "--loss", "l2"]
-    assert main(base + ["--drift", "temperature_C:elbow_joint.z", "--out", str(tmp_path / "o")]) == 0
+    assert main(base + ["--drift", "temperature_C:elbow_joint.z", "--drift", "shoulder_lift_joint:wrist_1_joint.ry",
+                        "--out", str(tmp_path / "o")]) == 0
     res = json.loads((tmp_path / "o" / "result.json").read_text())
     assert res["drift"][0]["ref"] == pytest.approx(27.5) and res["drift"][0]["covariate_unit"] == "K"
+    assert res["drift"][1]["ref"] == pytest.approx(df["shoulder_lift_joint"].mean())
+    assert res["drift"][1]["covariate_unit"] == "rad"
     p = {q["name"]: q for q in res["parameters"]}["elbow_joint.z@temperature_C^1"]
     assert p["unit"] == "m/K" and abs(p["estimate"] - 5e-6) < 4 * p["std"] and p["std"] < 1e-6
+    # kinecal check reads a drift reference with its c_ref: the same table shows nothing moved (exit 0)
+    assert main(["check", "--reference", str(tmp_path / "o"), "--data", str(data), "--out", str(tmp_path / "c")]) == 0
     capsys.readouterr()
     for args, msg in ((["--drift", "temp_C:*.z"], "no column 'temp_C'"),
                       (["--drift", "temperature_C:*.nope"], "matches no parameter"),
@@ -161,10 +170,8 @@ def test_cli_drift_and_its_errors(ur5, tmp_path, capsys):
         assert main(base + args + ["--out", str(tmp_path / "e")]) == 2
         err = capsys.readouterr().err
         assert msg in err and len(err.strip().splitlines()) == 1, err
-    sim = ["calibrate", "--poses", "20", "--holdout", "5", "--out", str(tmp_path / "s")]
-    assert main(sim + ["--drift", "temperature_C:*.z"]) == 2
+    assert main(["calibrate", "--drift", "temperature_C:*.z", "--out", str(tmp_path / "s")]) == 2
     assert "simulated data have joint columns only" in capsys.readouterr().err
-    assert main(sim + ["--drift", "shoulder_lift_joint:elbow_joint.ry:2"]) == 0
 
 
 def test_study_quick(tmp_path):
