@@ -310,9 +310,9 @@ def main(out_dir="kinecal-out/thermal_drift", quick=False, seed=0) -> dict:
     ax[1].set_title("trained on the cold half, tested on the warm half"), ax[1].legend()
     ax[2].bar(np.arange(len(bend)), [b["pos_rms_mm"] for b in bend], 0.6, color=["#999999", "#1f77b4", "#17becf", "#ff7f0e"])
     ax[2].axhline(summary["noise_floor_pos_mm"], color="k", ls=":", lw=1)
-    ax[2].set_xticks(np.arange(len(bend)), [b["model"] for b in bend])
+    ax[2].set_xticks(np.arange(len(bend)), [b["model"].replace(" ", "\n", 1) for b in bend])
     ax[2].set_ylabel("held-out position RMS [mm]")
-    ax[2].set_title(f"upper arm sagging {BEND * 1e3:g} mrad x cos(shoulder): interleaved split")
+    ax[2].set_title(f"upper arm sag {BEND * 1e3:g} mrad x cos(lift angle), interleaved split")
     fig.suptitle(f"UR5, simulated {n} poses (placement model, noise 0.02 mm / 0.002 deg): the drift model "
                  "(--drift) against the constant model and the compliance block")
     summary["figures"] = [os.path.basename(f) for f in save(fig, os.path.join(out_dir, "thermal_drift"), pdf=not quick)]
