@@ -58,8 +58,9 @@ def parse_measure(measure: str, markers=(1,)):
 
 @dataclass(frozen=True)
 class Rows:
-    """Arrays of one data set. q: N x n [rad|m] (for a drift model: the joints, then its covariate columns); y: N x ny measured values (pose: position then the rotation
-    matrix, column-major; position: 3 per marker); mask: N x nr (1 = measured)."""
+    """Arrays of one data set. q: N x n [rad|m] (for a drift model: the joints, then its covariate columns, in their
+    own units); y: N x ny measured values (pose: position then the rotation matrix, column-major; position: 3 per
+    marker); mask: N x nr (1 = measured)."""
 
     q: np.ndarray
     y: np.ndarray
