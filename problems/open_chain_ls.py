@@ -35,6 +35,10 @@ class OpenChainOptions:
     prior_frames: bool = False  # also put the prior on base/tool blocks (default: frames free)
     x0: dict | None = None  # initial values by name (e.g. registered base and tool frames)
     loss: Loss = Loss("l2")  # robust loss on each row's residual norm (problems.loss)
+    # errors in variables (problems.errors_in_variables): sd of the joint readings [rad], one value, one per joint or
+    # {joint: sd}; None = exact joints (ordinary least squares). eiv_steps: 0 first-order elimination, k > 0 iterated
+    joint_noise_rad: float | tuple | dict | None = None
+    eiv_steps: int = 0
 
 
 _RESIDUAL_CACHE = BoundedCache(32)
@@ -152,21 +156,28 @@ def open_chain_ls(chain, rows: Rows, options: OpenChainOptions | None = None) ->
     free = np.array([p.free and p.name not in absent for p in pv])
     x0 = pv.vector(opts.x0)
     sd = prior_sd_vector(chain, opts)
+    residual, q, fp, info = residual_function(chain, rows.kind), chain.inputs(rows.q), "", {}
+    prediction = prediction_function(chain) if partial_rotation(rows) else None
+    if opts.joint_noise_rad is not None:  # the joints are measured too: each row's corrections eliminated
+        from . import errors_in_variables as eiv
+
+        residual, q, fp, prediction, info = eiv.statement_parts(chain, rows, opts, prediction)
     return LeastSquaresProblem(
         name="open_chain_ls",
         x_names=tuple(pv.names),
         units=tuple(pv.units),
         x0=x0,
         free=free,
-        residual=residual_function(chain, rows.kind),
-        fingerprint=f"open_chain_ls:{chain.fingerprint}:{rows.kind}",
-        q=chain.inputs(rows.q), y=rows.y, w=weights(rows, opts),
+        residual=residual,
+        fingerprint=f"open_chain_ls:{chain.fingerprint}:{rows.kind}{fp}",
+        q=q, y=rows.y, w=weights(rows, opts),
         residual_names=residual_names(rows.kind, chain.markers),
         prior_mean=None if sd is None else pv.nominal,
         prior_sd=sd,
         loss=opts.loss,
-        prediction=prediction_function(chain) if partial_rotation(rows) else None,
-        info={"kind": rows.kind, "structurally_absent": sorted(absent), "chain": chain.name, "model": chain.model},
+        prediction=prediction,
+        info={"kind": rows.kind, "structurally_absent": sorted(absent), "chain": chain.name, "model": chain.model,
+              **info},
     )
 
 

@@ -69,6 +69,45 @@ def _name_tuple(text):
     return tuple(v.strip() for v in str(text).split(",") if v.strip())
 
 
+def parse_joint_noise(text):
+    """--joint-noise text -> None (exact joints), 'auto', one sd [deg] (float) or {joint name: sd [deg]}; an
+    OptionError for a value that is not a number >= 0 (joint names are checked against the robot when loaded)."""
+    if text is None:
+        return None
+    if isinstance(text, dict):
+        text = ",".join(f"{k}={v}" for k, v in text.items())
+    t = str(text).strip()
+    if t.lower() == "auto":
+        return "auto"
+    items = [v.strip() for v in t.split(",") if v.strip()]
+    if not items:
+        raise OptionError("--joint-noise: expected DEG, NAME=DEG,... or auto, got an empty value")
+
+    def number(v, what):
+        try:
+            x = float(v)
+        except ValueError:
+            raise OptionError(f"--joint-noise: {what} must be a number of degrees, got '{v}'") from None
+        if not (np.isfinite(x) and x >= 0):
+            raise OptionError(f"--joint-noise: {what} must be >= 0 and finite, got {v}")
+        return x
+
+    if len(items) == 1 and "=" not in items[0]:
+        return number(items[0], "the sd")
+    out = {}
+    for it in items:
+        name, eq, v = it.partition("=")
+        if not eq or not name.strip():
+            raise OptionError(f"--joint-noise: '{it}' is not NAME=DEG (or give one value for every joint)")
+        out[name.strip()] = number(v.strip(), f"the sd of {name.strip()}")
+    return out
+
+
+def _joint_noise(text):
+    parse_joint_noise(text)  # validated; kept as text (config files and provenance show it as given)
+    return ",".join(f"{k}={v}" for k, v in text.items()) if isinstance(text, dict) else str(text).strip()
+
+
 def opt(default, help, kind=None, choices=None, metavar=None, parse=None, action=None, cli=True):
     """An option: its default, help text, type (``kind``; from the default unless None), allowed values, a parser
     of its command-line text (``parse``), an argparse action ('store_true', 'append') and whether the command line
@@ -127,6 +166,13 @@ class CalibrateOptions:
                                "simulated]")
     verbose: bool = opt(False, "print long warnings in full (every unidentifiable parameter) and Ipopt's own "
                                 "log", action="store_true")
+    joint_noise: str | None = opt(None, "errors in variables: the joint readings are noisy with this sd [deg], one "
+                                        "value for every joint, NAME=DEG,... (joints not named: exact) or auto (one "
+                                        "common sd by maximum likelihood); each row's joint corrections are "
+                                        "eliminated and the standard errors are the model's [off: exact joints]",
+                                  kind=str, parse=_joint_noise, metavar="DEG|NAME=DEG,...|auto")
+    joint_noise_sim_deg: float | None = opt(None, "simulated data: sd of the noise on the simulated joint readings "
+                                                  "[deg] (default: the --joint-noise value; 0 with auto)", kind=float)
     backend: str = opt("ipopt", "solver back end [ipopt]", choices=("ipopt", "scipy", "gn"))
     plugin: tuple = opt((), "Python file registering models/problems (repeatable)", parse=_name_tuple,
                         action="append", metavar="FILE.py")
@@ -190,7 +236,8 @@ class CalibrateOptions:
             raise OptionError(f"--markers must be positive marker numbers, got {self.markers}")
         for name, low, strict in (("poses", 1, False), ("holdout", 0, False), ("cv", 0, False), ("error_mm", 0, False),
                                   ("error_deg", 0, False), ("noise_mm", 0, False), ("noise_deg", 0, False),
-                                  ("prior_mm", 0, True), ("prior_deg", 0, True), ("cv_seed", 0, False)):
+                                  ("prior_mm", 0, True), ("prior_deg", 0, True), ("cv_seed", 0, False),
+                                  ("joint_noise_sim_deg", 0, False)):
             v = getattr(self, name)
             if v is not None and (not np.isfinite(v) or v < low or (strict and v <= low)):
                 raise OptionError(f"--{name.replace('_', '-')} must be {'>' if strict else '>='} {low} and finite, "
@@ -314,6 +361,23 @@ class Frames(NamedTuple):
     start: dict | None
 
 
+def joint_noise_rad(chain, value):
+    """The joint sds [rad] per joint (n_joints) of a parsed --joint-noise (parse_joint_noise): None for exact joints
+    or 'auto'; a joint name the chain does not have is an OptionError that lists the joints."""
+    from kinecal.problems.errors_in_variables import JointNoiseError, noise_vector
+
+    if value is None or value == "auto":
+        return None
+    v = {k: d * D2R for k, d in value.items()} if isinstance(value, dict) else value * D2R
+    try:
+        return noise_vector(chain, v)[: chain.n_joints]
+    except JointNoiseError as e:
+        raise OptionError(f"--joint-noise: {e}") from None
+
+
+AUTO_JOINT_NOISE_DEG = 0.01  # --joint-noise auto: the profile search runs over 1e-3..1e3 times this common sd
+
+
 class Calibrator:
     """Fits for one chain and measurement kind, sharing one built solver across folds, priors and data sets."""
 
@@ -324,7 +388,9 @@ class Calibrator:
         self.frame_names = [n for n in chain.params.names if n.split(".")[0] == "base" or n.startswith("tool")]
         from kinecal.problems import parse_loss
 
-        self.base_opts = OpenChainOptions(free=cfg.free, fix=cfg.fix)
+        jn = joint_noise_rad(chain, parse_joint_noise(cfg.joint_noise))
+        self.base_opts = OpenChainOptions(free=cfg.free, fix=cfg.fix,
+                                          joint_noise_rad=None if jn is None else tuple(jn))
         self.loss = parse_loss(("cauchy" if cfg.data else "l2") if cfg.loss == "default" else cfg.loss)
         self.row_weights = None  # of the last robust fit
 
@@ -456,6 +522,30 @@ class Calibrator:
         res = self._solve(spec, backend, check, omega0, tol, stats)
         return fr, res, (sig_m, sig_r)
 
+    def estimate_joint_noise(self, rows, prior_scale, frames):
+        """(sd per joint [rad], profile {sd [deg]: -2 log L}) of --joint-noise auto: one common sd for every joint
+        maximising the profile likelihood of the errors-in-variables model (problems.errors_in_variables
+        .estimate_scale: log det included, the sensor noise levels taken as known), each point the calibrated
+        model's Gauss-Newton fit. Sets the joint noise of every later fit."""
+        from kinecal.problems import parse_loss
+        from kinecal.problems.errors_in_variables import estimate_scale
+        from kinecal.solvers import GaussNewton, solve
+
+        s0 = np.full(self.chain.n_joints, AUTO_JOINT_NOISE_DEG * D2R)
+        fr, (sig_m, sig_r) = frames.solution, frames.noise
+        kw = dict(x0=frames.start if frames.start is not None else fr.estimates, sigma_pos_m=sig_m,
+                  sigma_rot_rad=sig_r, joint_noise_rad=tuple(s0))
+        if prior_scale is not None and prior_scale != FRAMES_ONLY:
+            sm, sr = prior_scale if isinstance(prior_scale, tuple) else (prior_scale * 1e-3, prior_scale * 1e-3)
+            kw.update(prior_sd_m=sm, prior_sd_rad=sr)
+        spec = self.spec(rows, **kw).with_loss(parse_loss("l2"))
+        first = solve(spec, GaussNewton(fix_unprior=True, stats=False))  # the identifiable set, once
+        spec = spec.with_free(first.free)
+        c, _, table = estimate_scale(spec, lambda p: solve(p, GaussNewton(check=False, stats=False)).x)
+        s = s0 * c
+        self.base_opts = replace(self.base_opts, joint_noise_rad=tuple(s))
+        return s, {float(k * AUTO_JOINT_NOISE_DEG): v for k, v in table.items()}
+
     def inner_fit(self, fold, sd_m, sd_rad):
         """(x, success, parameter names) of ``fit(fold["train"], (sd_m, sd_rad), frames=fold["frames"],
         backend="gn", check=False, omega0=fold["omega"], tol=1e-2, stats=False, start=fold["x"])``: the same
@@ -583,11 +673,25 @@ def load_data(cfg: CalibrateOptions, chain, log=print):
     Q = simulate.random_configurations(chain, cfg.poses + cfg.holdout, rng)
     truth = simulate.perturbed_parameters(chain, cfg.error_mm * 1e-3, cfg.error_deg * D2R, rng)
     rows = simulate.measure(chain, Q, truth, kind, cfg.noise_mm * 1e-3, cfg.noise_deg * D2R, rng)
+    sq = simulated_joint_noise_rad(cfg, chain)
+    if sq is not None:  # the readings the job sees are the true joints plus noise (a stream of its own: the other
+        # numbers of a seed stay those of exact joints)
+        jr = np.random.default_rng([cfg.seed, 18])
+        rows = replace(rows, q=rows.q + jr.normal(size=rows.q.shape) * sq)
     if cfg.measure not in ("pose", "position"):
         _, mask = parse_measure(cfg.measure, chain.markers)
         rows = replace(rows, mask=np.tile(mask.astype(float), (len(rows), 1)))
     idx = np.arange(len(rows))
     return rows.subset(idx[: cfg.poses]), (rows.subset(idx[cfg.poses:]) if cfg.holdout else None), truth
+
+
+def simulated_joint_noise_rad(cfg, chain):
+    """sd per joint [rad] of the simulated joint readings' noise (--joint-noise-sim-deg, else the --joint-noise
+    value; None: exact readings)."""
+    if cfg.joint_noise_sim_deg is not None:
+        return np.full(chain.n_joints, cfg.joint_noise_sim_deg * D2R) if cfg.joint_noise_sim_deg > 0 else None
+    s = joint_noise_rad(chain, parse_joint_noise(cfg.joint_noise))
+    return s if s is not None and np.any(s > 0) else None
 
 
 def _prior_mode(cfg):
@@ -672,7 +776,18 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         log(f"prior chosen by nested cross-validation over {len(prior_scores)} candidates: {prior_text(prior_s)}"
             + (" (the data do not support the joint parameters: the frames-only model is the answer)"
                if prior_s == FRAMES_ONLY else ""))
+    joint_noise = None
+    jn_mode = parse_joint_noise(cfg.joint_noise)
+    if jn_mode == "auto":
+        s_hat, profile = cal.estimate_joint_noise(train, prior_s, frames)
+        joint_noise = {"mode": "auto", "profile_nll": profile}
+        log(f"joint noise by maximum likelihood: {np.degrees(s_hat[0]):.4g} deg on every joint")
+    elif jn_mode is not None:
+        joint_noise = {"mode": "given"}
     fr, res, sig = cal.fit(train, prior_s, frames=frames)
+    if joint_noise is not None:
+        joint_noise["deg"] = {j.name: float(np.degrees(v)) for j, v in
+                              zip(chain.skeleton.joints, cal.base_opts.joint_noise_rad)}
     row_weights = cal.row_weights
     outliers = [] if row_weights is None else [
         {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights) if w < 0.5]
@@ -728,6 +843,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "robust": {"loss": str(cal.loss), "row_weights": None if row_weights is None else [
             {"row": int(train.index[i]), "weight": float(w)} for i, w in enumerate(row_weights)]},
         "cv_rows": None if cv is None else _records(cv["rows"]),
+        "joint_noise": joint_noise,  # errors in variables: None (exact joints), or the sd per joint [deg]
     })
     if xacro_source is not None:  # the robot file above is the expanded URDF; what it was expanded from
         summary["provenance"]["files"]["xacro"] = xacro_source

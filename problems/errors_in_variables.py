@@ -1,0 +1,211 @@
+"""Errors in variables: the joint readings are measurements too (the implicit-loop view of Wampler, Hollerbach
+and Arai, 1995), an option of open_chain_ls (``OpenChainOptions(joint_noise_rad=...)``).
+
+Model of one row: the reading q_m = q + e, e ~ N(0, diag(s^2)) (s [rad] per joint, 0 for an exact input such as
+a gravity torque), and the sensor's y = f(x, q) + v, v ~ N(0, diag(1 / w^2)) (w = 1/sd per component, 0 where not
+measured). In weighted units r0(x, q) = w * (f(x, q) - y) and the row's corrections u = e / s (scaled, ~ N(0, I))
+enter through A = d r0 / d q * diag(s) (nr x nq). The maximum-likelihood fit of x and of every row's u,
+
+    min_x  sum_rows min_u  |r0(x, q_m + s u)|^2 + |u|^2,
+
+keeps its NLP's shape independent of N (../shared/DESIGN.md): each row's u is eliminated inside the per-row
+residual Function, which therefore keeps the interface r(x, q, y, w) of LeastSquaresProblem and needs no solver
+change. The row's q input is augmented, q_e = [q, s] (2 nq values), so one built (and compiled) Function serves
+every noise level and Monte Carlo draw.
+
+  steps = 0 (default): one Gauss-Newton step from u = 0, i.e. the first-order (linearised implicit-loop, total
+      least squares) form. Its value is the whitened residual
+          r = L^-1 r0(x, q_m),   L L' = M = I + A A'   (Cholesky, M = the row's covariance in weighted units:
+                                                        Sigma_row = Sigma_y + J_q diag(s^2) J_q')
+      so |r|^2 = r0' M^-1 r0 = min_u |r0 + A u|^2 + |u|^2 (the Schur complement of the row's u block).
+  steps = k >= 1: the row's u iterated k more Gauss-Newton steps, u <- u - (I - A'M^-1 A)(A' r0 + u) (the
+      push-through form of (A'A + I)^-1, only nr x nr factors), re-linearised at q_m + s u each time; the residual
+      is then L^-1 (r0 - A u) at the last u, whose square is the exact profile |r0|^2 + |u|^2 at a fixed point.
+
+The Gauss-Newton Hessian the solvers form from this residual, J'J with J = dr/dx, is the Fisher information of the
+marginal model up to the term of the covariance's dependence on x (0.5 tr(M^-1 dM M^-1 dM), second order in s);
+its inverse gives the standard errors of the EIV model.
+
+Log-determinant. The marginal likelihood has, per row, -0.5 (|r|^2 + log det M) with M depending on x through J_q.
+With s given, log det M changes with x only through the change of J_q, by O(s^2 |dJ_q|), negligible against |r|^2
+for calibration-sized parameter errors: the fit over x omits it (so it stays a least-squares problem). When s is
+estimated it decides the answer (|r|^2 alone falls without bound as s grows), so ``profile_nll`` includes it:
+``estimate_scale`` minimises sum_rows (|r|^2 + log det M) over one common factor c of s (c * s0, by a bounded 1-D
+search on log c), re-fitting x at each c (a profile likelihood; x itself is fitted without the log det term).
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from kinecal.models.common import BoundedCache
+
+_CACHE = BoundedCache(32)
+
+
+class JointNoiseError(ValueError):
+    """A joint-noise specification that is not valid (names the joint or the value)."""
+
+
+def _forward(L, b):
+    """L^-1 b for a lower-triangular symbolic L (forward substitution: nr is 3-18)."""
+    n = b.numel()
+    out = []
+    for i in range(n):
+        v = b[i]
+        for j in range(i):
+            v = v - L[i, j] * out[j]
+        out.append(v / L[i, i])
+    return ca.vertcat(*out)
+
+
+def _backward(L, b):
+    """L'^-1 b for a lower-triangular symbolic L (back substitution)."""
+    n = b.numel()
+    out = [None] * n
+    for i in reversed(range(n)):
+        v = b[i]
+        for j in range(i + 1, n):
+            v = v - L[j, i] * out[j]
+        out[i] = v / L[i, i]
+    return ca.vertcat(*out)
+
+
+def _row_terms(g, x, q, s, y, w):
+    """(r0, A, L) of one row at joints q: r0 the weighted residual, A = dr0/dq diag(s), L = chol(I + A A').
+    g: Function (x, q, y, w) -> (r0, dr0/dq), so that q may be an expression (a corrected reading)."""
+    r0, Jq = g(x, q, y, w)
+    A = Jq @ ca.diag(s)
+    M = ca.DM.eye(r0.numel()) + A @ A.T
+    L = ca.chol(M).T  # CasADi's chol is the upper factor R, M = R'R
+    return r0, A, L
+
+
+def eiv_functions(chain, kind: str, steps: int = 0):
+    """(residual, logdet): Functions of (x, q_e, y, w), q_e = [q; s] (2 n_inputs): the row's EIV residual (nr
+    components, module docstring) and log det M of its covariance in weighted units (at the last linearisation).
+    Built once per chain structure, measurement kind and number of steps."""
+    from .open_chain_ls import residual_function
+
+    key = (chain.fingerprint, kind, int(steps))
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
+    base = residual_function(chain, kind)
+    nq = base.size1_in(1)
+    x = ca.SX.sym("x", base.size1_in(0))
+    qe = ca.SX.sym("q", 2 * nq)
+    y = ca.SX.sym("y", base.size1_in(2))
+    w = ca.SX.sym("w", base.size1_in(3))
+    q, s = qe[:nq], qe[nq:]
+    qs = ca.SX.sym("qs", nq)
+    rs = base(x, qs, y, w)
+    g = ca.Function("r0_jq", [x, qs, y, w], [rs, ca.jacobian(rs, qs)])
+    r0, A, L = _row_terms(g, x, q, s, y, w)
+    u = ca.SX.zeros(nq)
+    for _ in range(int(steps)):
+        # GN step of min_u |r0(q + s u)|^2 + |u|^2 from the current u and its linearisation (r0, A)
+        grad = A.T @ r0 + u
+        u = u - (grad - A.T @ _backward(L, _forward(L, A @ grad)))  # (A'A + I)^-1 g = (I - A'M^-1 A) g
+        r0, A, L = _row_terms(g, x, q + s * u, s, y, w)
+    r = _forward(L, r0 - A @ u)
+    logdet = 2 * ca.sum1(ca.log(ca.diag(L)))
+    names = ["x", "q", "y", "w"]
+    fr = ca.Function(f"eiv_residual_{steps}", [x, qe, y, w], [r], names, ["r"])
+    fl = ca.Function(f"eiv_logdet_{steps}", [x, qe, y, w], [logdet], names, ["logdet"])
+    return _CACHE.put(key, (fr, fl))
+
+
+def noise_vector(chain, joint_noise_rad) -> np.ndarray:
+    """s per input of the chain's kinematics [rad]: one value for every joint, a sequence of n_joints values, or a
+    {joint name: sd} mapping (joints not named: 0); gravity-torque inputs of compliant joints get 0 (exact)."""
+    names = [j.name for j in chain.skeleton.joints]
+    n = len(names)
+    if isinstance(joint_noise_rad, dict):
+        unknown = [k for k in joint_noise_rad if k not in names]
+        if unknown:
+            raise JointNoiseError(f"joint noise: no joint named {', '.join(map(repr, unknown))}; the joints are "
+                                  f"{', '.join(names)}")
+        s = np.array([float(joint_noise_rad.get(k, 0.0)) for k in names])
+    else:
+        s = np.broadcast_to(np.asarray(joint_noise_rad, float), (n,)) if np.ndim(joint_noise_rad) == 0 else \
+            np.asarray(joint_noise_rad, float)
+        if s.shape != (n,):
+            raise JointNoiseError(f"joint noise: {s.size} values for the {n} joints {', '.join(names)}")
+    bad = [f"{k}={v}" for k, v in zip(names, s) if not (np.isfinite(v) and v >= 0)]
+    if bad:
+        raise JointNoiseError(f"joint noise sd must be >= 0 and finite: {', '.join(bad)}")
+    return np.concatenate([s, np.zeros(chain.n_inputs - n)])
+
+
+def augmented_inputs(chain, Q, s) -> np.ndarray:
+    """The rows' q_e = [inputs(Q), s] (N x 2 n_inputs) the EIV residual reads."""
+    qi = chain.inputs(Q)
+    return np.hstack([qi, np.broadcast_to(np.asarray(s, float), qi.shape)])
+
+
+def statement_parts(chain, rows, opts, prediction):
+    """(residual, q_e, fingerprint tag, prediction of (x, q_e), info) for open_chain_ls with joint noise."""
+    s = noise_vector(chain, opts.joint_noise_rad)
+    steps = int(opts.eiv_steps)
+    if steps < 0:
+        raise JointNoiseError(f"eiv_steps must be >= 0, got {opts.eiv_steps}")
+    fr, fl = eiv_functions(chain, rows.kind, steps)
+    if prediction is not None:  # the same model value, read from the first half of q_e
+        x = ca.SX.sym("x", prediction.size1_in(0))
+        qe = ca.SX.sym("q", 2 * prediction.size1_in(1))
+        prediction = ca.Function("prediction", [x, qe], [prediction(x, qe[: prediction.size1_in(1)])],
+                                 ["x", "q"], ["y"])
+    info = {"eiv": True, "eiv_steps": steps, "joint_noise_rad": tuple(float(v) for v in s),
+            "eiv_functions": (fr, fl)}
+    return fr, augmented_inputs(chain, rows.q, s), f":eiv{steps}", prediction, info
+
+
+def with_scale(problem, c: float):
+    """The same EIV problem with every joint sd multiplied by c (a solver built for it is reused)."""
+    q = np.array(problem.q, float)
+    nq = q.shape[1] // 2
+    s0 = np.asarray(problem.info["joint_noise_rad"], float)
+    q[:, nq:] = s0 * c
+    return problem.with_rows(q=q)
+
+
+def profile_nll(problem, x) -> float:
+    """sum_rows (|r|^2 + log det M) at x: -2 log-likelihood of the marginal model up to a constant (rows with
+    all weights zero contribute 0). ``problem`` must be an EIV open_chain_ls problem (info['eiv'])."""
+    fr, fl = problem.info["eiv_functions"]
+    N = problem.n_rows
+    args = (np.asarray(x, float), problem.q.T, problem.y.T, problem.w.T)
+    r = np.asarray(fr.map(N)(*args))
+    ld = np.asarray(fl.map(N)(*args))
+    return float(np.sum(r ** 2) + np.sum(ld))
+
+
+def estimate_scale(problem, solve, bounds=(1e-3, 1e3), xatol=0.01):
+    """(c, x, nll(c) table) maximising the profile likelihood of the joint-noise factor c (s = c s0, s0 the
+    problem's joint sds; all s0 = 0 is refused): a bounded Brent search on log10 c, each point re-fitted by
+    ``solve(problem) -> x`` (the caller's solver: problems know nothing of solvers), warm-started from the last.
+    The sensor noise (the weights) is taken as known."""
+    from scipy.optimize import minimize_scalar
+
+    s0 = np.asarray(problem.info["joint_noise_rad"], float)
+    if not np.any(s0 > 0):
+        raise JointNoiseError("estimating the joint noise needs a positive starting sd on some joint")
+    table = {}
+    start = [np.array(problem.x0, float)]
+
+    def f(logc):
+        c = 10.0 ** logc
+        p = with_scale(problem, c).with_x0(start[0])
+        x = np.asarray(solve(p), float)
+        start[0] = x
+        v = profile_nll(p, x)
+        table[c] = (v, x)
+        return v
+
+    lo, hi = np.log10(bounds[0]), np.log10(bounds[1])
+    res = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
+    c = 10.0 ** res.x
+    if c not in table:
+        f(res.x)
+    return c, table[c][1], {k: v[0] for k, v in sorted(table.items())}
