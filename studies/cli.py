@@ -34,6 +34,7 @@ STUDIES = {
     "default_method": "the measured-data default on simulated data it was not tuned on: within 5 % of the best",
     "real_data_uncertainty": "real-data CV numbers over 20 fold assignments, bootstrap intervals, paired vs FIGAROH",
     "fault_isolation": "kinecal check on simulated sensor faults: false alarms, detection vs size, poses needed",
+    "errors_in_variables": "noisy joint readings: least squares vs errors in variables vs the Cramer-Rao bound, scaling",
     "hand_eye": "hand-eye calibration: kinecal against OpenCV's solvers on the UR10 file, and under flipped detections",
 }
 
