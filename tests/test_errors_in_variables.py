@@ -1,0 +1,178 @@
+"""Errors in variables (problems/errors_in_variables.py): the whitened residual against pinocchio and finite
+differences, the iterated elimination against a per-row minimisation, sigma_q = 0 against least squares, Monte Carlo
+spread against the reported errors and the Cramer-Rao bound, the joint-noise estimate, the study and the CLI."""
+import json
+from dataclasses import replace
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy.optimize import minimize
+
+from kinecal.models import load_pinocchio_model, load_robot, pinocchio_configuration
+from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+from kinecal.problems import errors_in_variables as eiv
+from kinecal.solvers import GaussNewton, LeastSquaresEvaluator, solve
+from kinecal.studies.cli import main
+
+SIG_Y = 2e-5
+
+
+@pytest.fixture(scope="module")
+def ur5():
+    return load_robot("ur5", model="placement")
+
+
+def _pin_pose(pm, chain, q):
+    d = pm.createData()
+    pin.framesForwardKinematics(pm, d, pinocchio_configuration(pm, chain, q))
+    Tb = d.oMf[pm.getFrameId(chain.skeleton.base_frame)].homogeneous
+    Tt = d.oMf[pm.getFrameId(chain.skeleton.tool_frame)].homogeneous
+    return np.linalg.inv(Tb) @ Tt
+
+
+def test_whitened_residual_against_pinocchio_and_finite_differences(ur5, rng):
+    """r = L^-1 r0 with L L' = I + A A', A = dr0/dq diag(s): r0 from pinocchio's pose (position error and log3 of
+    R_m' R), dr0/dq by central differences of it, at nominal parameters; a masked component stays 0."""
+    pm = load_pinocchio_model("ur5")
+    s = np.radians([0.05, 0.02, 0.0, 0.01, 0.03, 0.1])
+    Q = simulate.random_configurations(ur5, 3, rng)
+    rows = simulate.measure(ur5, Q, ur5.params.nominal, "pose", 1e-4, 1e-3, rng)
+    w = np.tile(np.r_[np.full(3, 1 / 5e-5), np.full(3, 1 / 1e-3)], (3, 1))
+    w[1, 5] = 0.0  # row 1 does not measure rz
+    f, _ = eiv.eiv_functions(ur5, "pose")
+    for i in range(3):
+        Tm = np.eye(4)
+        Tm[:3, 3], Tm[:3, :3] = rows.y[i, :3], rows.y[i, 3:12].reshape(3, 3).T
+
+        def r0(q):
+            T = _pin_pose(pm, ur5, q)
+            return w[i] * np.r_[T[:3, 3] - Tm[:3, 3], pin.log3(Tm[:3, :3].T @ T[:3, :3])]
+
+        h = 1e-6
+        Jq = np.column_stack([(r0(Q[i] + h * e) - r0(Q[i] - h * e)) / (2 * h) for e in np.eye(6)])
+        A = Jq * s
+        ref = np.linalg.solve(np.linalg.cholesky(np.eye(6) + A @ A.T), r0(Q[i]))
+        got = np.asarray(f(ur5.params.nominal, np.r_[Q[i], s], rows.y[i], w[i])).ravel()
+        assert np.abs(got - ref).max() < 1e-6 * np.abs(ref).max()
+        assert np.linalg.norm(ref) < 0.9 * np.linalg.norm(r0(Q[i]))  # M >= I: the joint noise weighs the row down
+        if i == 1:
+            assert got[5] == 0.0
+
+
+def test_iterated_elimination_is_the_per_row_minimum(ur5, rng):
+    """eiv_steps=2: |r|^2 = min_u |r0(q + s u)|^2 + |u|^2 (pinocchio positions, scipy's minimiser) where the first-
+    order form is off by the curvature in q; with large joint noise (1 deg) the difference is visible."""
+    pm = load_pinocchio_model("ur5")
+    s = np.radians(np.full(6, 1.0))
+    q = simulate.random_configurations(ur5, 1, rng)[0]
+    y = _pin_pose(pm, ur5, q + rng.normal(size=6) * s)[:3, 3] + rng.normal(size=3) * 1e-4
+    w = np.full(3, 1 / 1e-4)
+
+    def obj(u):
+        return np.sum((w * (_pin_pose(pm, ur5, q + s * u)[:3, 3] - y)) ** 2) + u @ u
+
+    best = minimize(obj, np.zeros(6), method="BFGS", options={"gtol": 1e-10}).fun
+    vals = {k: float(np.sum(np.asarray(eiv.eiv_functions(ur5, "position", k)[0](
+        ur5.params.nominal, np.r_[q, s], y, w)) ** 2)) for k in (0, 2)}
+    assert abs(vals[2] - best) < 1e-6 * best
+    assert abs(vals[0] - best) > 10 * abs(vals[2] - best)
+
+
+def test_zero_joint_noise_is_least_squares_to_rounding(ur5, rng):
+    Q = simulate.random_configurations(ur5, 30, rng)
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(ur5, Q, truth, "pose", SIG_Y, np.radians(0.002), rng)
+    o = OpenChainOptions(sigma_pos_m=SIG_Y, sigma_rot_rad=np.radians(0.002))
+    a = solve(open_chain_ls(ur5, rows, o), GaussNewton(compile=False))
+    b = solve(open_chain_ls(ur5, rows, replace(o, joint_noise_rad=0.0)), GaussNewton(compile=False))
+    assert np.array_equal(a.free, b.free)
+    assert np.abs(a.x - b.x).max() < 1e-12 and abs(a.objective - b.objective) < 1e-9 * a.objective
+    f = a.free
+    assert np.allclose(a.std_errors[f], b.std_errors[f], rtol=1e-9, atol=0)
+
+
+def test_monte_carlo_spread_against_the_reported_errors_and_the_bound(ur5):
+    """Sensor noise 0.02 mm, joint-reading noise 0.05 deg on the two shoulder joints (the others exact), 40 position
+    rows, 100 draws. EIV: Monte Carlo rms error / Cramer-Rao bound of the EIV model 0.9-1.15 (mean over the
+    parameters; MC error of that mean ~3 %), its reported SEs within 15 % of its spread (median). OLS, taking the
+    joints as exact: the spread is several times the bound (measured 6.1x)."""
+    rng = np.random.default_rng(3)
+    Q = simulate.random_configurations(ur5, 40, rng)
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), rng)
+    s = np.radians([0.05, 0.05, 0, 0, 0, 0])
+    o = OpenChainOptions(sigma_pos_m=SIG_Y)
+    clean = simulate.measure(ur5, Q, truth, "position", 0, 0)
+    ref = solve(open_chain_ls(ur5, clean, o), GaussNewton(compile=False))  # the truth in the estimated base set
+    free = ref.free
+    spec = open_chain_ls(ur5, clean, replace(o, joint_noise_rad=tuple(s)))
+    ev = LeastSquaresEvaluator(spec.residual, compile=False)
+    ev.set_data(spec.q, spec.y, spec.w)
+    J = ev.residuals_and_jacobian(ref.x)[1][:, free]
+    crb = np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+    d, se = {"OLS": [], "EIV": []}, {"OLS": [], "EIV": []}
+    for _ in range(100):
+        rows = simulate.measure(ur5, Q, truth, "position", SIG_Y, 0, rng)
+        rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * s)
+        for m, jn in (("OLS", None), ("EIV", tuple(s))):
+            p = open_chain_ls(ur5, rows, replace(o, joint_noise_rad=jn)).with_free(free).with_x0(ref.x)
+            r = solve(p, GaussNewton(check=False, compile=False))
+            assert r.success
+            d[m].append((r.x - ref.x)[free])
+            se[m].append(r.std_errors[free])
+    mc = {m: np.sqrt(np.mean(np.square(d[m]), axis=0)) for m in d}
+    assert 0.9 <= np.mean(mc["EIV"] / crb) <= 1.15
+    assert 0.85 <= np.median(np.mean(se["EIV"], axis=0) / mc["EIV"]) <= 1.15
+    assert np.mean(mc["OLS"] / crb) > 3
+
+
+def test_the_joint_noise_estimate_recovers_the_simulated_level(ur5):
+    """Profile likelihood (log det included) over one common sd: 150 position rows, 0.03 deg on every joint."""
+    rng = np.random.default_rng(5)
+    Q = simulate.random_configurations(ur5, 150, rng)
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(ur5, Q, truth, "position", SIG_Y, 0, rng)
+    rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(0.03))
+    p = open_chain_ls(ur5, rows, OpenChainOptions(sigma_pos_m=SIG_Y, joint_noise_rad=np.radians(0.01)))
+    p = p.with_free(solve(p, GaussNewton(compile=False, stats=False)).free)
+    c, x, table = eiv.estimate_scale(p, lambda q: solve(q, GaussNewton(check=False, stats=False, compile=False)).x)
+    assert abs(c * 0.01 - 0.03) < 0.1 * 0.03  # the estimate's sd is ~ 0.03 / sqrt(2 x 150 x 3 / 2) ~ 5 %
+    assert min(table.values()) == table[c]
+
+
+def test_calibrate_with_joint_noise_auto_from_python():
+    from kinecal.studies import calibrate
+
+    cal = calibrate(measure="position", poses=120, holdout=0, noise_mm=0.01, joint_noise="auto",
+                    joint_noise_sim_deg=0.04, backend="gn")
+    jn = cal.result["joint_noise"]
+    assert jn["mode"] == "auto" and set(jn["deg"]) == {j.name for j in cal.chain.skeleton.joints}
+    assert all(abs(v - 0.04) < 0.006 for v in jn["deg"].values())
+    ols = calibrate(measure="position", poses=120, holdout=0, noise_mm=0.01, joint_noise_sim_deg=0.04, backend="gn")
+    assert ols.result["joint_noise"] is None
+    truth = np.array([p["truth"] for p in cal.result["parameters"]])
+    free = np.isfinite(cal.solution.std_errors)
+    err = {k: np.sqrt(np.mean((c.solution.x - truth)[free] ** 2)) for k, c in (("eiv", cal), ("ols", ols))}
+    assert err["eiv"] < err["ols"]
+
+
+@pytest.mark.parametrize("value,needle", [("nosuch_joint=0.1", "nosuch_joint"), ("-0.1", ">= 0"),
+                                          ("elbow_joint=-1", "elbow_joint"), ("abc", "number"),
+                                          ("1,2", "NAME=DEG")])
+def test_cli_joint_noise_errors_are_one_line(tmp_path, capsys, value, needle):
+    code = main(["calibrate", "--measure", "position", "--joint-noise", value, "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and needle in err and "--joint-noise" in err and "Traceback" not in err
+
+
+def test_study_quick(tmp_path):
+    from kinecal.studies import errors_in_variables as st
+
+    s = st.main(str(tmp_path), quick=True)
+    saved = json.load(open(tmp_path / "summary.json"))
+    assert saved["eiv_matters_from_sigma_q_deg"] == s["eiv_matters_from_sigma_q_deg"]
+    t = {(r["sigma_q_deg"], r["model"]): r for r in s["table"]}
+    # sigma_q = 0: the two models are the same fit; at the largest level EIV beats OLS on held-out error
+    assert t[(0.0, "OLS")]["holdout_rms_mm"] == pytest.approx(t[(0.0, "EIV")]["holdout_rms_mm"], rel=1e-9)
+    assert t[(0.02, "EIV")]["holdout_rms_mm"] < t[(0.02, "OLS")]["holdout_rms_mm"]
+    assert set(s["scaling_slope"]) == {"EIV", "OLS"} and (tmp_path / "errors_in_variables.png").exists()
