@@ -209,3 +209,35 @@ def estimate_scale(problem, solve, bounds=(1e-3, 1e3), xatol=0.01):
     if c not in table:
         f(res.x)
     return c, table[c][1], {k: v[0] for k, v in sorted(table.items())}
+
+
+def joint_share(chain, kind: str, x, Q, s) -> np.ndarray:
+    """Per row, the variance each residual component gets from the joint noise, diag(J_q diag(s^2) J_q') (N x nr:
+    m^2 for positions, rad^2 for the rotation components of pose rows, about the axes of the measured frame), at
+    parameters x and joints Q (n_joints columns). What a residual-based estimate of the sensor noise must not count."""
+    from .open_chain_ls import residual_function
+
+    base = residual_function(chain, kind)
+    key = ("share", chain.fingerprint, kind)
+    f = _CACHE.get(key)
+    if f is None:
+        xs = ca.SX.sym("x", base.size1_in(0))
+        qe = ca.SX.sym("q", 2 * base.size1_in(1))
+        nq = base.size1_in(1)
+        q, sv = qe[:nq], qe[nq:]
+        if kind == "pose":
+            T = chain.symbolic_fk(q, xs)
+            y0 = ca.vertcat(T[:3, 3], ca.reshape(T[:3, :3], 9, 1))
+        else:
+            y0 = ca.vertcat(*[chain.symbolic_fk(q, xs, m)[:3, 3] for m in chain.markers])
+        # the model's own value as the measurement, held fixed (the residual's sensitivity to q at zero error)
+        yc = ca.SX.sym("y", y0.numel())
+        r = base(xs, q, yc, ca.DM.ones(base.size1_in(3)))
+        A = ca.jacobian(r, q) @ ca.diag(sv)
+        g = ca.Function("share_y", [xs, qe, yc], [ca.sum2(A * A)])
+        f = _CACHE.put(key, (ca.Function("share_y0", [xs, qe], [y0]), g))
+    fy, g = f
+    qe = augmented_inputs(chain, Q, noise_vector(chain, s))
+    N = len(qe)
+    y0 = np.asarray(fy.map(N)(np.asarray(x, float), qe.T))
+    return np.asarray(g.map(N)(np.asarray(x, float), qe.T, y0)).T

@@ -445,6 +445,11 @@ class Calibrator:
         # 1.538 sd, one normal component 0.6745 sd
         med = {1: 0.6745, 2: 1.1774, 3: 1.5382}.get(int(round(n_pos)), 1.5382)  # median of a chi with n dof
         sm = float(np.median(pos) / med / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(pos ** 2) / n_pos / dof))
+        share = self.joint_noise_share(res, rows)
+        if share is not None:  # errors in variables: the joint noise's part of the residuals is not the sensor's
+            K = max(1, len(self.chain.markers)) if rows.kind != "pose" else 1
+            pos_share = float(np.mean(np.sum(share[:, : 3 * K], axis=1))) / K / n_pos
+            sm = float(np.sqrt(max(sm ** 2 - pos_share, (0.1 * sm) ** 2)))
         sm = max(sm, 1e-6)
         if rows.kind != "pose":
             return sm, 1.0
@@ -453,12 +458,27 @@ class Calibrator:
         rv = tf.rotation_logs(np.matmul(Rm.transpose(0, 2, 1), T[:, :3, :3]))
         if not rows.mask[:, 3:].any():
             return sm, 1.0
+        rot_share = None if share is None else np.mean(share[:, 3:6], axis=0)
         if self.cfg.rotation_noise == "single":  # one level for the three axes (pooled)
             sr = float(np.median(np.abs(rv)) / 0.6745 / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(rv ** 2) / dof))
+            if rot_share is not None:
+                sr = float(np.sqrt(max(sr ** 2 - float(np.mean(rot_share)), (0.1 * sr) ** 2)))
             return sm, max(sr, 1e-7)
         sr = (np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)) if robust else np.sqrt(np.mean(rv ** 2, axis=0) / dof)
+        if rot_share is not None:
+            sr = np.sqrt(np.maximum(sr ** 2 - rot_share, (0.1 * sr) ** 2))
         sr = np.maximum(sr, 1e-7)
         return sm, tuple(float(v) for v in sr)
+
+    def joint_noise_share(self, res, rows):
+        """With --joint-noise given: per row and residual component, the variance the joint noise contributes
+        (problems.errors_in_variables.joint_share, at the fit's parameters), else None."""
+        jn = self.base_opts.joint_noise_rad
+        if jn is None or not np.any(np.asarray(jn) > 0):
+            return None
+        from kinecal.problems.errors_in_variables import joint_share
+
+        return joint_share(self.chain, rows.kind, res.x, rows.q, np.asarray(jn)) * (np.asarray(rows.mask) != 0)
 
     def frames_and_noise(self, rows, sig=None, backend=None):
         """Frames-only fit and the noise levels (estimated when `sig` is None: model_noise_levels)."""

@@ -176,3 +176,31 @@ def test_study_quick(tmp_path):
     assert t[(0.0, "OLS")]["holdout_rms_mm"] == pytest.approx(t[(0.0, "EIV")]["holdout_rms_mm"], rel=1e-9)
     assert t[(0.02, "EIV")]["holdout_rms_mm"] < t[(0.02, "OLS")]["holdout_rms_mm"]
     assert set(s["scaling_slope"]) == {"EIV", "OLS"} and (tmp_path / "errors_in_variables.png").exists()
+
+
+def test_sensor_noise_level_from_residuals_leaves_out_the_joint_share(ur5):
+    """Measured data: the sensor sd is estimated from the residuals; with --joint-noise the joints' share of them
+    (diag(J_q S J_q'), checked against a Monte Carlo of the FK in the helper's own test below) is taken out. Sensor
+    0.02 mm, joints 0.003 deg (a share of ~0.026 mm), 400 rows: the estimate's sd is ~8 %."""
+    from kinecal.studies.calibration import CalibrateOptions, Calibrator
+
+    rng = np.random.default_rng(11)
+    Q = simulate.random_configurations(ur5, 400, rng)
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(ur5, Q, truth, "position", 2e-5, 0, rng)
+    rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(0.003))
+    est = {}
+    for jn in (None, "0.003"):
+        cal = Calibrator(ur5, "position", CalibrateOptions(measure="position", joint_noise=jn, loss="l2"), log=None)
+        res = solve(cal.spec(rows, sigma_pos_m=2e-5), GaussNewton(compile=False))
+        est[jn] = cal.noise_levels(res, rows)[0]
+    assert abs(est["0.003"] - 2e-5) < 0.2 * 2e-5 and est[None] > 1.4 * 2e-5
+
+
+def test_joint_share_against_monte_carlo(ur5, rng):
+    Q = simulate.random_configurations(ur5, 4, rng)
+    s = np.radians([0.05, 0.0, 0.02, 0.1, 0.0, 0.05])
+    share = eiv.joint_share(ur5, "pose", ur5.params.nominal, Q, s)[:, :3]
+    P0 = ur5.fk_many(Q)[:, :3, 3]
+    d = np.array([ur5.fk_many(Q + rng.normal(size=Q.shape) * s)[:, :3, 3] - P0 for _ in range(4000)])
+    assert np.allclose(np.var(d, axis=0), share, rtol=0.1)  # 4000 draws: a variance to ~2.2 % (sd), 10 % = 4.5 sd
