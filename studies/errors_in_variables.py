@@ -263,6 +263,12 @@ def main(out_dir, quick=False, executor="serial"):
     matters = next((lvl for lvl in levels if lvl > 0 and val(lvl, "OLS", "holdout_rms_mm")
                     > MATTERS * val(lvl, "EIV", "holdout_rms_mm")), None)
     eiv_ratios = [val(lv, "EIV", "mc_over_crb_mean") for lv in levels]
+    share_mm = None
+    if matters is not None:  # the joints' share of a position component there, against the sensor's NOISE_M
+        from kinecal.problems.errors_in_variables import joint_share
+
+        chain, Q, _, _, _, x_ref, _, _ = setup_of(setup)
+        share_mm = float(np.sqrt(np.mean(joint_share(chain, "position", x_ref, Q, np.radians(matters)))) * 1e3)
     sizes = (200, 500) if quick else (1000, 3000, 10000)
     print("scaling (EIV and OLS, Ipopt Gauss-Newton):")
     bench, slopes = bench_scaling(sizes, repeats=1 if quick else 3, compile=not quick)
@@ -292,6 +298,7 @@ def main(out_dir, quick=False, executor="serial"):
                  f"{n_draws} Monte Carlo draws")
     figs = save(fig, os.path.join(out_dir, "errors_in_variables"), pdf=not quick)
     summary = {"table": table.to_dict(orient="records"), "eiv_matters_from_sigma_q_deg": matters,
+               "joint_share_rms_mm_there": share_mm,
                "eiv_mc_over_crb_range": [float(min(eiv_ratios)), float(max(eiv_ratios))],
                "eiv_within_0.9_1.15": bool(min(eiv_ratios) >= 0.9 and max(eiv_ratios) <= 1.15),
                "scaling": bench, "scaling_slope": slopes, "scaling_target_met": bool(slopes["EIV"] <= 1.1),
@@ -305,7 +312,8 @@ def main(out_dir, quick=False, executor="serial"):
     print(f"EIV Monte Carlo / Cramer-Rao bound (mean over parameters) {min(eiv_ratios):.3f}-{max(eiv_ratios):.3f} "
           f"over sigma_q (target 0.9-1.15)")
     print(f"EIV starts to matter (OLS held-out RMS > {MATTERS:g}x EIV's) at sigma_q = "
-          + (f"{matters:g} deg" if matters is not None else "none of the levels"))
+          + (f"{matters:g} deg (the joints' share of a position component there: {share_mm:.3g} mm rms, the sensor's "
+             f"{NOISE_M * 1e3:g} mm)" if matters is not None else "none of the levels"))
     print(f"scaling: log-log slope of the EIV solve time over {sizes[0]}-{sizes[-1]} rows {slopes['EIV']:.2f} "
           f"(target <= 1.1; OLS {slopes['OLS']:.2f})")
     print(f"first-order vs iterated elimination at sigma_q = {steps['sigma_q_deg']:g} deg: estimates differ by at "
