@@ -8,7 +8,7 @@ enter through A = d r0 / d q * diag(s) (nr x nq). The maximum-likelihood fit of 
 
     min_x  sum_rows min_u  |r0(x, q_m + s u)|^2 + |u|^2,
 
-keeps its NLP's shape independent of N (../shared/DESIGN.md): each row's u is eliminated inside the per-row
+keeps its NLP's shape independent of N (the design's rule): each row's u is eliminated inside the per-row
 residual Function, which therefore keeps the interface r(x, q, y, w) of LeastSquaresProblem and needs no solver
 change. The row's q input is augmented, q_e = [q, s] (2 nq values), so one built (and compiled) Function serves
 every noise level and Monte Carlo draw.
@@ -32,6 +32,12 @@ for calibration-sized parameter errors: the fit over x omits it (so it stays a l
 estimated it decides the answer (|r|^2 alone falls without bound as s grows), so ``profile_nll`` includes it:
 ``estimate_scale`` minimises sum_rows (|r|^2 + log det M) over one common factor c of s (c * s0, by a bounded 1-D
 search on log c), re-fitting x at each c (a profile likelihood; x itself is fitted without the log det term).
+
+Measured (studies/errors_in_variables.py, tests): the Monte Carlo spread reaches the Cramer-Rao bound of this model
+(0.99-1.01) where least squares loses up to 1.9x; the iterated form moved the estimates by < 0.02 bound sd at
+0.05 deg. Not removed by either form, nor by a correction of the mean curvature 0.5 s^2 d2r0/dq2: with the joint
+noise on two joints only (0.05 deg, 40 rows) the estimates carry a bias of ~0.2 of their sd (rms over the
+parameters; the functional model's incidental corrections), small against least squares' 6x larger spread there.
 """
 from __future__ import annotations
 
