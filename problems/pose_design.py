@@ -62,6 +62,9 @@ class PoseDesignOptions:
     n_reference: int = 300  # random poses of the reference set (identifiable set and column scales)
     seed: int = 0  # of the reference set
     tol: float = 1e-8  # rank tolerance (relative, column-scaled)
+    # a filter on configurations (problems/pose_constraints.PoseConstraints: collision-free, visible), or None;
+    # random designs, the reference set and candidates obey it, and the NLP's infeasible poses are repaired
+    constraints: object = None
 
 
 class PoseDesign:
@@ -162,6 +165,15 @@ class PoseDesign:
             raise PoseDesignError(f"workspace box: lower bound >= upper bound on {axis}")
         return frozen_array(lo), frozen_array(hi)
 
+    def feasible(self, Q) -> np.ndarray:
+        """Per configuration: inside the workspace box and allowed by the options' constraints (collision-free,
+        visible)."""
+        ok = self.inside_box(Q)
+        if self.options.constraints is not None:
+            idx = np.flatnonzero(ok)
+            ok[idx] = self.options.constraints.feasible(self.as_configurations(Q)[idx])
+        return ok
+
     def inside_box(self, Q) -> np.ndarray:
         """Per configuration: is the first marker inside the workspace box (all True without a box)."""
         Q = self.as_configurations(Q)
@@ -235,17 +247,21 @@ class PoseDesign:
 
     # -- designs ------------------------------------------------------------------------------------------------
     def random(self, N: int, rng, max_tries: int = 200) -> np.ndarray:
-        """N configurations uniform within the (shrunk) limits and inside the workspace box (rejection)."""
+        """N configurations uniform within the (shrunk) limits, inside the workspace box and allowed by the
+        constraints (rejection sampling: uniform over the feasible set)."""
         n = self.chain.n_joints
-        if self.box is None:
+        if self.box is None and self.options.constraints is None:
             return self.lower + rng.random((N, n)) * (self.upper - self.lower)
-        out = np.zeros((0, n))
+        out, drawn = np.zeros((0, n)), 0
         for _ in range(max_tries):
             Q = self.lower + rng.random((max(4 * N, 64), n)) * (self.upper - self.lower)
-            out = np.vstack([out, Q[self.inside_box(Q)]])
+            drawn += len(Q)
+            out = np.vstack([out, Q[self.feasible(Q)]])
             if len(out) >= N:
                 return out[:N]
-        raise PoseDesignError(f"only {len(out)} of {N} random configurations fall inside the workspace box")
+        what = "inside the workspace box" if self.options.constraints is None else \
+            "inside the workspace box, collision-free and visible"
+        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations are {what}; {N} were needed")
 
     def candidate_jacobians(self, candidates, N: int | None) -> np.ndarray:
         """Scaled Jacobians (C x 3K x m) of a candidate set to choose N poses from; every candidate must lie

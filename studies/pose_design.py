@@ -337,6 +337,27 @@ def add_arguments(parser):
     parser.add_argument("--workspace-hi-mm", default=None, help="workspace box upper corner 'x,y,z' [mm]")
     parser.add_argument("--test-poses", type=int, default=200, help="random test poses for the predicted RMS")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--measure", choices=("position", "pose"), default="position",
+                        help="measured data the design is for (6D 'pose' designs are not supported yet)")
+    cell = parser.add_argument_group("the cell: collision-free and visible poses (problems/pose_constraints.py)")
+    cell.add_argument("--collision", action="store_true",
+                      help="only self-collision-free poses (the URDF's collision geometry; adjacent links and the "
+                           "SRDF's disabled pairs excluded), and free of the --environment obstacles")
+    cell.add_argument("--environment", default=None, metavar="CELL.toml",
+                      help="obstacles (boxes, spheres, a table plane) in the URDF's world frame; with --collision")
+    cell.add_argument("--srdf", default=None, metavar="FILE",
+                      help="SRDF whose disable_collisions pairs are not checked (default: the robot's own, if any)")
+    cell.add_argument("--clearance", type=float, default=None, metavar="MM",
+                      help="minimum distance between checked bodies [mm] (default: the environment file's, else 0)")
+    cell.add_argument("--package-dir", action="append", default=[], metavar="PKG=DIR",
+                      help="folder of the ROS package PKG, for package://PKG/... meshes of a URDF (repeatable)")
+    cell.add_argument("--sensor", default=None, metavar="SENSOR.toml",
+                      help="camera or tracker: only poses where it sees the measured point")
+    cell.add_argument("--joint-speed", default="30", metavar="DEG_PER_S",
+                      help="joint speed(s) for the measuring order and time: one value or one per joint "
+                           "[deg/s; mm/s for prismatic joints]")
+    cell.add_argument("--dwell", type=float, default=2.0, metavar="S",
+                      help="settle and measure time per pose [s], for the estimated measuring time")
     return parser
 
 
@@ -370,46 +391,112 @@ def _check_args(args):
                               f"so it needs at least {args.poses}")
     if not (math.isfinite(args.noise_mm) and args.noise_mm > 0):
         raise PoseDesignError(f"--noise-mm {args.noise_mm}: the measurement noise sd must be positive and finite")
+    if getattr(args, "measure", "position") != "position":
+        raise PoseDesignError(f"--measure {args.measure}: pose design for 6D (pose) data is not supported yet; "
+                              f"design for position data (--measure position)")
+    clearance = getattr(args, "clearance", None)
+    if clearance is not None and not (math.isfinite(clearance) and clearance >= 0):
+        raise PoseDesignError(f"--clearance {clearance}: the minimum clearance must be a non-negative number of mm")
+    dwell = getattr(args, "dwell", 0.0)
+    if not (math.isfinite(dwell) and dwell >= 0):
+        raise PoseDesignError(f"--dwell {dwell}: the time per pose must be a non-negative number of seconds")
     from .cli import check_output_dir
 
     check_output_dir(args.out)
 
 
+def _joint_speeds(text, chain):
+    """--joint-speed 'v' or 'v1,...,vn' [deg/s, mm/s for prismatic joints] as rad/s (m/s) per joint."""
+    from kinecal.problems.pose_design import PoseDesignError
+
+    try:
+        v = np.array([float(t) for t in str(text).split(",")])
+    except ValueError:
+        raise PoseDesignError(f"--joint-speed '{text}': expected one number or one per joint, in deg/s") from None
+    n = chain.n_joints
+    if len(v) not in (1, n):
+        raise PoseDesignError(f"--joint-speed '{text}': {len(v)} values for {n} joints "
+                              f"({', '.join(chain.joint_names)}); give one or {n}")
+    if not np.all(np.isfinite(v) & (v > 0)):
+        raise PoseDesignError(f"--joint-speed '{text}': speeds must be positive and finite")
+    v = np.broadcast_to(v, (n,)).astype(float)
+    return np.array([s / 1e3 if j.kind == "P" else np.deg2rad(s) for s, j in zip(v, chain.skeleton.joints)])
+
+
+RANDOM_BASELINE_DRAWS = 10
+
+
 def run(args) -> int:
     import pandas as pd
 
-    from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+    from kinecal.problems.pose_constraints import cell_constraints, parse_package_dirs
+    from kinecal.problems.pose_design import PoseDesign, PoseDesignError, PoseDesignOptions
     from kinecal.solvers.observability import design_criteria, design_predicted_rms
+    from kinecal.solvers.pose_search import joint_tour
 
     _check_args(args)
     tool = _mm3(args.tool_mm, "--tool-mm")
     chain = chain_for(args.robot, args.model, None if tool is None else list(tool) + [0.0, 0.0, 0.0])
+    speeds = _joint_speeds(getattr(args, "joint_speed", "30"), chain)
+    constraints = cell_constraints(
+        chain, args.robot, collision=getattr(args, "collision", False), environment=getattr(args, "environment", None),
+        sensor=getattr(args, "sensor", None), clearance_mm=getattr(args, "clearance", None),
+        srdf=getattr(args, "srdf", None), package_dirs=parse_package_dirs(getattr(args, "package_dir", ())))
     ctx = PoseDesign(chain, PoseDesignOptions(criterion=args.criterion, seed=args.seed,
                                               workspace_lo_m=_mm3(args.workspace_lo_mm, "--workspace-lo-mm"),
-                                              workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm")))
+                                              workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm"),
+                                              constraints=constraints))
     rng = np.random.default_rng(args.seed)
     cand = ctx.random(args.candidates, rng) if args.candidates is not None else None
     Q, design_s = design(ctx, args.method, args.poses, rng, candidates=cand, starts=args.starts)
     ctx.check(Q, f"the {args.method} design")
+    ok = ctx.feasible(Q)
+    if not ok.all():  # the searches only return allowed poses: this is the exact check on what is written
+        raise PoseDesignError(f"the {args.method} design has {int((~ok).sum())} pose(s) the cell does not allow")
     Q_test = ctx.random(args.test_poses, np.random.default_rng(args.seed + 1000))
     pred = design_predicted_rms(ctx, Q, Q_test, args.noise_mm / 1e3)
     crit = design_criteria(ctx, Q)
+    # the comparison: random designs of N poses under the same constraints (rejection-sampled), RMS of their
+    # predictions (as in the pose_design study)
+    rb = np.random.default_rng(args.seed + 2000)
+    pred_random = float(np.sqrt(np.mean([design_predicted_rms(ctx, ctx.random(len(Q), rb), Q_test,
+                                                              args.noise_mm / 1e3) ** 2
+                                         for _ in range(RANDOM_BASELINE_DRAWS)])))
+    tour = joint_tour(Q, speeds)
+    dwell = getattr(args, "dwell", 2.0)
+    Qt = Q[tour.order]
     os.makedirs(args.out, exist_ok=True)
-    df = pd.DataFrame(Q, columns=chain.joint_names)
-    df.insert(0, "pose", np.arange(len(Q)))
+    df = pd.DataFrame(Qt, columns=chain.joint_names)
+    df.insert(0, "pose", np.arange(len(Qt)))
     csv = os.path.join(args.out, "poses.csv")
     df.to_csv(csv, index=False, float_format="%.9f")
-    info = {"robot": args.robot, "model": args.model, "method": args.method, "criterion": args.criterion,
-            "n_poses": len(Q), "joint_units": ["m" if j.kind == "P" else "rad" for j in chain.skeleton.joints],
+    units = ["m" if j.kind == "P" else "rad" for j in chain.skeleton.joints]
+    info = {"robot": args.robot, "model": args.model, "measure": "position", "method": args.method,
+            "criterion": args.criterion, "n_poses": len(Q), "joint_units": units,
             "noise_mm": args.noise_mm, "predicted_rms_mm": pred * 1e3, "test_poses": args.test_poses,
-            "design_s": design_s, "identifiable": list(ctx.names), "criteria": crit.as_dict(), "poses_csv": csv}
+            "random_predicted_rms_mm": pred_random * 1e3, "random_draws": RANDOM_BASELINE_DRAWS,
+            "gain_random_over_design": pred_random / pred,
+            "design_s": design_s, "identifiable": list(ctx.names), "criteria": crit.as_dict(), "poses_csv": csv,
+            "constraints": None if constraints is None else constraints.describe(),
+            "order": {"method": "nearest neighbour + 2-opt, open path, move time max_j |dq_j| / speed_j",
+                      "joint_speed": speeds.tolist(), "joint_speed_units": [f"{u}/s" for u in units],
+                      "design_index": tour.order.tolist(), "move_time_s": tour.time_s,
+                      "move_time_design_order_s": float(np.sum(np.max(np.abs(np.diff(Q, axis=0)) / speeds, axis=1))),
+                      "joint_travel": dict(zip(chain.joint_names, tour.travel.tolist())),
+                      "total_joint_travel": float(np.sum(tour.travel)), "dwell_s": dwell,
+                      "measuring_time_s": tour.time_s + dwell * len(Q)}}
     with open(os.path.join(args.out, "design.json"), "w") as fh:
         json.dump(info, fh, indent=1)
     print(f"{args.method} design of {len(Q)} poses for {args.robot} ({args.model}, {ctx.m} identifiable "
           f"parameters) in {design_s:.2f} s: {csv}")
     print(f"predicted held-out position RMS {pred * 1e3:.4f} mm at noise {args.noise_mm} mm "
-          f"(Cramer-Rao, {args.test_poses} random test poses); log det {crit.log_det:.2f}, "
-          f"condition number {crit.condition_number:.1f}")
+          f"(Cramer-Rao, {args.test_poses} random test poses; random designs of {len(Q)} poses: "
+          f"{pred_random * 1e3:.4f} mm); log det {crit.log_det:.2f}, condition number {crit.condition_number:.1f}")
+    if constraints is not None:
+        what = [w for w, c in (("collision-free", constraints.collision), ("visible", constraints.visibility)) if c]
+        print(f"every pose {' and '.join(what)} (exact check); ", end="")
+    print(f"measuring order: {tour.time_s:.1f} s of moves at the given joint speeds + {dwell:g} s per pose = "
+          f"{tour.time_s + dwell * len(Q):.1f} s")
     return 0
 
 

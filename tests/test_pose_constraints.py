@@ -1,0 +1,303 @@
+"""Pose design on a real cell: collision-free and visible poses, in a short order (problems/pose_constraints.py,
+solvers/pose_search.py, kinecal design). The checks here are independent of the design's own filter: pinocchio's
+computeDistances on a geometry model built in the test (its table a box, not the design's half-space), and the
+marker's placement from pinocchio's frames, not from the chain's kinematics."""
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kinecal.problems.pose_constraints import (PoseConstraintError, cell_constraints, read_environment,
+                                               read_sensor)
+from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+from kinecal.solvers import MethodError, solve
+from kinecal.solvers.pose_search import (ExchangeSelection, GreedySelection, joint_tour, move_times,
+                                         nearest_neighbour, path_time, two_opt)
+from kinecal.studies import pose_design as study
+from kinecal.studies.cli import main as cli
+
+UR5_JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
+              "wrist_3_joint"]
+TABLE_Z = -0.005
+CLEARANCE = 0.010
+CELL = f"""clearance_mm = {CLEARANCE * 1e3}
+[table]
+height_mm = {TABLE_Z * 1e3}
+[[boxes]]
+name = "fixture"
+center_mm = [450, 0, 100]
+size_mm = [200, 300, 200]
+"""
+
+
+def _write(path, text):
+    path.write_text(text)
+    return str(path)
+
+
+class IndependentCheck:
+    """The UR5's collision model from example-robot-data with every pair, minus the pairs on one joint or on a
+    joint and its parent, minus the SRDF's; the table a 20 m x 20 m x 1 m box whose top is at TABLE_Z, the fixture
+    a box; distances by pinocchio.computeDistances."""
+
+    def __init__(self, with_cell=True):
+        import coal
+        import example_robot_data as erd
+        import pinocchio as pin
+
+        r = erd.load("ur5")
+        self.model, gm = r.model, r.collision_model.copy()
+        gm.removeAllCollisionPairs()  # example-robot-data may have added some already
+        n = len(gm.geometryObjects)
+        if with_cell:
+            for name, size, center in (("table", (20.0, 20.0, 1.0), (0, 0, TABLE_Z - 0.5)),
+                                       ("fixture", (0.2, 0.3, 0.2), (0.45, 0, 0.1))):
+                gm.addGeometryObject(pin.GeometryObject(name, 0, 0, pin.SE3(np.eye(3), np.array(center, float)),
+                                                        coal.Box(*size)))
+        srdf = erd.robots_loader.UR5Loader().srdf_path
+        disabled = set()
+        import xml.etree.ElementTree as ET
+
+        for e in ET.parse(srdf).getroot().iter("disable_collisions"):
+            disabled.add(frozenset((e.get("link1"), e.get("link2"))))
+        link = {g.name: self.model.frames[g.parentFrame].name for g in gm.geometryObjects}
+        par = self.model.parents
+        for i in range(len(gm.geometryObjects)):
+            for k in range(i + 1, len(gm.geometryObjects)):
+                a, b = gm.geometryObjects[i], gm.geometryObjects[k]
+                ja, jb = a.parentJoint, b.parentJoint
+                if ja == jb or par[ja] == jb or par[jb] == ja:
+                    continue
+                if i < n and k < n and frozenset((link[a.name], link[b.name])) in disabled:
+                    continue
+                gm.addCollisionPair(pin.CollisionPair(i, k))
+        self.gm, self.gd, self.data = gm, pin.GeometryData(gm), self.model.createData()
+        self.pin = pin
+
+    def min_distance(self, q) -> float:
+        self.pin.computeDistances(self.model, self.data, self.gm, self.gd, np.asarray(q, float))
+        return min(r.min_distance for r in self.gd.distanceResults)
+
+
+@pytest.fixture(scope="module")
+def check():
+    return IndependentCheck()
+
+
+@pytest.fixture(scope="module")
+def cell_ctx(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cell")
+    chain = study.chain_for("ur5", "dh")
+    c = cell_constraints(chain, "ur5", collision=True, environment=_write(d / "cell.toml", CELL))
+    return PoseDesign(chain, PoseDesignOptions(n_reference=150, constraints=c))
+
+
+# -- collision ---------------------------------------------------------------------------------------------------
+def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_short_order(tmp_path, check, capsys):
+    """The NLP (whose optimum ignores the cell: its colliding poses are repaired) and the exported CSV:
+    every pose at least the clearance from everything, by the independent check; and that check does fail on
+    the unconstrained design."""
+    out = tmp_path / "out"
+    argv = ["design", "--robot", "ur5", "--model", "dh", "--measure", "position", "--poses", "14", "--starts", "1",
+            "--collision", "--environment", _write(tmp_path / "cell.toml", CELL), "--test-poses", "40",
+            "--joint-speed", "30", "--dwell", "3", "--out", str(out)]
+    assert cli(argv) == 0
+    df = pd.read_csv(out / "poses.csv")
+    info = json.loads((out / "design.json").read_text())
+    assert list(df.columns) == ["pose"] + UR5_JOINTS and len(df) == 14
+    Q = df[UR5_JOINTS].to_numpy()
+    dmin = np.array([check.min_distance(q) for q in Q])
+    assert dmin.min() >= CLEARANCE - 1e-6, dmin
+    assert info["constraints"]["collision"]["clearance_mm"] == pytest.approx(10.0)
+    assert "fixture" in info["constraints"]["collision"]["obstacles"]
+    # the order: the CSV is the tour, its move time is what design.json says, and no longer than the design's order
+    o = info["order"]
+    speed = np.deg2rad(30.0)
+    moves = np.max(np.abs(np.diff(Q, axis=0)), axis=1) / speed
+    assert o["move_time_s"] == pytest.approx(moves.sum(), rel=1e-6)
+    assert o["move_time_s"] <= o["move_time_design_order_s"] + 1e-9
+    assert o["measuring_time_s"] == pytest.approx(moves.sum() + 3 * 14, rel=1e-6)
+    assert o["total_joint_travel"] == pytest.approx(np.abs(np.diff(Q, axis=0)).sum(), rel=1e-6)
+    assert 0 < info["predicted_rms_mm"] < info["random_predicted_rms_mm"]
+    assert "collision-free (exact check)" in capsys.readouterr().out
+    # the same NLP without the cell: the independent check finds poses in collision
+    free = tmp_path / "free"
+    assert cli(argv[:argv.index("--collision")] + ["--test-poses", "40", "--out", str(free)]) == 0
+    Qf = pd.read_csv(free / "poses.csv")[UR5_JOINTS].to_numpy()
+    assert min(check.min_distance(q) for q in Qf) < CLEARANCE
+
+
+def test_selectors_never_offer_a_colliding_candidate_and_random_designs_are_rejection_sampled(cell_ctx, check):
+    rng = np.random.default_rng(7)
+    C = cell_ctx.lower + rng.random((150, 6)) * (cell_ctx.upper - cell_ctx.lower)  # many collide
+    bad = np.array([check.min_distance(q) < CLEARANCE for q in C])
+    assert 0.2 < bad.mean() < 0.9
+    problem = cell_ctx.problem(C[:12], check=False)
+    for search in (GreedySelection(C), ExchangeSelection(C)):
+        idx = solve(problem, search).extra["indices"]
+        assert not bad[idx].any() and len(set(idx.tolist())) == 12
+    with pytest.raises(MethodError, match="not allowed by the design's constraints"):
+        solve(problem, ExchangeSelection(C, start=np.r_[np.flatnonzero(bad)[:1], np.flatnonzero(~bad)[:11]]))
+    Qr = cell_ctx.random(40, rng)
+    assert min(check.min_distance(q) for q in Qr) >= CLEARANCE - 1e-6
+
+
+def test_the_collision_filter_agrees_with_distances_without_a_cell(tmp_path):
+    """Self-collision only, clearance 0 and 30 mm: the design's filter (coal's collision test with a security
+    margin) says free exactly when the independent minimum distance is at least the clearance."""
+    chain = study.chain_for("ur5", "dh")
+    ref = IndependentCheck(with_cell=False)
+    Q = np.random.default_rng(3).uniform(-np.pi, np.pi, (80, 6))
+    d = np.array([ref.min_distance(q) for q in Q])
+    for mm in (0.0, 30.0):
+        c = cell_constraints(chain, "ur5", collision=True, clearance_mm=mm)
+        free = c.feasible(Q)
+        margin = np.abs(d - mm / 1e3) > 1e-6  # leave out configurations at the clearance itself
+        assert np.array_equal(free[margin], d[margin] >= mm / 1e3)
+        assert 0 < free.sum() < len(Q)
+
+
+def test_missing_meshes_are_named_and_package_dir_finds_them(tmp_path, capsys):
+    import example_robot_data as erd
+
+    urdf = erd.robots_loader.UR5Loader().df_path
+    copy = tmp_path / "ur5_robot.urdf"
+    shutil.copy(urdf, copy)  # its package://example-robot-data/... meshes are no longer next to it
+    base = ["design", "--robot", str(copy), "--model", "dh", "--poses", "12", "--method", "greedy", "--candidates",
+            "60", "--test-poses", "20", "--collision", "--out", str(tmp_path / "o")]
+    assert cli(base) != 0
+    err = capsys.readouterr().err
+    assert "collision mesh(es) cannot be found" in err and "package://example-robot-data/robots/ur_description/" \
+        "meshes/ur5/collision/base.stl" in err and "--package-dir example-robot-data=DIR" in err
+    assert "Traceback" not in err
+    share = urdf[:urdf.index("/robots/ur_description")]  # the example-robot-data package's own folder
+    assert cli(base + ["--package-dir", f"example-robot-data={share}"]) == 0
+    assert len(pd.read_csv(tmp_path / "o" / "poses.csv")) == 12
+
+
+# -- visibility ------------------------------------------------------------------------------------------------
+def _marker_frames(Q):
+    """The measured point's frame (tool0 then the study's tool offset) from pinocchio's frame placements."""
+    import example_robot_data as erd
+    import pinocchio as pin
+
+    m = erd.load("ur5").model
+    d, fid = m.createData(), m.getFrameId("tool0")
+    off = np.eye(4)
+    off[:3, 3] = study.TOOL_POINT[:3]
+    out = []
+    for q in Q:
+        pin.framesForwardKinematics(m, d, q)
+        out.append(d.oMf[fid].homogeneous @ off)
+    return np.array(out)
+
+
+def _sensor(tmp_path, name, frame, pos_mm, rpy_deg, half, dist, marker=None):
+    text = f'type = "tracker"\nframe = "{frame}"\nposition_mm = {pos_mm}\nrpy_deg = {rpy_deg}\n' \
+           f"half_angle_deg = {half}\ndistance_mm = {dist}\n"
+    if marker:
+        text += f"[marker]\nnormal = {marker[0]}\nmax_angle_deg = {marker[1]}\n"
+    return _write(tmp_path / name, text)
+
+
+def test_visibility_where_the_answer_is_known_by_construction(tmp_path):
+    chain = study.chain_for("ur5", "dh")
+    Q = np.random.default_rng(5).uniform(-np.pi, np.pi, (300, 6))
+    T = _marker_frames(Q)
+    p, h = T[:, :3, 3], 0.3
+
+    def vis(path):
+        return cell_constraints(chain, "ur5", sensor=path).feasible(Q)
+
+    # a hemisphere looking down from (0, 0, h): sees exactly the points below it; looking up, exactly those above
+    down = vis(_sensor(tmp_path, "down.toml", "world", [0, 0, h * 1e3], [180, 0, 0], 90, [0, 10000]))
+    up = vis(_sensor(tmp_path, "up.toml", "world", [0, 0, h * 1e3], [0, 0, 0], 90, [0, 10000]))
+    assert np.array_equal(down, p[:, 2] < h) and np.array_equal(up, p[:, 2] > h) and 0.2 < down.mean() < 0.8
+    # the distance window of a full-sphere view: the points within 0.6 m of the base
+    near = vis(_sensor(tmp_path, "near.toml", "world", [0, 0, 0], [0, 0, 0], 180, [0, 600]))
+    assert np.array_equal(near, np.linalg.norm(p, axis=1) <= 0.6) and 0.1 < near.mean() < 0.9
+    # the marker's normal (the tool's z axis) must face a sensor far above: visible when it points up
+    far = vis(_sensor(tmp_path, "far.toml", "world", [0, 0, 1e6], [180, 0, 0], 1, [0, 2e6], ([0, 0, 1], 90)))
+    clear = np.abs(T[:, 2, 2]) > 2e-3  # the point's 1 m offset from the axis tilts the direction by <= 1e-3
+    assert np.array_equal(far[clear], T[clear, 2, 2] > 0) and 0.2 < far.mean() < 0.8
+    # a tracker on the last link, 0.5 m along the link's y from the point and looking back at it (its z axis,
+    # Rx(90 deg) z = -y): always in view inside a 0.4-0.6 m window, never inside 0.6-1.0 m
+    import example_robot_data as erd
+
+    m = erd.load("ur5").model
+    X = m.frames[m.getFrameId("tool0")].placement.homogeneous  # tool0 in wrist_3_link
+    c = (X @ np.r_[study.TOOL_POINT[:3], 1])[:3] + [0, 0.5, 0]  # the tracker, in wrist_3_link [m]
+    on = vis(_sensor(tmp_path, "on.toml", "wrist_3_link", (c * 1e3).tolist(), [90, 0, 0], 2, [400, 600]))
+    off = vis(_sensor(tmp_path, "off.toml", "wrist_3_link", (c * 1e3).tolist(), [90, 0, 0], 2, [600, 1000]))
+    side = vis(_sensor(tmp_path, "side.toml", "wrist_3_link", (c * 1e3).tolist(), [0, 0, 0], 80, [400, 600]))
+    assert on.all() and not off.any() and not side.any()  # looking along the link's z: the point is 90 deg off
+
+
+# -- the order ----------------------------------------------------------------------------------------------------
+def test_two_opt_finds_the_optimum_on_a_line_and_is_never_longer_than_its_inputs():
+    rng = np.random.default_rng(2)
+    v = np.array([1.0, -2.0, 0.5, 3.0, 0.0, 1.0])
+    speed = np.array([0.5, 0.5, 1.0, 2.0, 1.0, 0.25])
+    for _ in range(5):
+        t = rng.permutation(rng.uniform(0, 1, 25))
+        tour = joint_tour(t[:, None] * v, speed)
+        ts = t[tour.order]
+        assert np.all(np.diff(ts) > 0) or np.all(np.diff(ts) < 0)  # the points in order along the line
+        assert tour.time_s == pytest.approx((t.max() - t.min()) * np.max(np.abs(v) / speed), rel=1e-12)
+    for _ in range(5):
+        Q = rng.uniform(-3, 3, (30, 6))
+        T = move_times(Q, speed)
+        brute = np.array([[max(abs(a - b) / s for a, b, s in zip(qa, qb, speed)) for qb in Q] for qa in Q])
+        assert np.allclose(T, brute, rtol=0, atol=1e-14)
+        tour = joint_tour(Q, speed)
+        nn = min(path_time(T, nearest_neighbour(T, f)) for f in range(30))
+        assert tour.time_s <= min(nn, path_time(T, np.arange(30))) + 1e-12
+        assert sorted(tour.order.tolist()) == list(range(30))
+        o = two_opt(T, rng.permutation(30))
+        assert path_time(T, two_opt(T, o)) == pytest.approx(path_time(T, o))  # a 2-opt path stays put
+
+
+# -- bad input ----------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("text, match", [
+    ("[[boxes]]\ncenter_mm = [0, 0, 0]\n", "boxes\\[0\\]: missing key 'size_mm'"),
+    ("[[boxes]]\ncenter_mm = [0, 0]\nsize_mm = [1, 1, 1]\n", "'center_mm' must be a list of 3"),
+    ("[[spheres]]\ncenter_mm = [0, 0, 0]\nradius_mm = -4\n", "'radius_mm' must be positive"),
+    ("[tabel]\nheight_mm = 0\n", "unknown key 'tabel'"),
+    ("[table]\nheight = 0\n", "\\[table\\]: unknown key 'height'"),
+    ("clearance_mm = -1\n", "'clearance_mm' must not be negative"),
+    ("[table\n", "not valid TOML"),
+])
+def test_bad_environment_files_name_the_key(tmp_path, text, match):
+    with pytest.raises(PoseConstraintError, match=match):
+        read_environment(_write(tmp_path / "cell.toml", text))
+
+
+@pytest.mark.parametrize("text, match", [
+    ("position_mm = [0, 0, 0]\nhalf_angle_deg = 30\n", "missing key 'distance_mm'"),
+    ("position_mm = [0, 0, 0]\nhalf_angle_deg = 30\ndistance_mm = [900, 100]\n", "near < far"),
+    ("type = 'laser'\nposition_mm = [0, 0, 0]\nhalf_angle_deg = 30\ndistance_mm = [0, 1]\n", "'type' must be"),
+    ("position_mm = [0, 0, 0]\nhalf_angle_deg = 30\ndistance_mm = [0, 1]\n[marker]\nnormal = [0, 0, 1]\n",
+     "\\[marker\\]: missing key 'max_angle_deg'"),
+])
+def test_bad_sensor_files_name_the_key(tmp_path, text, match):
+    with pytest.raises(PoseConstraintError, match=match):
+        read_sensor(_write(tmp_path / "s.toml", text))
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    out = str(tmp_path / "o")
+    sensor = _sensor(tmp_path, "s.toml", "camera_link", [0, 0, 0], [0, 0, 0], 30, [0, 1000])
+    cases = [
+        (["--sensor", sensor], "sensor frame 'camera_link': no such link in ur5 (links: "),
+        (["--collision", "--clearance", "-3"], "--clearance -3.0: the minimum clearance must be a non-negative"),
+        (["--measure", "pose"], "--measure pose: pose design for 6D (pose) data is not supported yet"),
+        (["--environment", _write(tmp_path / "c.toml", CELL)], "apply with --collision"),
+        (["--joint-speed", "30,30"], "--joint-speed '30,30': 2 values for 6 joints"),
+        (["--robot", "puma7", "--collision"], "'puma7' has none"),
+    ]
+    for extra, match in cases:
+        assert cli(["design", "--poses", "12", "--out", out] + extra) != 0
+        err = capsys.readouterr().err
+        assert match in err and "Traceback" not in err, (extra, err)
