@@ -459,6 +459,20 @@ class PoseConstraints:
             ok[idx] = self.collision.free(Q[idx])
         return ok
 
+    def reasons(self, Q, top: int = 3) -> str:
+        """Why configurations Q fail, most frequent first ('not visible (n)', 'a / b closer than the clearance
+        (n)'), for an error message."""
+        Q = np.atleast_2d(np.asarray(Q, float))
+        counts = {}
+        if self.visibility is not None:
+            counts["not visible"] = int((~self.visibility.visible(Q)).sum())
+        if self.collision is not None:
+            for q in Q:
+                for a, b in self.collision.colliding(q):
+                    counts[f"{a} / {b}"] = counts.get(f"{a} / {b}", 0) + 1
+        items = sorted(((n, k) for k, n in counts.items() if n), reverse=True)[:top]
+        return ", ".join(f"{k} ({n} of {len(Q)})" for n, k in items)
+
     def describe(self) -> dict:
         return {"collision": None if self.collision is None else self.collision.describe(),
                 "visibility": None if self.visibility is None else self.visibility.describe()}

@@ -259,9 +259,14 @@ class PoseDesign:
             out = np.vstack([out, Q[self.feasible(Q)]])
             if len(out) >= N:
                 return out[:N]
-        what = "inside the workspace box" if self.options.constraints is None else \
-            "inside the workspace box, collision-free and visible"
-        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations are {what}; {N} were needed")
+            if self.options.constraints is not None and drawn >= 2000 and not len(out):
+                break  # nothing allowed in 2000 draws: say why now rather than after 200 batches
+        if self.options.constraints is None:
+            raise PoseDesignError(f"only {len(out)} of {N} random configurations fall inside the workspace box")
+        why = self.options.constraints.reasons(Q[self.inside_box(Q)][:200])
+        box = "inside the workspace box, " if self.box is not None else ""
+        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations are {box}collision-free and "
+                              f"visible; {N} were needed (most often: {why or 'outside the box'})")
 
     def candidate_jacobians(self, candidates, N: int | None) -> np.ndarray:
         """Scaled Jacobians (C x 3K x m) of a candidate set to choose N poses from; every candidate must lie

@@ -296,6 +296,9 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         (["--environment", _write(tmp_path / "c.toml", CELL)], "apply with --collision"),
         (["--joint-speed", "30,30"], "--joint-speed '30,30': 2 values for 6 joints"),
         (["--robot", "puma7", "--collision"], "'puma7' has none"),
+        (["--collision", "--srdf", str(tmp_path / "none.srdf")], "SRDF file not found"),
+        (["--collision", "--environment", _write(tmp_path / "high.toml", "clearance_mm = 60\n[table]\nheight_mm = 0\n")],
+         "obstacle:table ("),
     ]
     for extra, match in cases:
         assert cli(["design", "--poses", "12", "--out", out] + extra) != 0
