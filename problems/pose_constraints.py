@@ -271,23 +271,21 @@ def robot_collision_model(robot: str, pin_model, package_dirs=None):
             raise PoseConstraintError(f"{robot}: {len(missing)} collision mesh(es) cannot be found: "
                                       f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}{hint}")
         try:
-            return pin.buildGeomFromUrdfString(pin_model, text, pin.COLLISION), None
+            gm = pin.buildGeomFromUrdfString(pin_model, text, pin.COLLISION)
         except (RuntimeError, ValueError) as e:
             raise PoseConstraintError(f"{robot}: cannot read the collision geometry ({e})") from None
+        if not len(gm.geometryObjects):
+            raise PoseConstraintError(f"{robot}: no <collision> geometry in the URDF, nothing to check")
+        return gm, None
     import example_robot_data as erd
 
     try:
-        loaded = erd.load(robot)
+        loaded, _, _, srdf = erd.robots_loader.load_full(robot)
     except ValueError:
         raise PoseConstraintError(f"--collision needs a URDF with collision geometry or an example-robot-data "
                                   f"name; '{robot}' has none (a DH table or a built-in arm)") from None
-    loader = erd.robots_loader.ROBOTS.get(robot) if isinstance(getattr(erd.robots_loader, "ROBOTS", None),
-                                                              dict) else None
-    srdf = None
-    try:
-        srdf = loader().srdf_path if loader is not None else None
-    except Exception:  # noqa: BLE001 - a loader without an SRDF: adjacency only
-        srdf = None
+    if not len(loaded.collision_model.geometryObjects):
+        raise PoseConstraintError(f"{robot}: its description has no collision geometry")
     return loaded.collision_model, (srdf if srdf and os.path.isfile(srdf) else None)
 
 

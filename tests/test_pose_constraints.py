@@ -144,6 +144,29 @@ def test_selectors_never_offer_a_colliding_candidate_and_random_designs_are_reje
     assert min(check.min_distance(q) for q in Qr) >= CLEARANCE - 1e-6
 
 
+def test_repair_replaces_exactly_the_colliding_poses_by_allowed_ones(cell_ctx, check):
+    """Each replaced pose is on the segment from its start pose to it, or one of the pool's (used once); the
+    others stay; all end at least the clearance from everything (independent check)."""
+    from kinecal.solvers.pose_search import repair
+
+    rng = np.random.default_rng(11)
+    Q = cell_ctx.lower + rng.random((14, 6)) * (cell_ctx.upper - cell_ctx.lower)
+    bad = np.array([check.min_distance(q) < CLEARANCE for q in Q])
+    start, pool = cell_ctx.random(14, rng), cell_ctx.random(60, rng)
+    R, k = repair(cell_ctx, Q, start, pool)
+    assert k == bad.sum() > 0 and np.array_equal(R[~bad], Q[~bad])
+    assert min(check.min_distance(q) for q in R) >= CLEARANCE - 1e-6
+    used = []
+    for i in np.flatnonzero(bad):
+        d, s = Q[i] - start[i], R[i] - start[i]
+        t = s @ d / (d @ d)
+        on_segment = 0 <= t <= 1 and np.allclose(s, t * d, atol=1e-12)
+        in_pool = np.flatnonzero(np.all(pool == R[i], axis=1))
+        assert on_segment or len(in_pool) == 1
+        used += in_pool.tolist()
+    assert len(used) == len(set(used))
+
+
 def test_the_collision_filter_agrees_with_distances_without_a_cell(tmp_path):
     """Self-collision only, clearance 0 and 30 mm: the design's filter (coal's collision test with a security
     margin) says free exactly when the independent minimum distance is at least the clearance."""
