@@ -12,6 +12,8 @@ and the NLP over the N x n joint values is
     min_Q  -log det M(Q)   (criterion 'D')   or   trace M(Q)^-1   (criterion 'A')
     s.t.   lower_j <= q_ij <= upper_j                     (joint limits, shrunk by `margin` of the range)
            box_lo <= p(q_i, x_nominal) <= box_hi          (optional workspace box of the first marker, metres)
+           q_i allowed by the cell                         (optional ``constraints``: collision-free, visible;
+                                                            problems/pose_constraints.py)
 
 The per-pose term is one CasADi Function mapped over the N poses, so the graph does not grow with N. This module
 states the problem: the design context ``PoseDesign`` (identifiable set and column scales of a reference set,
@@ -21,6 +23,11 @@ kinecal.solvers: Ipopt (limited-memory Hessian, the problem's hint) from one sta
 the discrete searches over a candidate set ``GreedySelection`` and ``ExchangeSelection`` (DETMAX), all in
 solvers/pose_search.py. A rank-deficient start raises RankDeficientDesignError naming the parameters it cannot
 identify, before any optimisation.
+
+The cell's constraints are a filter, not NLP constraints (coal's distances are neither CasADi expressions nor
+smooth): ``feasible(Q)`` says which configurations are allowed, random designs (and so the reference set, the
+starts and the candidate sets) are rejection-sampled under it, the selectors only choose allowed candidates, and
+MultiStart repairs the NLP's answer (solvers/pose_search.repair). Without constraints nothing changes.
 """
 from __future__ import annotations
 
@@ -72,7 +79,7 @@ class PoseDesign:
 
     ``jacobians(Q)`` -> N x 3K x m (unscaled, metres per parameter unit), ``scaled(Q)`` (divided by the column
     scales), ``information(Q)`` -> m x m (scaled), ``log_det(Q)``, ``criterion_value(Q)``, ``check(Q)``,
-    ``random(N, rng)``, ``positions(Q, x)``; ``problem(Q0)`` is the design NLP from the start Q0."""
+    ``random(N, rng)``, ``positions(Q, x)``, ``feasible(Q)`` (box and constraints); ``problem(Q0)`` is the design NLP from the start Q0."""
 
     def __init__(self, chain, options: PoseDesignOptions | None = None):
         self.chain, self.options = chain, options or PoseDesignOptions()
