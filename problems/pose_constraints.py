@@ -362,6 +362,14 @@ class CollisionCheck:
                                                True)
         return out
 
+    def path_free(self, qa, qb, step_rad: float = np.deg2rad(2.0)) -> bool:
+        """Is the straight joint-space move from qa to qb free at samples no more than `step_rad` apart in every
+        joint (both ends included)? A sampled check: between samples a link moves up to its distance from the
+        joint axis times the step."""
+        qa, qb = np.asarray(qa, float), np.asarray(qb, float)
+        k = max(1, int(np.ceil(np.max(np.abs(qb - qa)) / step_rad)))
+        return bool(self.free(qa + np.linspace(0.0, 1.0, k + 1)[:, None] * (qb - qa)).all())
+
     def describe(self) -> dict:
         return {"pairs_checked": [list(p) for p in self.pairs], "clearance_mm": self.clearance_m * 1e3,
                 "srdf": None if self.srdf is None else os.path.basename(str(self.srdf)),

@@ -277,6 +277,7 @@ class Tour:
     move_s: np.ndarray
     time_s: float
     travel: np.ndarray
+    blocked: tuple = ()  # moves (i, j) of the tour, indices into Q, that `move_allowed` refused in the end
 
 
 def move_times(Q, speed) -> np.ndarray:
@@ -326,16 +327,45 @@ def two_opt(T, order) -> np.ndarray:
     return np.array(o)
 
 
-def joint_tour(Q, speed) -> Tour:
+def _tour(T, n):
+    nn = min((nearest_neighbour(T, f) for f in range(n)), key=lambda o: path_time(T, o))
+    return min((two_opt(T, nn), two_opt(T, np.arange(n))), key=lambda o: path_time(T, o))
+
+
+def joint_tour(Q, speed, move_allowed=None, rounds: int = 6, penalty_s: float = 1e4) -> Tour:
     """A short open path through the poses Q (N x n) at joint speeds `speed` (move_times): the nearest-neighbour
     path from every first pose, the shortest improved by 2-opt, and 2-opt from the given order; the shorter of the
-    two. Never longer than the given order or than the best nearest-neighbour path."""
+    two. Never longer than the given order or than the best nearest-neighbour path.
+
+    move_allowed(qa, qb) -> bool (say, a collision check of the straight joint move): the tour's moves are checked
+    lazily; a refused one costs `penalty_s` more and the tour is planned again, at most `rounds` times. The moves
+    still refused are ``blocked`` (times and travel are those of the real moves, without the penalty)."""
     Q = np.atleast_2d(np.asarray(Q, float))
-    T = move_times(Q, speed)
-    if len(Q) == 1:
+    T0 = move_times(Q, speed)
+    n = len(Q)
+    if n == 1:
         return Tour(np.zeros(1, int), np.zeros(0), 0.0, np.zeros(Q.shape[1]))
-    nn = min((nearest_neighbour(T, f) for f in range(len(Q))), key=lambda o: path_time(T, o))
-    order = min((two_opt(T, nn), two_opt(T, np.arange(len(Q)))), key=lambda o: path_time(T, o))
-    moves = T[order[:-1], order[1:]]
+    T, checked = T0.copy(), {}
+    order = _tour(T, n)
+    for _ in range(rounds if move_allowed is not None else 0):
+        new = False
+        for a, b in zip(order[:-1], order[1:]):
+            key = (min(a, b), max(a, b))
+            if key not in checked:
+                checked[key] = bool(move_allowed(Q[a], Q[b]))
+                if not checked[key]:
+                    T[a, b] = T[b, a] = T0[a, b] + penalty_s
+                    new = True
+        if not new:
+            break
+        order = _tour(T, n)
+    blocked = ()
+    if move_allowed is not None:  # every move of the final tour checked, also those of the last plan
+        for a, b in zip(order[:-1], order[1:]):
+            key = (min(a, b), max(a, b))
+            if key not in checked:
+                checked[key] = bool(move_allowed(Q[a], Q[b]))
+        blocked = tuple((int(a), int(b)) for a, b in zip(order[:-1], order[1:]) if not checked[(min(a, b), max(a, b))])
+    moves = T0[order[:-1], order[1:]]
     travel = np.sum(np.abs(np.diff(Q[order], axis=0)), axis=0)
-    return Tour(order, moves, float(np.sum(moves)), travel)
+    return Tour(order, moves, float(np.sum(moves)), travel, blocked)

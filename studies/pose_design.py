@@ -426,6 +426,12 @@ def _joint_speeds(text, chain):
 RANDOM_BASELINE_DRAWS = 10
 
 
+class DesignWarning(UserWarning):
+    """A designed measuring order that a robot cannot follow as it is (a move through a collision)."""
+
+PATH_STEP_DEG = 2.0  # the moves of the measuring order are collision-checked at samples this far apart per joint
+
+
 def run(args) -> int:
     import pandas as pd
 
@@ -462,7 +468,9 @@ def run(args) -> int:
     pred_random = float(np.sqrt(np.mean([design_predicted_rms(ctx, ctx.random(len(Q), rb), Q_test,
                                                               args.noise_mm / 1e3) ** 2
                                          for _ in range(RANDOM_BASELINE_DRAWS)])))
-    tour = joint_tour(Q, speeds)
+    col = None if constraints is None else constraints.collision
+    step = np.deg2rad(PATH_STEP_DEG)
+    tour = joint_tour(Q, speeds, None if col is None else (lambda a, b: col.path_free(a, b, step)))
     dwell = getattr(args, "dwell", 2.0)
     Qt = Q[tour.order]
     os.makedirs(args.out, exist_ok=True)
@@ -484,7 +492,10 @@ def run(args) -> int:
                       "move_time_design_order_s": float(np.sum(np.max(np.abs(np.diff(Q, axis=0)) / speeds, axis=1))),
                       "joint_travel": dict(zip(chain.joint_names, tour.travel.tolist())),
                       "total_joint_travel": float(np.sum(tour.travel)), "dwell_s": dwell,
-                      "measuring_time_s": tour.time_s + dwell * len(Q)}}
+                      "measuring_time_s": tour.time_s + dwell * len(Q),
+                      "moves_checked": col is not None, "move_check_step_deg": PATH_STEP_DEG,
+                      "moves_in_collision": [[int(np.flatnonzero(tour.order == a)[0]), int(np.flatnonzero(
+                          tour.order == b)[0])] for a, b in tour.blocked]}}
     with open(os.path.join(args.out, "design.json"), "w") as fh:
         json.dump(info, fh, indent=1)
     print(f"{args.method} design of {len(Q)} poses for {args.robot} ({args.model}, {ctx.m} identifiable "
@@ -497,6 +508,14 @@ def run(args) -> int:
         print(f"every pose {' and '.join(what)} (exact check); ", end="")
     print(f"measuring order: {tour.time_s:.1f} s of moves at the given joint speeds + {dwell:g} s per pose = "
           f"{tour.time_s + dwell * len(Q):.1f} s")
+    if tour.blocked:
+        import warnings
+
+        steps = ", ".join(f"{int(np.flatnonzero(tour.order == a)[0])}->{int(np.flatnonzero(tour.order == b)[0])}"
+                          for a, b in tour.blocked)
+        warnings.warn(DesignWarning(f"{len(tour.blocked)} move(s) of the measuring order collide on the straight "
+                                    f"joint-space path (steps {steps} of poses.csv): plan those moves with via "
+                                    f"points"))
     return 0
 
 

@@ -4,6 +4,7 @@ computeDistances on a geometry model built in the test (its table a box, not the
 marker's placement from pinocchio's frames, not from the chain's kinematics."""
 import json
 import shutil
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -95,7 +96,8 @@ def cell_ctx(tmp_path_factory):
 
 
 # -- collision ---------------------------------------------------------------------------------------------------
-def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_short_order(tmp_path, check, capsys):
+def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_short_order(tmp_path, check, capsys,
+                                                                                          recwarn):
     """The NLP (whose optimum ignores the cell: its colliding poses are repaired) and the exported CSV:
     every pose at least the clearance from everything, by the independent check; and that check does fail on
     the unconstrained design."""
@@ -122,9 +124,20 @@ def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_s
     assert o["total_joint_travel"] == pytest.approx(np.abs(np.diff(Q, axis=0)).sum(), rel=1e-6)
     assert 0 < info["predicted_rms_mm"] < info["random_predicted_rms_mm"]
     assert "collision-free (exact check)" in capsys.readouterr().out
-    # the same NLP without the cell: the independent check finds poses in collision
+    # the moves: those not reported are free at (every sixth of) the design's own samples, 2 deg apart per joint
+    assert o["moves_checked"] and o["move_check_step_deg"] == 2.0
+    blocked = {tuple(m) for m in o["moves_in_collision"]}
+    said = [str(w.message) for w in recwarn if isinstance(w.message, study.DesignWarning)]
+    assert len(said) == (1 if blocked else 0) and all(f"{a}->{b}" in said[0] for a, b in blocked)
+    for i in range(len(Q) - 1):
+        if (i, i + 1) not in blocked:
+            k = max(1, int(np.ceil(np.max(np.abs(Q[i + 1] - Q[i])) / np.deg2rad(2.0))))
+            for t in np.linspace(0, 1, k + 1)[::6]:
+                assert check.min_distance(Q[i] + t * (Q[i + 1] - Q[i])) >= CLEARANCE - 1e-6, (i, t)
+    # a design without the cell: the independent check finds poses in collision
     free = tmp_path / "free"
-    assert cli(argv[:argv.index("--collision")] + ["--test-poses", "40", "--out", str(free)]) == 0
+    assert cli(argv[:argv.index("--starts")] + ["--method", "greedy", "--candidates", "100", "--test-poses", "40",
+                                                "--out", str(free)]) == 0
     Qf = pd.read_csv(free / "poses.csv")[UR5_JOINTS].to_numpy()
     assert min(check.min_distance(q) for q in Qf) < CLEARANCE
 
@@ -196,7 +209,9 @@ def test_missing_meshes_are_named_and_package_dir_finds_them(tmp_path, capsys):
         "meshes/ur5/collision/base.stl" in err and "--package-dir example-robot-data=DIR" in err
     assert "Traceback" not in err
     share = urdf[:urdf.index("/robots/ur_description")]  # the example-robot-data package's own folder
-    assert cli(base + ["--package-dir", f"example-robot-data={share}"]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", study.DesignWarning)  # a blocked move of the order: not what this checks
+        assert cli(base + ["--package-dir", f"example-robot-data={share}"]) == 0
     assert len(pd.read_csv(tmp_path / "o" / "poses.csv")) == 12
 
 
@@ -280,6 +295,31 @@ def test_two_opt_finds_the_optimum_on_a_line_and_is_never_longer_than_its_inputs
         assert sorted(tour.order.tolist()) == list(range(30))
         o = two_opt(T, rng.permutation(30))
         assert path_time(T, two_opt(T, o)) == pytest.approx(path_time(T, o))  # a 2-opt path stays put
+
+
+def test_a_tour_avoids_refused_moves_when_it_can_and_reports_those_it_cannot():
+    rng = np.random.default_rng(4)
+    t = rng.permutation(np.arange(8.0))
+    Q = t[:, None] * np.ones(6)  # on a line: the sorted order is the optimum, 7 s at 1 rad/s
+    i3, i4 = int(np.flatnonzero(t == 3)[0]), int(np.flatnonzero(t == 4)[0])
+    refused = {frozenset((i3, i4))}
+
+    def allowed(a, b):
+        ia, ib = (int(np.flatnonzero(np.all(Q == x, axis=1))[0]) for x in (a, b))
+        return frozenset((ia, ib)) not in refused
+
+    tour = joint_tour(Q, 1.0, allowed)
+    edges = {frozenset(e) for e in zip(tour.order[:-1], tour.order[1:])}
+    assert not edges & refused and tour.blocked == () and tour.time_s > 7.0  # the detour costs time
+    assert tour.time_s == pytest.approx(path_time(move_times(Q, 1.0), tour.order))  # without the penalty
+    assert joint_tour(Q, 1.0).time_s == pytest.approx(7.0)
+    # every move from pose t = 0 refused: one of them must stay, and it is reported
+    i0 = int(np.flatnonzero(t == 0)[0])
+    refused = {frozenset((i0, k)) for k in range(8) if k != i0}
+    tour = joint_tour(Q, 1.0, allowed)
+    assert len(tour.blocked) >= 1 and all(i0 in b for b in tour.blocked)
+    assert {frozenset(b) for b in tour.blocked} == {frozenset(e) for e in zip(tour.order[:-1], tour.order[1:])} \
+        & refused
 
 
 # -- bad input ----------------------------------------------------------------------------------------------------
