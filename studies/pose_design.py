@@ -350,7 +350,8 @@ def add_arguments(parser):
     cell.add_argument("--clearance", type=float, default=None, metavar="MM",
                       help="minimum distance between checked bodies [mm] (default: the environment file's, else 0)")
     cell.add_argument("--package-dir", action="append", default=[], metavar="PKG=DIR",
-                      help="folder of the ROS package PKG, for package://PKG/... meshes of a URDF (repeatable)")
+                      help="folder of the ROS package PKG, for package://PKG/... meshes of a URDF and $(find PKG) "
+                           "of a .xacro --robot (repeatable)")
     cell.add_argument("--sensor", default=None, metavar="SENSOR.toml",
                       help="camera or tracker: only poses where it sees the measured point")
     cell.add_argument("--joint-speed", default="30", metavar="DEG_PER_S",
@@ -442,12 +443,18 @@ def run(args) -> int:
 
     _check_args(args)
     tool = _mm3(args.tool_mm, "--tool-mm")
-    chain = chain_for(args.robot, args.model, None if tool is None else list(tool) + [0.0, 0.0, 0.0])
+    packages = parse_package_dirs(getattr(args, "package_dir", ()))
+    robot = str(args.robot)
+    if robot.endswith(".xacro"):  # expanded once: its $(find PKG) and the URDF's package:// meshes use one PKG=DIR
+        from kinecal.models.xacro_input import urdf_from_xacro
+
+        robot = urdf_from_xacro(robot, None, packages)
+    chain = chain_for(robot, args.model, None if tool is None else list(tool) + [0.0, 0.0, 0.0])
     speeds = _joint_speeds(getattr(args, "joint_speed", "30"), chain)
     constraints = cell_constraints(
-        chain, args.robot, collision=getattr(args, "collision", False), environment=getattr(args, "environment", None),
+        chain, robot, collision=getattr(args, "collision", False), environment=getattr(args, "environment", None),
         sensor=getattr(args, "sensor", None), clearance_mm=getattr(args, "clearance", None),
-        srdf=getattr(args, "srdf", None), package_dirs=parse_package_dirs(getattr(args, "package_dir", ())))
+        srdf=getattr(args, "srdf", None), package_dirs=packages)
     ctx = PoseDesign(chain, PoseDesignOptions(criterion=args.criterion, seed=args.seed,
                                               workspace_lo_m=_mm3(args.workspace_lo_mm, "--workspace-lo-mm"),
                                               workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm"),

@@ -212,7 +212,16 @@ def test_missing_meshes_are_named_and_package_dir_finds_them(tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", study.DesignWarning)  # a blocked move of the order: not what this checks
         assert cli(base + ["--package-dir", f"example-robot-data={share}"]) == 0
-    assert len(pd.read_csv(tmp_path / "o" / "poses.csv")) == 12
+        assert len(pd.read_csv(tmp_path / "o" / "poses.csv")) == 12
+        # a xacro that includes it through $(find ...): one --package-dir serves the include and the meshes
+        pytest.importorskip("xacro")
+        xacro = _write(tmp_path / "cell.urdf.xacro", '<robot name="ur5" xmlns:xacro="http://www.ros.org/wiki/xacro">'
+                       '<xacro:include filename="$(find example-robot-data)/robots/ur_description/urdf/'
+                       'ur5_robot.urdf"/></robot>')
+        x = base.copy()
+        x[x.index(str(copy))], x[x.index(str(tmp_path / "o"))] = xacro, str(tmp_path / "x")
+        assert cli(x + ["--package-dir", f"example-robot-data={share}"]) == 0
+    assert pd.read_csv(tmp_path / "x" / "poses.csv").shape == (12, 7)
 
 
 # -- visibility ------------------------------------------------------------------------------------------------
