@@ -424,13 +424,12 @@ def _joint_speeds(text, chain):
     return np.array([s / 1e3 if j.kind == "P" else np.deg2rad(s) for s, j in zip(v, chain.skeleton.joints)])
 
 
-RANDOM_BASELINE_DRAWS = 10
+RANDOM_BASELINE_DRAWS = 10  # random designs under the same constraints, the comparison in design.json
+PATH_STEP_DEG = 2.0  # the moves of the measuring order are collision-checked at samples this far apart per joint
 
 
 class DesignWarning(UserWarning):
     """A designed measuring order that a robot cannot follow as it is (a move through a collision)."""
-
-PATH_STEP_DEG = 2.0  # the moves of the measuring order are collision-checked at samples this far apart per joint
 
 
 def run(args) -> int:

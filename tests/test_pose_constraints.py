@@ -102,9 +102,10 @@ def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_s
     every pose at least the clearance from everything, by the independent check; and that check does fail on
     the unconstrained design."""
     out = tmp_path / "out"
+    camera = _sensor(tmp_path, "camera.toml", "world", [1500, 0, 600], [0, -90, 0], 35, [300, 3000], ([0, 0, 1], 80))
     argv = ["design", "--robot", "ur5", "--model", "dh", "--measure", "position", "--poses", "14", "--starts", "1",
-            "--collision", "--environment", _write(tmp_path / "cell.toml", CELL), "--test-poses", "40",
-            "--joint-speed", "30", "--dwell", "3", "--out", str(out)]
+            "--collision", "--environment", _write(tmp_path / "cell.toml", CELL), "--sensor", camera,
+            "--test-poses", "40", "--joint-speed", "30", "--dwell", "3", "--out", str(out)]
     assert cli(argv) == 0
     df = pd.read_csv(out / "poses.csv")
     info = json.loads((out / "design.json").read_text())
@@ -112,6 +113,13 @@ def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_s
     Q = df[UR5_JOINTS].to_numpy()
     dmin = np.array([check.min_distance(q) for q in Q])
     assert dmin.min() >= CLEARANCE - 1e-6, dmin
+    # visible: the camera at (1.5, 0, 0.6) m looks along -x (Ry(-90 deg) z); the point (tool0 itself: no --tool-mm)
+    # from pinocchio's frames
+    T = _marker_frames(Q, tool=(0.0, 0.0, 0.0))
+    v = T[:, :3, 3] - [1.5, 0, 0.6]
+    dist = np.linalg.norm(v, axis=1)
+    assert np.all((dist >= 0.3) & (dist <= 3.0)) and np.all(-v[:, 0] / dist >= np.cos(np.deg2rad(35)) - 1e-9)
+    assert np.all(-np.einsum("ni,ni->n", T[:, :3, 2], v) / dist >= np.cos(np.deg2rad(80)) - 1e-9)
     assert info["constraints"]["collision"]["clearance_mm"] == pytest.approx(10.0)
     assert "fixture" in info["constraints"]["collision"]["obstacles"]
     # the order: the CSV is the tour, its move time is what design.json says, and no longer than the design's order
@@ -123,7 +131,7 @@ def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_s
     assert o["measuring_time_s"] == pytest.approx(moves.sum() + 3 * 14, rel=1e-6)
     assert o["total_joint_travel"] == pytest.approx(np.abs(np.diff(Q, axis=0)).sum(), rel=1e-6)
     assert 0 < info["predicted_rms_mm"] < info["random_predicted_rms_mm"]
-    assert "collision-free (exact check)" in capsys.readouterr().out
+    assert "every pose collision-free and visible (exact check)" in capsys.readouterr().out
     # the moves: those not reported are free at (every sixth of) the design's own samples, 2 deg apart per joint
     assert o["moves_checked"] and o["move_check_step_deg"] == 2.0
     blocked = {tuple(m) for m in o["moves_in_collision"]}
@@ -137,7 +145,7 @@ def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_s
     # a design without the cell: the independent check finds poses in collision
     free = tmp_path / "free"
     assert cli(argv[:argv.index("--starts")] + ["--method", "greedy", "--candidates", "100", "--test-poses", "40",
-                                                "--out", str(free)]) == 0
+                                                "--out", str(free)]) == 0  # no --collision, no --sensor
     Qf = pd.read_csv(free / "poses.csv")[UR5_JOINTS].to_numpy()
     assert min(check.min_distance(q) for q in Qf) < CLEARANCE
 
@@ -225,15 +233,16 @@ def test_missing_meshes_are_named_and_package_dir_finds_them(tmp_path, capsys):
 
 
 # -- visibility ------------------------------------------------------------------------------------------------
-def _marker_frames(Q):
-    """The measured point's frame (tool0 then the study's tool offset) from pinocchio's frame placements."""
+def _marker_frames(Q, tool=tuple(study.TOOL_POINT[:3])):
+    """The measured point's frame (tool0 then `tool` [m], by default the study's offset) from pinocchio's frame
+    placements."""
     import example_robot_data as erd
     import pinocchio as pin
 
     m = erd.load("ur5").model
     d, fid = m.createData(), m.getFrameId("tool0")
     off = np.eye(4)
-    off[:3, 3] = study.TOOL_POINT[:3]
+    off[:3, 3] = tool
     out = []
     for q in Q:
         pin.framesForwardKinematics(m, d, q)
