@@ -12,6 +12,8 @@ and the NLP over the N x n joint values is
     min_Q  -log det M(Q)   (criterion 'D')   or   trace M(Q)^-1   (criterion 'A')
     s.t.   lower_j <= q_ij <= upper_j                     (joint limits, shrunk by `margin` of the range)
            box_lo <= p(q_i, x_nominal) <= box_hi          (optional workspace box of the first marker, metres)
+           q_i allowed by the cell                         (optional ``constraints``: collision-free, visible;
+                                                            problems/pose_constraints.py)
 
 The per-pose term is one CasADi Function mapped over the N poses, so the graph does not grow with N. This module
 states the problem: the design context ``PoseDesign`` (identifiable set and column scales of a reference set,
@@ -21,6 +23,11 @@ kinecal.solvers: Ipopt (limited-memory Hessian, the problem's hint) from one sta
 the discrete searches over a candidate set ``GreedySelection`` and ``ExchangeSelection`` (DETMAX), all in
 solvers/pose_search.py. A rank-deficient start raises RankDeficientDesignError naming the parameters it cannot
 identify, before any optimisation.
+
+The cell's constraints are a filter, not NLP constraints (coal's distances are neither CasADi expressions nor
+smooth): ``feasible(Q)`` says which configurations are allowed, random designs (and so the reference set, the
+starts and the candidate sets) are rejection-sampled under it, the selectors only choose allowed candidates, and
+MultiStart repairs the NLP's answer (solvers/pose_search.repair). Without constraints nothing changes.
 """
 from __future__ import annotations
 
@@ -62,6 +69,9 @@ class PoseDesignOptions:
     n_reference: int = 300  # random poses of the reference set (identifiable set and column scales)
     seed: int = 0  # of the reference set
     tol: float = 1e-8  # rank tolerance (relative, column-scaled)
+    # a filter on configurations (problems/pose_constraints.PoseConstraints: collision-free, visible), or None;
+    # random designs, the reference set and candidates obey it, and the NLP's infeasible poses are repaired
+    constraints: object = None
 
 
 class PoseDesign:
@@ -69,7 +79,7 @@ class PoseDesign:
 
     ``jacobians(Q)`` -> N x 3K x m (unscaled, metres per parameter unit), ``scaled(Q)`` (divided by the column
     scales), ``information(Q)`` -> m x m (scaled), ``log_det(Q)``, ``criterion_value(Q)``, ``check(Q)``,
-    ``random(N, rng)``, ``positions(Q, x)``; ``problem(Q0)`` is the design NLP from the start Q0."""
+    ``random(N, rng)``, ``positions(Q, x)``, ``feasible(Q)`` (box and constraints); ``problem(Q0)`` is the design NLP from the start Q0."""
 
     def __init__(self, chain, options: PoseDesignOptions | None = None):
         self.chain, self.options = chain, options or PoseDesignOptions()
@@ -162,6 +172,15 @@ class PoseDesign:
             raise PoseDesignError(f"workspace box: lower bound >= upper bound on {axis}")
         return frozen_array(lo), frozen_array(hi)
 
+    def feasible(self, Q) -> np.ndarray:
+        """Per configuration: inside the workspace box and allowed by the options' constraints (collision-free,
+        visible)."""
+        ok = self.inside_box(Q)
+        if self.options.constraints is not None:
+            idx = np.flatnonzero(ok)
+            ok[idx] = self.options.constraints.feasible(self.as_configurations(Q)[idx])
+        return ok
+
     def inside_box(self, Q) -> np.ndarray:
         """Per configuration: is the first marker inside the workspace box (all True without a box)."""
         Q = self.as_configurations(Q)
@@ -235,17 +254,26 @@ class PoseDesign:
 
     # -- designs ------------------------------------------------------------------------------------------------
     def random(self, N: int, rng, max_tries: int = 200) -> np.ndarray:
-        """N configurations uniform within the (shrunk) limits and inside the workspace box (rejection)."""
+        """N configurations uniform within the (shrunk) limits, inside the workspace box and allowed by the
+        constraints (rejection sampling: uniform over the feasible set)."""
         n = self.chain.n_joints
-        if self.box is None:
+        if self.box is None and self.options.constraints is None:
             return self.lower + rng.random((N, n)) * (self.upper - self.lower)
-        out = np.zeros((0, n))
+        out, drawn = np.zeros((0, n)), 0
         for _ in range(max_tries):
             Q = self.lower + rng.random((max(4 * N, 64), n)) * (self.upper - self.lower)
-            out = np.vstack([out, Q[self.inside_box(Q)]])
+            drawn += len(Q)
+            out = np.vstack([out, Q[self.feasible(Q)]])
             if len(out) >= N:
                 return out[:N]
-        raise PoseDesignError(f"only {len(out)} of {N} random configurations fall inside the workspace box")
+            if self.options.constraints is not None and drawn >= 2000 and not len(out):
+                break  # nothing allowed in 2000 draws: say why now rather than after 200 batches
+        if self.options.constraints is None:
+            raise PoseDesignError(f"only {len(out)} of {N} random configurations fall inside the workspace box")
+        why = self.options.constraints.reasons(Q[self.inside_box(Q)][:200])
+        box = "inside the workspace box, " if self.box is not None else ""
+        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations are {box}collision-free and "
+                              f"visible; {N} were needed (most often: {why or 'outside the box'})")
 
     def candidate_jacobians(self, candidates, N: int | None) -> np.ndarray:
         """Scaled Jacobians (C x 3K x m) of a candidate set to choose N poses from; every candidate must lie
