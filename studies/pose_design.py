@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -59,7 +60,8 @@ class MonteCarlo:
         self._open, self._sim = open_chain_ls, simulate
         # compiled residuals pay off over hundreds of draws; quick runs skip the ~1 s compilation
         self.method = GaussNewton(compile=compile, check=False)
-        self.failed = 0
+        self.failed = 0  # failed calibrations of every caller (a cell counts its own: draw_counted)
+        self._lock = threading.Lock()
 
     def calibrate(self, Q, x_true, rng):
         """The Solution of one calibration from noisy position measurements of the true robot x_true at Q."""
@@ -68,7 +70,8 @@ class MonteCarlo:
         rows = self._sim.measure(self.ctx.chain, Q, x_true, "position", noise_m=self.noise_m, rng=rng)
         sol = solve(self._open(self.ctx.chain, rows, self.opts), self.method)
         if not sol.success:
-            self.failed += 1
+            with self._lock:  # the threads of a worker share this object (worker_cached)
+                self.failed += 1
         return sol
 
     def heldout_mse(self, x, x_true) -> float:
@@ -80,8 +83,14 @@ class MonteCarlo:
 
     def draw(self, Q, rng) -> float:
         """Mean squared held-out position error [m^2] of one calibration."""
+        return self.draw_counted(Q, rng)[0]
+
+    def draw_counted(self, Q, rng) -> tuple:
+        """(mean squared held-out position error [m^2], whether the calibration succeeded) of one calibration: the
+        caller counts its own failures (``failed`` also holds those of other threads sharing this object)."""
         x_true = self._sim.perturbed_parameters(self.ctx.chain, TRUE_SD_M, TRUE_SD_RAD, rng, self.ctx.names)
-        return self.heldout_mse(self.calibrate(Q, x_true, rng).x, x_true)
+        sol = self.calibrate(Q, x_true, rng)
+        return self.heldout_mse(sol.x, x_true), bool(sol.success)
 
 
 def design(ctx, method, N, rng, candidates=None, starts=4):
@@ -150,7 +159,7 @@ def run_cell(cell: Cell, _rng=None) -> dict:
 
     st, N, method, draws = cell.setting, cell.N, cell.method, cell.draws
     ctx, Q_test, mc = worker_cached(st, build_setting)
-    failed0 = mc.failed
+    failed = 0  # this cell's own: mc is shared by the worker's threads, its total counts theirs too
     rng = np.random.default_rng(st.seed + 7919 * N + METHODS.index(method))
     mse, pred2, crit, design_s = [], [], [], 0.0
     Q = None
@@ -164,7 +173,9 @@ def run_cell(cell: Cell, _rng=None) -> dict:
             c = design_criteria(ctx, Qd)
         pred2.append(pr ** 2)
         crit.append(c.as_dict())
-        mse.append(mc.draw(Qd, rng))
+        e, ok = mc.draw_counted(Qd, rng)
+        mse.append(e)
+        failed += not ok
     mc_s = time.perf_counter() - t0
     if method == "random":
         design_s = 0.0  # a random set costs nothing to design
@@ -174,7 +185,7 @@ def run_cell(cell: Cell, _rng=None) -> dict:
     return {"robot": st.robot, "label": cell.label, "model": st.model, "method": method, "N": N, "m": ctx.m,
             "predicted_rms_mm": pred * 1e3, "monte_carlo_rms_mm": mcr * 1e3, "ratio_mc_pred": mcr / pred,
             "design_s": design_s, "monte_carlo_s": mc_s, "draws": draws, **med,
-            "failed_calibrations": mc.failed - failed0}
+            "failed_calibrations": failed}
 
 
 def robot_cells(robot, model, label, ns, designed_ns, draws, n_test, starts, seed):

@@ -278,3 +278,31 @@ def test_options_given_with_a_context_must_be_the_contexts(ur5):
     assert pose_design(ur5.chain, Q, PoseDesignOptions(n_reference=200, criterion="A"), context=ur5).criterion == "A"
     with pytest.raises(PoseDesignError, match="differ from the context's"):
         pose_design(ur5.chain, Q, PoseDesignOptions(n_reference=200, margin=0.2), context=ur5)
+
+
+def test_a_cell_counts_only_its_own_failed_calibrations(ur5, monkeypatch):
+    """run_cell's failed_calibrations: the MonteCarlo comes from worker_cached, shared by a worker's threads; another
+    thread's failures land in its total meanwhile (made deterministic here: 5 foreign failures per draw) and must not
+    be counted, while this cell's own failure (the second draw) must."""
+    from kinecal.studies import executor
+
+    real = study.MonteCarlo(ur5, ur5.random(5, np.random.default_rng(1)), compile=False)
+    seen = []
+
+    class Shared:
+        failed = 0
+
+        def draw_counted(self, Q, rng):
+            Shared.failed += 5  # other threads' failed calibrations during this one
+            mse, ok = real.draw_counted(Q, rng)
+            seen.append(ok)
+            return mse, ok and len(seen) != 2
+
+        def draw(self, Q, rng):  # the old reading of the shared total went through here
+            return self.draw_counted(Q, rng)[0]
+
+    monkeypatch.setattr(executor, "worker_cached", lambda key, build: (ur5, real.Q_test, Shared()))
+    cell = study.Cell(study.Setting("ur5", "dh", 5, 0, False), "UR5", ur5.min_poses + 2, "random", 3, 1)
+    row = study.run_cell(cell)
+    assert all(seen) and len(seen) == 3
+    assert row["failed_calibrations"] == 1
