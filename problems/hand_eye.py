@@ -260,6 +260,82 @@ def park_martin(A, B) -> np.ndarray:
     return X
 
 
+_MOTION_DERIVATIVES = []
+
+
+def motion_derivatives_function() -> ca.Function:
+    """(x, q, ci, cj, w) -> (r, dr/dx, dr/de_i, dr/de_j) of one motion B = C_i C_j^-1 (q = A, ci and cj the camera
+    poses as (p [m], R column-major)), e the measurement error of a camera pose as noisy_poses applies it:
+    p + e[:3] [m], R Exp(e[3:]) [rad] (at e = 0, Exp and RPY agree to first order)."""
+    if not _MOTION_DERIVATIVES:
+        x, w = ca.SX.sym("x", 6), ca.SX.sym("w", 6)
+        q, ci, cj = ca.SX.sym("q", 12), ca.SX.sym("ci", 12), ca.SX.sym("cj", 12)
+        ei, ej = ca.SX.sym("ei", 6), ca.SX.sym("ej", 6)
+
+        def T(v, e):
+            R = ca.mtimes(ca.reshape(v[3:12], 3, 3), tf.rpy(e[3], e[4], e[5])[:3, :3])
+            return ca.vertcat(ca.horzcat(R, v[0:3] + e[0:3]), ca.DM([[0, 0, 0, 1]]))
+
+        B = ca.mtimes(T(ci, ei), tf.inv(T(cj, ej)))
+        r = motion_residual_function()(x, q, ca.vertcat(B[:3, 3], ca.reshape(B[:3, :3], 9, 1)), w)
+        r0 = ca.substitute(r, ca.vertcat(ei, ej), ca.DM.zeros(12))
+        jac = [ca.substitute(ca.jacobian(r, v), ca.vertcat(ei, ej), ca.DM.zeros(12)) for v in (x, ei, ej)]
+        _MOTION_DERIVATIVES.append(ca.Function("hand_eye_motion_derivatives", [x, q, ci, cj, w], [r0, *jac],
+                                               ["x", "q", "ci", "cj", "w"], ["r", "J", "Di", "Dj"]))
+    return _MOTION_DERIVATIVES[0]
+
+
+def motion_covariance(problem, x, row_weights=None):
+    """(covariance of X's 6 parameters [m, rad], (sd position [m], sd rotation [rad]) of a camera pose) allowing for
+    the rows that motions share: consecutive motions C_i C_j^-1 and C_j C_k^-1 both hold C_j's measurement error,
+    so their residuals are correlated and (J'J)^-1 sigma^2 is too small.
+
+    Linearised at x, the weighted residuals are r = D e, e the camera poses' errors (independent across rows, each
+    with covariance S = diag(s_p^2 I3, s_r^2 I3): position [m], rotation [rad] as noisy_poses applies them) and
+    D = dr/de (two 6 x 6 blocks per motion: Cov(r) = D S D' is block-tridiagonal for consecutive pairs). Then
+
+        Cov(x) = H^-1 J' D S D' J H^-1,   H = J'J   (J = dr/dx, weighted)
+
+    with s_p^2, s_r^2 the moment estimates that make the expected position and rotation residual sums of squares,
+    E[r' P_c r] = tr(P_c (I - J H^-1 J') D S D' (I - J H^-1 J')), equal their values at x (P_c selects the three
+    position or rotation components). `row_weights`: a robust fit's final per-motion weights omega, applied as
+    sqrt(omega) (the weighted least squares they end with). Every product is over the 6 x 6 blocks: O(motions)."""
+    w = np.asarray(problem.w, float)
+    if row_weights is not None:
+        w = w * np.sqrt(np.asarray(row_weights, float))[:, None]
+    K = len(w)
+    C = y_from_poses(problem.camera_poses)
+    pairs = np.asarray(problem.pairs, int)
+    out = motion_derivatives_function().map(K)(np.asarray(x, float), problem.q.T, C[pairs[:, 0]].T,
+                                               C[pairs[:, 1]].T, w.T)
+    r = np.asarray(out[0]).T  # K x 6
+    J, Di, Dj = (np.asarray(o).reshape(6, K, 6).transpose(1, 0, 2) for o in out[1:])  # K x 6 (r) x 6
+    Hinv = np.linalg.inv(np.einsum("kci,kcj->ij", J, J))
+    n = len(C)
+    U = np.zeros((n, 6, 6))  # U_l = sum over the motions k that hold row l of J_k' D_kl
+    np.add.at(U, pairs[:, 0], np.einsum("kci,kce->kie", J, Di))
+    np.add.at(U, pairs[:, 1], np.einsum("kci,kce->kie", J, Dj))
+    basis = [np.r_[1.0, 1, 1, 0, 0, 0], np.r_[0.0, 0, 0, 1, 1, 1]]  # S = s_p^2 diag(b_p) + s_r^2 diag(b_r)
+    sel = basis  # the residual's position / rotation components
+    JSJ = [np.einsum("kci,c,kcj->ij", J, P, J) for P in sel]
+    moments, JDSDJ = np.zeros((2, 2)), []
+    for b, Sb in enumerate(basis):
+        G = np.einsum("lie,e,lje->ij", U, Sb, U)  # J' D S_b D' J
+        JDSDJ.append(G)
+        T = np.einsum("kce,e,kde->kcd", Di, Sb, Di) + np.einsum("kce,e,kde->kcd", Dj, Sb, Dj)  # diag blocks of D S D'
+        V = np.einsum("kie,e,kce->kic", U[pairs[:, 0]], Sb, Di) + np.einsum("kie,e,kce->kic", U[pairs[:, 1]], Sb, Dj)
+        for c, P in enumerate(sel):  # (J' D S_b D')_(:, k) = V_k
+            moments[c, b] = (np.einsum("c,kcc->", P, T) - 2 * np.einsum("kci,ij,kjc,c->", J, Hinv, V, P)
+                             + np.trace(JSJ[c] @ Hinv @ G @ Hinv))
+    rss = np.array([np.sum(r[:, :3] ** 2), np.sum(r[:, 3:] ** 2)])
+    s2 = np.linalg.solve(moments, rss)
+    if not np.all(s2 > 0):  # the two levels not separable from these data: one scale, the weights' own ratio
+        ratio = np.mean(1 / w[:, 3:] ** 2) / np.mean(1 / w[:, :3] ** 2)
+        s2 = np.array([1.0, ratio]) * rss.sum() / (moments @ np.array([1.0, ratio])).sum()
+    cov = Hinv @ (s2[0] * JDSDJ[0] + s2[1] * JDSDJ[1]) @ Hinv
+    return cov, (float(np.sqrt(s2[0])), float(np.sqrt(s2[1])))
+
+
 class MotionAnswer(NamedTuple):
     setup: str
     frames: dict
@@ -268,6 +344,7 @@ class MotionAnswer(NamedTuple):
 @dataclass(frozen=True, kw_only=True)
 class HandEyeMotionProblem(LeastSquaresProblem):
     pairs: np.ndarray | None = None  # (i, j) row pairs of each motion
+    camera_poses: np.ndarray | None = None  # the measured camera poses C (N x 4 x 4) the motions were formed from
 
     def answer(self, solution) -> MotionAnswer:
         return MotionAnswer("eye_in_hand", {"T_flange_camera": pose_from_vector(np.asarray(solution.x, float))})
@@ -295,7 +372,7 @@ def hand_eye_motion(F, C, options: HandEyeOptions | None = None, pairs=None) -> 
         units=("m", "m", "m", "rad", "rad", "rad"), x0=x0, free=np.ones(6, bool),
         residual=motion_residual_function(), fingerprint="hand_eye_motion:v1",
         q=y_from_poses(A), y=y_from_poses(B), w=np.tile(w, (len(A), 1)), residual_names=FRAME_COMPONENTS,
-        loss=opts.loss, pairs=pairs, info={"kind": "pose", "setup": "eye_in_hand", "form": "motion"})
+        loss=opts.loss, pairs=pairs, camera_poses=C, info={"kind": "pose", "setup": "eye_in_hand", "form": "motion"})
 
 
 def _example_setup(setup, n=15, seed=0, noise_m=2e-4, noise_rad=np.radians(0.02)):

@@ -149,7 +149,8 @@ def board_from_motion(F, X, C):
 
 
 def fit_motion(F, C, loss, sig=None):
-    """(problem, solution, noise) of hand_eye_motion over consecutive rows."""
+    """(problem, solution, noise) of hand_eye_motion over consecutive rows; the solution's covariance and standard
+    errors are motion_covariance's (the motions that share a row are correlated)."""
     from kinecal.models import transforms as tf
     from kinecal.problems.hand_eye import HandEyeOptions, hand_eye_motion, pose_from_vector
     from kinecal.solvers import solve
@@ -176,7 +177,16 @@ def fit_motion(F, C, loss, sig=None):
         sig = (max(float(sm), 1e-7), tuple(float(v) for v in np.maximum(sr, 1e-8)))
     p = hand_eye_motion(F, C, HandEyeOptions(setup="eye_in_hand", sigma_pos_m=sig[0], sigma_rot_rad=sig[1],
                                              loss=loss, x0=x0))
-    return p, solve(p), sig
+    sol = solve(p)
+    if sol.covariance is not None and sol.success:
+        # the solver's (J'J)^-1 sigma^2 treats the motions as independent; consecutive ones share a row
+        from dataclasses import replace
+
+        from kinecal.problems.hand_eye import motion_covariance
+
+        cov = motion_covariance(p, sol.x, sol.row_weights)[0]
+        sol = replace(sol, covariance=cov, std_errors=np.sqrt(np.maximum(np.diag(cov), 0.0)))
+    return p, sol, sig
 
 
 def _errors(T_pred, T_meas):

@@ -68,6 +68,70 @@ def test_standard_errors_match_monte_carlo():
     assert len(ratio) == 12 and np.all((ratio > 0.7) & (ratio < 1.3)), ratio
 
 
+def test_motion_form_standard_errors_match_monte_carlo():
+    """The motion form's reported sd (kinecal handeye --form motion: noise levels estimated, motion_covariance)
+    against the spread of its estimates over 160 noise draws on the same 15 poses: a 160-draw sd is within 5.6 %
+    of the truth at 1 sigma, so 0.8-1.2 is over 3 sigma. The solver's own sd (motions taken as independent, but
+    consecutive ones share a row) fail the same test: in position the spread is ~1.4-1.9x it."""
+    from kinecal.problems.hand_eye import noisy_poses
+    from kinecal.problems import parse_loss
+    from kinecal.studies.hand_eye_job import fit_motion
+
+    _, _, F, C0, _ = _example_setup("eye_in_hand", n=15, seed=0, noise_m=0, noise_rad=0)
+    rng = np.random.default_rng(7)
+    est, sds, plain = [], [], []
+    for _ in range(160):
+        Cn = noisy_poses(C0, rng.normal(0, 2e-4, (15, 3)), rng.normal(0, np.radians(0.02), (15, 3)))
+        p, sol, _ = fit_motion(F, Cn, parse_loss("l2"))
+        assert sol.success
+        est.append(np.asarray(sol.x))
+        sds.append(np.asarray(sol.std_errors))
+        plain.append(np.asarray(solve(p).std_errors))
+    spread = np.std(est, axis=0, ddof=1)
+    ratio = spread / np.sqrt(np.mean(np.square(sds), axis=0))
+    assert np.all((ratio > 0.8) & (ratio < 1.2)), ratio
+    assert np.max(spread / np.sqrt(np.mean(np.square(plain), axis=0))) > 1.3
+
+
+def test_motion_covariance_levels_and_a_dense_twin():
+    """motion_covariance's camera noise levels against the truth that generated the data (0.2 mm, 0.02 deg; 40
+    poses, about 10 % sampling error), and its block formulas against a dense twin: D = dr/de by central differences
+    of the residual over each camera pose's error (applied by noisy_poses), Cov(r) = D S D', the moment equations
+    tr(P_c (I - Hat) D S D' (I - Hat)) = r' P_c r solved densely, V = H^-1 J' Cov(r) J H^-1."""
+    from kinecal.problems.hand_eye import motion_covariance, motion_residual_function, motions, noisy_poses, y_from_poses
+
+    _, _, F, C, _ = _example_setup("eye_in_hand", n=40, seed=2)
+    p = hand_eye_motion(F, C, HandEyeOptions(setup="eye_in_hand", sigma_pos_m=3e-4, sigma_rot_rad=np.radians(0.03)))
+    x = np.asarray(solve(p).x)
+    cov, (sp, sr) = motion_covariance(p, x)
+    assert abs(sp / 2e-4 - 1) < 0.3 and abs(sr / np.radians(0.02) - 1) < 0.3, (sp, np.degrees(sr))
+
+    f = motion_residual_function()
+
+    def res(xx, Cc):
+        A, B, _ = motions(F, Cc)
+        return np.concatenate([np.asarray(f(xx, a, b, w)).ravel() for a, b, w in zip(y_from_poses(A), y_from_poses(B), p.w)])
+
+    r, h = res(x, C), 1e-6
+    J = np.column_stack([(res(x + h * e, C) - res(x - h * e, C)) / (2 * h) for e in np.eye(6)])
+    D = np.zeros((len(r), 6 * len(C)))
+    for i in range(len(C)):
+        for c in range(6):
+            e = np.zeros((len(C), 6))
+            e[i, c] = h
+            D[:, 6 * i + c] = (res(x, noisy_poses(C, e[:, :3], e[:, 3:])) - res(x, noisy_poses(C, -e[:, :3], -e[:, 3:]))) / (2 * h)
+    Hinv = np.linalg.inv(J.T @ J)
+    M = np.eye(len(r)) - J @ Hinv @ J.T
+    comp = np.tile(np.r_[1, 1, 1, 0, 0, 0], len(r) // 6).astype(bool)
+    Sp, Sr = (np.diag(np.tile(b, len(C))) for b in (np.r_[1.0, 1, 1, 0, 0, 0], np.r_[0.0, 0, 0, 1, 1, 1]))
+    mom = np.array([[np.trace(np.diag(sel.astype(float)) @ M @ D @ S @ D.T @ M) for S in (Sp, Sr)]
+                    for sel in (comp, ~comp)])
+    s2 = np.linalg.solve(mom, [np.sum(r[comp] ** 2), np.sum(r[~comp] ** 2)])
+    assert np.allclose([sp, sr], np.sqrt(s2), rtol=1e-5)
+    V = Hinv @ J.T @ D @ (s2[0] * Sp + s2[1] * Sr) @ D.T @ J @ Hinv
+    assert np.allclose(cov, V, rtol=1e-5, atol=1e-6 * np.abs(V).max())
+
+
 def test_errors_named():
     chain, rows, F, C, _ = _example_setup("eye_to_hand")
     df = frame_from_rows(rows, chain.joint_names)
