@@ -16,7 +16,8 @@ X, Z): the study stops with an error unless every method returns the truth to 1e
 Robustness: UR5, eye-to-hand, 30 poses, noise 0.2 mm / 0.02 deg, a fraction (0, 5, 10, 20 %) of the detections
 flipped (the planar-target ambiguity of a pose estimate: the rotation turned by 30-90 deg about a random axis in the
 marker's plane, the position kept). Errors of X and Z against the truth (position mm, rotation deg), mean over the
-draws (200; --quick 4) for kinecal's losses and each OpenCV method.
+draws (200; --quick 4) for kinecal's losses and each OpenCV method; a fit that raised or returned success=False is
+counted in the 'failed' column and left out of the means.
 
     python -m kinecal.studies.hand_eye [OUT_DIR]        kinecal study hand_eye [--quick]
 
@@ -241,15 +242,16 @@ def robustness(cv2, draws, log=print):
             for loss in LOSSES:
                 try:
                     fr, sol, _, _ = _fit(chain, rows, "eye_to_hand", "absolute", parse_loss(loss))
-                    res[f"kinecal {loss}"] = (tf.inv(fr["T_base_camera"]), fr["T_flange_marker"], sol.success)
+                    res[f"kinecal {loss}"] = (tf.inv(fr["T_base_camera"]), fr["T_flange_marker"], bool(sol.success))
                 except (ValueError, RuntimeError) as e:  # a failed fit is counted as failed, never dropped
                     res[f"kinecal {loss}"] = (None, None, f"{type(e).__name__}: {e}")
             for name in methods_of(cv2):
                 Xc, Zc = _cv_method(cv2, name, F, T)
                 res[f"OpenCV {name}"] = (Xc, Zc, True)
             for method, (Xe, Ze, ok) in res.items():
-                if Xe is None:
-                    out.append({"draw": d, "outlier_fraction": frac, "method": method, "ok": str(ok)})
+                if Xe is None or ok is not True:  # an exception or success=False: failed, not in the averages
+                    out.append({"draw": d, "outlier_fraction": frac, "method": method,
+                                "ok": str(ok) if Xe is None else "success=False"})
                     continue
                 px, rx = pose_distance(Xe, X)
                 pz, rz = pose_distance(Ze, Z)
@@ -259,6 +261,23 @@ def robustness(cv2, draws, log=print):
         bar.step()
     bar.close()
     return pd.DataFrame(out)
+
+
+def _paired_ratios(d, cols):
+    """({fraction: {col: mean error / mean clean error}}, the same: its Monte Carlo standard error) for the outlier
+    fractions up to 10 % of one method's draws `d` (rows of successful fits), paired by draw (the same poses and
+    noise, outliers added): se of R = mean(a) / mean(a0) by the delta method, sd(a - R a0) / (sqrt(n) mean(a0))."""
+    clean = d[d.outlier_fraction == 0.0].set_index("draw")
+    ratios, se = {}, {}
+    for f in [f for f in FRACTIONS if 0 < f <= 0.10]:
+        cur = d[d.outlier_fraction == f].set_index("draw")
+        both = clean.index.intersection(cur.index)
+        a0, a = clean.loc[both, cols], cur.loc[both, cols]
+        R = a.mean() / a0.mean()
+        ratios[f] = {c: float(R[c]) for c in cols}
+        n = max(len(both), 2)
+        se[f] = {c: float((a[c] - R[c] * a0[c]).std(ddof=1) / np.sqrt(n) / a0[c].mean()) for c in cols}
+    return ratios, se
 
 
 def main(out_dir="kinecal-out/hand_eye", quick=False):
@@ -317,9 +336,13 @@ def main(out_dir="kinecal-out/hand_eye", quick=False):
         m = rtab[rtab.method == f"kinecal {loss}"].set_index("outlier_fraction")
         clean = m.loc[0.0]
         worst = m.loc[[f for f in FRACTIONS if f <= 0.10]].max()
+        ratios, se = _paired_ratios(ok[ok.method == f"kinecal {loss}"], cols)
         claims[f"kinecal {loss}"] = {
             "worst_up_to_10pct_over_clean": {c: float(worst[c] / clean[c]) for c in cols},
-            "within_20pct": bool(all(worst[c] <= 1.2 * clean[c] for c in cols))}
+            "within_20pct": bool(all(worst[c] <= 1.2 * clean[c] for c in cols)),
+            # the same up to three Monte Carlo standard errors of each ratio (the quick study's few draws)
+            "within_20pct_at_mc_error": bool(all(ratios[f][c] <= 1.2 + 3 * se[f][c] for f in ratios for c in cols)),
+            "failed_up_to_10pct": int(m.loc[[f for f in FRACTIONS if f <= 0.10], "failed"].sum())}
     p = plt()
     fig, axes = p.subplots(1, 2, figsize=(10, 3.8))
     for method, g in rtab.groupby("method", sort=False):

@@ -24,6 +24,10 @@ import os
 import numpy as np
 
 SETUP_FLAGS = {"eye-to-hand": "eye_to_hand", "eye-in-hand": "eye_in_hand"}
+# the transform each parameter block of the fit is (result.json 'parameters'; T_a_b: frame b in frame a)
+PARAMETER_TRANSFORMS = {("eye_to_hand", "absolute"): {"base": "T_camera_base", "tool": "T_flange_marker"},
+                        ("eye_in_hand", "absolute"): {"base": "T_board_base", "tool": "T_flange_camera"},
+                        ("eye_in_hand", "motion"): {"X": "T_flange_camera"}}
 FORMS = ("absolute", "motion")
 
 
@@ -346,8 +350,14 @@ def hand_eye_calibrate(robot="ur5", data=None, setup="eye_to_hand", form="absolu
                        "std": std.get(n), "estimated": n in std} for n, f in zip(names, ros)},
         "noise_estimate": {"pos_mm": sig[0] * 1e3, "rot_deg_per_axis": np.degrees(sig[1]).tolist()},
         "metrics": {"train": rms_metrics(pos, rot), "cv": cv_metrics},
-        "parameters": [{"name": n, "estimate": float(v), "std": None if not np.isfinite(s) else float(s)}
+        "parameters": [{"name": n, "estimate": float(v), "std": None if not np.isfinite(s) else float(s),
+                        "transform": PARAMETER_TRANSFORMS[(setup, form)][n.split(".")[0]]}
                        for n, v, s, fr in zip(sol.names, sol.x, sol.std_errors, sol.free) if fr],
+        "parameters_are": "the fitted parameters as the solver saw them: x, y, z [m], rx, ry, rz [rad] of "
+                          "Trans(x, y, z) RPY(rx, ry, rz) of the transform each one names ('transform'); for the "
+                          "absolute form base.* is the inverse of the frame written under 'frames' (T_camera_base "
+                          "= T_base_camera^-1 eye-to-hand, T_board_base = T_base_board^-1 eye-in-hand), tool.* "
+                          "the tool-side frame itself; 'frames' holds the frames and their sd in the frames asked for",
         "rows": table.to_dict(orient="records"),
         "cv_rows": None if cv_rows is None else cv_rows.to_dict(orient="records"),
         "provenance": {**provenance(CalibrateOptions(robot=robot, data=data if isinstance(data, str) else None),

@@ -168,6 +168,14 @@ def test_cli_outputs(tmp_path, capsys):
     assert [c["fold"] for c in r["cv_rows"]] == [i % 4 for i in range(20)]
     assert r["metrics"]["cv"]["pos_rms_mm"] > r["metrics"]["train"]["pos_rms_mm"] * 0.8
     assert len(r["rows"]) == 20
+    # 'parameters' are the fitted blocks, each naming its transform: base.* the inverse of T_base_board
+    par = {q["name"]: q for q in r["parameters"]}
+    for block, frame, inverse in (("base", "T_base_board", True), ("tool", "T_flange_camera", False)):
+        v = [par[f"{block}.{c}"]["estimate"] for c in ("x", "y", "z", "rx", "ry", "rz")]
+        T = tf.mul(tf.trans(*v[:3]), tf.rpy(*v[3:]))
+        assert {par[f"{block}.{c}"]["transform"] for c in ("x", "rz")} == {"T_board_base" if inverse else frame}
+        M = np.array(r["frames"][frame]["matrix"])
+        assert np.abs(T - (np.linalg.inv(M) if inverse else M)).max() < 1e-12
     # the URDF snippet's origins, composed from their text, are the frames to 1e-12
     urdf = (out / "calibrated_frames.urdf").read_text()
     origins = re.findall(r'<parent link="([^"]+)"/>\s*<child link="([^"]+)"/>\s*<origin xyz="([^"]+)" rpy="([^"]+)"',

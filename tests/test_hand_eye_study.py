@@ -59,3 +59,38 @@ def test_without_opencv_the_study_says_so(monkeypatch, tmp_path, capsys):
     s = study.main(str(tmp_path), quick=True)
     assert "OpenCV not installed" in capsys.readouterr().out
     assert s["opencv"] is None and all(not r["method"].startswith("OpenCV") for r in s["ur10_cv"])
+
+
+def test_robust_losses_within_20_percent_of_clean(quick):
+    """Issue 20: kinecal's robust losses stay within 20 % of their clean errors of X and Z up to 10 % flipped
+    detections. Met in the 200-draw study by Cauchy and trimming (README; Huber is not claimed: its marker rotation
+    grows 1.5x at 10 %); the quick study's 4 draws agree within three Monte Carlo errors of each paired ratio."""
+    for loss in ("cauchy", "trim:0.2"):
+        c = quick["robust_claims"][f"kinecal {loss}"]
+        assert c["failed_up_to_10pct"] == 0
+        assert c["within_20pct_at_mc_error"], c["worst_up_to_10pct_over_clean"]
+    assert not quick["robust_claims"]["kinecal l2"]["within_20pct_at_mc_error"]  # the plain fit is 2-300x off
+
+
+def test_a_fit_that_did_not_succeed_counts_as_failed(monkeypatch):
+    """success=False (and an exception) is a failed draw in the robustness table, never averaged in."""
+    from kinecal.studies import hand_eye_job
+
+    real = hand_eye_job._fit
+
+    def flaky(chain, rows, setup, form, loss):
+        out = real(chain, rows, setup, form, loss)
+        if loss.kind == "huber":
+            from dataclasses import replace
+            return out[0], replace(out[1], success=False), out[2], out[3]
+        if loss.kind == "cauchy":
+            raise RuntimeError("no convergence")
+        return out
+
+    monkeypatch.setattr(hand_eye_job, "_fit", flaky)
+    monkeypatch.setattr(study, "FRACTIONS", (0.0,))
+    rob = study.robustness(None, 1)
+    by = rob.set_index("method")
+    assert np.isnan(by.loc["kinecal huber", "X_pos_mm"]) and by.loc["kinecal huber", "ok"] == "success=False"
+    assert np.isnan(by.loc["kinecal cauchy", "X_pos_mm"]) and "no convergence" in by.loc["kinecal cauchy", "ok"]
+    assert np.isfinite(by.loc["kinecal l2", "X_pos_mm"])
