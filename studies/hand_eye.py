@@ -200,6 +200,137 @@ def real_ur10(cv2, quick, log=print):
     return table, df, he.result["metrics"]["cv"]
 
 
+# -- the rotation criterion: the weighting of rotation against position ------------------------------------------
+PARETO_SCALES = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 4.0)
+SIM_VARIANTS = ("ML, rotation per axis (the path)", "ML, one rotation level", "ML iterated to its fixed point",
+                "unweighted (1 mm ~ 1 mrad)")
+
+
+def _ur10_rows():
+    from kinecal.models import load_robot
+    from kinecal.problems import read_table, to_arrays
+    from .datasets import resolve
+
+    chain = load_robot(resolve(UR10["robot"], "robot"), UR10["base_frame"], UR10["tool_frame"])
+    return chain, to_arrays(read_table(resolve(UR10["data"], "data")), chain, "pose", warn=lambda *a: None)
+
+
+def _frames_fit(chain, tr, sig, x0=None):
+    """(X, Z, solution, problem) of the l2 frames-only fit of eye-to-hand rows at noise levels sig = (m, rad)."""
+    from kinecal.problems.hand_eye import HandEyeOptions, hand_eye
+    from kinecal.solvers import solve
+    from kinecal.models import transforms as tf
+
+    p = hand_eye(chain, tr, HandEyeOptions(sigma_pos_m=sig[0], sigma_rot_rad=sig[1], x0=x0))
+    sol = solve(p, stats=False)
+    fr = p.answer(sol).frames
+    return tf.inv(fr["T_base_camera"]), fr["T_flange_marker"], sol, p
+
+
+def _weighted_variants(chain, tr, scales=(), variants=SIM_VARIANTS):
+    """{label: (X, Z)} of frames-only fits of `tr` (eye-to-hand) weighted as the path does (a first fit at 1 mm /
+    1 mrad, its residuals' noise levels, a second fit from the first's estimate) with the rotation levels times each
+    of `scales` ("rotation levels x k"), and the weighting variants SIM_VARIANTS."""
+    from .hand_eye_job import noise_from_residuals
+
+    X0, Z0, s0, p0 = _frames_fit(chain, tr, (1e-3, 1e-3))
+    x0 = {k: v for k, v in zip(s0.names, s0.x) if k in p0.free_names}
+    sp, sr = noise_from_residuals(chain, tr, s0, False)
+    out = {}
+    for k in scales:
+        out[f"rotation levels x {k:g}"] = _frames_fit(chain, tr, (sp, tuple(k * np.array(sr))), x0)[:2]
+    if SIM_VARIANTS[0] in variants:
+        out[SIM_VARIANTS[0]] = _frames_fit(chain, tr, (sp, sr), x0)[:2]
+    if SIM_VARIANTS[1] in variants:
+        out[SIM_VARIANTS[1]] = _frames_fit(chain, tr, (sp, float(np.sqrt(np.mean(np.square(sr))))), x0)[:2]
+    if SIM_VARIANTS[2] in variants:
+        sig = (sp, sr)
+        for _ in range(30):
+            Xi, Zi, si, _ = _frames_fit(chain, tr, sig, x0)
+            new = noise_from_residuals(chain, tr, si, False)
+            done = np.max(np.abs(np.r_[new[0], new[1]] / np.r_[sig[0], sig[1]] - 1)) < 1e-6
+            sig = new
+            if done:
+                break
+        out[SIM_VARIANTS[2]] = (Xi, Zi)
+    if SIM_VARIANTS[3] in variants:
+        out[SIM_VARIANTS[3]] = (X0, Z0)
+    return out
+
+
+def _pooled_cv(chain, rows, fits, k=5):
+    """{label: (pos_rms_mm, rot_rms_deg)} pooled over the held-out rows of K folds (row i in fold i mod K) of the
+    fits fits(train rows) -> {label: (X, Z)} returns."""
+    from kinecal.problems.metrics import rms_metrics
+    from .calibration import fold_of_rows
+
+    fold, idx, errs = fold_of_rows(len(rows), k), np.arange(len(rows)), {}
+    for f in range(k):
+        tr, va = rows.subset(idx[fold != f]), rows.subset(idx[fold == f])
+        for label, (X, Z) in fits(tr).items():
+            errs.setdefault(label, []).append(_held_out(chain, X, Z, va))
+    out = {}
+    for label, e in errs.items():
+        m = rms_metrics(np.concatenate([a for a, _ in e]), np.concatenate([b for _, b in e]))
+        out[label] = (m["pos_rms_mm"], m["rot_rms_deg"])
+    return out
+
+
+def weighting_pareto(scales=PARETO_SCALES):
+    """The UR10's pooled held-out (position mm, rotation deg) when the path's rotation noise levels are scaled by k
+    (k < 1 weighs rotation more, k = 1 is the path's ML weighting): rows of a table."""
+    chain, rows = _ur10_rows()
+    res = _pooled_cv(chain, rows, lambda tr: _weighted_variants(chain, tr, scales, ()))
+    return [{"rotation_level_scale": k, "pos_rms_mm": res[f"rotation levels x {k:g}"][0],
+             "rot_rms_deg": res[f"rotation levels x {k:g}"][1]} for k in scales]
+
+
+def weighting_simulation(cv2, seeds):
+    """The weighting variants (and OpenCV Tsai) on data simulated like the UR10 file: its 23 configurations, its
+    frames (the path's fit of all rows), noise at the levels of that fit's residuals (position per component, rotation
+    per marker axis); the same 5-fold pooled held-out RMS per seed. Returns per-seed rows. Designed here, before the
+    UR10's held-out numbers of any variant were looked at."""
+    import pandas as pd
+
+    from kinecal.problems import parse_loss, rows_from_arrays
+    from kinecal.problems.hand_eye import flange_poses, noisy_poses, poses_from_y
+    from .hand_eye_job import _fit
+
+    chain, rows = _ur10_rows()
+    fr, _, sig, _ = _fit(chain, rows, "eye_to_hand", "absolute", parse_loss("l2"))
+    F = flange_poses(chain, rows.q)
+    T0 = np.matmul(np.matmul(np.linalg.inv(fr["T_base_camera"]), F), fr["T_flange_marker"])
+
+    def fits(tr):
+        out = _weighted_variants(chain, tr)
+        if cv2 is not None:
+            out["OpenCV hand-eye Tsai"] = opencv_frames(cv2, "Tsai", flange_poses(chain, tr.q), poses_from_y(tr.y))
+        return out
+
+    out = []
+    for s in range(seeds):
+        rng = np.random.default_rng(100 + s)
+        n = len(F)
+        Tn = noisy_poses(T0, rng.normal(0, sig[0], (n, 3)), rng.normal(0, 1, (n, 3)) * np.asarray(sig[1]))
+        for label, (pos, rot) in _pooled_cv(chain, rows_from_arrays(rows.q, Tn, "pose"), fits).items():
+            out.append({"seed": s, "method": label, "pos_rms_mm": pos, "rot_rms_deg": rot})
+    return pd.DataFrame(out)
+
+
+def _sim_summary(sim):
+    """Per method: mean held-out RMS (and its standard error over seeds), mean gap to the seed's best rotation RMS,
+    the fraction of seeds where that gap exceeds 0.02 deg and where the method has the lowest position RMS."""
+    best_rot = sim.groupby("seed")["rot_rms_deg"].transform("min")
+    best_pos = sim.groupby("seed")["pos_rms_mm"].transform("min")
+    d = sim.assign(gap=sim.rot_rms_deg - best_rot, lowest=sim.pos_rms_mm <= best_pos)
+    n = d.seed.nunique()
+    g = d.groupby("method", sort=False)
+    return [{"method": m, "pos_rms_mm": float(x.pos_rms_mm.mean()), "pos_se": float(x.pos_rms_mm.std() / np.sqrt(n)),
+             "rot_rms_deg": float(x.rot_rms_deg.mean()), "rot_se": float(x.rot_rms_deg.std() / np.sqrt(n)),
+             "rot_gap_to_best_deg": float(x.gap.mean()), "p_gap_over_0.02": float((x.gap > 0.02).mean()),
+             "p_lowest_position": float(x.lowest.mean()), "seeds": n} for m, x in g]
+
+
 def _flip(R, rng):
     """A flipped detection: R turned by 30-90 deg about a random axis in the marker's x-y plane."""
     from kinecal.problems.hand_eye import _exp
@@ -315,6 +446,33 @@ def main(out_dir="kinecal-out/hand_eye", quick=False):
                    "path_rotation_over_best_deg": loop["rot_rms_deg"] - best_rot["rot_rms_deg"]}
     print(f"frames only: lowest position RMS {best_pos['method']}; lowest rotation RMS {best_rot['method']} "
           f"({best_rot['rot_rms_deg']:.3f} deg; the path {real_claims['path_rotation_over_best_deg']:+.3f} deg)")
+    # the rotation criterion: weighting variants designed on simulated data first, then the UR10's Pareto
+    seeds = 1 if quick else 200
+    sim = weighting_simulation(cv2, seeds)
+    sim.to_csv(os.path.join(out_dir, "weighting_simulation.csv"), index=False)
+    sim_tab = _sim_summary(sim)
+    print(f"\nweighting on simulated UR10-like data ({seeds} seeds; its 23 configurations, noise at the levels of the "
+          f"path's residuals): pooled held-out RMS")
+    print(f"{'method':40s}{'pos mm':>9s}{'rot deg':>9s}{'gap deg':>9s}{'P>0.02':>8s}{'P pos':>7s}")
+    for r in sim_tab:
+        print(f"{r['method']:40s}{r['pos_rms_mm']:9.3f}{r['rot_rms_deg']:9.4f}{r['rot_gap_to_best_deg']:9.4f}"
+              f"{r['p_gap_over_0.02']:8.2f}{r['p_lowest_position']:7.2f}")
+    pareto = weighting_pareto((0.5, 1.0, 2.0) if quick else PARETO_SCALES)
+    pd.DataFrame(pareto).to_csv(os.path.join(out_dir, "ur10_weighting_pareto.csv"), index=False)
+    print("UR10 held-out RMS with the path's rotation noise levels scaled by k (k = 1: the path)")
+    for r in pareto:
+        print(f"  k {r['rotation_level_scale']:5.2f}: {r['pos_rms_mm']:.3f} mm, {r['rot_rms_deg']:.4f} deg")
+    others = [r for r in frames_only if r["method"] != PATH]
+    best_other_pos = min(r["pos_rms_mm"] for r in others) if others else float("inf")
+    real_claims.update({
+        "rotation_within_0.02_deg_of_best": bool(real_claims["path_rotation_over_best_deg"] <= 0.02),
+        # a weighting that would meet both parts (chosen on these held-out numbers, it would be tuning on the test)
+        "pareto_scales_meeting_both": [r["rotation_level_scale"] for r in pareto if r["pos_rms_mm"] < best_other_pos
+                                       and r["rot_rms_deg"] <= best_rot["rot_rms_deg"] + 0.02],
+        "best_other_position_mm": best_other_pos})
+    print(f"rotation within 0.02 deg of the best: {real_claims['rotation_within_0.02_deg_of_best']}; scales k "
+          f"meeting both parts: {real_claims['pareto_scales_meeting_both'] or 'none'} (next-best position "
+          f"{best_other_pos:.3f} mm)")
     draws = 4 if quick else 200
     rob = robustness(cv2, draws)
     rob.to_csv(os.path.join(out_dir, "robustness_draws.csv"), index=False)
@@ -356,7 +514,8 @@ def main(out_dir="kinecal-out/hand_eye", quick=False):
     axes[1].legend(fontsize=6)
     fig.suptitle(f"UR5 eye-to-hand, 30 poses, noise 0.2 mm / 0.02 deg, {draws} draws: error of X against the truth")
     figs = save(fig, os.path.join(out_dir, "robustness"), pdf=not quick)
-    summary = {"ur10_cv": table, "path_cv": path_cv, "ur10_claims": real_claims, "opencv": None if cv2 is None else cv2.__version__,
+    summary = {"ur10_cv": table, "path_cv": path_cv, "ur10_claims": real_claims, "weighting_simulation": sim_tab,
+               "ur10_weighting_pareto": pareto, "opencv": None if cv2 is None else cv2.__version__,
                "conventions_max_error": conventions, "robustness": rtab.to_dict(orient="records"),
                "robust_claims": claims, "notes": notes, "figures": figs, "quick": quick,
                "runtime_s": time.perf_counter() - t0}

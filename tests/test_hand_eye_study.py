@@ -94,3 +94,18 @@ def test_a_fit_that_did_not_succeed_counts_as_failed(monkeypatch):
     assert np.isnan(by.loc["kinecal huber", "X_pos_mm"]) and by.loc["kinecal huber", "ok"] == "success=False"
     assert np.isnan(by.loc["kinecal cauchy", "X_pos_mm"]) and "no convergence" in by.loc["kinecal cauchy", "ok"]
     assert np.isfinite(by.loc["kinecal l2", "X_pos_mm"])
+
+
+def test_weighting_pareto_and_simulation(quick):
+    """The rotation criterion's evidence: the Pareto's k = 1 is the path (the same fits as kinecal handeye --cv 5, to
+    rounding); weighting rotation more (k = 0.5) trades position for rotation on the UR10 (lower rotation, higher
+    position RMS), as any weighting must on a Pareto front; the simulation ran every variant on every seed."""
+    par = {r["rotation_level_scale"]: r for r in quick["ur10_weighting_pareto"]}
+    assert abs(par[1.0]["pos_rms_mm"] - quick["path_cv"]["pos_rms_mm"]) < 1e-9
+    assert abs(par[1.0]["rot_rms_deg"] - quick["path_cv"]["rot_rms_deg"]) < 1e-9
+    assert par[0.5]["rot_rms_deg"] < par[1.0]["rot_rms_deg"] < par[2.0]["rot_rms_deg"]
+    assert par[0.5]["pos_rms_mm"] > par[1.0]["pos_rms_mm"]
+    sim = {r["method"]: r for r in quick["weighting_simulation"]}
+    assert set(study.SIM_VARIANTS) <= set(sim) and all(r["seeds"] == 1 for r in sim.values())
+    c = quick["ur10_claims"]
+    assert c["rotation_within_0.02_deg_of_best"] == (c["path_rotation_over_best_deg"] <= 0.02)
