@@ -21,6 +21,14 @@ counted in the 'failed' column and left out of the means.
 
     python -m kinecal.studies.hand_eye [OUT_DIR]        kinecal study hand_eye [--quick]
 
+The rotation criterion (issue 20: the path's held-out rotation within 0.02 deg of the best method's): the weighting
+variants (ML with one level per rotation axis = the path, one rotation level, ML iterated to its fixed point,
+unweighted, OpenCV Tsai) on data simulated like the UR10 file (its 23 configurations, its frames, noise at the levels
+of the path's residuals; 200 seeds, --quick 1), compared by the same pooled 5-fold held-out RMS; then on the UR10, the
+Pareto of position against rotation RMS over k, the path's rotation noise levels times k (k = 1 the path), and
+which k (if any) would meet both parts of the criterion. The variants were designed on the simulation; the Pareto is
+read, not used to choose.
+
 OpenCV is the optional extra '.[handeye]' (opencv-python-headless); without it the study says so and measures
 kinecal's fits only.
 """
