@@ -29,9 +29,10 @@ its inverse gives the standard errors of the EIV model.
 Log-determinant. The marginal likelihood has, per row, -0.5 (|r|^2 + log det M) with M depending on x through J_q.
 With s given, log det M changes with x only through the change of J_q, by O(s^2 |dJ_q|), negligible against |r|^2
 for calibration-sized parameter errors: the fit over x omits it (so it stays a least-squares problem). When s is
-estimated it decides the answer (|r|^2 alone falls without bound as s grows), so ``profile_nll`` includes it:
-``estimate_scale`` minimises sum_rows (|r|^2 + log det M) over one common factor c of s (c * s0, by a bounded 1-D
-search on log c), re-fitting x at each c (a profile likelihood; x itself is fitted without the log det term).
+estimated it decides the answer (|r|^2 alone falls without bound as s grows), so ``profile_nll`` includes it: the
+search solvers.profile.estimate_joint_noise_scale minimises sum_rows (|r|^2 + log det M) over one common factor c
+of s (``with_scale``: c * s0), re-fitting x at each c (a profile likelihood; x itself is fitted without the log
+det term). This module states the likelihood; the search is a solver's.
 
 Measured (studies/errors_in_variables.py, tests): the Monte Carlo spread reaches the Cramer-Rao bound of this model
 (0.99-1.01) where least squares loses up to 1.9x; the iterated form moved the estimates by < 0.02 bound sd at
@@ -187,34 +188,17 @@ def profile_nll(problem, x) -> float:
     return float(np.sum(r ** 2) + np.sum(ld))
 
 
-def estimate_scale(problem, solve, bounds=(1e-3, 1e3), xatol=0.01):
-    """(c, x, nll(c) table) maximising the profile likelihood of the joint-noise factor c (s = c s0, s0 the
-    problem's joint sds; all s0 = 0 is refused): a bounded Brent search on log10 c, each point re-fitted by
-    ``solve(problem) -> x`` (the caller's solver: problems know nothing of solvers), warm-started from the last.
-    The sensor noise (the weights) is taken as known."""
-    from scipy.optimize import minimize_scalar
+def with_sensor_scale(problem, a: float):
+    """The same problem with every sensor sd multiplied by a (weights w / a; a solver built for it is reused)."""
+    return problem.with_rows(w=np.asarray(problem.w, float) / float(a))
 
-    s0 = np.asarray(problem.info["joint_noise_rad"], float)
-    if not np.any(s0 > 0):
-        raise JointNoiseError("estimating the joint noise needs a positive starting sd on some joint")
-    table = {}
-    start = [np.array(problem.x0, float)]
 
-    def f(logc):
-        c = 10.0 ** logc
-        p = with_scale(problem, c).with_x0(start[0])
-        x = np.asarray(solve(p), float)
-        start[0] = x
-        v = profile_nll(p, x)
-        table[c] = (v, x)
-        return v
-
-    lo, hi = np.log10(bounds[0]), np.log10(bounds[1])
-    res = minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": xatol})
-    c = 10.0 ** res.x
-    if c not in table:
-        f(res.x)
-    return c, table[c][1], {k: v[0] for k, v in sorted(table.items())}
+def marginal_nll(problem, x) -> float:
+    """profile_nll + sum over the measured components of log(1 / w^2): -2 log-likelihood of the marginal model up to
+    a constant that depends on neither the joint sds nor the sensor sds (log det Sigma_row = log det Sigma_y +
+    log det M, Sigma_y = diag(1 / w^2)), so it compares fits at different sensor levels (with_sensor_scale)."""
+    w = np.asarray(problem.w, float)
+    return profile_nll(problem, x) - 2.0 * float(np.sum(np.log(w[w > 0])))
 
 
 def joint_share(chain, kind: str, x, Q, s) -> np.ndarray:

@@ -8,9 +8,11 @@ from .solve import check_identifiability, default_method, residuals_and_jacobian
 from .compensation import TargetwiseCompensation, compensate
 from .pose_search import ExchangeSelection, GreedySelection, MultiStart
 from .root_solve import FourTouchRoot
+from .profile import NoiseScales, ScaleEstimate, estimate_joint_noise_scale, estimate_noise_scales
 
 __all__ = ["solve", "Solution", "SolveError", "Notice", "ParameterNote", "IpoptGaussNewton", "ScipyLM", "GaussNewton",
            "Ipopt", "TargetwiseCompensation", "compensate", "ExchangeSelection", "GreedySelection", "MultiStart",
            "FourTouchRoot", "MethodError", "default_method", "clear_caches", "residuals_and_jacobian",
            "check_identifiability", "IdentifiabilityError", "Identifiability", "identifiability",
-           "null_space_combinations", "confounded_with", "frozen_joints", "LeastSquaresEvaluator", "compiled"]
+           "null_space_combinations", "confounded_with", "frozen_joints", "LeastSquaresEvaluator", "compiled",
+           "estimate_joint_noise_scale", "ScaleEstimate", "estimate_noise_scales", "NoiseScales"]

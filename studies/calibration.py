@@ -386,6 +386,9 @@ def joint_noise_rad(chain, value):
 
 
 AUTO_JOINT_NOISE_DEG = 0.01  # --joint-noise auto: the profile search runs over 1e-3..1e3 times this common sd
+# --joint-noise auto on measured data: the sensor levels searched from 1 % to 2x those of the exact-joint residuals
+# (they hold the joints' share, so are an upper bound but for the dof; below 1 % the rows cannot resolve them)
+SENSOR_FACTOR_BOUNDS = (1e-2, 2.0)
 
 
 class Calibrator:
@@ -404,6 +407,7 @@ class Calibrator:
                                           joint_noise_rad=None if jn is None else tuple(jn))
         self.loss = parse_loss(("cauchy" if cfg.data else "l2") if cfg.loss == "default" else cfg.loss)
         self.row_weights = None  # of the last robust fit
+        self.noise_floor = []  # of the last noise_levels: the components its floor decided
 
     def method(self, backend=None, **options):
         """The solver method of a back-end name ('ipopt', 'scipy', 'gn'), with Ipopt's log under --verbose."""
@@ -457,9 +461,14 @@ class Calibrator:
         med = {1: 0.6745, 2: 1.1774, 3: 1.5382}.get(int(round(n_pos)), 1.5382)  # median of a chi with n dof
         sm = float(np.median(pos) / med / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(pos ** 2) / n_pos / dof))
         share = self.joint_noise_share(res, rows)
+        self.noise_floor = []  # the components whose level the floor below decided (calibrate() says so)
         if share is not None:  # errors in variables: the joint noise's part of the residuals is not the sensor's
             K = max(1, len(self.chain.markers)) if rows.kind != "pose" else 1
             pos_share = float(np.mean(np.sum(share[:, : 3 * K], axis=1))) / K / n_pos
+            # floor: 10 % of the residual level (1 % of its variance), below what a difference of two variance
+            # estimates resolves; when it binds the joints explain the residuals and the level is an upper bound
+            if sm ** 2 - pos_share < (0.1 * sm) ** 2:
+                self.noise_floor.append("position")
             sm = float(np.sqrt(max(sm ** 2 - pos_share, (0.1 * sm) ** 2)))
         sm = max(sm, 1e-6)
         if rows.kind != "pose":
@@ -473,10 +482,14 @@ class Calibrator:
         if self.cfg.rotation_noise == "single":  # one level for the three axes (pooled)
             sr = float(np.median(np.abs(rv)) / 0.6745 / np.sqrt(dof)) if robust else float(np.sqrt(np.mean(rv ** 2) / dof))
             if rot_share is not None:
+                if sr ** 2 - float(np.mean(rot_share)) < (0.1 * sr) ** 2:
+                    self.noise_floor.append("rotation")
                 sr = float(np.sqrt(max(sr ** 2 - float(np.mean(rot_share)), (0.1 * sr) ** 2)))
             return sm, max(sr, 1e-7)
         sr = (np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)) if robust else np.sqrt(np.mean(rv ** 2, axis=0) / dof)
         if rot_share is not None:
+            if np.any(sr ** 2 - rot_share < (0.1 * sr) ** 2):
+                self.noise_floor.append("rotation")
             sr = np.sqrt(np.maximum(sr ** 2 - rot_share, (0.1 * sr) ** 2))
         sr = np.maximum(sr, 1e-7)
         return sm, tuple(float(v) for v in sr)
@@ -553,29 +566,86 @@ class Calibrator:
         res = self._solve(spec, backend, check, omega0, tol, stats)
         return fr, res, (sig_m, sig_r)
 
-    def estimate_joint_noise(self, rows, prior_scale, frames):
-        """(sd per joint [rad], profile {sd [deg]: -2 log L}) of --joint-noise auto: one common sd for every joint
-        maximising the profile likelihood of the errors-in-variables model (problems.errors_in_variables
-        .estimate_scale: log det included, the sensor noise levels taken as known), each point the calibrated
-        model's Gauss-Newton fit. Sets the joint noise of every later fit."""
-        from kinecal.problems import parse_loss
-        from kinecal.problems.errors_in_variables import estimate_scale
-        from kinecal.solvers import GaussNewton, solve
+    def estimate_joint_noise(self, rows, sim_sig=None, backend=None, frames=None):
+        """(Frames, sd per joint [rad], record) of --joint-noise auto on `rows`: one common sd for every joint by
+        maximum likelihood, and the sensor noise levels with it. Sets the joint noise of every later fit.
 
+        Measured data (sim_sig None): the sensor levels from the exact-joint residuals (frames_and_noise) hold the
+        joints' share; taking them as known biases the joint sd low (0.022 deg for a true 0.04 on 150 rows). So the
+        two are estimated together (solvers.estimate_noise_scales: a common factor a on the sensor levels, their
+        ratios kept, and c on the joint sd, maximising the profile likelihood of the errors-in-variables model, log
+        det of the row covariance included), each point a plain least-squares Gauss-Newton fit of the identifiable
+        parameters without prior (the prior is chosen after, with these noise levels). Simulated data: the sensor
+        levels are known, c alone (solvers.estimate_joint_noise_scale). record: {'mode': 'auto', 'profile_nll'
+        {text: -2 log L}, 'sensor_factor' a, 'notices' [text]} (a notice when a search bound decided).
+        frames: those of `rows` with exact joints when already computed."""
         s0 = np.full(self.chain.n_joints, AUTO_JOINT_NOISE_DEG * D2R)
+        self.base_opts = replace(self.base_opts, joint_noise_rad=None)
+        if frames is None:  # exact joints: the joints' share is in these levels
+            frames = self.frames_and_noise(rows, sim_sig, backend)
+        spec = self._joint_noise_spec(rows, frames, s0)
+        notices = []
+        if sim_sig is None:
+            from kinecal.solvers import GaussNewton, estimate_noise_scales
+
+            est = estimate_noise_scales(spec, GaussNewton(check=False, stats=False), a_bounds=SENSOR_FACTOR_BOUNDS)
+            a, c = est.a, est.c
+            table = {f"sensor x {k[0]:.4g}, joints {k[1] * AUTO_JOINT_NOISE_DEG:.4g} deg": v
+                     for k, v in est.table.items()}
+            bounds = est.at_bound
+        else:
+            from kinecal.solvers import GaussNewton, estimate_joint_noise_scale
+
+            est = estimate_joint_noise_scale(spec, GaussNewton(check=False, stats=False))
+            a, c = 1.0, est.c
+            table = {f"joints {k * AUTO_JOINT_NOISE_DEG:.4g} deg": v for k, v in est.table.items()}
+            bounds = {} if est.at_bound is None else {"joints": est.at_bound}
+        if "joints" in bounds:
+            notices.append(f"joint noise: the likelihood search stopped at its {bounds['joints']} bound "
+                           f"({AUTO_JOINT_NOISE_DEG * c:.3g} deg): the bound decided, not the data"
+                           + (" (the joints look exact: drop --joint-noise)" if bounds["joints"] == "lower" else ""))
+        sig_m, sig_r = frames.noise
+        if a != 1.0:
+            sig_m, sig_r = max(sig_m * a, 1e-9), (tuple(float(v) * a for v in sig_r) if isinstance(sig_r, tuple)
+                                                   else float(sig_r) * a)
+        if "sensor" in bounds:
+            notices.append(
+                f"sensor noise: the likelihood search stopped at its {bounds['sensor']} bound ({a:.3g} x the "
+                f"exact-joint residual level, {sig_m * 1e3:.3g} mm): " +
+                ("the joint noise explains nearly all of the residuals, these rows do not resolve the sensor noise "
+                 "(it is at most this level)" if bounds["sensor"] == "lower" else "the bound decided, not the data"))
+        self.base_opts = replace(self.base_opts, joint_noise_rad=tuple(s0 * c))
+        start = dict(zip(spec.x_names, (float(v) for v in est.x)))
+        new = Frames(self.fit_frames(rows, sig_m, sig_r, backend), (sig_m, sig_r), start)
+        record = {"mode": "auto", "profile_nll": table, "sensor_factor": float(a), "notices": notices}
+        return new, s0 * c, record
+
+    def _joint_noise_spec(self, rows, frames, s0):
+        """The problem estimate_joint_noise searches on: EIV at joint sds s0 and the noise levels of `frames`, no
+        prior, l2, the identifiable parameters free (a base set of them when the rows are too few for all)."""
+        from kinecal.problems import parse_loss
+        from kinecal.solvers import GaussNewton, solve
+        from kinecal.solvers.diagnostics import IdentifiabilityError
+
         fr, (sig_m, sig_r) = frames.solution, frames.noise
         kw = dict(x0=frames.start if frames.start is not None else fr.estimates, sigma_pos_m=sig_m,
                   sigma_rot_rad=sig_r, joint_noise_rad=tuple(s0))
-        if prior_scale is not None and prior_scale != FRAMES_ONLY:
-            sm, sr = prior_scale if isinstance(prior_scale, tuple) else (prior_scale * 1e-3, prior_scale * 1e-3)
-            kw.update(prior_sd_m=sm, prior_sd_rad=sr)
         spec = self.spec(rows, **kw).with_loss(parse_loss("l2"))
-        first = solve(spec, GaussNewton(fix_unprior=True, stats=False))  # the identifiable set, once
-        spec = spec.with_free(first.free)
-        c, _, table = estimate_scale(spec, lambda p: solve(p, GaussNewton(check=False, stats=False)).x)
-        s = s0 * c
-        self.base_opts = replace(self.base_opts, joint_noise_rad=tuple(s))
-        return s, {float(k * AUTO_JOINT_NOISE_DEG): v for k, v in table.items()}
+        try:
+            first = solve(spec, GaussNewton(fix_unprior=True, stats=False))  # the identifiable set, once
+            return spec.with_free(first.free)
+        except IdentifiabilityError:  # fewer measured components than free parameters: a base set of them
+            from kinecal.solvers import check_identifiability
+
+            _, ident, _ = check_identifiability(self.spec(rows, prior_sd_m=1.0, prior_sd_rad=1.0, **kw))
+            return self.spec(rows, free=list(ident.identifiable), **kw).with_loss(parse_loss("l2"))
+
+    def fold_frames(self, rows, sim_sig=None):
+        """Frames and noise levels of a cross-validation training set; with --joint-noise auto the joint noise
+        estimated again first, from these rows only (estimate_joint_noise: it sets the fold's fits' joint noise)."""
+        if parse_joint_noise(self.cfg.joint_noise) == "auto":
+            return self.estimate_joint_noise(rows, sim_sig)[0]
+        return self.frames_and_noise(rows, sim_sig)
 
     def inner_fit(self, fold, sd_m, sd_rad):
         """(x, success, parameter names) of ``fit(fold["train"], (sd_m, sd_rad), frames=fold["frames"],
@@ -819,19 +889,27 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     frames = cal.frames_and_noise(train, sim_sig)
     if cfg.data and not cfg.no_plausibility:
         check_frames_residual(chain, frames[0], train)
+    # errors in variables, in this order: the joint noise (with the sensor levels it implies), the prior, the fit
+    joint_noise = None
+    jn_mode = parse_joint_noise(cfg.joint_noise)
+    if jn_mode == "auto":
+        frames, s_hat, joint_noise = cal.estimate_joint_noise(train, sim_sig, frames=frames)
+        log(f"joint noise by maximum likelihood: {np.degrees(s_hat[0]):.4g} deg on every joint (with the sensor "
+            f"noise {frames.noise[0] * 1e3:.3g} mm)")
+    elif jn_mode is not None:
+        joint_noise = {"mode": "given", "notices": []}
+    if joint_noise is not None and sim_sig is None and cal.noise_floor:
+        joint_noise["notices"].append(
+            f"sensor noise: the {' and '.join(cal.noise_floor)} level is at its floor (10 % of the residual level): "
+            f"the joint noise explains nearly all of the residuals, these rows do not resolve the sensor noise (the "
+            f"level {frames.noise[0] * 1e3:.3g} mm is an upper bound)")
+    for n in (joint_noise or {}).get("notices", ()):
+        log(f"notice: {n}")
     prior_s, prior_scores = prior_for(train, frames[1])
     if prior_scores is not None:
         log(f"prior chosen by nested cross-validation over {len(prior_scores)} candidates: {prior_text(prior_s)}"
             + (" (the data do not support the joint parameters: the frames-only model is the answer)"
                if prior_s == FRAMES_ONLY else ""))
-    joint_noise = None
-    jn_mode = parse_joint_noise(cfg.joint_noise)
-    if jn_mode == "auto":
-        s_hat, profile = cal.estimate_joint_noise(train, prior_s, frames)
-        joint_noise = {"mode": "auto", "profile_nll": profile}
-        log(f"joint noise by maximum likelihood: {np.degrees(s_hat[0]):.4g} deg on every joint")
-    elif jn_mode is not None:
-        joint_noise = {"mode": "given"}
     fr, res, sig = cal.fit(train, prior_s, frames=frames)
     if joint_noise is not None:
         joint_noise["deg"] = {j.name: float(np.degrees(v)) for j, v in
@@ -1046,9 +1124,10 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
     idx, fold = np.arange(n), fold_of_rows(n, k, seed)
     estimates = []
     pos_f, rot_f, pos_c, rot_c, folds, per_row = [], [], [], [], [], []
+    opts0 = cal.base_opts  # --joint-noise auto: each fold estimates its own; the main fit's is restored after
     for f in range(k):
         tr, va = rows.subset(idx[fold != f]), rows.subset(idx[fold == f])
-        frames = cal.frames_and_noise(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
+        frames = cal.fold_frames(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
         s, _ = prior_for(tr, frames[1])
         fr, res, _ = cal.fit(tr, s, frames=frames)
         estimates.append(np.array(res.x, float))
@@ -1063,9 +1142,12 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
             "rot_deg_calibrated": np.degrees(r2) if K == 1 else np.nan}))
         folds.append({"fold": f, "rows": [int(i) for i in rows.index[fold == f]], "prior": _prior_json(s),
                       "frames_only": rms_metrics(p1, r1), "calibrated": rms_metrics(p2, r2),
-                      "success": bool(res.success and fr.success)})
+                      "success": bool(res.success and fr.success),
+                      "joint_noise_deg": None if cal.base_opts.joint_noise_rad is None else
+                      [float(np.degrees(v)) for v in cal.base_opts.joint_noise_rad][: cal.chain.n_joints]})
         log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
             f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {prior_text(s)})")
+    cal.base_opts = opts0
     cat = np.concatenate
     return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
             "folds": folds, "estimates": pd.DataFrame(estimates, columns=list(cal.chain.params.names))

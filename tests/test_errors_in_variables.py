@@ -12,7 +12,7 @@ from scipy.optimize import minimize
 from kinecal.models import load_pinocchio_model, load_robot, pinocchio_configuration
 from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
 from kinecal.problems import errors_in_variables as eiv
-from kinecal.solvers import GaussNewton, LeastSquaresEvaluator, solve
+from kinecal.solvers import GaussNewton, LeastSquaresEvaluator, estimate_joint_noise_scale, solve
 from kinecal.studies.cli import main
 
 SIG_Y = 2e-5
@@ -135,7 +135,7 @@ def test_the_joint_noise_estimate_recovers_the_simulated_level(ur5):
     rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(0.03))
     p = open_chain_ls(ur5, rows, OpenChainOptions(sigma_pos_m=SIG_Y, joint_noise_rad=np.radians(0.01)))
     p = p.with_free(solve(p, GaussNewton(compile=False, stats=False)).free)
-    c, x, table = eiv.estimate_scale(p, lambda q: solve(q, GaussNewton(check=False, stats=False, compile=False)).x)
+    c, x, table, _ = estimate_joint_noise_scale(p, GaussNewton(check=False, stats=False, compile=False))
     assert abs(c * 0.01 - 0.03) < 0.1 * 0.03  # the estimate's sd is ~ 0.03 / sqrt(2 x 150 x 3 / 2) ~ 5 %
     assert min(table.values()) == table[c]
 
@@ -204,3 +204,63 @@ def test_joint_share_against_monte_carlo(ur5, rng):
     P0 = ur5.fk_many(Q)[:, :3, 3]
     d = np.array([ur5.fk_many(Q + rng.normal(size=Q.shape) * s)[:, :3, 3] - P0 for _ in range(4000)])
     assert np.allclose(np.var(d, axis=0), share, rtol=0.1)  # 4000 draws: a variance to ~2.2 % (sd), 10 % = 4.5 sd
+
+
+def _measured_csv(ur5, path, seed, n=150, sensor_m=1e-5, joints_deg=0.04, truth_seed=7):
+    """A measurement table as a user writes it (CSV: joints, x1, y1, z1) from simulated rows, so the truth is known:
+    position rows, sensor sd `sensor_m`, every joint reading off by N(0, joints_deg^2); the robot's errors drawn
+    from `truth_seed` (one robot for several sessions), the poses and noise from `seed`."""
+    from kinecal.problems.measurements import frame_from_rows
+
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), np.random.default_rng(truth_seed))
+    rng = np.random.default_rng(seed)
+    Q = simulate.random_configurations(ur5, n, rng)
+    rows = simulate.measure(ur5, Q, truth, "position", sensor_m, 0, rng)
+    rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(joints_deg))
+    frame_from_rows(rows, ur5.joint_names).to_csv(path, index=False)
+    return str(path)
+
+
+def test_joint_noise_auto_on_measured_data_estimates_the_sensor_and_joint_noise_together(ur5, tmp_path):
+    """--data (the sensor noise is not known): 150 position rows, sensor 0.01 mm, joints 0.04 deg. A Monte Carlo of
+    12 seeds (a robot drawn per seed): the 2-D profile likelihood's joint estimate had mean 0.0387, sd 0.0012 deg
+    (the ML bias, ~ -3 %, is the dof the fit takes); taking the sensor levels of the exact-joint residuals as known
+    (the joints' share inside them: the code before) gave 0.0205-0.0253 deg. Tolerance: the bias plus 3 Monte Carlo
+    sd, |sd - 0.04| < 0.005 deg, which the old estimate fails on every seed. The sensor noise is below what 150 rows
+    resolve against a 0.34 mm joint share: its level must be at most a few times the truth (an upper bound), not the
+    residual level with the share (0.34 mm)."""
+    from kinecal.solvers import estimate_joint_noise_scale
+    from kinecal.studies import calibrate
+    from kinecal.studies.calibration import AUTO_JOINT_NOISE_DEG, CalibrateOptions, Calibrator
+
+    for seed in (1, 2):
+        path = _measured_csv(ur5, tmp_path / f"jn{seed}.csv", seed)
+        cal = calibrate(robot="ur5", data=path, measure="position", joint_noise="auto", loss="l2", prior="none",
+                        backend="gn")
+        jn = cal.result["joint_noise"]
+        assert jn["mode"] == "auto" and len(set(jn["deg"].values())) == 1
+        assert abs(jn["deg"]["elbow_joint"] - 0.04) < 0.005
+        assert 0.0 < cal.result["noise_estimate"]["pos_mm"] < 0.05
+        # the previous code: the joint factor searched with the exact-joint sensor levels held fixed
+        old = Calibrator(ur5, "position", CalibrateOptions(measure="position", loss="l2"), log=None)
+        fr = old.frames_and_noise(cal.train)
+        assert fr.noise[0] * 1e3 > 0.2  # the joints' share is in these levels
+        spec = old._joint_noise_spec(cal.train, fr, np.full(6, np.radians(AUTO_JOINT_NOISE_DEG)))
+        biased = estimate_joint_noise_scale(spec).c * AUTO_JOINT_NOISE_DEG
+        assert abs(biased - 0.04) > 0.005
+
+
+def test_joint_noise_auto_resolves_a_sensor_level_the_joints_do_not_swamp(ur5, tmp_path):
+    """Sensor 0.1 mm, joints 0.01 deg (a share of ~0.08 mm per component), 200 rows: both levels from one profile
+    likelihood. Monte Carlo of 6 seeds: sensor mean 0.097, sd 0.0063 mm; joints mean 0.0100, sd 0.0005 deg.
+    Tolerances: the mean's offset plus 3 of those sd (0.022 mm, 0.0016 deg). The exact-joint level (the sensor
+    level before, ~0.13 mm) is outside its tolerance."""
+    from kinecal.studies import calibrate
+
+    path = _measured_csv(ur5, tmp_path / "jn.csv", 3, n=200, sensor_m=1e-4, joints_deg=0.01)
+    cal = calibrate(robot="ur5", data=path, measure="position", joint_noise="auto", loss="l2", prior="none",
+                    backend="gn")
+    assert abs(cal.result["noise_estimate"]["pos_mm"] - 0.1) < 0.022
+    assert abs(cal.result["joint_noise"]["deg"]["elbow_joint"] - 0.01) < 0.0016
+    assert not cal.result["joint_noise"]["notices"]
+
