@@ -65,7 +65,9 @@ class SensorCheckData:
 
     reference: {parameter name: estimate} of the reference chain (every parameter; frames included);
     covariance_names / covariance: the reference's covariance of its estimated parameters (None: taken as exact);
-    sigma_pos_m, sigma_rot_rad: the reference's noise levels (they set the weights; rotation one per axis or one)."""
+    sigma_pos_m, sigma_rot_rad: the reference's noise levels (they set the weights; rotation one per axis or one);
+    joint_noise_rad: the reference's joint-reading sds [rad] per joint when it was calibrated with errors in variables
+    (the check's fits are then EIV too: problems.errors_in_variables), None for exact joints."""
 
     rows: Rows
     reference: dict
@@ -73,6 +75,7 @@ class SensorCheckData:
     sigma_rot_rad: float | tuple = 1.0
     covariance_names: tuple = ()
     covariance: np.ndarray | None = None
+    joint_noise_rad: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -409,7 +412,8 @@ def sensor_check(chain, data: SensorCheckData, options: SensorCheckOptions | Non
     tested = tuple(f"{j}.{k}" for j in joints for k in KINDS if k in opts.test)
     free = (tuple(frames) if refit else ()) + tested
     base = open_chain_ls(cc, data.rows, OpenChainOptions(free=free, sigma_pos_m=data.sigma_pos_m,
-                                                         sigma_rot_rad=data.sigma_rot_rad, x0=x0))
+                                                         sigma_rot_rad=data.sigma_rot_rad, x0=x0,
+                                                         joint_noise_rad=data.joint_noise_rad))
     n_free = int(np.count_nonzero(base.free))
     m = int(np.count_nonzero(base.w))
     if m - n_free < MIN_DOF:

@@ -69,7 +69,9 @@ def load_reference(result_dir) -> dict:
             "sigma_rot_rad": tuple(float(np.radians(v)) for v in rot) if rot else 1.0,
             "covariance_names": names, "covariance": cov, "path": path, "skeleton_sha256": res.get("skeleton_sha256"),
             "xacro": ((res.get("provenance") or {}).get("files") or {}).get("xacro"),
-            "drift": tuple(res.get("drift") or ())}  # a --drift reference: its terms with their c_ref
+            "drift": tuple(res.get("drift") or ()),  # a --drift reference: its terms with their c_ref
+            # an errors-in-variables reference (--joint-noise): {joint: sd [deg]}, None for exact joints
+            "joint_noise_deg": dict((res.get("joint_noise") or {}).get("deg") or {}) or None}
 
 
 def _final_free(problem, ans):
@@ -157,8 +159,16 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
         log(w)
     if joints is not None:
         joints = tuple(joints)
+    jn = ref["joint_noise_deg"]
+    if jn is not None:  # the reference's noise model: its sensor levels are the sensor's alone, the joints add theirs
+        unknown = [j for j in jn if j not in chain.joint_names]
+        if unknown:
+            raise DataError(f"--reference {reference}: joint noise on {', '.join(unknown)}, not a joint of the chain")
+        jn = tuple(float(np.radians(jn.get(j, 0.0))) for j in chain.joint_names)
+        log(f"the reference was calibrated with noisy joint readings (errors in variables, up to "
+            f"{np.degrees(max(jn)):.3g} deg): the check's fits use its joint noise too")
     problem = sensor_check(chain, SensorCheckData(rows, ref["estimates"], ref["sigma_pos_m"], ref["sigma_rot_rad"],
-                                                  ref["covariance_names"], ref["covariance"]),
+                                                  ref["covariance_names"], ref["covariance"], jn),
                            SensorCheckOptions(joints=joints, test=tuple(test), alpha=alpha, level=level,
                                               frames=frames))
     from kinecal.problems.sensor_check import isolate, weighted_residual_and_jacobian
@@ -191,7 +201,8 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
         "dof": ans.nu, "noise_scale": ans.scale,
         "noise_reference": {"pos_mm": ref["sigma_pos_m"] * 1e3,
                             "rot_deg_per_axis": None if rows.kind != "pose" else
-                            np.degrees(np.broadcast_to(ref["sigma_rot_rad"], 3)).tolist()},
+                            np.degrees(np.broadcast_to(ref["sigma_rot_rad"], 3)).tolist(),
+                            "joint_deg": ref["joint_noise_deg"]},
         "reference_covariance": bool(problem.s_names),
         "reference_covariance_note": None if ref["covariance"] is not None else
         "no covariance.csv in the reference: its estimates taken as exact", "moved": ans.moved,

@@ -1005,6 +1005,15 @@ def render_html(result_dir, result, res, cov, cv_rows=None, out_html=None):
     noise_txt = "-" if noise.get("pos_mm") is None else f"{_f(noise['pos_mm'], 3)} mm per position component"
     if noise.get("rot_deg_per_axis"):
         noise_txt += ", " + " / ".join(_f(v, 3) for v in noise["rot_deg_per_axis"]) + " deg about x / y / z"
+    jn = s.get("joint_noise") if isinstance(s.get("joint_noise"), dict) else None
+    if jn and isinstance(jn.get("deg"), dict) and jn["deg"]:  # errors in variables: the joints' noise too
+        sds = {k: v for k, v in jn["deg"].items() if isinstance(v, (int, float))}
+        same = len(set(sds.values())) == 1
+        noise_txt += ("; joint readings (errors in variables, " + ("estimated" if jn.get("mode") == "auto" else "given")
+                      + "): " + (f"{_f(next(iter(sds.values())), 3)} deg on every joint" if same else
+                                 ", ".join(f"{k} {_f(v, 3)} deg" for k, v in sds.items())))
+        for n in jn.get("notices") or ():
+            noise_txt += f" ({n})"
     parts.append(
         f'<p class="meta" id="fit-details">result directory <code>{_e(os.path.abspath(result_dir))}</code>; prior: '
         f"{_e(prior_txt)}; noise estimate: {_e(noise_txt)}; solver status {_e(s.get('status', '?'))} after "

@@ -264,3 +264,30 @@ def test_joint_noise_auto_resolves_a_sensor_level_the_joints_do_not_swamp(ur5, t
     assert abs(cal.result["joint_noise"]["deg"]["elbow_joint"] - 0.01) < 0.0016
     assert not cal.result["joint_noise"]["notices"]
 
+
+def test_check_against_an_errors_in_variables_reference_uses_its_joint_noise(ur5, tmp_path, capsys):
+    """`kinecal check --reference R`, R calibrated with --joint-noise 0.04 (sensor 0.01 mm): new rows of the same
+    robot and noise. The check's fits are EIV with the reference's joint noise, so its noise scale (residual sd over
+    the reference's model) is ~1: sd ~ 1 / sqrt(2 dof) ~ 4 % on 150 x 3 components, and the reference's sensor level
+    is itself the floor of a noise it cannot resolve, so 0.7-1.3; with exact joints in the check it was 8x. Nothing
+    moved. The report shows the joint noise."""
+    ref = _measured_csv(ur5, tmp_path / "ref.csv", 1)
+    new = _measured_csv(ur5, tmp_path / "new.csv", 2)
+    assert main(["calibrate", "--robot", "ur5", "--data", ref, "--measure", "position", "--joint-noise", "0.04",
+                 "--loss", "l2", "--prior", "none", "--backend", "gn", "--out", str(tmp_path / "R")]) == 0
+    code = main(["check", "--reference", str(tmp_path / "R"), "--data", new, "--out", str(tmp_path / "C")])
+    out = capsys.readouterr().out
+    doc = json.load(open(tmp_path / "C" / "check.json"))
+    assert code == 0 and not doc["moved"] and "errors in variables" in out
+    assert 0.7 < doc["noise_scale"] < 1.3, doc["noise_scale"]
+    assert doc["noise_reference"]["joint_deg"]["elbow_joint"] == pytest.approx(0.04)
+    # the same reference read as exact joints (what the check did before): the scale is far from 1
+    res = json.load(open(tmp_path / "R" / "result.json"))
+    res["joint_noise"] = None
+    (tmp_path / "R0").mkdir()
+    json.dump(res, open(tmp_path / "R0" / "result.json", "w"))
+    main(["check", "--reference", str(tmp_path / "R0"), "--data", new, "--out", str(tmp_path / "C0")])
+    assert json.load(open(tmp_path / "C0" / "check.json"))["noise_scale"] > 3
+    assert main(["report", str(tmp_path / "R")]) == 0
+    html = open(tmp_path / "R" / "report.html").read()
+    assert "joint readings (errors in variables, given): 0.0400 deg on every joint" in html
