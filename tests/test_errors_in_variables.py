@@ -135,9 +135,13 @@ def test_the_joint_noise_estimate_recovers_the_simulated_level(ur5):
     rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(0.03))
     p = open_chain_ls(ur5, rows, OpenChainOptions(sigma_pos_m=SIG_Y, joint_noise_rad=np.radians(0.01)))
     p = p.with_free(solve(p, GaussNewton(compile=False, stats=False)).free)
-    c, x, table, _ = estimate_joint_noise_scale(p, GaussNewton(check=False, stats=False, compile=False))
+    gn = GaussNewton(check=False, stats=False, compile=False)
+    c, x, table, at_bound = estimate_joint_noise_scale(p, gn)
     assert abs(c * 0.01 - 0.03) < 0.1 * 0.03  # the estimate's sd is ~ 0.03 / sqrt(2 x 150 x 3 / 2) ~ 5 %
-    assert min(table.values()) == table[c]
+    assert min(table.values()) == table[c] and at_bound is None
+    # a search range that excludes the maximum: it ends at the bound and says so (calibrate turns it into a notice)
+    capped = estimate_joint_noise_scale(p, gn, bounds=(1e-3, 1.0))
+    assert capped.at_bound == "upper" and capped.c == pytest.approx(1.0, rel=0.03)
 
 
 def test_calibrate_with_joint_noise_auto_from_python():
@@ -291,3 +295,19 @@ def test_check_against_an_errors_in_variables_reference_uses_its_joint_noise(ur5
     assert main(["report", str(tmp_path / "R")]) == 0
     html = open(tmp_path / "R" / "report.html").read()
     assert "joint readings (errors in variables, given): 0.0400 deg on every joint" in html
+
+
+def test_a_given_joint_noise_that_explains_the_residuals_says_the_sensor_floor_decided(ur5, tmp_path):
+    """--joint-noise 0.08 on rows with 0.04 deg: the joints' share (4x the true one) exceeds the residual variance,
+    so the sensor level is its floor, 10 % of the residual level: a notice says so (before: silent)."""
+    from kinecal.studies import calibrate
+
+    path = _measured_csv(ur5, tmp_path / "jn.csv", 1)
+    lines = []
+    cal = calibrate(robot="ur5", data=path, measure="position", joint_noise="0.08", loss="l2", prior="none",
+                    backend="gn", log=lines.append)
+    assert any("position level is at its floor" in n for n in cal.result["joint_noise"]["notices"])
+    assert any(line.startswith("notice: sensor noise") for line in lines)
+    same = calibrate(robot="ur5", data=path, measure="position", joint_noise="0.01", loss="l2", prior="none",
+                     backend="gn")
+    assert same.result["joint_noise"]["notices"] == []  # a share well below the residuals: no floor
