@@ -8,6 +8,17 @@ Columns of J (one per parameter, rows the measured components) are scaled to uni
 compare; a pivoted QR then decides the rank with a relative tolerance on |R_kk| / s_1. A preference order (glob
 patterns, first = most wanted in the base set) decides which parameter of a redundant group is kept: the columns are
 taken class by class, each class by pivoted QR on what the kept columns do not already explain.
+
+A drift coefficient (models.drift: ``<parameter>@<covariate>^<d>``) of an unidentifiable parameter p_k is left
+out when a parameter that absorbs p_k has a coefficient of the same covariate and degree. Its column is
+J_k (c - c_ref)^d, and J_k = sum_j b_j J_j over the absorbing parameters j row by row, so its column is
+sum_j b_j (J_j (c - c_ref)^d): the absorbing coefficients' columns, plus the share of the absorbers without one.
+That share alone makes it pass the rank test: a stand-in for slopes that were not asked for, with a standard error
+of 1/b_j times the others' (--drift 'temperature_C:*.z' on a UR5: shoulder_pan_joint.z's slope, absorbed by base.z
+and a little of base.y, estimated at +-8e-5 m/K with sd 1.4e-4 m/K against the other slopes' 4e-7). When no absorber
+has such a coefficient, the column is a new direction and the rank test decides (an upper arm that sags with the
+shoulder angle: elbow_joint.ry is absorbed by constants, its series in the angle is identifiable). The base set is
+recomputed without the coefficients left out until none is left to leave out.
 """
 from __future__ import annotations
 
@@ -29,6 +40,25 @@ class Identifiability:
     singular_values: np.ndarray  # of the column-scaled Jacobian
     condition_number: float
     zero_columns: tuple  # parameters the data do not touch at all
+    follow_parameter: tuple = ()  # drift coefficients left out: their parameter is absorbed by drifting ones
+
+
+def drift_parameter(name: str):
+    """The parameter a drift coefficient ``<parameter>@<covariate>^<d>`` belongs to, or None for a constant."""
+    return name.split("@", 1)[0] if "@" in name else None
+
+
+def identification_point(names, x) -> np.ndarray:
+    """Where the rank test reads J: x with every drift coefficient at 0 (its nominal, the constant model). At fitted
+    slopes of microns per kelvin the constants' exact confounding (a joint's rx and rz about its own axis) is split
+    at second order only, singular values ~1e-6 of the largest that the 1e-8 rank test would count and a fit would
+    wander along (measured on a warming UR5 with '*.z': rank 40 at the slopes, 36 at zero); at zero the test sees
+    the model's structure, the slopes' columns J_k (c - c_ref)^d included."""
+    x = np.array(x, float)
+    for i, n in enumerate(names):
+        if drift_parameter(n) is not None:
+            x[i] = 0.0
+    return x
 
 
 def _classes(names, preference):
@@ -58,11 +88,45 @@ def identifiability(J, names, tol: float = 1e-8, preference=DEFAULT_PREFERENCE,
     zero = [i for i, nv in enumerate(norms) if nv <= 1e-12 * max(scale_ref, 1e-300)]
     Js = J / np.where(norms > 0, norms, 1.0)
     Js[:, zero] = 0.0
-    s = np.linalg.svd(Js, compute_uv=False) if Js.size else np.zeros(0)
+    parent = {i: names.index(drift_parameter(n)) for i, n in enumerate(names)
+              if drift_parameter(n) is not None and drift_parameter(n) in names}
+    out: set[int] = set()  # coefficients left out: stand-ins for the absorbing parameters' coefficients
+    while True:
+        Ju = Js.copy()
+        Ju[:, sorted(out)] = 0.0
+        s = np.linalg.svd(Ju, compute_uv=False) if Ju.size else np.zeros(0)
+        keep = _base_set(Ju, names, norms, s, tol, preference, prefer_stronger, set(zero) | out)
+        more = {i for i in keep if i in parent and parent[i] not in keep
+                and _absorbed_by_drifting(Js, names, keep, parent, i)}
+        if not more:
+            break
+        out |= more
+    rank = len(keep)
+    cond = float(s[0] / s[rank - 1]) if rank and s[rank - 1] > 0 else float("inf")
+    unid = tuple(names[i] for i in range(len(names)) if i not in keep)
+    return Identifiability(rank, len(names), tuple(names[i] for i in keep), unid, s, cond,
+                           tuple(names[i] for i in zero), tuple(names[i] for i in sorted(out)))
+
+
+def _absorbed_by_drifting(Js, names, keep, parent, i) -> bool:
+    """Whether a kept constant that absorbs coefficient i's parameter (weight above 1e-3 in the least-squares
+    combination of the kept constants' unit columns, as diagnostics.confounded_with reads it) has a coefficient of
+    the same covariate and degree."""
+    k = parent[i]
+    suffix = names[i].split("@", 1)[1]
+    const = [j for j in keep if j not in parent]
+    if not const:
+        return False
+    b = np.linalg.lstsq(Js[:, const], Js[:, k], rcond=None)[0]
+    return any(abs(bj) > 1e-3 and f"{names[j]}@{suffix}" in names for j, bj in zip(const, b))
+
+
+def _base_set(Js, names, norms, s, tol, preference, prefer_stronger, skip) -> list:
+    """Indices of a base set of the unit-norm columns Js (class by class, pivoted QR), the columns `skip` left out."""
     keep: list[int] = []
-    Q = np.zeros((J.shape[0], 0))
+    Q = np.zeros((Js.shape[0], 0))
     for cls in _classes(names, preference):
-        cand = [i for i in cls if i not in zero]
+        cand = [i for i in cls if i not in skip]
         if not cand:
             continue
         A = Js[:, cand] - Q @ (Q.T @ Js[:, cand])
@@ -77,11 +141,7 @@ def identifiability(J, names, tol: float = 1e-8, preference=DEFAULT_PREFERENCE,
         keep += chosen
         if chosen:
             Q, _ = np.linalg.qr(Js[:, keep])
-    rank = len(keep)
-    cond = float(s[0] / s[rank - 1]) if rank and s[rank - 1] > 0 else float("inf")
-    unid = tuple(names[i] for i in range(len(names)) if i not in keep)
-    return Identifiability(rank, len(names), tuple(names[i] for i in keep), unid, s, cond,
-                           tuple(names[i] for i in zero))
+    return keep
 
 
 def frozen_joints(Q, joint_names, min_range_rad: float = 1e-3) -> list[tuple[str, float]]:

@@ -265,12 +265,15 @@ class LeastSquaresBackend:
         """R factor of the Jacobian at x0 that the rank test reads: at the measured data, or, when the problem
         states its measurement model, at y = prediction(x0, q), where the residual is zero and J is the model's
         Jacobian (masked by w) whatever the measured values of the unmeasured components."""
+        from kinecal.problems.identifiability import identification_point
+
+        x0 = identification_point(spec.x_names, spec.x0)  # drift coefficients at 0: the model's structure
         if spec.prediction is None:
-            return self.evaluator.jacobian_r(spec.x0)
-        y_model = np.asarray(spec.prediction.map(spec.n_rows)(spec.x0, spec.q.T)).T
+            return self.evaluator.jacobian_r(x0)
+        y_model = np.asarray(spec.prediction.map(spec.n_rows)(x0, spec.q.T)).T
         self.evaluator.set_data(spec.q, y_model, spec.w)
         try:
-            return self.evaluator.jacobian_r(spec.x0)
+            return self.evaluator.jacobian_r(x0)
         finally:
             self.evaluator.set_data(spec.q, spec.y, spec.w)  # the loaded data are the problem's again
 
@@ -429,6 +432,9 @@ def _notes(J, names, ident, limit=3) -> tuple:
     for n in ident.unidentifiable:
         if n in ident.zero_columns:
             out.append(ParameterNote(n, "unobserved"))
+            continue
+        if n in getattr(ident, "follow_parameter", ()):  # a drift coefficient of an unidentifiable parameter
+            out.append(ParameterNote(n, "its_parameter", (n.split("@", 1)[0],)))
             continue
         out.append(ParameterNote(n, "confounded", tuple(confounded_with(J, names, n, ident.identifiable, limit))))
     return tuple(out)

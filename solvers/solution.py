@@ -32,6 +32,8 @@ class ParameterNote:
     def __str__(self):
         if self.reason == "unobserved":
             return f"{self.name} (not seen by the data)"
+        if self.reason == "its_parameter":  # a drift coefficient (models.drift) of an unidentifiable parameter
+            return f"{self.name} (its parameter {', '.join(self.confounded_with)} is not identifiable)"
         return f"{self.name} (with {', '.join(self.confounded_with)})" if self.confounded_with else self.name
 
 
