@@ -351,6 +351,10 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
         miss = [c for c in pc + (rc if kind == "pose" else []) if c not in df.columns]
         if miss:
             raise DataError(f"missing measurement column(s) {', '.join(miss)} for marker {m} ({kind} data)")
+        measured = [c for c in list(pc) + (list(rc) if kind == "pose" else []) if c in covariates]
+        if measured:  # a row would be predicted from its own measurement (held-out and CV rows included)
+            raise DataError(f"--drift: '{measured[0]}' is a measured column ({kind} of marker {m}), not a covariate: "
+                            f"a drift model may not read the measurement it predicts")
         P = np.column_stack([_numeric(df, c) for c in pc])
         used |= set(pc)
         position_columns.append(list(pc))
