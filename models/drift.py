@@ -12,8 +12,9 @@ c_ref is the mean of the covariate over the rows the model is built from, unless
 Centring: with c_ref at the mean the column of a_{k,1} in the identification Jacobian, J_k (c - c_ref), is
 orthogonal over the rows to the column J_k of p_k0 wherever J_k varies little with c, so p_k0 means "the value at
 the data's mean covariate" and its standard error is not inflated by an extrapolation to c = 0 (a degC scale
-starting 20 K below the data would correlate the two columns at ~0.99). The fit does not depend on c_ref (the
-polynomials of one degree span the same space), only the meaning of p_k0 and the conditioning do.
+starting 20 K below the data would correlate the two columns at ~0.99). Without a prior on p_k0 the fit does not
+depend on c_ref (the polynomials of one degree span the same space), only the meaning of p_k0 and the conditioning
+do; a prior on p_k0 holds the value at c_ref near nominal, so there c_ref moves the answer.
 
 The gravity-compliance block of models.chain is a model of the same family: one constant (the joint's zero) made a
 linear function of a per-row input (the gravity torque of the nominal model), with coefficient ``<joint>.k``.
@@ -127,6 +128,7 @@ class DriftChain(Chain):
         if isinstance(base, DriftChain):
             raise DriftError("the chain already has a drift model: give every --drift term at once")
         terms = tuple(parse_drift(t) for t in terms)
+        self.given_terms = terms  # as given: the references left unset are taken from Q (with_references)
         if not terms:
             raise DriftError("a drift model needs at least one COLUMN:GLOB[:DEGREE] term")
         self.__dict__.update({k: v for k, v in base.__dict__.items() if k not in ("_maps", "_fingerprint")})
@@ -211,6 +213,12 @@ class DriftChain(Chain):
 
     def gravity_torques(self, Q) -> np.ndarray:
         return self.base.gravity_torques(np.atleast_2d(np.asarray(Q, float))[:, :self.n_joints])
+
+    def with_references(self, Q) -> "DriftChain":
+        """The same model with the references not given in the terms taken from the rows Q (their mean): a
+        cross-validation fold's chain from its training rows only. Same expression graph (the references are
+        inputs), so the same built solver."""
+        return DriftChain(self.base, self.given_terms, Q)
 
     def with_structure(self, model: str) -> "DriftChain":
         return DriftChain(self.base.with_structure(model), self.terms)

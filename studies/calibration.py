@@ -1035,7 +1035,8 @@ def fold_of_rows(n, k, seed=None) -> np.ndarray:
 
 
 def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
-    """K-fold CV (fold_of_rows); every fold's choices (prior width included) from its training rows only."""
+    """K-fold CV (fold_of_rows); every fold's choices (prior width included, a drift model's references c_ref)
+    from its training rows only."""
     n = len(rows)
     if k < 2 or k > n:
         from kinecal.problems import DataError
@@ -1046,8 +1047,11 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
     idx, fold = np.arange(n), fold_of_rows(n, k, seed)
     estimates = []
     pos_f, rot_f, pos_c, rot_c, folds, per_row = [], [], [], [], [], []
+    chain = cal.chain
     for f in range(k):
         tr, va = rows.subset(idx[fold != f]), rows.subset(idx[fold == f])
+        if hasattr(chain, "with_references"):  # a drift model: each c_ref the mean of the fold's training rows
+            cal.chain = chain.with_references(tr.q)
         frames = cal.frames_and_noise(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
         s, _ = prior_for(tr, frames[1])
         fr, res, _ = cal.fit(tr, s, frames=frames)
@@ -1064,8 +1068,11 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
         folds.append({"fold": f, "rows": [int(i) for i in rows.index[fold == f]], "prior": _prior_json(s),
                       "frames_only": rms_metrics(p1, r1), "calibrated": rms_metrics(p2, r2),
                       "success": bool(res.success and fr.success)})
+        if hasattr(chain, "with_references"):
+            folds[-1]["drift"] = cal.chain.record()  # the fold's references
         log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
             f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {prior_text(s)})")
+    cal.chain = chain
     cat = np.concatenate
     return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
             "folds": folds, "estimates": pd.DataFrame(estimates, columns=list(cal.chain.params.names))
