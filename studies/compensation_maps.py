@@ -240,6 +240,10 @@ def chain_from_result(result_dir):
 
     res = read_result_json(result_dir, _result_schema(), flag="--model")
     path = os.path.join(result_dir, "result.json")
+    if res.get("drift"):
+        terms = ", ".join(f"{d.get('column')}:{d.get('glob')}" for d in res["drift"] if isinstance(d, dict))
+        raise DataError(f"{path}: a drift result (--drift {terms}): its parameters vary with a covariate and "
+                        f"compensation needs constant ones; calibrate without --drift for the map")
     try:
         chain = load_robot(res["robot"], res.get("base_frame"), res.get("tool_frame"), res["model"])
     except (ValueError, KeyError) as e:

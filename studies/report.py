@@ -928,6 +928,8 @@ def render_html(result_dir, result, res, cov, cv_rows=None, out_html=None):
     def why(u):
         if u["reason"] == "unobserved":
             return " (not seen by the data)"
+        if u["reason"] == "its_parameter":  # a drift coefficient (problems.identifiability)
+            return f" (its parameter {', '.join(u['confounded_with'])} is not identifiable)"
         return f" (with {', '.join(u['confounded_with'])})" if u["confounded_with"] else ""
 
     if unid:
@@ -976,6 +978,16 @@ def render_html(result_dir, result, res, cov, cv_rows=None, out_html=None):
         parts.append(_figure(pf, "Identified deviation from nominal per parameter with 2-std bars"
                              + (" and the simulated truth" if has_truth else ""), "fig-params"))
     parts.append(_table(headers + ["status"], prow, "param-table", pcls, left=2, text_last=True))
+    drift = s.get("drift") if isinstance(s.get("drift"), list) else []
+    if drift:  # --drift: what the coefficients mean needs the reference values
+        parts.append('<h3 id="drift">Parameters that vary (--drift)</h3>')
+        parts.append("<p>Each parameter matching a term's glob is p(c) = p0 + &sum;<sub>d</sub> a<sub>d</sub> "
+                     "(c &minus; c_ref)<sup>d</sup>: p0 (the parameter's row above) is its value at c = c_ref, "
+                     "a<sub>d</sub> the rows <code>&lt;parameter&gt;@&lt;covariate&gt;^d</code>.</p>")
+        parts.append(_table(["covariate", "glob", "degree", "c_ref", "covariate unit"],
+                            [[d.get("column", "?"), d.get("glob", "?"), d.get("degree", "?"),
+                              _f(d.get("ref"), 6), d.get("covariate_unit", "")] for d in drift], "drift-table",
+                            left=2))
     parts.append("<p>Lengths in mm, angles in deg (stored in m and rad). std: the standard error of the estimate "
                  "from the fit's covariance ('-' where the parameter was fixed; equal to the prior sd where the data "
                  "do not determine it). 'absorbs X': X is not identifiable and moves together with this parameter "
