@@ -7,6 +7,7 @@ edit of the model.
 from __future__ import annotations
 
 import fnmatch
+import re
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -15,10 +16,23 @@ import numpy as np
 UNITS = ("m", "rad", "1", "rad/(N m)", "m/N")
 
 
-def _drift_unit(unit: str) -> bool:
-    """A coefficient of a drift model (models.drift): a unit of UNITS per the covariate's unit (m/K, rad/s^2)."""
-    head, sep, _ = unit.partition("/")
-    return bool(sep) and head in ("m", "rad", "1")
+# units of a drift model's covariate (models.drift.covariate_unit): a joint's, the column suffixes' (_C and _K: K),
+# or '(column)' for a column without a known suffix
+COVARIATE_UNITS = ("rad", "m", "K", "s", "min", "h", "kg", "g", "N")
+_DRIFT_UNIT = re.compile(r"^(?P<head>.+)/(?P<cov>" + "|".join(COVARIATE_UNITS) + r"|\((?P<col>.+)\))"
+                         r"(?:\^(?P<d>[2-9]|[1-9][0-9]+))?$")
+_DRIFT_NAME = re.compile(r"^[^@]+@(?P<col>.+)\^(?P<d>[1-9][0-9]*)$")
+
+
+def _drift_unit(unit: str, name: str) -> bool:
+    """A coefficient of a drift model (models.drift), ``<parameter>@<covariate>^<d>``: its unit is a unit of UNITS
+    per the covariate's unit to the power d (m/K, rad/rad^2, m/(load) for a column 'load' without a known suffix)."""
+    m, n = _DRIFT_UNIT.match(unit), _DRIFT_NAME.match(name)
+    if not m or not n or m.group("head") not in UNITS:
+        return False
+    if m.group("col") is not None and m.group("col") != n.group("col"):
+        return False  # '(column)' is the covariate's own name
+    return int(m.group("d") or 1) == int(n.group("d"))
 
 
 class ParameterError(ValueError):
@@ -42,8 +56,11 @@ class ParamVector:
         for p in params:
             if p.name in seen:
                 raise ParameterError(f"duplicate parameter name '{p.name}'")
-            if p.unit not in UNITS and not _drift_unit(p.unit):
-                raise ParameterError(f"parameter '{p.name}' has unit '{p.unit}'; expected one of {', '.join(UNITS)}")
+            if p.unit not in UNITS and not _drift_unit(p.unit, p.name):
+                raise ParameterError(f"parameter '{p.name}' has unit '{p.unit}'; expected one of {', '.join(UNITS)}"
+                                     + (", or (a drift coefficient <parameter>@<covariate>^<d>) one of them per the "
+                                        f"covariate's unit ({', '.join(COVARIATE_UNITS)}, or '(covariate)') to the "
+                                        "power d" if "@" in p.name else ""))
             seen.add(p.name)
         self._params = params
         self._index = {p.name: i for i, p in enumerate(params)}
