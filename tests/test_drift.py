@@ -1,5 +1,6 @@
 """The drift model (models.drift, --drift): parameters as polynomials of a per-row covariate."""
 import json
+import re
 import numpy as np
 import pandas as pd
 import pinocchio as pin
@@ -163,8 +164,22 @@ def test_cli_drift_and_its_errors(ur5, tmp_path, capsys):
     # kinecal check reads a drift reference with its c_ref: the same table shows nothing moved (exit 0)
     assert main(["check", "--reference", str(tmp_path / "o"), "--data", str(data), "--out", str(tmp_path / "c")]) == 0
     capsys.readouterr()
+    # compensate needs constants: a one-line error, not "unknown parameter ...@..."
+    df[ur5.joint_names].head(3).to_csv(tmp_path / "targets.csv", index=False)
+    assert main(["compensate", "--model", str(tmp_path / "o"), "--targets", str(tmp_path / "targets.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "a drift result (--drift temperature_C:elbow_joint.z" in err and len(err.strip().splitlines()) == 1, err
+    # the report shows each term with its reference value
+    assert main(["report", str(tmp_path / "o")]) == 0
+    html = (tmp_path / "o" / "report.html").read_text()
+    table = html[html.index('id="drift-table"'):]
+    table = table[:table.index("</table>")]
+    assert "elbow_joint.z" in table and "27.5" in table and "shoulder_lift_joint" in table
+    capsys.readouterr()
     for args, msg in ((["--drift", "temp_C:*.z"], "no column 'temp_C'"),
                       (["--drift", "temperature_C:*.nope"], "matches no parameter"),
+                      (["--drift", "z:*.z"], "'z' is a measured column (pose of marker"),
+                      (["--drift", f"{df.columns[-2]}:*.z"], f"'{df.columns[-2]}' is a measured column"),
                       (["--drift", "temperature_C:*.z:0"], "degree must be a whole number >= 1"),
                       (["--drift", "temperature_C:*.z", "--export-urdf", str(tmp_path / "c.urdf")], "exports hold")):
         assert main(base + args + ["--out", str(tmp_path / "e")]) == 2
@@ -185,3 +200,100 @@ def test_study_quick(tmp_path):
     bend = {b["model"]: b for b in s["bend"]["holdout"]}
     assert bend["series q_lift^2"]["pos_rms_mm"] < 0.5 * bend["constant"]["pos_rms_mm"]
     assert (tmp_path / "thermal_drift.png").exists()
+
+
+def _warmup_csv(ur5, tmp_path, n, seed=1):
+    from kinecal.studies.thermal_drift import warmup_table
+
+    df, p0, s = warmup_table(ur5, n, np.random.default_rng(seed))
+    path = tmp_path / f"warm{n}.csv"
+    df.drop(columns=["time_s"]).to_csv(path, index=False)
+    return path, df, s
+
+
+def test_cli_slopes_of_a_glob_follow_their_parameters(ur5, tmp_path, capsys):
+    """--drift 'temperature_C:*.z' on a warming UR5 (every link 11.5e-6 /K): shoulder_pan_joint.z and wrist_2_joint.z
+    are confounded (with base.z, wrist_3_joint.z), so their slopes are fixed with them, not left to cancel each other
+    (+-8e-5 m/K with sd 1.4e-4 m/K before, or no convergence); every free slope has the sd of the others and the
+    elbow's slope (its own truth, alone along its z) is recovered within 4 sd."""
+    from kinecal.studies.cli import main
+
+    path, _, s = _warmup_csv(ur5, tmp_path, 240)
+    assert main(["calibrate", "--data", str(path), "--drift", "temperature_C:*.z", "--loss", "l2", "--prior", "none",
+                 "--out", str(tmp_path / "o")]) == 0
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    unid = {u["name"]: u for u in res["identifiability"]["unidentifiable"]}
+    slopes = {p["name"]: p for p in res["parameters"] if "@" in p["name"]}
+    followed = [n for n in slopes if n.split("@")[0] in unid]
+    assert "shoulder_pan_joint.z@temperature_C^1" in followed and len(followed) == 2, followed
+    for n in followed:
+        assert unid[n]["reason"] == "its_parameter" and unid[n]["handled"] == "fixed" and slopes[n]["std"] is None
+    free = [p for n, p in slopes.items() if n not in followed]
+    assert len(free) == 6 and max(p["std"] for p in free) < 1e-6, free
+    e = slopes["elbow_joint.z@temperature_C^1"]
+    assert abs(e["estimate"] - s[ur5.params.index("elbow_joint.z")]) < 4 * e["std"]
+    assert res["rank"] == 36 and res["n_params_free"] == 36
+    # a joint as the covariate: the same rule (the review saw Error_In_Step_Computation)
+    assert main(["calibrate", "--data", str(path), "--drift", "elbow_joint:*.z", "--loss", "l2", "--prior", "none",
+                 "--out", str(tmp_path / "j")]) == 0
+    assert json.loads((tmp_path / "j" / "result.json").read_text())["rank"] == 36
+
+
+def test_cross_validation_references_from_training_rows_only(ur5, tmp_path):
+    """Fold 1's temperatures corrupted (+10 K): each fold's c_ref is the mean of its training rows, so the
+    parameters that predict fold 1 do not change at all (before, c_ref was the mean over all rows and moved p0, the
+    value at c_ref); the other folds trained on the corrupted rows, so theirs change."""
+    from kinecal.studies import calibrate
+    from kinecal.studies.calibration import fold_of_rows
+
+    df, _ = _table(ur5, 45, np.random.default_rng(5), {"elbow_joint.z": 5e-6})
+    df.to_csv(tmp_path / "clean.csv", index=False)
+    bad = df.copy()
+    hit = np.flatnonzero(fold_of_rows(len(df), 3) == 1)
+    bad.loc[hit, "temperature_C"] += 10.0
+    bad.to_csv(tmp_path / "bad.csv", index=False)
+    kw = dict(drift=["temperature_C:elbow_joint.z"], cv=3, prior="none", loss="l2", no_plausibility=True)
+    clean, dirty = calibrate(data=str(tmp_path / "clean.csv"), **kw), calibrate(data=str(tmp_path / "bad.csv"), **kw)
+    np.testing.assert_array_equal(clean.cv_parameters.loc[1].to_numpy(), dirty.cv_parameters.loc[1].to_numpy())
+    for f in (0, 2):
+        assert np.max(np.abs(clean.cv_parameters.loc[f] - dirty.cv_parameters.loc[f])) > 1e-6
+    folds = clean.result["cv_folds"]
+    assert folds[1]["drift"][0]["ref"] == pytest.approx(np.delete(df["temperature_C"].to_numpy(), hit).mean())
+
+
+def test_coefficient_units_are_a_unit_per_the_covariates():
+    """params accepts a drift coefficient's unit only as a base unit per the covariate's unit to the name's degree
+    (the plugin unit check stays strict elsewhere); every unit covariate_unit gives is one of them."""
+    from kinecal.models.drift import _UNIT_SUFFIX
+    from kinecal.models.params import COVARIATE_UNITS, Param, ParameterError, ParamVector
+
+    assert set(_UNIT_SUFFIX.values()) <= set(COVARIATE_UNITS)
+    for name, unit in (("a.z@temperature_C^1", "m/K"), ("a.ry@lift^2", "rad/rad^2"), ("a.k@t_s^1", "rad/(N m)/s"),
+                       ("a.z@load^1", "m/(load)"), ("a.z@load x^3", "1/(load x)^3"),
+                       ("a.z@load(kg)^1", "m/(load(kg))")):
+        ParamVector([Param(name, 0.0, unit)])
+    for name, unit in (("a.z@temperature_C^1", "m/furlong"), ("a.z@temperature_C^1", "m/K^2"),
+                       ("a.z@temperature_C^2", "m/K"), ("a.z@temperature_C^1", "kg/K"), ("a.z", "m/K"),
+                       ("a.z@load^1", "m/(other)"), ("a.z@temperature_C^1", "m/K/")):
+        with pytest.raises(ParameterError, match=f"'{re.escape(unit)}'"):
+            ParamVector([Param(name, 0.0, unit)])
+
+
+def test_rank_test_leaves_out_a_coefficient_that_stands_in_for_an_absorbers(rng):
+    """Columns built to the confounding of the CLI case: J_p = J_a + 0.01 J_b exactly (p unidentifiable, absorbed by
+    a and a little b), slopes' columns J_k c. With a's slope present, p's slope is a's slope plus 0.01 of a slope of b
+    that was not asked for: left out, its reason 'its_parameter'. Without a's slope, p's slope is a new direction
+    (0.01 J_b c + J_a c) and stays; a model without drift names gives the plain base set."""
+    from kinecal.problems.identifiability import identifiability
+
+    n = 200
+    a, b, c = rng.normal(size=n), rng.normal(size=n), rng.uniform(-5, 5, n)
+    p = a + 0.01 * b
+    with_a = identifiability(np.column_stack([a, b, p, a * c, p * c]),
+                            ["base.z", "base.y", "p.z", "base.z@T^1", "p.z@T^1"])
+    assert with_a.unidentifiable == ("p.z", "p.z@T^1") and with_a.follow_parameter == ("p.z@T^1",)
+    assert with_a.rank == 3
+    alone = identifiability(np.column_stack([a, b, p, p * c]), ["base.z", "base.y", "p.z", "p.z@T^1"])
+    assert alone.unidentifiable == ("p.z",) and alone.follow_parameter == () and alone.rank == 3
+    plain = identifiability(np.column_stack([a, b, p, a * c, p * c]), ["base.z", "base.y", "p.z", "base.k", "p.k"])
+    assert plain.rank == 4 and plain.follow_parameter == ()
