@@ -1113,7 +1113,8 @@ def fold_of_rows(n, k, seed=None) -> np.ndarray:
 
 
 def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
-    """K-fold CV (fold_of_rows); every fold's choices (prior width included) from its training rows only."""
+    """K-fold CV (fold_of_rows); every fold's choices (prior width included, a drift model's references c_ref)
+    from its training rows only."""
     n = len(rows)
     if k < 2 or k > n:
         from kinecal.problems import DataError
@@ -1125,8 +1126,11 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
     estimates = []
     pos_f, rot_f, pos_c, rot_c, folds, per_row = [], [], [], [], [], []
     opts0 = cal.base_opts  # --joint-noise auto: each fold estimates its own; the main fit's is restored after
+    chain = cal.chain
     for f in range(k):
         tr, va = rows.subset(idx[fold != f]), rows.subset(idx[fold == f])
+        if hasattr(chain, "with_references"):  # a drift model: each c_ref the mean of the fold's training rows
+            cal.chain = chain.with_references(tr.q)
         frames = cal.fold_frames(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
         s, _ = prior_for(tr, frames[1])
         fr, res, _ = cal.fit(tr, s, frames=frames)
@@ -1145,9 +1149,12 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
                       "success": bool(res.success and fr.success),
                       "joint_noise_deg": None if cal.base_opts.joint_noise_rad is None else
                       [float(np.degrees(v)) for v in cal.base_opts.joint_noise_rad][: cal.chain.n_joints]})
+        if hasattr(chain, "with_references"):
+            folds[-1]["drift"] = cal.chain.record()  # the fold's references
         log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
             f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {prior_text(s)})")
     cal.base_opts = opts0
+    cal.chain = chain
     cat = np.concatenate
     return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
             "folds": folds, "estimates": pd.DataFrame(estimates, columns=list(cal.chain.params.names))
