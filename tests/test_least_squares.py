@@ -7,7 +7,7 @@ import pytest
 
 from kinecal.models import load_robot
 from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
-from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM, solve
+from kinecal.solvers import GaussNewton, IdentifiabilityError, IpoptGaussNewton, ScipyLM, solve
 
 SIG = 1e-4
 
@@ -134,3 +134,144 @@ def test_the_prior_is_centred_on_its_mean_with_nonzero_nominal_values():
     J = _jacobian(chain, Q, sol.x, np.flatnonzero(fr)) / SIG
     g = J.T @ r + (prec * d)[fr]
     assert np.abs(g).max() < 1e-7 * np.linalg.norm(J, 2) * np.linalg.norm(r)
+
+
+# -- the branches of check_identifiability and _result (tests/MUTANTS.md: survivors of the first mutmut run) ------
+
+def _fd_rank(chain, Q, x, cols, h=1e-6, tol=1e-6):
+    """Rank of the finite-difference Jacobian of the model on `cols`, columns scaled to unit norm (the rank test's
+    scaling), with a tolerance far above the difference error (1e-10 relative) and far below a real direction."""
+    J = _jacobian(chain, Q, x, cols, h)
+    norms = np.linalg.norm(J, axis=0)
+    s = np.linalg.svd(J / np.where(norms > 0, norms, 1.0), compute_uv=False)
+    return int(np.sum(s > tol * s[0]))
+
+
+def test_the_parameters_the_data_cannot_see_are_fixed_at_their_start_and_named(case):
+    """Every parameter free, no prior: the check fixes a set whose removal leaves a Jacobian of full rank, of the
+    size the finite-difference rank says, names them in fixed_by_diagnostic and in one notice, and keeps them at x0."""
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=SIG))
+    sol = solve(problem)
+    asked = problem.free
+    fixed = [n for n, a, f in zip(sol.names, asked, sol.free) if a and not f]
+    assert fixed and sol.fixed_by_diagnostic == tuple(sol.unidentifiable) and set(fixed) == set(sol.unidentifiable)
+    x0 = problem.x0
+    rank = _fd_rank(chain, Q, x0, np.flatnonzero(asked))
+    assert sol.free.sum() == rank == sol.rank < asked.sum()
+    assert _fd_rank(chain, Q, x0, np.flatnonzero(sol.free)) == sol.free.sum()  # what is left is identifiable
+    assert np.array_equal(sol.x[~sol.free], x0[~sol.free])
+    (note,) = [n for n in sol.notices if n.kind == "fixed_unidentifiable"]
+    assert tuple(p.name for p in note.parameters) == sol.unidentifiable
+    for p in note.parameters:  # unobserved: a zero column; else confounded with some parameter left free
+        column = _jacobian(chain, Q, x0, [problem.index(p.name)])
+        if p.reason == "unobserved":
+            assert np.abs(column).max() < 1e-12, p.name
+        else:
+            assert p.reason == "confounded" and np.abs(column).max() > 1e-3, p.name
+            assert 1 <= len(p.confounded_with) <= 3 and all(sol.free[problem.index(c)] for c in p.confounded_with)
+    assert {p.reason for p in note.parameters} == {"unobserved", "confounded"}
+    assert f"{len(fixed)} parameter(s) not identifiable" in note.message
+
+
+def test_a_parameter_the_data_do_not_touch_is_unobserved_and_without_check_the_hessian_is_singular(case):
+    """tool.rx moves no marker of position data (a point at the tool origin): its Jacobian column is exactly zero.
+    With the check it is fixed as 'unobserved'; without, J'J is singular: the fit succeeds on the rest, with a
+    'singular_hessian' notice and no standard errors."""
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG)).with_free(free + ["tool.rx"])
+    assert not np.any(_jacobian(chain, Q, problem.x0, [problem.index("tool.rx")]))
+    sol = solve(problem)
+    assert sol.fixed_by_diagnostic == ("tool.rx",) and not sol.free[problem.index("tool.rx")]
+    (note,) = sol.notices
+    assert note.kind == "fixed_unidentifiable" and note.parameters[0].reason == "unobserved"
+    assert "tool.rx (not seen by the data)" in note.message
+    raw = solve(problem, GaussNewton(check=False))
+    ref = solve(problem.with_free(free), GaussNewton())
+    assert raw.success and raw.free[problem.index("tool.rx")]
+    assert np.abs(raw.x - ref.x).max() < 1e-10  # the zero direction never moves
+    assert [n.kind for n in raw.notices] == ["singular_hessian"]
+    assert raw.covariance is None and np.all(np.isnan(raw.std_errors))
+    assert raw.fixed_by_diagnostic == () and raw.rank == raw.free.sum()  # no check: no verdict
+    assert raw.sigma2 == pytest.approx(ref.sigma2 * (rows.y.shape[0] * 3 - len(free)) /
+                                       (rows.y.shape[0] * 3 - len(free) - 1), rel=1e-8)
+
+
+@pytest.mark.parametrize("stats", [True, False])
+def test_a_non_finite_estimate_is_a_failure_that_says_so(case, stats):
+    """A start with a NaN: the loop finds no descent and the estimate is not finite; the status says both."""
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    x0 = np.array(problem.x0)
+    x0[problem.index(free[0])] = np.nan
+    sol = solve(problem.with_x0(x0), GaussNewton(check=False, stats=stats))
+    assert not sol.success and sol.status == "no descent (non-finite estimate)"
+
+
+def test_a_prior_on_fixed_parameters_only_is_no_prior(case):
+    """The prior covers the joints, only the frames are free: the fit is the plain least squares, its covariance
+    sigma^2 (J'J)^-1 scaled by the residuals (a covariance 'as posterior' would skip the scaling)."""
+    chain, Q, rows, free = case
+    frames = [n for n in free if n.startswith(("base.", "tool."))]
+    plain = solve(open_chain_ls(chain, rows, OpenChainOptions(free=frames, sigma_pos_m=SIG)))
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=frames, sigma_pos_m=SIG, prior_sd_m=2e-3,
+                                                          prior_sd_rad=2e-3))
+    assert np.isfinite(problem.prior_sd).any() and not problem.has_prior
+    sol = solve(problem)
+    assert abs(sol.sigma2 - 1) > 0.05  # a scaling that matters
+    assert np.abs(sol.x - plain.x).max() < 1e-12 and sol.sigma2 == pytest.approx(plain.sigma2, rel=1e-10)
+    assert np.allclose(sol.covariance, plain.covariance, rtol=1e-8, atol=0)
+
+
+def test_a_wide_prior_is_still_a_posterior(case):
+    """A prior of sd 10 m / 10 rad (precision 0.01 < 1) on the joints: the covariance is (J'J + P)^-1, not
+    rescaled by sigma^2, whatever the size of the precision."""
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG, prior_sd_m=10.0,
+                                                          prior_sd_rad=10.0))
+    sol = solve(problem)
+    fr = sol.free
+    prec = np.where(np.isfinite(problem.prior_sd), problem.prior_sd ** -2.0, 0.0)
+    assert 0 < prec[fr].max() < 1
+    J = _jacobian(chain, Q, sol.x, np.flatnonzero(fr)) / SIG
+    cov = np.linalg.inv(J.T @ J + np.diag(prec[fr]))
+    dd = np.sqrt(np.diag(cov))
+    assert abs(sol.sigma2 - 1) > 0.05
+    assert np.abs((sol.covariance - cov) / np.outer(dd, dd)).max() < 1e-5
+
+
+def test_with_a_prior_an_unidentifiable_parameter_without_one_is_an_error_or_fixed_on_request(case):
+    """One pose (3 components), the joints under a 2 mm / 2 mrad prior and the base and tool-position
+    parameters without one: the data cannot determine everything. Some frame parameter is then named in the error;
+    with fix_unprior it is fixed (notice 'fixed_unidentifiable'), and the joints the data miss are 'prior_only'."""
+    chain, Q, rows, free = case
+    full = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG, prior_sd_m=2e-3,
+                                                       prior_sd_rad=2e-3))
+    few = full.with_rows(q=full.q[:1], y=full.y[:1], w=full.w[:1])
+    unprior = {n for n in free if not np.isfinite(few.prior_sd[few.index(n)])}
+    assert unprior and len(unprior) > 3  # more frame parameters than one pose's 3 components
+    with pytest.raises(IdentifiabilityError, match="not identifiable from these data and without a prior: ") as e:
+        solve(few)
+    named = set(str(e.value).split(": ")[1].split(";")[0].split(", "))
+    assert named and named <= unprior
+    sol = solve(few, fix_unprior=True)
+    kinds = {n.kind: n for n in sol.notices}
+    assert set(kinds) == {"fixed_unidentifiable", "prior_only"}
+    fixed = {p.name for p in kinds["fixed_unidentifiable"].parameters}
+    held = {p.name for p in kinds["prior_only"].parameters}
+    assert fixed == named and not (held & unprior) and held
+    assert set(sol.fixed_by_diagnostic) == fixed and not any(sol.free[few.index(n)] for n in fixed)
+    assert all(sol.free[few.index(n)] for n in held) and fixed | held == set(sol.unidentifiable)
+    assert sol.success and np.array_equal(sol.x[~sol.free], few.x0[~sol.free])
+
+
+def test_the_gauss_newton_decrement_decides_at_the_minimum():
+    """_at_minimum: g' H^-1 g / 2 <= 1e-10 f, in closed form for H = diag(1, 4)."""
+    from kinecal.solvers.least_squares import _at_minimum
+
+    H = np.diag([1.0, 4.0])
+    assert _at_minimum(1.0, np.array([1e-5, 0.0]), H)  # 5e-11
+    assert not _at_minimum(1.0, np.array([2e-5, 0.0]), H)  # 2e-10
+    assert _at_minimum(1.0, np.array([0.0, 2.8e-5]), H)  # 9.8e-11 (the 4 divides)
+    assert not _at_minimum(1.0, np.array([0.0, 2.9e-5]), H)  # 1.05e-10
+    assert _at_minimum(0.0, np.zeros(2), H) and not _at_minimum(1.0, np.array([np.nan, 0.0]), H)
