@@ -171,7 +171,8 @@ def test_the_parameters_the_data_cannot_see_are_fixed_at_their_start_and_named(c
             assert p.reason == "confounded" and np.abs(column).max() > 1e-3, p.name
             assert 1 <= len(p.confounded_with) <= 3 and all(sol.free[problem.index(c)] for c in p.confounded_with)
     assert {p.reason for p in note.parameters} == {"unobserved", "confounded"}
-    assert f"{len(fixed)} parameter(s) not identifiable" in note.message
+    assert note.message == (f"{len(fixed)} parameter(s) not identifiable from these data, fixed at their initial "
+                            f"values: {'; '.join(map(str, note.parameters))}")
 
 
 def test_a_parameter_the_data_do_not_touch_is_unobserved_and_without_check_the_hessian_is_singular(case):
@@ -252,7 +253,10 @@ def test_with_a_prior_an_unidentifiable_parameter_without_one_is_an_error_or_fix
     assert unprior and len(unprior) > 3  # more frame parameters than one pose's 3 components
     with pytest.raises(IdentifiabilityError, match="not identifiable from these data and without a prior: ") as e:
         solve(few)
-    named = set(str(e.value).split(": ")[1].split(";")[0].split(", "))
+    text = str(e.value)
+    assert text.startswith("not identifiable from these data and without a prior: ")
+    assert text.endswith("; fix them (--fix) or widen the prior to them")
+    named = set(text.split(": ")[1].split(";")[0].split(", "))
     assert named and named <= unprior
     sol = solve(few, fix_unprior=True)
     kinds = {n.kind: n for n in sol.notices}
@@ -260,6 +264,12 @@ def test_with_a_prior_an_unidentifiable_parameter_without_one_is_an_error_or_fix
     fixed = {p.name for p in kinds["fixed_unidentifiable"].parameters}
     held = {p.name for p in kinds["prior_only"].parameters}
     assert fixed == named and not (held & unprior) and held
+    assert kinds["fixed_unidentifiable"].message == (
+        f"{len(fixed)} parameter(s) without a prior not identifiable from these data, fixed at their initial "
+        f"values: {'; '.join(map(str, kinds['fixed_unidentifiable'].parameters))}")
+    assert kinds["prior_only"].message == (
+        f"{len(held)} parameter(s) set by their prior alone (the data do not determine them): "
+        f"{'; '.join(map(str, kinds['prior_only'].parameters))}")
     assert set(sol.fixed_by_diagnostic) == fixed and not any(sol.free[few.index(n)] for n in fixed)
     assert all(sol.free[few.index(n)] for n in held) and fixed | held == set(sol.unidentifiable)
     assert sol.success and np.array_equal(sol.x[~sol.free], few.x0[~sol.free])
@@ -275,3 +285,46 @@ def test_the_gauss_newton_decrement_decides_at_the_minimum():
     assert _at_minimum(1.0, np.array([0.0, 2.8e-5]), H)  # 9.8e-11 (the 4 divides)
     assert not _at_minimum(1.0, np.array([0.0, 2.9e-5]), H)  # 1.05e-10
     assert _at_minimum(0.0, np.zeros(2), H) and not _at_minimum(1.0, np.array([np.nan, 0.0]), H)
+
+
+def test_an_ipopt_stop_at_the_minimum_is_a_success_and_far_from_it_a_failure(case):
+    """Ipopt held to zero iterations and an unreachable tolerance stops with Maximum_Iterations_Exceeded: at the
+    least-squares minimum the Gauss-Newton decrement is at rounding level (success, the status says why), from the
+    nominal start (1 mm off) it is not (failure)."""
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    ref = solve(problem)
+    held = {"ipopt.max_iter": 0, "ipopt.tol": 1e-30, "ipopt.acceptable_iter": 0}
+    at = solve(problem.with_x0(ref.x), ipopt_options=held)
+    assert at.success and at.iterations == 0 and np.array_equal(at.x, ref.x)
+    assert at.status == ("Maximum_Iterations_Exceeded (at the minimum: Gauss-Newton decrement below 1e-10 of the "
+                         "objective)")
+    far = solve(problem, ipopt_options=held)
+    assert not far.success and far.status == "Maximum_Iterations_Exceeded"
+    assert far.objective > 10 * ref.objective  # far from the minimum: the decrement is not small
+
+
+def test_the_public_identifiability_check_refuses_an_unidentifiable_parameter_without_a_prior(case):
+    """kinecal.solvers.check_identifiability (no fix_unprior argument): the error, not a silent fix."""
+    from kinecal.solvers import check_identifiability
+
+    chain, Q, rows, free = case
+    full = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG, prior_sd_m=2e-3,
+                                                       prior_sd_rad=2e-3))
+    with pytest.raises(IdentifiabilityError, match="without a prior"):
+        check_identifiability(full.with_rows(q=full.q[:1], y=full.y[:1], w=full.w[:1]))
+
+
+def test_as_many_measured_components_as_free_parameters_is_solvable_one_fewer_is_an_error(case):
+    """No prior: one pose (3 position components) determines the 3 base translations exactly (m = n); with a fourth
+    parameter free (m < n) the check refuses, saying how many of each."""
+    chain, Q, rows, free = case
+    one = open_chain_ls(chain, rows, OpenChainOptions(free="base.x,base.y,base.z", sigma_pos_m=SIG))
+    one = one.with_rows(q=one.q[:1], y=one.y[:1], w=one.w[:1])
+    sol = solve(one)
+    assert sol.success and sol.free.sum() == 3 and sol.objective < 1e-20  # an exact fit
+    four = one.with_free(["base.x", "base.y", "base.z", "tool.z"])
+    with pytest.raises(IdentifiabilityError) as e:
+        solve(four)
+    assert str(e.value) == ("1 rows give 3 measured components for 4 free parameters: measure more poses, free "
+                            "fewer parameters (--fix) or give a prior (--prior-mm/--prior-deg)")

@@ -97,3 +97,54 @@ def test_lean_inner_fit_equals_the_full_solve_bit_for_bit(name, rng):
             assert ok == ref.success and np.array_equal(x, ref.x)
             assert (w is None and ref.row_weights is None) or np.array_equal(w, ref.row_weights)
             omega = w
+
+
+def test_row_norms_skip_the_unmeasured_components():
+    """|r_i| over the components with w != 0 only: an unmeasured component (w = 0, its residual NaN or anything)
+    adds nothing; a weight of exactly 1 is a measured component like any other."""
+    r = np.array([[3.0, 4.0, np.nan], [1.0, 2.0, 2.0], [5.0, 7.0, 0.0]])
+    w = np.array([[1.0, 1.0, 0.0], [1.0, 2.0, 0.5], [1.0, 0.0, 0.0]])
+    assert np.array_equal(row_norms(r, w), [5.0, 3.0, 5.0])
+
+
+def test_solve_robust_defaults_are_the_methods_defaults(rng):
+    """solve_robust(backend, problem) with its defaults (final solve by Ipopt, 30 rounds, weight change 1e-3) is
+    solve(problem): the same weights and estimate."""
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.solvers.robust import solve_robust
+
+    chain, spec, truth, bad = _case(rng)
+    p = spec.with_loss(parse_loss("cauchy"))
+    ref = solve(p)
+    got = solve_robust(least_squares_backend(p), p)
+    assert got.method == ref.method == "ipopt-gn" and got.success
+    assert np.array_equal(got.row_weights, ref.row_weights) and np.array_equal(got.x, ref.x)
+
+
+def test_a_failed_first_reweighted_solve_falls_back_to_least_squares_and_says_so(rng):
+    """solve_robust on a back end whose Gauss-Newton solves fail (a wrapper around the real one): the result is
+    the plain least-squares fit by the requested back end, with weights 1 and a 'robust_abandoned' notice that
+    names the loss and the failed status; never a silent fall-back."""
+    from dataclasses import replace
+
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.solvers.robust import solve_robust
+
+    chain, spec, truth, bad = _case(rng)
+    real = least_squares_backend(spec)
+
+    class GnFails:
+        def solve(self, problem, backend="ipopt", **kw):
+            sol = real.solve(problem, backend=backend, **kw)
+            return replace(sol, success=False, status="made to fail") if backend == "gn" else sol
+
+        def residuals(self, problem, x=None):
+            return real.residuals(problem, x)
+
+    p = spec.with_loss(parse_loss("huber"))
+    got = solve_robust(GnFails(), p, "ipopt", check=False)
+    plain = solve(spec, check=False)
+    assert got.success and np.array_equal(got.x, plain.x) and np.array_equal(got.row_weights, np.ones(len(spec.q)))
+    assert got.notices[-1].kind == "robust_abandoned"
+    assert got.notices[-1].message == ("robust loss huber abandoned: its first reweighted solve failed (made to "
+                                       "fail); this is the plain least-squares fit")
