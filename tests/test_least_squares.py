@@ -198,15 +198,19 @@ def test_a_parameter_the_data_do_not_touch_is_unobserved_and_without_check_the_h
                                        (rows.y.shape[0] * 3 - len(free) - 1), rel=1e-8)
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the overflow is the point
 @pytest.mark.parametrize("stats", [True, False])
-def test_a_non_finite_estimate_is_a_failure_that_says_so(case, stats):
-    """A start with a NaN: the loop finds no descent and the estimate is not finite; the status says both."""
+@pytest.mark.parametrize("start", [np.nan, 1e200])
+def test_a_non_finite_estimate_is_a_failure_that_says_so(case, stats, start):
+    """A start with a NaN (x not finite: the loop finds no descent) or a base 1e200 m away (x finite, the objective
+    overflows: inf <= inf lets the plain loop stop as 'converged'): a failure, whose status says why."""
     chain, Q, rows, free = case
     problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
     x0 = np.array(problem.x0)
-    x0[problem.index(free[0])] = np.nan
+    x0[problem.index("base.x")] = start
     sol = solve(problem.with_x0(x0), GaussNewton(check=False, stats=stats))
-    assert not sol.success and sol.status == "no descent (non-finite estimate)"
+    assert not sol.success and sol.status == ("no descent" if np.isnan(start) else "converged") + \
+        " (non-finite estimate)"
 
 
 def test_a_prior_on_fixed_parameters_only_is_no_prior(case):
@@ -328,3 +332,17 @@ def test_as_many_measured_components_as_free_parameters_is_solvable_one_fewer_is
         solve(four)
     assert str(e.value) == ("1 rows give 3 measured components for 4 free parameters: measure more poses, free "
                             "fewer parameters (--fix) or give a prior (--prior-mm/--prior-deg)")
+
+
+@pytest.mark.parametrize("stats", [True, False])
+def test_build_time_is_the_back_end_s_plus_the_ipopt_instance_s(case, stats):
+    """Solution.build_s = the back end's build + this solve's Ipopt build: the first solve with new options builds
+    an instance (milliseconds), the next reuses it (a look-up), both on top of the back end's."""
+    from kinecal.solvers.methods import least_squares_backend
+
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    be = least_squares_backend(problem)
+    opts = {"ipopt.acceptable_iter": 5 + stats}  # options no other solve uses: a new instance
+    first, again = (solve(problem, ipopt_options=opts, stats=stats) for _ in range(2))
+    assert first.build_s > again.build_s >= be.build_s

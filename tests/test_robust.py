@@ -117,8 +117,27 @@ def test_solve_robust_defaults_are_the_methods_defaults(rng):
     p = spec.with_loss(parse_loss("cauchy"))
     ref = solve(p)
     got = solve_robust(least_squares_backend(p), p)
-    assert got.method == ref.method == "ipopt-gn" and got.success
+    assert got.method == ref.method == "ipopt-gn" and got.success and got.covariance is not None
     assert np.array_equal(got.row_weights, ref.row_weights) and np.array_equal(got.x, ref.x)
+    gn = solve_robust(least_squares_backend(p), p, "gn")  # with statistics unless told otherwise
+    assert gn.method == "gn" and gn.covariance is not None and np.isfinite(gn.std_errors[gn.free]).all()
+
+
+def test_the_final_solve_is_by_the_requested_back_end_with_its_options_and_statistics(rng):
+    """The reweighting rounds run Gauss-Newton without statistics; the last solve is by the method asked for, with
+    its Ipopt options, and with statistics unless stats=False."""
+    chain, spec, truth, bad = _case(rng)
+    p = spec.with_loss(parse_loss("huber"))
+    full = solve(p)
+    lean = solve(p, stats=False)
+    gn = solve(p, GaussNewton())
+    held = solve(p, ipopt_options={"ipopt.max_iter": 0, "ipopt.tol": 1e-30, "ipopt.acceptable_iter": 0})
+    assert full.method == lean.method == held.method == "ipopt-gn" and gn.method == "gn"
+    assert full.covariance is not None and gn.covariance is not None and lean.covariance is None
+    assert np.abs(lean.x - full.x).max() < 1e-9 and np.array_equal(lean.row_weights, full.row_weights)
+    # Ipopt held to zero iterations from the last round's estimate: it stops at once, at the minimum
+    assert held.success and held.status.startswith("Maximum_Iterations_Exceeded (at the minimum")
+    assert np.abs(held.x - full.x).max() < 1e-9
 
 
 def test_a_failed_first_reweighted_solve_falls_back_to_least_squares_and_says_so(rng):
