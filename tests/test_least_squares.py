@@ -192,6 +192,7 @@ def test_a_parameter_the_data_do_not_touch_is_unobserved_and_without_check_the_h
     assert raw.success and raw.free[problem.index("tool.rx")]
     assert np.abs(raw.x - ref.x).max() < 1e-10  # the zero direction never moves
     assert [n.kind for n in raw.notices] == ["singular_hessian"]
+    assert raw.notices[0].message == "the Hessian is singular at the solution: no standard errors"
     assert raw.covariance is None and np.all(np.isnan(raw.std_errors))
     assert raw.fixed_by_diagnostic == () and raw.rank == raw.free.sum()  # no check: no verdict
     assert raw.sigma2 == pytest.approx(ref.sigma2 * (rows.y.shape[0] * 3 - len(free)) /
@@ -327,6 +328,9 @@ def test_as_many_measured_components_as_free_parameters_is_solvable_one_fewer_is
     one = one.with_rows(q=one.q[:1], y=one.y[:1], w=one.w[:1])
     sol = solve(one)
     assert sol.success and sol.free.sum() == 3 and sol.objective < 1e-20  # an exact fit
+    assert sol.sigma2 == pytest.approx(2 * sol.objective, abs=1e-20)  # rss / max(m - n, 1) with m - n = 0
+    two = solve(one.with_free(["base.x", "base.y"]))  # m - n = 1: sigma^2 is the one residual left, squared
+    assert two.success and two.objective > 1 and two.sigma2 == pytest.approx(2 * two.objective, rel=1e-12)
     four = one.with_free(["base.x", "base.y", "base.z", "tool.z"])
     with pytest.raises(IdentifiabilityError) as e:
         solve(four)
@@ -346,3 +350,64 @@ def test_build_time_is_the_back_end_s_plus_the_ipopt_instance_s(case, stats):
     opts = {"ipopt.acceptable_iter": 5 + stats}  # options no other solve uses: a new instance
     first, again = (solve(problem, ipopt_options=opts, stats=stats) for _ in range(2))
     assert first.build_s > again.build_s >= be.build_s
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the 1e200 start overflows on purpose
+def test_the_lean_estimate_is_the_gauss_newton_solve_bit_for_bit(case):
+    """LeastSquaresBackend.gn_estimate (the cross-validation's inner fits) returns the x and success of
+    solve(GaussNewton(check=False, stats=False)) exactly: with and without a prior, with other row weights, with
+    nothing free (the start), from a NaN start (a failure); a back end refuses another residual's problem."""
+    from kinecal.solvers.least_squares import LeastSquaresBackend
+    from kinecal.solvers.methods import least_squares_backend
+
+    chain, Q, rows, free = case
+    p = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    fresh = LeastSquaresBackend(p)  # nothing loaded yet: the lean estimate loads its rows itself
+    x, ok = fresh.gn_estimate(p, p.w, p.x0, p.free, p.prior_precision())
+    assert ok is True and np.array_equal(x, solve(p, GaussNewton(check=False, stats=False)).x)
+    # other rows, every array new: the estimate reads them, not the rows loaded last
+    other = simulate.measure(chain, Q[::-1], chain.params.nominal, "position", SIG, 0, np.random.default_rng(1))
+    p2 = open_chain_ls(chain, other, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    ref2 = solve(p2, GaussNewton(check=False, stats=False))
+    fresh.solve(p)
+    x, ok = fresh.gn_estimate(p2, p2.w, p2.x0, p2.free, p2.prior_precision())
+    assert ok is True and np.array_equal(x, ref2.x)
+    for prior in (None, 2e-3):
+        p = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG, prior_sd_m=prior,
+                                                        prior_sd_rad=prior))
+        be = least_squares_backend(p)
+        for w in (p.w, p.w * np.r_[np.ones(20), np.zeros(5)][:, None]):
+            ref = solve(p.with_rows(w=w), GaussNewton(check=False, stats=False))
+            x, ok = be.gn_estimate(p, w, p.x0, p.free, p.prior_precision())
+            assert ok is True and ref.success and np.array_equal(x, ref.x)
+    x, ok = be.gn_estimate(p, p.w, p.x0, np.zeros(len(p.x0), bool), p.prior_precision())
+    assert ok is True and np.array_equal(x, p.x0)
+    for bad in (np.nan, 1e200):  # x not finite; x finite but the objective overflows
+        start = np.array(p.x0)
+        start[p.index("base.x")] = bad
+        with np.errstate(all="ignore"):
+            x, ok = be.gn_estimate(p, p.w, start, p.free, p.prior_precision())
+        assert ok is False
+    pose = open_chain_ls(chain, simulate.measure(chain, Q, chain.params.nominal, "pose", SIG, SIG,
+                                                 np.random.default_rng(0)))
+    for call in (lambda: be.gn_estimate(pose, pose.w, pose.x0, pose.free, pose.prior_precision()),
+                 lambda: be.solve(pose), lambda: be.residuals(pose)):
+        with pytest.raises(ValueError, match="^this back end was built for another residual function$"):
+            call()
+
+
+def test_the_per_component_rms_is_over_the_measured_rows_only(case):
+    """Residual RMS per component: the rows where a component is not measured (w = 0) do not count; a component
+    never measured has no RMS (NaN)."""
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    w = np.array(problem.w)
+    w[:10, 0] = 0.0  # x not measured on 10 rows
+    w[:, 2] = 0.0  # z never measured
+    p = problem.with_rows(w=w)
+    free2 = [n for n in free if n != "base.z" and n != "tool.z"]
+    sol = solve(p.with_free(free2), check=False)
+    r = (_model(chain, Q, sol.x) - rows.y[:, :3].reshape(-1)).reshape(-1, 3) / SIG
+    assert sol.residual_rms["x1"] == pytest.approx(np.sqrt(np.mean(r[10:, 0] ** 2)), rel=1e-6)
+    assert sol.residual_rms["y1"] == pytest.approx(np.sqrt(np.mean(r[:, 1] ** 2)), rel=1e-6)
+    assert np.isnan(sol.residual_rms["z1"])
