@@ -9,7 +9,7 @@ noise sd; for a clean row s_i^2 follows chi^2 with m degrees of freedom):
     trim:K     the K rows with the largest s are dropped (K < 1: a fraction of the rows); refitted until the
                dropped set no longer changes (least trimmed squares by concentration steps).
 Default constants (no C given) follow the row's chi^2 law: huber C = sqrt(chi2_m quantile 0.95), cauchy
-C = sqrt(chi2_m quantile 0.99) (m = 3: 2.80 and 3.37; m = 6: 3.55 and 4.20), so a clean row is rarely
+C = sqrt(chi2_m quantile 0.99) (m = 3: 2.80 and 3.37; m = 6: 3.55 and 4.10), so a clean row is rarely
 down-weighted and almost never below one half.
 A fixed point of the reweighting, sum_i w(s_i) J_i' r_i = 0, is a stationary point of sum_i rho(s_i): the same
 Gauss-Newton/Ipopt solver serves every loss, each reweighted solve warm-started from the last.
