@@ -290,6 +290,27 @@ def test_the_gauss_newton_decrement_decides_at_the_minimum():
     assert _at_minimum(1.0, np.array([0.0, 2.8e-5]), H)  # 9.8e-11 (the 4 divides)
     assert not _at_minimum(1.0, np.array([0.0, 2.9e-5]), H)  # 1.05e-10
     assert _at_minimum(0.0, np.zeros(2), H) and not _at_minimum(1.0, np.array([np.nan, 0.0]), H)
+    assert _at_minimum(100.0, np.array([1e-4, 0.0]), H)  # 5e-9 <= 1e-8: relative to f
+    assert not _at_minimum(100.0, np.array([2e-4, 0.0]), H)  # 2e-8
+    # a Hessian with a NaN: the least-squares solve fails (LinAlgError), not at a minimum
+    assert not _at_minimum(1.0, np.zeros(2), np.array([[np.nan, 0.0], [0.0, 1.0]]))
+
+
+def test_a_confounded_parameter_names_its_three_largest_partners():
+    """_notes on a Jacobian whose first column is zero and whose last is a combination of the four between
+    (coefficients 4, 3, 2, 1 on unit columns): the zero column is 'unobserved' (and the next one still gets its
+    note), the redundant one is 'confounded' with the three largest contributions (limit 3), in that order."""
+    from kinecal.solvers.diagnostics import identifiability
+    from kinecal.solvers.least_squares import _notes
+
+    A = np.linalg.qr(np.random.default_rng(3).normal(size=(30, 4)))[0]  # orthonormal: the coefficients are exact
+    J = np.column_stack([np.zeros(30), A, A @ [4.0, 3.0, 2.0, 1.0]])
+    names = ["z", "a", "b", "c", "d", "e"]
+    ident = identifiability(J, names, preference=("a", "b", "c", "d"))
+    assert ident.unidentifiable == ("z", "e") and ident.zero_columns == ("z",)
+    notes = _notes(J, names, ident)
+    assert [(n.name, n.reason, n.confounded_with) for n in notes] == [("z", "unobserved", ()),
+                                                                       ("e", "confounded", ("a", "b", "c"))]
 
 
 def test_an_ipopt_stop_at_the_minimum_is_a_success_and_far_from_it_a_failure(case):
@@ -350,6 +371,9 @@ def test_build_time_is_the_back_end_s_plus_the_ipopt_instance_s(case, stats):
     opts = {"ipopt.acceptable_iter": 5 + stats}  # options no other solve uses: a new instance
     first, again = (solve(problem, ipopt_options=opts, stats=stats) for _ in range(2))
     assert first.build_s > again.build_s >= be.build_s
+    # the other back ends build nothing per solve
+    assert solve(problem, GaussNewton(stats=stats)).build_s == solve(problem, ScipyLM(stats=stats)).build_s == \
+        be.build_s
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the 1e200 start overflows on purpose

@@ -57,6 +57,16 @@ MUTANTS = {
         "    out = np.empty_like(T_true)\n",
         "    dax, dang, dp = 3 * dax, 3 * dang, 3 * dp\n    out = np.empty_like(T_true)\n",
         [REF + "test_single_point_monte_carlo_reproduces_the_report_tables"]),
+    "prior_on_fixed_parameters_only_is_a_posterior": (
+        "solvers/least_squares.py",
+        "has_prior = spec.prior_sd is not None and np.any(prob.prec[free] > 0)",
+        "has_prior = spec.prior_sd is not None",
+        ["tests/test_least_squares.py::test_a_prior_on_fixed_parameters_only_is_no_prior"]),
+    "silent_robust_fall_back": (
+        "solvers/robust.py",
+        "return replace(res, notices=res.notices + (note,), row_weights=np.ones(N))",
+        "return replace(res, row_weights=np.ones(N))",
+        ["tests/test_robust.py::test_a_failed_first_reweighted_solve_falls_back_to_least_squares_and_says_so"]),
     "ipopt_hessian_x3": (
         "solvers/least_squares.py",
         "H = prob.fgh(arg[0])[2]",

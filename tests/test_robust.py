@@ -167,3 +167,81 @@ def test_a_failed_first_reweighted_solve_falls_back_to_least_squares_and_says_so
     assert got.notices[-1].kind == "robust_abandoned"
     assert got.notices[-1].message == ("robust loss huber abandoned: its first reweighted solve failed (made to "
                                        "fail); this is the plain least-squares fit")
+
+
+def test_trim_drops_the_largest_rows_a_fraction_or_a_count_and_refuses_to_drop_all_but_one():
+    """reweighted for trim:c: the round(c N) (c < 1) or c (c >= 1) rows with the largest norms get weight 0; dropping
+    N - 1 or more of N rows is refused, naming the loss and the counts."""
+    from kinecal.solvers.robust import reweighted
+
+    s = np.array([0.5, 9.0, 1.0, 7.0, 3.0])
+    w0 = np.ones((5, 3))
+    assert np.array_equal(reweighted(parse_loss("trim:1"), s, w0), [1, 0, 1, 1, 1])
+    assert np.array_equal(reweighted(parse_loss("trim:3"), s, w0), [1, 0, 1, 0, 0])  # N - 2: allowed
+    assert np.array_equal(reweighted(parse_loss("trim:0.4"), s, w0), [1, 0, 1, 0, 1])  # round(0.4 * 5) = 2
+    with pytest.raises(LossError, match=r"^trim:4 would drop 4 of 5 rows$"):
+        reweighted(parse_loss("trim:4"), s, w0)
+    with pytest.raises(LossError, match=r"^trim:0.9 would drop 4 of 5 rows$"):
+        reweighted(parse_loss("trim:0.9"), s, w0)
+
+
+def test_the_robust_fit_keeps_the_first_solve_s_notices_then_adds_the_last_solve_s_new_ones(rng):
+    """A back end wrapper that tags each solve's notices with the back end used: the result carries the first
+    (identifiability) solve's notices once, then those of the final solve that are new."""
+    from dataclasses import replace
+
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.solvers.robust import solve_robust
+    from kinecal.solvers.solution import Notice
+
+    chain, spec, truth, bad = _case(rng)
+    real = least_squares_backend(spec)
+
+    class Tagged:
+        def solve(self, problem, backend="ipopt", **kw):
+            sol = real.solve(problem, backend=backend, **kw)
+            return replace(sol, notices=sol.notices + (Notice(f"from_{backend}", backend),))
+
+        def residuals(self, problem, x=None):
+            return real.residuals(problem, x)
+
+    got = solve_robust(Tagged(), spec.with_loss(parse_loss("huber")), "ipopt", check=True)
+    assert [n.kind for n in got.notices] == ["from_gn", "from_ipopt"]
+
+
+def test_the_lean_robust_estimate_defaults_are_the_methods_defaults(rng):
+    """robust_gn_estimate(backend, problem) with its defaults (30 rounds, weight change 1e-3) is
+    solve(GaussNewton(check=False, stats=False)) with the methods' defaults, bit for bit."""
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.solvers.robust import robust_gn_estimate
+
+    chain, spec, truth, bad = _case(rng)
+    p = spec.with_loss(parse_loss("cauchy"))
+    ref = solve(p, GaussNewton(check=False, stats=False))
+    x, ok, w = robust_gn_estimate(least_squares_backend(p), p)
+    assert ok and np.array_equal(x, ref.x) and np.array_equal(w, ref.row_weights)
+
+
+def test_the_lean_robust_estimate_falls_back_to_least_squares_as_solve_robust_does(rng):
+    """robust_gn_estimate when its first reweighted fit fails (a wrapper back end): the plain least-squares
+    estimate, success as that fit's, weights 1; two fits in all."""
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.solvers.robust import robust_gn_estimate
+
+    chain, spec, truth, bad = _case(rng)
+    real = least_squares_backend(spec)
+    calls = []
+
+    class FirstFails:
+        def gn_estimate(self, problem, w, x0, free, prior):
+            x, ok = real.gn_estimate(problem, w, x0, free, prior)
+            calls.append(ok)
+            return (x, False) if len(calls) == 1 else (x, ok)
+
+        def residuals(self, problem, x=None):
+            return real.residuals(problem, x)
+
+    x, ok, w = robust_gn_estimate(FirstFails(), spec.with_loss(parse_loss("huber")))
+    plain = solve(spec, GaussNewton(check=False, stats=False))
+    assert ok is True and np.array_equal(x, plain.x) and np.array_equal(w, np.ones(len(spec.q)))
+    assert len(calls) == 2
