@@ -7,7 +7,12 @@ of Q (N x n, the chain's joints, rad). It combines
   the pairs of every two geometries except those on one joint or on a joint and its parent (adjacent links), those
   that never move relative to each other (both on the fixed base), and those an SRDF disables
   (``<disable_collisions>``); plus obstacles (``Environment``: boxes, spheres, a table plane, in the URDF's world
-  frame) against every moving geometry. A configuration is feasible when every pair is at least ``clearance_m``
+  frame) against every geometry the chain moves. Pairs whose relative placement the chain's joints do not change
+  (the same chain joints above both: a gripper's fingers and its palm, a mobile base and the table; joints outside
+  the chain stay at their neutral values) are skipped and listed (``skipped``). The tool is a body of its own on the
+  flange's link: a capsule of radius ``tool_radius_m`` from the flange to the measured point (a sphere when the two
+  coincide), checked against the obstacles and the non-adjacent links. Not checked: a tool of another shape than
+  that capsule, cables and hoses, joints outside the chain away from neutral. A configuration is feasible when every pair is at least ``clearance_m``
   apart: coal's collision test with that security margin (a pair closer than the margin is a collision), which is
   exact on the meshes (not a capsule or sphere approximation).
 - ``Visibility``: a camera or tracker (``Sensor``) at a pose in the world or on a robot link sees the marker (the
@@ -41,11 +46,15 @@ class PoseConstraintError(PoseDesignError):
 def _read_toml(path, what):
     import tomllib
 
+    if os.path.isdir(path):
+        raise PoseConstraintError(f"{what} file {path} is a folder; give the TOML file")
     if not os.path.isfile(path):
         raise PoseConstraintError(f"{what} file not found: {path}")
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
+    except UnicodeDecodeError as e:  # tomllib decodes the bytes as UTF-8 before parsing
+        raise PoseConstraintError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason}), so not TOML") from None
     except tomllib.TOMLDecodeError as e:
         raise PoseConstraintError(f"{path}: not valid TOML ({e})") from None
 
@@ -212,10 +221,15 @@ def read_sensor(path) -> Sensor:
         if np.linalg.norm(n) == 0:
             raise PoseConstraintError(f"{where}: 'normal' must not be zero")
         normal = tuple(n / np.linalg.norm(n))
-        max_angle = math.radians(_number(d["marker"], "max_angle_deg", where, positive=True))
+        max_deg = _number(d["marker"], "max_angle_deg", where, positive=True)
+        if max_deg > 180:  # an angle between two directions is at most 180 degrees: 350 would act as 10
+            raise PoseConstraintError(f"{where}: 'max_angle_deg' must be at most 180, got {max_deg}")
+        max_angle = math.radians(max_deg)
     return Sensor(kind, frame, tuple(map(tuple, T.tolist())), math.radians(half), float(dist[0]) / 1e3,
                   float(dist[1]) / 1e3, None if normal is None else tuple(float(v) for v in normal), max_angle)
 
+
+TOOL_RADIUS_MM = 10.0  # default radius of the tool's capsule (flange to measured point) in the collision check
 
 # -- the robot's collision geometry ------------------------------------------------------------------------------
 def parse_package_dirs(items) -> dict:
@@ -295,7 +309,8 @@ class CollisionCheck:
     ``pairs``: the checked (name, name) pairs; ``colliding(q)``: the pairs closer than the clearance at one
     configuration; ``free(Q)``: one bool per configuration."""
 
-    def __init__(self, chain, geometry, srdf=None, environment: Environment | None = None, clearance_m=0.0):
+    def __init__(self, chain, geometry, srdf=None, environment: Environment | None = None, clearance_m=0.0,
+                 tool_radius_m=0.01):
         import coal
         import pinocchio as pin
 
@@ -303,17 +318,32 @@ class CollisionCheck:
             raise PoseConstraintError(f"{chain.name}: collision checks need a robot from a URDF (no pinocchio model)")
         if not (math.isfinite(clearance_m) and clearance_m >= 0):
             raise PoseConstraintError(f"clearance {clearance_m * 1e3} mm: must be a non-negative finite number")
+        if not (math.isfinite(tool_radius_m) and tool_radius_m >= 0):
+            raise PoseConstraintError(f"tool radius {tool_radius_m * 1e3} mm: must be a non-negative finite number")
         self.chain, self.model, self.clearance_m = chain, chain.pin_model, float(clearance_m)
+        self.tool_radius_m = float(tool_radius_m)
         self.srdf = srdf
         gm = geometry.copy()
-        n_robot = len(gm.geometryObjects)
+        gm.removeAllCollisionPairs()
         parents = self.model.parents
-        gm.addAllCollisionPairs()
-        for k in range(len(gm.collisionPairs) - 1, -1, -1):  # adjacent links, and bodies that never move apart
-            cp = gm.collisionPairs[k]
-            a, b = gm.geometryObjects[cp.first].parentJoint, gm.geometryObjects[cp.second].parentJoint
-            if a == b or parents[a] == b or parents[b] == a:
-                gm.removeCollisionPair(cp)
+        moved = self._moved_by(chain)
+        # the tool: the segment from the flange to the measured point, a capsule of tool_radius_m on the last link
+        j_tool, M_tool, shape_tool, self.tool_length_m = self._tool_body(chain, coal, pin)
+        tool = pin.GeometryObject("tool", j_tool, M_tool, shape_tool)
+        tool.parentJoint, tool.parentFrame = j_tool, self.model.getFrameId(chain.skeleton.tool_frame)
+        k_tool = gm.addGeometryObject(tool)
+        n_robot = len(gm.geometryObjects)  # the robot's geometries and the tool
+        self.skipped = []  # (name, name) pairs whose relative placement the chain's joints do not change
+        objs = gm.geometryObjects
+        for i in range(n_robot):
+            for k in range(i + 1, n_robot):
+                a, b = objs[i].parentJoint, objs[k].parentJoint
+                if a == b or parents[a] == b or parents[b] == a:
+                    continue  # adjacent links
+                if moved[a] == moved[b]:  # no chain joint between them: they never move apart
+                    self.skipped.append((objs[i].name, objs[k].name))
+                    continue
+                gm.addCollisionPair(pin.CollisionPair(i, k))
         if srdf is not None:
             if not os.path.isfile(srdf):
                 raise PoseConstraintError(f"SRDF file not found: {srdf}")
@@ -330,8 +360,11 @@ class CollisionCheck:
                 M = pin.SE3(np.array(o.rotation), np.array(o.center))
             k = gm.addGeometryObject(pin.GeometryObject(f"obstacle:{o.name}", 0, 0, M, shape))
             for i in range(n_robot):
-                if gm.geometryObjects[i].parentJoint != 0:  # the fixed base cannot move into an obstacle
+                if moved[gm.geometryObjects[i].parentJoint]:  # geometry the chain does not move stays where it is
                     gm.addCollisionPair(pin.CollisionPair(i, k))
+                else:
+                    self.skipped.append((gm.geometryObjects[i].name, f"obstacle:{o.name}"))
+        assert k_tool < n_robot
         self.geometry = gm
         self.pairs = tuple((gm.geometryObjects[cp.first].name, gm.geometryObjects[cp.second].name)
                            for cp in gm.collisionPairs)
@@ -339,6 +372,54 @@ class CollisionCheck:
         self._gdata = pin.GeometryData(gm)
         for req in self._gdata.collisionRequests:
             req.security_margin = self.clearance_m  # closer than the clearance counts as a collision
+
+    @staticmethod
+    def _moved_by(chain) -> list:
+        """Per pinocchio joint: the frozenset of the chain's joints on its path from the root (the joints that move
+        it). Two bodies with the same set never move relative to each other (the other joints stay neutral)."""
+        pm = chain.pin_model
+        ours = {j.pin_index for j in chain.skeleton.joints}
+        out = [frozenset()] * pm.njoints
+        for i in range(1, pm.njoints):
+            out[i] = out[pm.parents[i]] | ({i} if i in ours else set())
+        return out
+
+    def _tool_body(self, chain, coal, pin):
+        """(parent joint, placement in it, coal shape, length [m]) of the tool: a capsule of radius tool_radius_m
+        from the flange (the chain's tool frame) to the measured point (the chain's kinematics), or a sphere at the
+        point when the two coincide. The point's placement in the joint frame is taken from the chain at the middle
+        of the limits and checked at a second configuration (the chain and the URDF must agree)."""
+        from kinecal.models.robots import pinocchio_configuration
+
+        pm, sk = chain.pin_model, chain.skeleton
+        if not pm.existFrame(sk.tool_frame) or not pm.existFrame(sk.base_frame):
+            raise PoseConstraintError(f"{chain.name}: frames '{sk.base_frame}' / '{sk.tool_frame}' are not in the "
+                                      f"URDF: cannot place the tool for the collision check")
+        f_tool, f_base = pm.getFrameId(sk.tool_frame), pm.getFrameId(sk.base_frame)
+        j = pm.frames[f_tool].parentJoint
+        data = pm.createData()
+        lo, hi = (np.asarray(v, float) for v in sk.limits)
+        lo, hi = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+        pts = []
+        for t in (0.5, 0.3):
+            q = lo + t * (hi - lo)
+            pin.framesForwardKinematics(pm, data, pinocchio_configuration(pm, chain, q))
+            T = data.oMf[f_base].homogeneous @ chain.fk_many(q[None])[0]  # the measured point in the world
+            pts.append(np.linalg.solve(data.oMi[j].homogeneous, T)[:3, 3])
+        if np.max(np.abs(pts[0] - pts[1])) > 1e-6:
+            raise PoseConstraintError(f"{chain.name}: the chain's measured point does not stay fixed on the link of "
+                                      f"'{sk.tool_frame}' (its kinematics differ from the URDF's): cannot place the "
+                                      f"tool for the collision check")
+        a, b = pm.frames[f_tool].placement.translation, pts[0]
+        d = b - a
+        length = float(np.linalg.norm(d))
+        if length < 1e-9:
+            return j, pin.SE3(np.eye(3), b), coal.Sphere(max(self.tool_radius_m, 1e-9)), 0.0
+        z = d / length  # coal's capsule lies along its z axis, centred on its origin
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+        x /= np.linalg.norm(x)
+        R = np.column_stack([x, np.cross(z, x), z])
+        return j, pin.SE3(R, 0.5 * (a + b)), coal.Capsule(self.tool_radius_m, length), length
 
     def _full(self, q):
         from kinecal.models.robots import pinocchio_configuration
@@ -372,6 +453,10 @@ class CollisionCheck:
 
     def describe(self) -> dict:
         return {"pairs_checked": [list(p) for p in self.pairs], "clearance_mm": self.clearance_m * 1e3,
+                "tool": {"radius_mm": self.tool_radius_m * 1e3, "length_mm": self.tool_length_m * 1e3,
+                         "shape": "capsule from the flange to the measured point" if self.tool_length_m else
+                         "sphere at the measured point"},
+                "pairs_skipped_not_moved_by_chain": [list(p) for p in self.skipped],
                 "srdf": None if self.srdf is None else os.path.basename(str(self.srdf)),
                 "obstacles": [o.name for o in self.environment.obstacles]}
 
@@ -448,6 +533,8 @@ class PoseConstraints:
         if not self.key:  # what the design context's cache key sees (repr): the content, never id()
             h = hashlib.sha256(repr((None if self.collision is None else (self.collision.pairs,
                                                                            self.collision.clearance_m,
+                                                                           self.collision.tool_radius_m,
+                                                                           self.collision.tool_length_m,
                                                                            self.collision.environment),
                                      None if self.visibility is None else self.visibility.sensor)).encode())
             object.__setattr__(self, "key", h.hexdigest()[:16])
@@ -485,9 +572,15 @@ class PoseConstraints:
 
 
 def cell_constraints(chain, robot, collision=False, environment=None, sensor=None, clearance_mm=None, srdf=None,
-                     package_dirs=None) -> PoseConstraints | None:
+                     package_dirs=None, tool_radius_mm=None) -> PoseConstraints | None:
     """The PoseConstraints of `kinecal design`'s options (None when none is asked): `environment` and `sensor`
-    are TOML paths, `clearance_mm` overrides the environment file's (default 0)."""
+    are TOML paths, `clearance_mm` overrides the environment file's (default 0), `tool_radius_mm` is the radius of
+    the tool's capsule from the flange to the measured point (default TOOL_RADIUS_MM)."""
+    if tool_radius_mm is not None and not (math.isfinite(tool_radius_mm) and tool_radius_mm >= 0):
+        raise PoseConstraintError(f"--tool-radius {tool_radius_mm}: the tool's radius must be a non-negative number "
+                                  f"of mm")
+    if not collision and tool_radius_mm is not None:
+        raise PoseConstraintError("--tool-radius applies with --collision")
     if clearance_mm is not None and not (math.isfinite(clearance_mm) and clearance_mm >= 0):
         raise PoseConstraintError(f"--clearance {clearance_mm}: the minimum clearance must be a non-negative "
                                   f"number of mm")
@@ -499,7 +592,8 @@ def cell_constraints(chain, robot, collision=False, environment=None, sensor=Non
         geometry, robot_srdf = robot_collision_model(robot, chain.pin_model, package_dirs)
         clearance = clearance_mm / 1e3 if clearance_mm is not None else (
             env.clearance_m if env is not None and env.clearance_m is not None else 0.0)
-        col = CollisionCheck(chain, geometry, srdf if srdf is not None else robot_srdf, env, clearance)
+        radius = (TOOL_RADIUS_MM if tool_radius_mm is None else tool_radius_mm) / 1e3
+        col = CollisionCheck(chain, geometry, srdf if srdf is not None else robot_srdf, env, clearance, radius)
     if sensor is not None:
         vis = Visibility(chain, read_sensor(sensor))
     if col is None and vis is None:

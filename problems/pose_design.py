@@ -270,10 +270,12 @@ class PoseDesign:
                 break  # nothing allowed in 2000 draws: say why now rather than after 200 batches
         if self.options.constraints is None:
             raise PoseDesignError(f"only {len(out)} of {N} random configurations fall inside the workspace box")
-        why = self.options.constraints.reasons(Q[self.inside_box(Q)][:200])
-        box = "inside the workspace box, " if self.box is not None else ""
-        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations are {box}collision-free and "
-                              f"visible; {N} were needed (most often: {why or 'outside the box'})")
+        c = self.options.constraints
+        why = c.reasons(Q[self.inside_box(Q)][:200])
+        asked = (["inside the workspace box"] if self.box is not None else []) + [
+            w for w, part in (("collision-free", c.collision), ("visible to the sensor", c.visibility)) if part]
+        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations drawn are {' and '.join(asked)}; "
+                              f"this design needs {N} (most often: {why or 'outside the box'})")
 
     def candidate_jacobians(self, candidates, N: int | None) -> np.ndarray:
         """Scaled Jacobians (C x 3K x m) of a candidate set to choose N poses from; every candidate must lie
@@ -322,8 +324,27 @@ class PoseDesignProblem(NlpProblem):
 
     def answer(self, solution) -> np.ndarray:
         """The designed N x n joint configurations [rad, m for prismatic joints] of a solution (check
-        ``solution.success``: a failed search returns its start)."""
-        return self.configurations(solution.x)
+        ``solution.success``: a failed search returns its start). With the context's constraints (collision,
+        visibility), which the NLP does not see, every pose is checked: PoseDesignError naming the poses the cell
+        does not allow (solve with MultiStart, the default then, or a selector: they repair or filter)."""
+        Q = self.configurations(solution.x)
+        if self.context.options.constraints is not None:
+            bad = np.flatnonzero(~self.context.feasible(Q))
+            if len(bad):
+                raise PoseDesignError(
+                    f"{solution.method}: {len(bad)} of {len(Q)} designed poses are not allowed by the cell's "
+                    f"constraints (poses {', '.join(map(str, bad[:10]))}{' ...' if len(bad) > 10 else ''}); the "
+                    f"NLP alone does not see them: solve with MultiStart (it repairs them) or a selector")
+        return Q
+
+    def default_method(self):
+        """solve()'s method when none is given: MultiStart() under constraints (Ipopt alone ignores them), else
+        None (the NLP's default, Ipopt)."""
+        if self.context.options.constraints is None:
+            return None
+        from kinecal.solvers.pose_search import MultiStart
+
+        return MultiStart()
 
 
 _CONTEXTS = BoundedCache(8)

@@ -75,12 +75,8 @@ class MultiStart:
             sols.append(sol)
             Qs = np.clip(problem.configurations(sol.x), ctx.lower, ctx.upper)  # Ipopt may end a hair outside
             if constrained:
-                Qs, k = repair(ctx, Qs, Q, pool)
+                Qs, k = repair_and_polish(ctx, Qs, Q, pool)
                 repaired.append(k)
-                if k:  # the replacements were chosen one at a time: DETMAX over design + pool polishes them
-                    C = np.vstack([Qs, pool])
-                    idx, _ = exchange_indices(ctx.scaled(C), np.arange(N))
-                    Qs = C[idx]
             fval = ctx.criterion_value(Qs, problem.criterion)
             values.append(fval)
             if ctx.box is not None and not constrained and sol.constraint_violation > 1e-6:
@@ -100,6 +96,20 @@ class MultiStart:
         sol, Qs = best
         return replace(sol, method="multistart", x=Qs.ravel(), x0=problem.x0, success=True, iterations=iterations,
                        solve_s=elapsed, objective=float(best_f), extra=extra)
+
+
+def repair_and_polish(ctx, Q, start, pool):
+    """(``repair``'s design, polished by DETMAX over it and the pool rows the repair did not copy; how many poses
+    were repaired). The replacements were chosen one at a time: the exchange improves them together. The pool rows
+    already in the design are left out of the exchange's candidates, so no pose is chosen twice."""
+    Qs, k = repair(ctx, Q, start, pool)
+    if not k:
+        return Qs, 0
+    pool = np.asarray(pool, float)
+    in_design = (np.abs(pool[:, None, :] - Qs[None, :, :]).max(axis=2) == 0).any(axis=1)  # copied rows: exact
+    C = np.vstack([Qs, pool[~in_design]])
+    idx, _ = exchange_indices(ctx.scaled(C), np.arange(len(Qs)))
+    return C[idx], k
 
 
 def repair(ctx, Q, start, pool, steps: int = 12, ridge: float = 1e-9):
@@ -195,8 +205,11 @@ def _allowed(ctx, C, N, method):
         return None
     allowed = ctx.feasible(C)
     if allowed.sum() < N:
-        raise MethodError(f"{method}: only {int(allowed.sum())} of {len(C)} candidates are collision-free and "
-                          f"visible, {N} are needed")
+        c = ctx.options.constraints
+        asked = (["inside the workspace box"] if ctx.box is not None else []) + [
+            w for w, part in (("collision-free", c.collision), ("visible to the sensor", c.visibility)) if part]
+        raise MethodError(f"{method}: only {int(allowed.sum())} of {len(C)} candidates are {' and '.join(asked)}, "
+                          f"{N} are needed")
     return allowed
 
 

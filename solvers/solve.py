@@ -22,6 +22,9 @@ def default_method(problem):
 
     if isinstance(problem, LeastSquaresProblem):
         return IpoptGaussNewton()
+    hint = getattr(problem, "default_method", None)  # a problem that Ipopt alone does not solve names its method
+    if callable(hint) and hint() is not None:
+        return hint()
     if isinstance(problem, NlpProblem):
         return Ipopt()
     raise MethodError(f"solve: {type(problem).__name__} is not a problem (LeastSquaresProblem or NlpProblem)")

@@ -363,6 +363,9 @@ def add_arguments(parser):
     cell.add_argument("--package-dir", action="append", default=[], metavar="PKG=DIR",
                       help="folder of the ROS package PKG, for package://PKG/... meshes of a URDF and $(find PKG) "
                            "of a .xacro --robot (repeatable)")
+    cell.add_argument("--tool-radius", type=float, default=None, metavar="MM",
+                      help="radius of the tool in the collision check: a capsule from the flange to the measured "
+                           "point (--tool-mm) [mm] (default 10); with --collision")
     cell.add_argument("--sensor", default=None, metavar="SENSOR.toml",
                       help="camera or tracker: only poses where it sees the measured point")
     cell.add_argument("--joint-speed", default="30", metavar="DEG_PER_S",
@@ -464,7 +467,7 @@ def run(args) -> int:
     constraints = cell_constraints(
         chain, robot, collision=getattr(args, "collision", False), environment=getattr(args, "environment", None),
         sensor=getattr(args, "sensor", None), clearance_mm=getattr(args, "clearance", None),
-        srdf=getattr(args, "srdf", None), package_dirs=packages)
+        srdf=getattr(args, "srdf", None), package_dirs=packages, tool_radius_mm=getattr(args, "tool_radius", None))
     ctx = PoseDesign(chain, PoseDesignOptions(criterion=args.criterion, seed=args.seed,
                                               workspace_lo_m=_mm3(args.workspace_lo_mm, "--workspace-lo-mm"),
                                               workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm"),

@@ -43,7 +43,7 @@ class IndependentCheck:
     joint and its parent, minus the SRDF's; the table a 20 m x 20 m x 1 m box whose top is at TABLE_Z, the fixture
     a box; distances by pinocchio.computeDistances."""
 
-    def __init__(self, with_cell=True):
+    def __init__(self, with_cell=True, tool=tuple(study.TOOL_POINT[:3]), tool_radius=0.010):
         import coal
         import example_robot_data as erd
         import pinocchio as pin
@@ -51,6 +51,17 @@ class IndependentCheck:
         r = erd.load("ur5")
         self.model, gm = r.model, r.collision_model.copy()
         gm.removeAllCollisionPairs()  # example-robot-data may have added some already
+        # the tool: a capsule from tool0 to tool0 + `tool` (tool0's axes), placed from tool0's frame in the URDF
+        f = self.model.frames[self.model.getFrameId("tool0")]
+        t = np.asarray(tool, float)
+        if np.linalg.norm(t) > 0:
+            R = pin.Quaternion.FromTwoVectors(np.array([0.0, 0.0, 1.0]), t / np.linalg.norm(t)).matrix()
+            shape, M = coal.Capsule(tool_radius, float(np.linalg.norm(t))), pin.SE3(R, t / 2)
+        else:
+            shape, M = coal.Sphere(tool_radius), pin.SE3.Identity()
+        g = pin.GeometryObject("tool", f.parentJoint, f.placement * M, shape)
+        g.parentJoint, g.parentFrame = f.parentJoint, self.model.getFrameId("tool0")
+        gm.addGeometryObject(g)
         n = len(gm.geometryObjects)
         if with_cell:
             for name, size, center in (("table", (20.0, 20.0, 1.0), (0, 0, TABLE_Z - 0.5)),
@@ -88,6 +99,12 @@ def check():
 
 
 @pytest.fixture(scope="module")
+def check0():
+    """The check of a design whose measured point is tool0 itself (no --tool-mm)."""
+    return IndependentCheck(tool=(0.0, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
 def cell_ctx(tmp_path_factory):
     d = tmp_path_factory.mktemp("cell")
     chain = study.chain_for("ur5", "dh")
@@ -96,7 +113,7 @@ def cell_ctx(tmp_path_factory):
 
 
 # -- collision ---------------------------------------------------------------------------------------------------
-def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_short_order(tmp_path, check, capsys,
+def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_short_order(tmp_path, check0, capsys,
                                                                                           recwarn):
     """The NLP (whose optimum ignores the cell: its colliding poses are repaired) and the exported CSV:
     every pose at least the clearance from everything, by the independent check; and that check does fail on
@@ -111,7 +128,7 @@ def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_s
     info = json.loads((out / "design.json").read_text())
     assert list(df.columns) == ["pose"] + UR5_JOINTS and len(df) == 14
     Q = df[UR5_JOINTS].to_numpy()
-    dmin = np.array([check.min_distance(q) for q in Q])
+    dmin = np.array([check0.min_distance(q) for q in Q])
     assert dmin.min() >= CLEARANCE - 1e-6, dmin
     # visible: the camera at (1.5, 0, 0.6) m looks along -x (Ry(-90 deg) z); the point (tool0 itself: no --tool-mm)
     # from pinocchio's frames
@@ -141,13 +158,13 @@ def test_design_command_on_a_ur5_with_a_table_writes_collision_free_poses_in_a_s
         if (i, i + 1) not in blocked:
             k = max(1, int(np.ceil(np.max(np.abs(Q[i + 1] - Q[i])) / np.deg2rad(2.0))))
             for t in np.linspace(0, 1, k + 1)[::6]:
-                assert check.min_distance(Q[i] + t * (Q[i + 1] - Q[i])) >= CLEARANCE - 1e-6, (i, t)
+                assert check0.min_distance(Q[i] + t * (Q[i + 1] - Q[i])) >= CLEARANCE - 1e-6, (i, t)
     # a design without the cell: the independent check finds poses in collision
     free = tmp_path / "free"
     assert cli(argv[:argv.index("--starts")] + ["--method", "greedy", "--candidates", "100", "--test-poses", "40",
                                                 "--out", str(free)]) == 0  # no --collision, no --sensor
     Qf = pd.read_csv(free / "poses.csv")[UR5_JOINTS].to_numpy()
-    assert min(check.min_distance(q) for q in Qf) < CLEARANCE
+    assert min(check0.min_distance(q) for q in Qf) < CLEARANCE
 
 
 def test_selectors_never_offer_a_colliding_candidate_and_random_designs_are_rejection_sampled(cell_ctx, check):
@@ -349,10 +366,13 @@ def test_a_tour_avoids_refused_moves_when_it_can_and_reports_those_it_cannot():
     ("[table]\nheight = 0\n", "\\[table\\]: unknown key 'height'"),
     ("clearance_mm = -1\n", "'clearance_mm' must not be negative"),
     ("[table\n", "not valid TOML"),
+    ("# caf\xe9 in Latin-1\n", "not UTF-8 text"),
 ])
 def test_bad_environment_files_name_the_key(tmp_path, text, match):
+    path = tmp_path / "cell.toml"
+    path.write_bytes(text.encode("latin-1"))  # latin-1: the non-UTF-8 case stays one byte 0xe9
     with pytest.raises(PoseConstraintError, match=match):
-        read_environment(_write(tmp_path / "cell.toml", text))
+        read_environment(str(path))
 
 
 @pytest.mark.parametrize("text, match", [
@@ -361,6 +381,8 @@ def test_bad_environment_files_name_the_key(tmp_path, text, match):
     ("type = 'laser'\nposition_mm = [0, 0, 0]\nhalf_angle_deg = 30\ndistance_mm = [0, 1]\n", "'type' must be"),
     ("position_mm = [0, 0, 0]\nhalf_angle_deg = 30\ndistance_mm = [0, 1]\n[marker]\nnormal = [0, 0, 1]\n",
      "\\[marker\\]: missing key 'max_angle_deg'"),
+    ("position_mm = [0, 0, 0]\nhalf_angle_deg = 30\ndistance_mm = [0, 1]\n[marker]\nnormal = [0, 0, 1]\n"
+     "max_angle_deg = 350\n", "'max_angle_deg' must be at most 180, got 350"),
 ])
 def test_bad_sensor_files_name_the_key(tmp_path, text, match):
     with pytest.raises(PoseConstraintError, match=match):
@@ -378,6 +400,11 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         (["--joint-speed", "30,30"], "--joint-speed '30,30': 2 values for 6 joints"),
         (["--robot", "puma7", "--collision"], "'puma7' has none"),
         (["--collision", "--srdf", str(tmp_path / "none.srdf")], "SRDF file not found"),
+        (["--sensor", str(tmp_path)], f"sensor file {tmp_path} is a folder"),
+        (["--tool-radius", "5"], "--tool-radius applies with --collision"),
+        (["--collision", "--tool-radius", "-1"], "--tool-radius -1.0: the tool's radius must be a non-negative"),
+        (["--sensor", _sensor(tmp_path, "away.toml", "world", [0, 0, -3000], [180, 0, 0], 5, [0, 100])],
+         "configurations drawn are visible to the sensor; this design needs"),
         (["--collision", "--environment", _write(tmp_path / "high.toml", "clearance_mm = 60\n[table]\nheight_mm = 0\n")],
          "obstacle:table ("),
     ]
@@ -385,3 +412,107 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         assert cli(["design", "--poses", "12", "--out", out] + extra) != 0
         err = capsys.readouterr().err
         assert match in err and "Traceback" not in err, (extra, err)
+
+
+# -- review of issue 21 part A -----------------------------------------------------------------------------------
+def test_the_tool_from_the_flange_to_the_measured_point_is_a_collision_body(tmp_path):
+    """A 400 mm tool (--tool-mm 0,0,400): the filter agrees with the independent check whose tool is a capsule of
+    radius 10 mm from tool0 along the offset (placed from pinocchio's tool0 frame); many of these configurations
+    are free for the robot's links alone but put the tool into the table or the fixture, and every one whose
+    measured point (pinocchio's frames) lies under the table plus clearance plus radius is refused."""
+    chain = study.chain_for("ur5", "dh", [0.0, 0.0, 0.4, 0.0, 0.0, 0.0])
+    c = cell_constraints(chain, "ur5", collision=True, environment=_write(tmp_path / "cell.toml", CELL))
+    assert c.collision.describe()["tool"] == {"radius_mm": pytest.approx(10.0), "length_mm": pytest.approx(400.0),
+                                              "shape": "capsule from the flange to the measured point"}
+    Q = np.random.default_rng(21).uniform(-np.pi, np.pi, (120, 6))
+    with_tool, links_only = IndependentCheck(tool=(0.0, 0.0, 0.4)), IndependentCheck(tool=(0.0, 0.0, 0.0),
+                                                                                      tool_radius=1e-6)
+    d = np.array([with_tool.min_distance(q) for q in Q])
+    d_links = np.array([links_only.min_distance(q) for q in Q])
+    free = c.feasible(Q)
+    margin = np.abs(d - CLEARANCE) > 1e-6
+    assert np.array_equal(free[margin], d[margin] >= CLEARANCE)
+    only_tool = (d_links >= CLEARANCE) & (d < CLEARANCE)
+    assert only_tool.sum() >= 5, only_tool.sum()  # what the check missed before the tool was a body
+    z = _marker_frames(Q, tool=(0.0, 0.0, 0.4))[:, 2, 3]
+    low = z < TABLE_Z + CLEARANCE + 0.010
+    assert low.sum() >= 5 and not free[low].any(), low.sum()
+    thin = cell_constraints(chain, "ur5", collision=True, environment=str(tmp_path / "cell.toml"), tool_radius_mm=0)
+    assert thin.feasible(Q).sum() >= free.sum()  # a thinner tool is refused less often
+
+
+def test_solving_the_constrained_nlp_directly_never_gives_poses_the_cell_refuses(tmp_path):
+    """Ipopt alone does not see the cell: answer() then raises, naming the poses; solve()'s default under
+    constraints is MultiStart (which repairs them)."""
+    from kinecal.problems.pose_design import PoseDesignError, pose_design
+    from kinecal.solvers import Ipopt
+    from kinecal.solvers.pose_search import MultiStart
+    from kinecal.solvers.solve import default_method
+
+    chain = study.chain_for("ur5", "dh")
+    c = cell_constraints(chain, "ur5", collision=True, environment=_write(tmp_path / "cell.toml", CELL),
+                         sensor=_sensor(tmp_path, "cam.toml", "world", [1500, 0, 600], [0, -90, 0], 35, [300, 3000]))
+    opts = PoseDesignOptions(n_reference=150, constraints=c)
+    ctx = PoseDesign(chain, opts)
+    p = pose_design(chain, ctx.random(12, np.random.default_rng(0)), opts, context=ctx)
+    assert isinstance(default_method(p), MultiStart)
+    assert isinstance(default_method(pose_design(chain, p.configurations(p.x0), PoseDesignOptions(n_reference=150))),
+                      Ipopt)  # without constraints nothing changes
+    sol = solve(p, Ipopt(ipopt_options={"ipopt.max_iter": 60}))
+    bad = ~ctx.feasible(p.configurations(sol.x))
+    assert bad.sum() >= 1  # the NLP's optimum leaves the cell's allowed set
+    with pytest.raises(PoseDesignError, match=f"{int(bad.sum())} of 12 designed poses are not allowed"):
+        p.answer(sol)
+
+
+def test_repair_then_exchange_never_chooses_a_pose_twice(tmp_path):
+    """The reviewer's case (seed 0): DETMAX over the repaired design and the whole pool chose a pool row the
+    repair had already copied."""
+    from kinecal.solvers.pose_search import repair_and_polish
+
+    chain = study.chain_for("ur5", "dh")
+    c = cell_constraints(chain, "ur5", collision=True,
+                         environment=_write(tmp_path / "cell.toml", CELL.replace("450, 0, 100", "500, 0, 100")),
+                         sensor=_sensor(tmp_path, "cam.toml", "world", [1500, 0, 600], [0, -90, 0], 35, [300, 3000],
+                                        ([0, 0, 1], 80)))
+    ctx = PoseDesign(chain, PoseDesignOptions(n_reference=150, constraints=c))
+    rng = np.random.default_rng(0)
+    Q = ctx.lower + rng.random((40, 6)) * (ctx.upper - ctx.lower)
+    start, pool = ctx.random(40, rng), ctx.random(800, rng)
+    R, k = repair_and_polish(ctx, Q, start, pool)
+    assert k > 0 and ctx.feasible(R).all()
+    gaps = np.abs(R[:, None] - R[None]).max(axis=2) + np.eye(40)
+    assert gaps.min() > 1e-9
+
+
+def test_bodies_the_chain_does_not_move_apart_are_not_checked_against_each_other(tmp_path):
+    """TIAGo's arm chain (torso and arm joints; fingers, head and wheels outside it): a finger and the hand's
+    safety box, a wheel and the floor never move relative to each other and are skipped (design.json lists
+    them); every skipped pair keeps its relative placement (pinocchio's geometry placements) when the chain's
+    joints change; and collision-free configurations now exist."""
+    import pinocchio as pin
+
+    from kinecal.models.robots import pinocchio_configuration
+
+    chain = study.chain_for("tiago", "dh")
+    c = cell_constraints(chain, "tiago", collision=True,
+                         environment=_write(tmp_path / "floor.toml", "[table]\nname = 'floor'\nheight_mm = 0\n"))
+    col = c.collision
+    skipped = {frozenset(p) for p in col.describe()["pairs_skipped_not_moved_by_chain"]}
+    assert frozenset(("wheel_right_link_0", "obstacle:floor")) in skipped
+    assert any("hand_safety_box_0" in p and any("thumb" in n for n in p) for p in skipped)
+    assert not skipped & {frozenset(p) for p in col.pairs}
+    gm = col.geometry
+    gd = pin.GeometryData(gm)
+    idx = {g.name: i for i, g in enumerate(gm.geometryObjects)}
+    lo, hi = chain.skeleton.limits
+    placements = []
+    for q in np.random.default_rng(4).uniform(lo, hi, (2, chain.n_joints)):
+        pin.updateGeometryPlacements(col.model, col.model.createData(), gm, gd,
+                                     pinocchio_configuration(col.model, chain, q))
+        placements.append([gd.oMg[i].copy() for i in range(len(gm.geometryObjects))])
+    for a, b in map(tuple, skipped):
+        rel = [(P[idx[a]].inverse() * P[idx[b]]).homogeneous for P in placements]
+        assert np.allclose(rel[0], rel[1], atol=1e-9), (a, b)
+    Q = np.random.default_rng(0).uniform(lo, hi, (60, chain.n_joints))
+    assert c.feasible(Q).mean() > 0.2
