@@ -12,9 +12,9 @@ of Q (N x n, the chain's joints, rad). It combines
   the chain stay at their neutral values) are skipped and listed (``skipped``). The tool is a body of its own on the
   flange's link: a capsule of radius ``tool_radius_m`` from the flange to the measured point (a sphere when the two
   coincide), checked against the obstacles and the non-adjacent links. Not checked: a tool of another shape than
-  that capsule, cables and hoses, joints outside the chain away from neutral. A configuration is feasible when every pair is at least ``clearance_m``
-  apart: coal's collision test with that security margin (a pair closer than the margin is a collision), which is
-  exact on the meshes (not a capsule or sphere approximation).
+  that capsule, cables and hoses, joints outside the chain away from neutral. A configuration is feasible when
+  every pair is at least ``clearance_m`` apart: coal's collision test with that security margin (a pair closer
+  than the margin is a collision), exact on the meshes (the robot's links are not approximated by capsules).
 - ``Visibility``: a camera or tracker (``Sensor``) at a pose in the world or on a robot link sees the marker (the
   chain's measured point p) when, with c the sensor's origin and a its optical axis (the sensor frame's z),
       d_min <= |p - c| <= d_max,   angle(p - c, a) <= half_angle,   angle(n, c - p) <= max_view_angle,
