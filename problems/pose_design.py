@@ -102,7 +102,8 @@ class PoseDesign:
         asked = [p.name for p in pv if p.free and p.name not in absent]
         if not asked:
             raise PoseDesignError(f"{chain.name}: no free parameter is seen by position measurements")
-        Qref = self.random(self.options.n_reference, np.random.default_rng(self.options.seed))
+        Qref = self.random(self.options.n_reference, np.random.default_rng(self.options.seed),
+                           purpose="the reference set (identifiable parameters, column scales)")
         idx = [chain.params.index(nm) for nm in asked]
         Jref = self._jac_all(Qref)[:, :, idx].reshape(-1, len(idx))
         ident = identifiability(Jref, asked, tol=self.options.tol)
@@ -253,9 +254,10 @@ class PoseDesign:
         return ident
 
     # -- designs ------------------------------------------------------------------------------------------------
-    def random(self, N: int, rng, max_tries: int = 200) -> np.ndarray:
+    def random(self, N: int, rng, max_tries: int = 200, purpose: str = "this design") -> np.ndarray:
         """N configurations uniform within the (shrunk) limits, inside the workspace box and allowed by the
-        constraints (rejection sampling: uniform over the feasible set)."""
+        constraints (rejection sampling: uniform over the feasible set); `purpose` names what needs them in the
+        error when too few are allowed."""
         n = self.chain.n_joints
         if self.box is None and self.options.constraints is None:
             return self.lower + rng.random((N, n)) * (self.upper - self.lower)
@@ -275,7 +277,7 @@ class PoseDesign:
         asked = (["inside the workspace box"] if self.box is not None else []) + [
             w for w, part in (("collision-free", c.collision), ("visible to the sensor", c.visibility)) if part]
         raise PoseDesignError(f"only {len(out)} of {drawn} random configurations drawn are {' and '.join(asked)}; "
-                              f"this design needs {N} (most often: {why or 'outside the box'})")
+                              f"{purpose} needs {N} (most often: {why or 'outside the box'})")
 
     def candidate_jacobians(self, candidates, N: int | None) -> np.ndarray:
         """Scaled Jacobians (C x 3K x m) of a candidate set to choose N poses from; every candidate must lie

@@ -404,7 +404,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         (["--tool-radius", "5"], "--tool-radius applies with --collision"),
         (["--collision", "--tool-radius", "-1"], "--tool-radius -1.0: the tool's radius must be a non-negative"),
         (["--sensor", _sensor(tmp_path, "away.toml", "world", [0, 0, -3000], [180, 0, 0], 5, [0, 100])],
-         "configurations drawn are visible to the sensor; this design needs"),
+         "configurations drawn are visible to the sensor; the reference set (identifiable parameters, column "
+         "scales) needs 300"),
         (["--collision", "--environment", _write(tmp_path / "high.toml", "clearance_mm = 60\n[table]\nheight_mm = 0\n")],
          "obstacle:table ("),
     ]
