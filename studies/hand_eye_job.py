@@ -112,19 +112,65 @@ def noise_from_residuals(chain, rows, sol, robust: bool):
     return max(float(sm), 1e-7), tuple(float(v) for v in np.maximum(sr, 1e-8))
 
 
-def fit_absolute(chain, rows, setup, loss, sig=None):
+CHAIN_CAUCHY = "cauchy"  # the loss of the full-chain fit that levels="chain" takes the noise levels from
+NOISE_LEVELS = ("frames", "chain")
+
+
+def chain_noise_levels(chain, crows, sig_frames, x0):
+    """(noise levels, None) or (sig_frames, reason) of levels="chain": the residuals of a robust fit of the full
+    chain (every parameter of `chain` free, the unidentifiable ones fixed by the solver, Cauchy loss, weights from
+    the frames-only levels `sig_frames`, started at the frames-only estimates `x0`), as medians (sd position [m] from
+    the median |dp| / 1.5382, sd per rotation axis [rad] from the median |rv| / 0.6745, dof 1 - rank / (6 N)), each
+    at most its frames-only level. The frames-only residuals hold the joints' errors, which the frames cannot absorb:
+    they overstate the noise (issue 16's simulated design, Calibrator.model_noise_levels, there by plain least
+    squares; Cauchy here so that flipped detections do not set the levels). `crows`: the chain rows (chain_rows).
+    When the rows cannot support the full chain (fewer measured components than free parameters, or fewer than
+    rank + 3: calibrate's test) or its fit fails, the frames-only levels stay."""
+    from kinecal.models import transforms as tf
+    from kinecal.problems import parse_loss
+    from kinecal.problems.hand_eye import poses_from_y
+    from kinecal.problems.open_chain_ls import OpenChainOptions, open_chain_ls
+    from kinecal.solvers import solve
+    from kinecal.solvers.diagnostics import IdentifiabilityError
+
+    spec = open_chain_ls(chain, crows, OpenChainOptions(x0=x0, sigma_pos_m=sig_frames[0],
+                                                        sigma_rot_rad=sig_frames[1], loss=parse_loss(CHAIN_CAUCHY)))
+    try:
+        res = solve(spec, stats=False)
+    except IdentifiabilityError:
+        return sig_frames, "too few rows for the full chain"
+    rank = min(int(res.free.sum()), int(res.rank)) if res.rank else int(res.free.sum())
+    if not res.success or int(crows.mask.sum()) - rank < 3:
+        return sig_frames, "too few rows for the full chain" if res.success else "the full-chain fit failed"
+    T_pred, T_m = chain.fk_many(crows.q, res.x), poses_from_y(crows.y)
+    dp = T_pred[:, :3, 3] - T_m[:, :3, 3]
+    rv = tf.rotation_logs(np.matmul(T_m[:, :3, :3].transpose(0, 2, 1), T_pred[:, :3, :3]))
+    dof = max(1.0 - rank / (6.0 * len(crows)), 0.2)
+    sm = np.median(np.linalg.norm(dp, axis=1)) / 1.5382 / np.sqrt(dof)
+    sr = np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)
+    sm = min(max(float(sm), 1e-7), sig_frames[0])
+    sr = np.minimum(np.maximum(sr, 1e-8), np.broadcast_to(np.asarray(sig_frames[1], float), 3))
+    return (sm, tuple(float(v) for v in sr)), None
+
+
+def fit_absolute(chain, rows, setup, loss, sig=None, levels="frames"):
     """(problem, solution, noise levels) of the hand_eye problem on `rows` (as measured), weighted by `sig` or by
     the noise levels of a first fit at 1 mm / 1 mrad with the same loss (medians for a robust loss, so that outliers
-    do not set them). The levels hold the joints' unmodelled errors too: for the frames-only model they are noise."""
+    do not set them). The levels hold the joints' unmodelled errors too: for the frames-only model they are noise.
+    levels="chain": then those of chain_noise_levels (a robust full-chain fit's residuals, capped at the former)."""
     from kinecal.problems.hand_eye import HandEyeOptions, chain_rows, hand_eye
     from kinecal.solvers import solve
 
+    if levels not in NOISE_LEVELS:
+        raise ValueError(f"levels '{levels}': expected one of {', '.join(NOISE_LEVELS)}")
     x0 = None
     if sig is None:
         p0 = hand_eye(chain, rows, HandEyeOptions(setup=setup, loss=loss))
         s0 = solve(p0)
         sig = noise_from_residuals(chain, chain_rows(rows, setup), s0, loss.kind != "l2")
         x0 = {k: v for k, v in zip(s0.names, s0.x) if k in p0.free_names}
+        if levels == "chain":
+            sig, _ = chain_noise_levels(chain, chain_rows(rows, setup), sig, x0)
     p = hand_eye(chain, rows, HandEyeOptions(setup=setup, sigma_pos_m=sig[0], sigma_rot_rad=sig[1], loss=loss,
                                              x0=x0))
     return p, solve(p), sig
@@ -225,12 +271,12 @@ def _frame_std(frame_fn, sol, names):
     return out
 
 
-def _fit(chain, rows, setup, form, loss):
+def _fit(chain, rows, setup, form, loss, levels="frames"):
     """(frames {name: 4x4}, solution, noise, frame_fn for the standard errors)."""
     from kinecal.problems.hand_eye import pose_from_vector, poses_from_y
 
     if form == "absolute":
-        p, sol, sig = fit_absolute(chain, rows, setup, loss)
+        p, sol, sig = fit_absolute(chain, rows, setup, loss, levels=levels)
 
         from types import SimpleNamespace  # answer() reads a Solution's names and x only
 

@@ -226,3 +226,50 @@ def test_motion_form_with_a_robust_loss_resists_flipped_detections():
     plain = hand_eye_calibrate("ur5", df, "eye_in_hand", "motion", loss="l2").frames["T_flange_camera"]
     err = lambda Tf: np.linalg.norm(Tf[:3, 3] - truth["T_flange_camera"][:3, 3])  # noqa: E731
     assert err(robust) < 2e-3 and err(plain) > 5 * err(robust)
+
+
+def _with_joint_errors(n, seed, joint_error=1e-3, noise_m=2e-4, noise_rad=np.radians(0.02)):
+    """UR5 eye-to-hand rows whose chain has joint errors (every non-frame parameter off by N(0, joint_error) m or
+    rad) that the two frames cannot absorb, plus sensor noise (noise_m, noise_rad per component)."""
+    from kinecal.models import load_robot
+    from kinecal.problems import rows_from_arrays, simulate
+    from kinecal.problems.hand_eye import frame_names, noisy_poses
+
+    chain = load_robot("ur5", model="placement")
+    rng = np.random.default_rng(seed)
+    Q = simulate.random_configurations(chain, n, rng)
+    names = list(chain.params.names)
+    x = np.array(chain.params.nominal, float)
+    x[[names.index(f) for f in frame_names(chain)]] = [1.5, 0, 1, 0.3, -2.0, 0.5, 0.01, 0.03, 0.12, 0.2, -0.1, 1.0]
+    j = [k for k, nm in enumerate(names) if nm not in set(frame_names(chain))]
+    x[j] += rng.normal(0, joint_error, len(j))
+    T = noisy_poses(chain.fk_many(Q, x), rng.normal(0, noise_m, (n, 3)), rng.normal(0, noise_rad, (n, 3)))
+    return chain, rows_from_arrays(Q, T, "pose")
+
+
+def test_chain_noise_levels_see_the_sensor_noise_under_joint_errors():
+    """levels="chain" (not the default: on UR10-like simulated data it did not improve the held-out errors): the
+    residuals of a Cauchy fit of the full chain give the sensor's noise (0.2 mm, 0.02 deg) where the frames-only
+    residuals hold the 1 mm / 1 mrad joint errors too (ten times the noise); with too few rows for the full chain
+    the frames-only levels stay."""
+    from kinecal.problems import parse_loss
+    from kinecal.studies.hand_eye_job import chain_noise_levels, noise_from_residuals
+
+    chain, rows = _with_joint_errors(40, 3)
+    p0 = hand_eye(chain, rows, HandEyeOptions(loss=parse_loss("cauchy")))
+    s0 = solve(p0)
+    sig = noise_from_residuals(chain, rows, s0, True)
+    x0 = {k: v for k, v in zip(s0.names, s0.x) if k in p0.free_names}
+    (sm, sr), why = chain_noise_levels(chain, rows, sig, x0)
+    assert why is None
+    assert sig[0] > 5 * 2e-4  # the frames-only level holds the joint errors
+    # a median of 40 |normal| values has a relative sd of about 1.25 / sqrt(40) = 0.2 (per rotation axis); the
+    # position level's median of 40 three-component norms about half that
+    assert abs(sm / 2e-4 - 1) < 0.3 and np.all(np.abs(np.degrees(sr) / 0.02 - 1) < 0.4)
+    assert sm <= sig[0] and np.all(np.asarray(sr) <= np.asarray(sig[1]))
+    few_chain, few = _with_joint_errors(5, 4)  # 30 measured components for 48 free parameters
+    p0 = hand_eye(few_chain, few, HandEyeOptions())
+    s0 = solve(p0)
+    sig = noise_from_residuals(few_chain, few, s0, False)
+    x0 = {k: v for k, v in zip(s0.names, s0.x) if k in p0.free_names}
+    assert chain_noise_levels(few_chain, few, sig, x0) == (sig, "too few rows for the full chain")
