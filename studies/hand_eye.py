@@ -27,7 +27,10 @@ unweighted, OpenCV Tsai) on data simulated like the UR10 file (its 23 configurat
 of the path's residuals; 200 seeds, --quick 1), compared by the same pooled 5-fold held-out RMS; then on the UR10, the
 Pareto of position against rotation RMS over k, the path's rotation noise levels times k (k = 1 the path), and
 which k (if any) would meet both parts of the criterion. The variants were designed on the simulation; the Pareto is
-read, not used to choose.
+read, not used to choose. Last, the path's noise levels against those of a robust (Cauchy) fit of the full chain
+(hand_eye_job.chain_noise_levels; calibrate's frames-only weighting comes from its calibrated chain) on the same
+simulation with joint errors of 1 mm / 1 mrad added, the case that principle is for (200 seeds, --quick 1): it did
+not improve on the path there, so it is not the default and was not run on the UR10.
 
 OpenCV is the optional extra '.[handeye]' (opencv-python-headless); without it the study says so and measures
 kinecal's fits only.
@@ -48,6 +51,7 @@ FRACTIONS = (0.0, 0.05, 0.10, 0.20)
 LOSSES = ("l2", "huber", "cauchy", "trim:0.2")
 NOISE_M, NOISE_RAD = 2e-4, np.radians(0.02)
 PATH = "kinecal handeye (noise-weighted)"
+CHAIN_LEVELS = "noise levels from a robust full-chain fit"
 CHAIN = "kinecal calibrate: calibrated chain (default)"
 UR10 = dict(robot="kinecal-data:ur10", data="kinecal-data:ur10", base_frame="universe", tool_frame="wrist_3_link")
 
@@ -325,6 +329,58 @@ def weighting_simulation(cv2, seeds):
     return pd.DataFrame(out)
 
 
+JOINT_ERROR = 1e-3  # [m] / [rad] per joint parameter of the chain_levels simulation
+
+
+def chain_levels_simulation(cv2, seeds, joint_error=JOINT_ERROR):
+    """The path's weighting (noise levels from the frames-only residuals) against levels="chain" (from a Cauchy fit
+    of the full chain: hand_eye_job.chain_noise_levels) on UR10-like data with joint errors the frames cannot absorb:
+    weighting_simulation's configurations, frames and noise, every non-frame parameter of the chain off by
+    N(0, joint_error) (m or rad) per seed; the same 5-fold pooled held-out RMS. Per-seed rows. The case the
+    principle (issue 16's simulated design, Calibrator.model_noise_levels) is for: decided here, not on the UR10."""
+    import pandas as pd
+
+    from kinecal.problems import parse_loss, rows_from_arrays
+    from kinecal.problems.hand_eye import flange_poses, frame_names, noisy_poses, poses_from_y
+    from .hand_eye_job import _fit
+
+    chain, rows = _ur10_rows()
+    _, sol, sig, _ = _fit(chain, rows, "eye_to_hand", "absolute", parse_loss("l2"))
+    names, frames = list(chain.params.names), set(frame_names(chain))
+    joints = [i for i, n in enumerate(names) if n not in frames]
+
+    def fits(tr):
+        out = {}
+        for label, lv in ((SIM_VARIANTS[0], "frames"), (CHAIN_LEVELS, "chain")):
+            fr, _, _, _ = _fit(chain, tr, "eye_to_hand", "absolute", parse_loss("l2"), levels=lv)
+            out[label] = (np.linalg.inv(fr["T_base_camera"]), fr["T_flange_marker"])
+        if cv2 is not None:
+            out["OpenCV hand-eye Tsai"] = opencv_frames(cv2, "Tsai", flange_poses(chain, tr.q), poses_from_y(tr.y))
+        return out
+
+    out = []
+    for s in range(seeds):
+        rng = np.random.default_rng(100 + s)
+        x = np.asarray(sol.x, float).copy()
+        x[joints] += rng.normal(0, joint_error, len(joints))
+        T0 = chain.fk_many(rows.q, x)
+        n = len(T0)
+        Tn = noisy_poses(T0, rng.normal(0, sig[0], (n, 3)), rng.normal(0, 1, (n, 3)) * np.asarray(sig[1]))
+        for label, (pos, rot) in _pooled_cv(chain, rows_from_arrays(rows.q, Tn, "pose"), fits).items():
+            out.append({"seed": s, "method": label, "pos_rms_mm": pos, "rot_rms_deg": rot})
+    return pd.DataFrame(out)
+
+
+def _paired_gap(sim, a, b):
+    """{column: (mean of a - b over seeds, its standard error)} for the held-out RMS columns."""
+    d = sim.pivot(index="seed", columns="method")
+    out = {}
+    for c in ("pos_rms_mm", "rot_rms_deg"):
+        x = d[c][a] - d[c][b]
+        out[c] = (float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan"))
+    return out
+
+
 def _sim_summary(sim):
     """Per method: mean held-out RMS (and its standard error over seeds), mean gap to the seed's best rotation RMS,
     the fraction of seeds where that gap exceeds 0.02 deg and where the method has the lowest position RMS."""
@@ -465,6 +521,17 @@ def main(out_dir="kinecal-out/hand_eye", quick=False):
     for r in sim_tab:
         print(f"{r['method']:40s}{r['pos_rms_mm']:9.3f}{r['rot_rms_deg']:9.4f}{r['rot_gap_to_best_deg']:9.4f}"
               f"{r['p_gap_over_0.02']:8.2f}{r['p_lowest_position']:7.2f}")
+    csim = chain_levels_simulation(cv2, seeds)
+    csim.to_csv(os.path.join(out_dir, "chain_levels_simulation.csv"), index=False)
+    csim_tab = _sim_summary(csim)
+    csim_gap = _paired_gap(csim, CHAIN_LEVELS, SIM_VARIANTS[0])
+    print(f"\nwith joint errors of {JOINT_ERROR * 1e3:g} mm / mrad the frames cannot absorb ({seeds} seeds): the path's "
+          f"levels against those of a robust full-chain fit")
+    for r in csim_tab:
+        print(f"{r['method']:40s}{r['pos_rms_mm']:9.3f}{r['rot_rms_deg']:9.4f}{r['rot_gap_to_best_deg']:9.4f}"
+              f"{r['p_gap_over_0.02']:8.2f}{r['p_lowest_position']:7.2f}")
+    print(f"full-chain levels minus the path's (paired): {csim_gap['pos_rms_mm'][0]:+.4f} mm, "
+          f"{csim_gap['rot_rms_deg'][0]:+.4f} deg")
     pareto = weighting_pareto((0.5, 1.0, 2.0) if quick else PARETO_SCALES)
     pd.DataFrame(pareto).to_csv(os.path.join(out_dir, "ur10_weighting_pareto.csv"), index=False)
     print("UR10 held-out RMS with the path's rotation noise levels scaled by k (k = 1: the path)")
@@ -523,6 +590,7 @@ def main(out_dir="kinecal-out/hand_eye", quick=False):
     fig.suptitle(f"UR5 eye-to-hand, 30 poses, noise 0.2 mm / 0.02 deg, {draws} draws: error of X against the truth")
     figs = save(fig, os.path.join(out_dir, "robustness"), pdf=not quick)
     summary = {"ur10_cv": table, "path_cv": path_cv, "ur10_claims": real_claims, "weighting_simulation": sim_tab,
+               "chain_levels_simulation": csim_tab, "chain_levels_minus_path": csim_gap,
                "ur10_weighting_pareto": pareto, "opencv": None if cv2 is None else cv2.__version__,
                "conventions_max_error": conventions, "robustness": rtab.to_dict(orient="records"),
                "robust_claims": claims, "notes": notes, "figures": figs, "quick": quick,

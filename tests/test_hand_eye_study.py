@@ -109,3 +109,16 @@ def test_weighting_pareto_and_simulation(quick):
     assert set(study.SIM_VARIANTS) <= set(sim) and all(r["seeds"] == 1 for r in sim.values())
     c = quick["ur10_claims"]
     assert c["rotation_within_0.02_deg_of_best"] == (c["path_rotation_over_best_deg"] <= 0.02)
+
+
+def test_chain_levels_simulation_ran_both_weightings(quick):
+    """The full-chain noise levels (hand_eye_job levels="chain") beside the path's on the UR10-like simulation with
+    joint errors: both fitted on the seed, and the paired difference is the difference of the two rows."""
+    sim = {r["method"]: r for r in quick["chain_levels_simulation"]}
+    assert {study.SIM_VARIANTS[0], study.CHAIN_LEVELS} <= set(sim) and all(r["seeds"] == 1 for r in sim.values())
+    gap = quick["chain_levels_minus_path"]
+    for c in ("pos_rms_mm", "rot_rms_deg"):
+        assert abs(gap[c][0] - (sim[study.CHAIN_LEVELS][c] - sim[study.SIM_VARIANTS[0]][c])) < 1e-12
+    # the joint errors the frames cannot absorb: the held-out position error is above the path's without them
+    plain = {r["method"]: r for r in quick["weighting_simulation"]}
+    assert sim[study.SIM_VARIANTS[0]]["pos_rms_mm"] > plain[study.SIM_VARIANTS[0]]["pos_rms_mm"]
