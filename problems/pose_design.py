@@ -340,13 +340,10 @@ class PoseDesignProblem(NlpProblem):
         return Q
 
     def default_method(self):
-        """solve()'s method when none is given: MultiStart() under constraints (Ipopt alone ignores them), else
-        None (the NLP's default, Ipopt)."""
-        if self.context.options.constraints is None:
-            return None
-        from kinecal.solvers.pose_search import MultiStart
-
-        return MultiStart()
+        """The name of solve()'s method when none is given: 'multistart' under constraints (Ipopt alone ignores
+        them; MultiStart repairs the refused poses), else None (the NLP's default, Ipopt). A name, not the method:
+        problems state, solvers/ maps the name (solvers.solve.default_method)."""
+        return None if self.context.options.constraints is None else "multistart"
 
 
 _CONTEXTS = BoundedCache(8)

@@ -23,8 +23,15 @@ def default_method(problem):
     if isinstance(problem, LeastSquaresProblem):
         return IpoptGaussNewton()
     hint = getattr(problem, "default_method", None)  # a problem that Ipopt alone does not solve names its method
-    if callable(hint) and hint() is not None:
-        return hint()
+    name = hint() if callable(hint) else None
+    if name is not None:
+        from .pose_search import MultiStart
+
+        searches = {"multistart": MultiStart}
+        if name not in searches:
+            raise MethodError(f"solve: {type(problem).__name__} names the default method '{name}'; known: "
+                              f"{', '.join(searches)}")
+        return searches[name]()
     if isinstance(problem, NlpProblem):
         return Ipopt()
     raise MethodError(f"solve: {type(problem).__name__} is not a problem (LeastSquaresProblem or NlpProblem)")
