@@ -7,6 +7,12 @@ of random poses, so criteria of different designs compare). The information matr
 
     M(Q) = sum_i  diag(1/c) J_i(q_i)' J_i(q_i) diag(1/c)
 
+For pose (6D) measurements of the tool frame (``measure="pose"``), J_i is 6 x m: the position rows as above and the
+rotation rows d log(R_i(x_nominal)' R_i(x)) / d x [rad per parameter unit, the residual of problems/open_chain_ls.py at
+zero error] multiplied by w = sigma_pos / sigma_rot [m/rad], so that every row of J_i has the noise sd sigma_pos
+and M(Q) is sigma_pos^2 times the Fisher information sum_i J_i' W J_i with W = diag(1/sigma_pos^2 (x3),
+1/sigma_rot^2 (x3)). Only the ratio of the two sds shapes a pose design.
+
 and the NLP over the N x n joint values is
 
     min_Q  -log det M(Q)   (criterion 'D')   or   trace M(Q)^-1   (criterion 'A')
@@ -38,7 +44,7 @@ import numpy as np
 
 from kinecal.models.common import BoundedCache, fingerprint, frozen_array
 from .identifiability import frozen_joints, identifiability
-from .open_chain_ls import residual_function, structurally_absent
+from .open_chain_ls import prediction_function, residual_function, structurally_absent
 from .problem import NlpProblem
 from .registry import register, register_example
 
@@ -56,6 +62,7 @@ class RankDeficientDesignError(PoseDesignError):
 
 
 CRITERIA = ("D", "A")
+MEASURES = ("position", "pose")
 
 
 @dataclass(frozen=True)
@@ -72,19 +79,35 @@ class PoseDesignOptions:
     # a filter on configurations (problems/pose_constraints.PoseConstraints: collision-free, visible), or None;
     # random designs, the reference set and candidates obey it, and the NLP's infeasible poses are repaired
     constraints: object = None
+    # what is measured: 'position' (the markers, 3 K rows per pose) or 'pose' (the tool frame, 6 rows per pose);
+    # for 'pose' the rotation rows are weighted by sigma_pos_m / sigma_rot_rad (position designs ignore both)
+    measure: str = "position"
+    sigma_pos_m: float = 2e-5  # measurement sd of a position component [m]
+    sigma_rot_rad: float = float(np.deg2rad(1e-3))  # ... of a rotation component [rad] (0.001 deg)
 
 
 class PoseDesign:
     """The design context of one chain: identifiable parameters, column scales and Jacobian functions.
 
-    ``jacobians(Q)`` -> N x 3K x m (unscaled, metres per parameter unit), ``scaled(Q)`` (divided by the column
-    scales), ``information(Q)`` -> m x m (scaled), ``log_det(Q)``, ``criterion_value(Q)``, ``check(Q)``,
-    ``random(N, rng)``, ``positions(Q, x)``, ``feasible(Q)`` (box and constraints); ``problem(Q0)`` is the design NLP from the start Q0."""
+    ``jacobians(Q)`` -> N x 3K x m (N x 6 x m for pose data; unscaled, metres per parameter unit), ``scaled(Q)``
+    (divided by the column scales), ``information(Q)`` -> m x m (scaled), ``log_det(Q)``, ``criterion_value(Q)``,
+    ``check(Q)``, ``random(N, rng)``, ``positions(Q, x)``, ``feasible(Q)`` (box and constraints); ``problem(Q0)``
+    is the design NLP from the start Q0."""
 
     def __init__(self, chain, options: PoseDesignOptions | None = None):
         self.chain, self.options = chain, options or PoseDesignOptions()
         if self.options.criterion not in CRITERIA:
             raise PoseDesignError(f"unknown criterion '{self.options.criterion}'; use one of {', '.join(CRITERIA)}")
+        if self.options.measure not in MEASURES:
+            raise PoseDesignError(f"unknown measure '{self.options.measure}'; use one of {', '.join(MEASURES)}")
+        self.measure = self.options.measure
+        if self.measure == "pose":
+            for what, v in (("sigma_pos_m", self.options.sigma_pos_m), ("sigma_rot_rad", self.options.sigma_rot_rad)):
+                if not (np.isfinite(v) and v > 0):
+                    raise PoseDesignError(f"{what} {v}: the measurement noise sd must be positive and finite")
+        # metres per radian of the rotation rows (1: no rotation rows for position data)
+        self.rotation_weight = (float(self.options.sigma_pos_m / self.options.sigma_rot_rad)
+                                if self.measure == "pose" else 1.0)
         if chain.n_inputs != chain.n_joints:
             raise PoseDesignError(f"{chain.name}: pose design needs a chain whose inputs are its joints only "
                                   f"({chain.n_inputs} inputs for {chain.n_joints} joints: joint compliance?)")
@@ -98,10 +121,10 @@ class PoseDesign:
         self.box = self._workspace_box()  # (lo, hi) of the first marker [m], or None
         # reference set: which parameters the measurements can identify, and the fixed column scales
         pv = chain.params.with_free(self.options.free, self.options.fix)
-        absent = set(structurally_absent(chain, "position"))
+        absent = set(structurally_absent(chain, self.measure))
         asked = [p.name for p in pv if p.free and p.name not in absent]
         if not asked:
-            raise PoseDesignError(f"{chain.name}: no free parameter is seen by position measurements")
+            raise PoseDesignError(f"{chain.name}: no free parameter is seen by {self.measure} measurements")
         Qref = self.random(self.options.n_reference, np.random.default_rng(self.options.seed),
                            purpose="the reference set (identifiable parameters, column scales)")
         idx = [chain.params.index(nm) for nm in asked]
@@ -110,28 +133,37 @@ class PoseDesign:
         if self.options.free is not None and ident.unidentifiable:
             raise RankDeficientDesignError(
                 f"{chain.name}: {len(ident.unidentifiable)} of the parameters asked for cannot be identified from "
-                f"position measurements at any of {len(Qref)} random poses: {', '.join(ident.unidentifiable)}",
+                f"{self.measure} measurements at any of {len(Qref)} random poses: {', '.join(ident.unidentifiable)}",
                 ident.unidentifiable)
         self.names = tuple(n for n in asked if n in set(ident.identifiable))  # in chain order
         self.index = frozen_array([chain.params.index(n) for n in self.names], int)
         self.m = len(self.names)
-        self.rows_per_pose = 3 * len(chain.markers)
+        self.rows_per_pose = 6 if self.measure == "pose" else 3 * len(chain.markers)
         self.min_poses = int(np.ceil(self.m / self.rows_per_pose))
         Jid = self._jac_all(Qref)[:, :, self.index]
         self.scale = frozen_array(np.sqrt(np.mean(Jid.reshape(-1, self.m) ** 2, axis=0)))
         # what the NLP's Functions are built from (the nominal parameters and the limits are data, not structure)
-        self.fingerprint = fingerprint("pose_design", chain.fingerprint, self.names, self.scale, self.box is not None)
+        extra = (("pose", self.rotation_weight),) if self.measure == "pose" else ()  # position: as before
+        self.fingerprint = fingerprint("pose_design", chain.fingerprint, self.names, self.scale, self.box is not None,
+                                       *extra)
 
     # -- functions ----------------------------------------------------------------------------------------
     def _build_functions(self):
         ch = self.chain
-        f = residual_function(ch, "position")
+        f = residual_function(ch, self.measure)
         x = ca.SX.sym("x", len(ch.params))
         q = ca.SX.sym("q", ch.n_joints)
         ny = f.size1_in(2)
-        # the measured value only offsets a position residual; unit weights: J in metres per parameter unit
-        r = f(x, q, ca.DM.zeros(ny), ca.DM.ones(ny))
-        self._J_full = ca.Function("kc_design_J", [q, x], [ca.densify(ca.jacobian(r, x))], ["q", "x"], ["J"])
+        if self.measure == "pose":
+            # the residual's Jacobian at zero error: measured = the model's pose at xm, then xm = x (the rotation
+            # rows are d log(R(xm)' R(x)) / dx at xm = x, weighted by sigma_pos / sigma_rot)
+            xm = ca.SX.sym("xm", len(ch.params))
+            w = ca.DM([1.0, 1.0, 1.0] + [self.rotation_weight] * 3)
+            J = ca.substitute(ca.jacobian(f(x, q, prediction_function(ch)(xm, q), w), x), xm, x)
+        else:
+            # the measured value only offsets a position residual; unit weights: J in metres per parameter unit
+            J = ca.jacobian(f(x, q, ca.DM.zeros(ny), ca.DM.ones(ny)), x)
+        self._J_full = ca.Function("kc_design_J", [q, x], [ca.densify(J)], ["q", "x"], ["J"])
         self._pos = ca.Function("kc_design_p", [q, x], [ch.symbolic_fk(q, x)[:3, 3]], ["q", "x"], ["p"])
 
     def _jac_all(self, Q) -> np.ndarray:
@@ -215,7 +247,8 @@ class PoseDesign:
 
     # -- criteria -------------------------------------------------------------------------------------------
     def jacobians(self, Q) -> np.ndarray:
-        """N x 3K x m identification Jacobians of the identifiable parameters (unscaled)."""
+        """N x 3K x m (position data) or N x 6 x m (pose data: rotation rows times rotation_weight) identification
+        Jacobians of the identifiable parameters (unscaled)."""
         return self._jac_all(Q)[:, :, self.index]
 
     def scaled(self, Q) -> np.ndarray:

@@ -161,3 +161,15 @@ def design_predicted_rms(design, Q, Q_test, sigma_m: float) -> float:
     """Cramer-Rao held-out RMS [m] of the first marker's position over the test poses Q_test after calibrating
     the design's identifiable parameters from Q with noise sigma_m [m] per component."""
     return predicted_rms(design.jacobians(Q).reshape(-1, design.m), design.jacobians(Q_test)[:, :3, :], sigma_m)
+
+
+def design_predicted_rotation_rms(design, Q, Q_test, sigma_m: float) -> float:
+    """Cramer-Rao held-out RMS [rad] of the tool frame's rotation angle over the test poses Q_test, for a design
+    of pose (6D) data: sqrt(mean_t trace(G_t C G_t')) with G_t the rotation rows d log(R_t(x_nominal)' R_t(x)) / dx
+    [rad per parameter unit] and C the Cramer-Rao bound of the design at sigma_m [m] per position component (and
+    sigma_m / design.rotation_weight [rad] per rotation component: the ratio the design was made for)."""
+    if getattr(design, "measure", "position") != "pose":
+        raise ObservabilityError("a rotation RMS needs a design for pose data (measure='pose')")
+    G = design.jacobians(Q_test)[:, 3:6, :] / design.rotation_weight
+    C = parameter_covariance(design.jacobians(Q).reshape(-1, design.m), sigma_m)
+    return float(np.sqrt(np.mean(position_crb(G, C))))
