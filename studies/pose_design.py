@@ -12,7 +12,11 @@ nominal. For each N from the smallest that identifies them up to 100 and each me
     draw uses a new random set, and the prediction is the RMS of the draws' predictions (same average);
   - the time to design.
 Checks: Monte Carlo / predicted within 0.9-1.15; NLP predicted RMS >= 30% below random at equal N; the 20-pose NLP
-design beats random 60-pose sets. Writes summary.json, pose_design.csv, heldout_rms.{png,pdf}, observability.{png,pdf}.
+design beats random 60-pose sets. The pose-data case (summary's ``pose_data``, pose_design_pose_data.csv; the position
+results are those without it): the UR5's tool frame at TOOL_POINT measured in 6D (0.02 mm, 0.001 deg per
+component), every method at N = 20, predicted vs Monte Carlo held-out position and rotation RMS (ratios within
+0.9-1.15). Writes summary.json, pose_design.csv, pose_design_pose_data.csv, heldout_rms.{png,pdf},
+observability.{png,pdf}.
 
 Each (robot, N, method) cell (its design and its Monte Carlo draws, from its own seeded stream) is a task of
 studies/executor.py: the same numbers on every executor, a progress line on a terminal.
@@ -37,6 +41,10 @@ TRUE_SD_M, TRUE_SD_RAD = 1e-3, 1e-3  # the true robot's errors on the identifiab
 ROBOTS = (("ur5", "dh", "UR5"), ("puma7", "dh", "7-joint arm"))
 METHODS = ("random", "greedy", "exchange", "nlp")
 RATIO_RANGE = (0.9, 1.15)
+# the pose-data (6D) case: the UR5's tool frame, position sd NOISE_M and rotation sd NOISE_RAD per component
+NOISE_RAD = float(np.deg2rad(1e-3))  # 0.001 deg
+POSE_CASE = ("ur5", "dh", "UR5", 20)  # robot, model, label, N
+POSE_SEED_OFFSET = 104729  # the pose cells' streams differ from the position cells' of the same N and method
 
 
 def chain_for(robot, model, tool=TOOL_POINT):
@@ -49,14 +57,21 @@ def chain_for(robot, model, tool=TOOL_POINT):
 
 
 class MonteCarlo:
-    """Calibrations of simulated true robots from noisy position data at a design; held-out error at Q_test."""
+    """Calibrations of simulated true robots from noisy data at a design (position, or 6D pose when the context's
+    measure is 'pose': rotation sd noise_m / ctx.rotation_weight [rad], the ratio the design was made for);
+    held-out error at Q_test."""
 
     def __init__(self, ctx, Q_test, noise_m=NOISE_M, compile=True):
         from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
         from kinecal.solvers import GaussNewton
 
         self.ctx, self.Q_test, self.noise_m = ctx, Q_test, noise_m
-        self.opts = OpenChainOptions(sigma_pos_m=noise_m, free=tuple(ctx.names))
+        self.kind = getattr(ctx, "measure", "position")
+        self.noise_rad = noise_m / ctx.rotation_weight if self.kind == "pose" else 0.0
+        if self.kind == "pose":
+            self.opts = OpenChainOptions(sigma_pos_m=noise_m, sigma_rot_rad=self.noise_rad, free=tuple(ctx.names))
+        else:
+            self.opts = OpenChainOptions(sigma_pos_m=noise_m, free=tuple(ctx.names))
         self._open, self._sim = open_chain_ls, simulate
         # compiled residuals pay off over hundreds of draws; quick runs skip the ~1 s compilation
         self.method = GaussNewton(compile=compile, check=False)
@@ -64,10 +79,15 @@ class MonteCarlo:
         self._lock = threading.Lock()
 
     def calibrate(self, Q, x_true, rng):
-        """The Solution of one calibration from noisy position measurements of the true robot x_true at Q."""
+        """The Solution of one calibration from noisy measurements (the context's kind) of the true robot x_true
+        at Q."""
         from kinecal.solvers import solve
 
-        rows = self._sim.measure(self.ctx.chain, Q, x_true, "position", noise_m=self.noise_m, rng=rng)
+        if self.kind == "pose":
+            rows = self._sim.measure(self.ctx.chain, Q, x_true, "pose", noise_m=self.noise_m, noise_rad=self.noise_rad,
+                                     rng=rng)
+        else:
+            rows = self._sim.measure(self.ctx.chain, Q, x_true, "position", noise_m=self.noise_m, rng=rng)
         sol = solve(self._open(self.ctx.chain, rows, self.opts), self.method)
         if not sol.success:
             with self._lock:  # the threads of a worker share this object (worker_cached)
@@ -80,6 +100,20 @@ class MonteCarlo:
 
         pos, _ = row_errors(self.ctx.chain, x, self._sim.measure(self.ctx.chain, self.Q_test, x_true, "position"))
         return float(np.mean(pos ** 2))
+
+    def heldout_pose_mse(self, x, x_true) -> tuple:
+        """(mean squared position error [m^2], mean squared rotation angle [rad^2]) of the tool frame of
+        parameters x against the true robot (noise-free) at Q_test."""
+        from kinecal.problems import row_errors
+
+        pos, rot = row_errors(self.ctx.chain, x, self._sim.measure(self.ctx.chain, self.Q_test, x_true, "pose"))
+        return float(np.mean(pos ** 2)), float(np.mean(rot ** 2))
+
+    def draw_pose(self, Q, rng) -> tuple:
+        """(held-out position MSE [m^2], rotation MSE [rad^2], success) of one calibration from 6D pose data."""
+        x_true = self._sim.perturbed_parameters(self.ctx.chain, TRUE_SD_M, TRUE_SD_RAD, rng, self.ctx.names)
+        sol = self.calibrate(Q, x_true, rng)
+        return (*self.heldout_pose_mse(sol.x, x_true), bool(sol.success))
 
     def draw(self, Q, rng) -> float:
         """Mean squared held-out position error [m^2] of one calibration."""
@@ -128,6 +162,7 @@ class Setting:
     n_test: int
     seed: int
     compile: bool
+    measure: str = "position"  # 'pose': the design and the Monte Carlo are for 6D data (NOISE_M, NOISE_RAD)
 
 
 @dataclass(frozen=True)
@@ -145,7 +180,11 @@ def build_setting(st: Setting):
     """(PoseDesign context, test poses, MonteCarlo) of a setting, built once per process."""
     from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
 
-    ctx = PoseDesign(chain_for(st.robot, st.model), PoseDesignOptions(seed=st.seed))
+    if st.measure == "pose":
+        opts = PoseDesignOptions(seed=st.seed, measure="pose", sigma_pos_m=NOISE_M, sigma_rot_rad=NOISE_RAD)
+    else:
+        opts = PoseDesignOptions(seed=st.seed)
+    ctx = PoseDesign(chain_for(st.robot, st.model), opts)
     Q_test = ctx.random(st.n_test, np.random.default_rng(st.seed + 1000))
     return ctx, Q_test, MonteCarlo(ctx, Q_test, compile=st.compile)
 
@@ -186,6 +225,65 @@ def run_cell(cell: Cell, _rng=None) -> dict:
             "predicted_rms_mm": pred * 1e3, "monte_carlo_rms_mm": mcr * 1e3, "ratio_mc_pred": mcr / pred,
             "design_s": design_s, "monte_carlo_s": mc_s, "draws": draws, **med,
             "failed_calibrations": failed}
+
+
+def run_pose_cell(cell: Cell, _rng=None) -> dict:
+    """One cell of the pose-data case: its design (for 6D data), Cramer-Rao held-out position and rotation RMS
+    and their Monte Carlo (calibrations from simulated 6D data at the design), from the payload's own stream."""
+    from .executor import worker_cached
+    from kinecal.solvers.observability import design_predicted_rms, design_predicted_rotation_rms
+
+    st, N, method, draws = cell.setting, cell.N, cell.method, cell.draws
+    ctx, Q_test, mc = worker_cached(st, build_setting)
+    rng = np.random.default_rng(st.seed + POSE_SEED_OFFSET + 7919 * N + METHODS.index(method))
+    Q, design_s = (None, 0.0) if method == "random" else design(ctx, method, N, rng, starts=cell.starts)
+    p2, r2, mp, mr, failed = [], [], [], [], 0
+    t0 = time.perf_counter()
+    for d in range(draws):
+        Qd = ctx.random(N, rng) if method == "random" else Q
+        if method == "random" or d == 0:
+            pp = design_predicted_rms(ctx, Qd, Q_test, NOISE_M)
+            pr = design_predicted_rotation_rms(ctx, Qd, Q_test, NOISE_M)
+        p2.append(pp ** 2)
+        r2.append(pr ** 2)
+        e_p, e_r, ok = mc.draw_pose(Qd, rng)
+        mp.append(e_p)
+        mr.append(e_r)
+        failed += not ok
+    pred_p, pred_r = float(np.sqrt(np.mean(p2))), float(np.sqrt(np.mean(r2)))
+    mc_p, mc_r = float(np.sqrt(np.mean(mp))), float(np.sqrt(np.mean(mr)))
+    return {"robot": st.robot, "label": cell.label, "model": st.model, "measure": "pose", "method": method, "N": N,
+            "m": ctx.m, "predicted_rms_mm": pred_p * 1e3, "monte_carlo_rms_mm": mc_p * 1e3,
+            "ratio_mc_pred": mc_p / pred_p, "predicted_rot_rms_deg": float(np.degrees(pred_r)),
+            "monte_carlo_rot_rms_deg": float(np.degrees(mc_r)), "ratio_rot_mc_pred": mc_r / pred_r,
+            "design_s": design_s, "monte_carlo_s": time.perf_counter() - t0, "draws": draws,
+            "failed_calibrations": failed}
+
+
+def pose_case(draws, n_test, starts, seed, executor):
+    """The pose-data case's summary: every method at N = POSE_CASE's, predicted vs Monte Carlo held-out position
+    and rotation RMS, the ratio checks and the designed / random gains."""
+    from .progress import map_tasks
+
+    robot, model, label, N = POSE_CASE
+    st = Setting(robot, model, n_test, seed, draws >= 100, "pose")
+    cells = [Cell(st, label, N, m, draws, starts) for m in METHODS]
+    rows = map_tasks(executor, run_pose_cell, cells, "pose_design: pose-data cells",
+                     chunk_size=1).to_dict(orient="records")
+    out = {"robot": robot, "model": model, "N": N, "noise_mm": NOISE_M * 1e3, "noise_deg": float(np.degrees(NOISE_RAD)),
+           "m": int(rows[0]["m"]), "rows": rows, "ratios_outside": []}
+    for r in rows:
+        print(f"{label:12s} N={N:3d} {r['method']:8s} pose data: pred {r['predicted_rms_mm']:.4f} mm "
+              f"{r['predicted_rot_rms_deg']:.5f} deg  MC {r['monte_carlo_rms_mm']:.4f} mm "
+              f"{r['monte_carlo_rot_rms_deg']:.5f} deg  ratios {r['ratio_mc_pred']:.3f} {r['ratio_rot_mc_pred']:.3f}")
+        for k in ("ratio_mc_pred", "ratio_rot_mc_pred"):
+            if not RATIO_RANGE[0] <= r[k] <= RATIO_RANGE[1]:
+                out["ratios_outside"].append({"method": r["method"], "which": k, "ratio": float(r[k])})
+    by = {r["method"]: r for r in rows}
+    out["gain_random_over_nlp_position"] = by["random"]["predicted_rms_mm"] / by["nlp"]["predicted_rms_mm"]
+    out["gain_random_over_nlp_rotation"] = by["random"]["predicted_rot_rms_deg"] / by["nlp"]["predicted_rot_rms_deg"]
+    out["all_ratios_within"] = not out["ratios_outside"]
+    return out
 
 
 def robot_cells(robot, model, label, ns, designed_ns, draws, n_test, starts, seed):
@@ -321,8 +419,11 @@ def main(out_dir, quick=False, seed=0, executor="serial"):
                                          "O1", "O2", "O3", "O4", "O5")}}
     summary = {"study": "pose_design", "quick": quick, "noise_mm": NOISE_M * 1e3, "draws": draws, "test_poses": n_test,
                "nlp_starts": starts, "true_sd_mm": TRUE_SD_M * 1e3, "true_sd_mrad": TRUE_SD_RAD * 1e3,
-               "robots": info, "results": results, "checks": checks, "figures": figures,
-               "elapsed_s": time.perf_counter() - t0}
+               "robots": info, "results": results, "checks": checks, "figures": figures}
+    # the pose-data (6D) case, apart from the position results (which it leaves as they were)
+    summary["pose_data"] = pose_case(draws, n_test, starts, seed, executor)
+    pd.DataFrame(summary["pose_data"]["rows"]).to_csv(os.path.join(out_dir, "pose_design_pose_data.csv"), index=False)
+    summary["elapsed_s"] = time.perf_counter() - t0
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=1, default=float)
     print(df[["label", "method", "N", "predicted_rms_mm", "monte_carlo_rms_mm", "ratio_mc_pred", "log_det",
@@ -339,6 +440,8 @@ def add_arguments(parser):
     parser.add_argument("--method", choices=METHODS, default="nlp")
     parser.add_argument("--out", required=True, help="output folder: poses.csv and design.json")
     parser.add_argument("--noise-mm", type=float, default=0.02, help="measurement noise sd per component [mm]")
+    parser.add_argument("--noise-deg", type=float, default=1e-3,
+                        help="rotation measurement noise sd per component [deg], for --measure pose [0.001]")
     parser.add_argument("--tool-mm", default=None,
                         help="measured point in the flange frame 'x,y,z' [mm] (default: the robot's tool frame)")
     parser.add_argument("--criterion", choices=("D", "A"), default="D")
@@ -349,7 +452,8 @@ def add_arguments(parser):
     parser.add_argument("--test-poses", type=int, default=200, help="random test poses for the predicted RMS")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--measure", choices=("position", "pose"), default="position",
-                        help="measured data the design is for (6D 'pose' designs are not supported yet)")
+                        help="measured data the design is for: 'position' of the point (--tool-mm) or 6D 'pose' of "
+                             "the tool frame (rotation rows weighted by --noise-mm / --noise-deg) [position]")
     cell = parser.add_argument_group("the cell: collision-free and visible poses (problems/pose_constraints.py)")
     cell.add_argument("--collision", action="store_true",
                       help="only self-collision-free poses (the URDF's collision geometry; adjacent links and the "
@@ -406,9 +510,9 @@ def _check_args(args):
                               f"so it needs at least {args.poses}")
     if not (math.isfinite(args.noise_mm) and args.noise_mm > 0):
         raise PoseDesignError(f"--noise-mm {args.noise_mm}: the measurement noise sd must be positive and finite")
-    if getattr(args, "measure", "position") != "position":
-        raise PoseDesignError(f"--measure {args.measure}: pose design for 6D (pose) data is not supported yet; "
-                              f"design for position data (--measure position)")
+    noise_deg = getattr(args, "noise_deg", 1e-3)
+    if getattr(args, "measure", "position") == "pose" and not (math.isfinite(noise_deg) and noise_deg > 0):
+        raise PoseDesignError(f"--noise-deg {noise_deg}: the rotation noise sd must be positive and finite")
     clearance = getattr(args, "clearance", None)
     if clearance is not None and not (math.isfinite(clearance) and clearance >= 0):
         raise PoseDesignError(f"--clearance {clearance}: the minimum clearance must be a non-negative number of mm")
@@ -451,7 +555,7 @@ def run(args) -> int:
 
     from kinecal.problems.pose_constraints import cell_constraints, parse_package_dirs
     from kinecal.problems.pose_design import PoseDesign, PoseDesignError, PoseDesignOptions
-    from kinecal.solvers.observability import design_criteria, design_predicted_rms
+    from kinecal.solvers.observability import design_criteria, design_predicted_rms, design_predicted_rotation_rms
     from kinecal.solvers.pose_search import joint_tour
 
     _check_args(args)
@@ -464,6 +568,7 @@ def run(args) -> int:
         robot = urdf_from_xacro(robot, None, packages)
     chain = chain_for(robot, args.model, None if tool is None else list(tool) + [0.0, 0.0, 0.0])
     speeds = _joint_speeds(getattr(args, "joint_speed", "30"), chain)
+    measure, noise_deg = getattr(args, "measure", "position"), getattr(args, "noise_deg", 1e-3)
     constraints = cell_constraints(
         chain, robot, collision=getattr(args, "collision", False), environment=getattr(args, "environment", None),
         sensor=getattr(args, "sensor", None), clearance_mm=getattr(args, "clearance", None),
@@ -471,7 +576,8 @@ def run(args) -> int:
     ctx = PoseDesign(chain, PoseDesignOptions(criterion=args.criterion, seed=args.seed,
                                               workspace_lo_m=_mm3(args.workspace_lo_mm, "--workspace-lo-mm"),
                                               workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm"),
-                                              constraints=constraints))
+                                              constraints=constraints, measure=measure,
+                                              sigma_pos_m=args.noise_mm / 1e3, sigma_rot_rad=np.deg2rad(noise_deg)))
     rng = np.random.default_rng(args.seed)
     cand = ctx.random(args.candidates, rng) if args.candidates is not None else None
     Q, design_s = design(ctx, args.method, args.poses, rng, candidates=cand, starts=args.starts)
@@ -485,9 +591,16 @@ def run(args) -> int:
     # the comparison: random designs of N poses under the same constraints (rejection-sampled), RMS of their
     # predictions (as in the pose_design study)
     rb = np.random.default_rng(args.seed + 2000)
-    pred_random = float(np.sqrt(np.mean([design_predicted_rms(ctx, ctx.random(len(Q), rb), Q_test,
-                                                              args.noise_mm / 1e3) ** 2
-                                         for _ in range(RANDOM_BASELINE_DRAWS)])))
+    Q_random = [ctx.random(len(Q), rb) for _ in range(RANDOM_BASELINE_DRAWS)]
+    pred_random = float(np.sqrt(np.mean([design_predicted_rms(ctx, Qr, Q_test, args.noise_mm / 1e3) ** 2
+                                         for Qr in Q_random])))
+    rot = {}
+    if measure == "pose":  # the held-out rotation of the tool frame too (the random baseline from the same sets)
+        pr = design_predicted_rotation_rms(ctx, Q, Q_test, args.noise_mm / 1e3)
+        prr = float(np.sqrt(np.mean([design_predicted_rotation_rms(ctx, Qr, Q_test, args.noise_mm / 1e3) ** 2
+                                     for Qr in Q_random])))
+        rot = {"noise_deg": noise_deg, "predicted_rot_rms_deg": float(np.degrees(pr)),
+               "random_predicted_rot_rms_deg": float(np.degrees(prr)), "gain_random_over_design_rot": prr / pr}
     col = None if constraints is None else constraints.collision
     step = np.deg2rad(PATH_STEP_DEG)
     tour = joint_tour(Q, speeds, None if col is None else (lambda a, b: col.path_free(a, b, step)))
@@ -499,11 +612,11 @@ def run(args) -> int:
     csv = os.path.join(args.out, "poses.csv")
     df.to_csv(csv, index=False, float_format="%.9f")
     units = ["m" if j.kind == "P" else "rad" for j in chain.skeleton.joints]
-    info = {"robot": args.robot, "model": args.model, "measure": "position", "method": args.method,
+    info = {"robot": args.robot, "model": args.model, "measure": measure, "method": args.method,
             "criterion": args.criterion, "n_poses": len(Q), "joint_units": units,
             "noise_mm": args.noise_mm, "predicted_rms_mm": pred * 1e3, "test_poses": args.test_poses,
             "random_predicted_rms_mm": pred_random * 1e3, "random_draws": RANDOM_BASELINE_DRAWS,
-            "gain_random_over_design": pred_random / pred,
+            "gain_random_over_design": pred_random / pred, **rot,
             "design_s": design_s, "identifiable": list(ctx.names), "criteria": crit.as_dict(), "poses_csv": csv,
             "constraints": None if constraints is None else constraints.describe(),
             "order": {"method": "nearest neighbour + 2-opt, open path, move time max_j |dq_j| / speed_j",
@@ -523,6 +636,9 @@ def run(args) -> int:
     print(f"predicted held-out position RMS {pred * 1e3:.4f} mm at noise {args.noise_mm} mm "
           f"(Cramer-Rao, {args.test_poses} random test poses; random designs of {len(Q)} poses: "
           f"{pred_random * 1e3:.4f} mm); log det {crit.log_det:.2f}, condition number {crit.condition_number:.1f}")
+    if rot:
+        print(f"6D pose data: predicted held-out rotation RMS {rot['predicted_rot_rms_deg']:.5f} deg at noise "
+              f"{noise_deg} deg (random designs: {rot['random_predicted_rot_rms_deg']:.5f} deg)")
     if constraints is not None:
         what = [w for w, c in (("collision-free", constraints.collision), ("visible", constraints.visibility)) if c]
         print(f"every pose {' and '.join(what)} (exact check); ", end="")

@@ -395,7 +395,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     cases = [
         (["--sensor", sensor], "sensor frame 'camera_link': no such link in ur5 (links: "),
         (["--collision", "--clearance", "-3"], "--clearance -3.0: the minimum clearance must be a non-negative"),
-        (["--measure", "pose"], "--measure pose: pose design for 6D (pose) data is not supported yet"),
+        (["--measure", "pose", "--noise-deg", "0"], "--noise-deg 0.0: the rotation noise sd must be positive"),
         (["--environment", _write(tmp_path / "c.toml", CELL)], "apply with --collision"),
         (["--joint-speed", "30,30"], "--joint-speed '30,30': 2 values for 6 joints"),
         (["--robot", "puma7", "--collision"], "'puma7' has none"),
@@ -517,3 +517,22 @@ def test_bodies_the_chain_does_not_move_apart_are_not_checked_against_each_other
         assert np.allclose(rel[0], rel[1], atol=1e-9), (a, b)
     Q = np.random.default_rng(0).uniform(lo, hi, (60, chain.n_joints))
     assert c.feasible(Q).mean() > 0.2
+
+
+@pytest.mark.parametrize("method", ["exchange", "nlp"])
+def test_design_command_for_pose_data_in_a_cell_writes_collision_free_poses(tmp_path, check0, method):
+    """--measure pose (6D data of tool0) under the cell's collision constraints: the selectors choose allowed
+    candidates, the NLP's MultiStart repairs; every pose at least the clearance from everything by the independent
+    check, and the design still beats random sets under the same constraints."""
+    out = tmp_path / "out"
+    argv = ["design", "--robot", "ur5", "--model", "dh", "--measure", "pose", "--poses", "10", "--method", method,
+            "--starts", "1", "--collision", "--environment", _write(tmp_path / "cell.toml", CELL),
+            "--test-poses", "30", "--out", str(out)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", study.DesignWarning)  # a blocked move of the order: not what this checks
+        assert cli(argv) == 0
+    Q = pd.read_csv(out / "poses.csv")[UR5_JOINTS].to_numpy()
+    info = json.loads((out / "design.json").read_text())
+    assert len(Q) == 10 and info["measure"] == "pose"
+    assert min(check0.min_distance(q) for q in Q) >= CLEARANCE - 1e-6
+    assert info["gain_random_over_design"] > 1 and info["gain_random_over_design_rot"] > 1

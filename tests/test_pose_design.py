@@ -260,6 +260,11 @@ def test_quick_pose_design_study(tmp_path, same_on_processes):
             assert set(r) >= {"predicted_rms_mm", "monte_carlo_rms_mm", "design_s"}
             assert 0.7 < r["monte_carlo_rms_mm"] / r["predicted_rms_mm"] < 1.4  # 15 draws
         assert s["results"][robot]["nlp"]["20"]["predicted_rms_mm"] < s["results"][robot]["random"]["20"]["predicted_rms_mm"]
+    pose = s["pose_data"]  # the 6D case: every method at N = 20, position and rotation
+    assert [r["method"] for r in pose["rows"]] == list(study.METHODS) and pose["N"] == 20
+    for r in pose["rows"]:
+        assert 0.7 < r["ratio_mc_pred"] < 1.4 and 0.7 < r["ratio_rot_mc_pred"] < 1.4  # 15 draws
+    assert pose["gain_random_over_nlp_position"] > 1 and pose["gain_random_over_nlp_rotation"] > 1
     assert os.path.exists(tmp_path / "heldout_rms.png") and os.path.exists(tmp_path / "observability.pdf")
 
 
@@ -306,3 +311,87 @@ def test_a_cell_counts_only_its_own_failed_calibrations(ur5, monkeypatch):
     row = study.run_cell(cell)
     assert all(seen) and len(seen) == 3
     assert row["failed_calibrations"] == 1
+
+
+# -- 6D (pose) data designs -----------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ur5_pose():
+    return PoseDesign(study.chain_for("ur5", "dh"),
+                      PoseDesignOptions(n_reference=200, measure="pose", sigma_pos_m=study.NOISE_M,
+                                        sigma_rot_rad=study.NOISE_RAD))
+
+
+def test_pose_design_jacobian_is_the_finite_difference_of_the_pose_error(ur5_pose):
+    """The 6 rows per pose: position and rotation vector log(R_nominal' R(x)) of the tool frame (models'
+    pose_error on numeric forward kinematics, an independent path), the rotation rows times sigma_pos / sigma_rot."""
+    from kinecal.models import transforms as tf
+
+    ch, ctx = ur5_pose.chain, ur5_pose
+    assert ctx.rows_per_pose == 6 and ctx.min_poses == int(np.ceil(ctx.m / 6))
+    assert ctx.rotation_weight == pytest.approx(study.NOISE_M / study.NOISE_RAD, rel=1e-14)
+    assert "tool.rz" in ctx.names  # seen by rotation data only: position designs leave it out
+    Q = ctx.random(3, np.random.default_rng(1))
+    x0, h = np.array(ctx.x_nominal), 1e-6
+    T0 = ch.fk_many(Q, x0)
+    J = ctx.jacobians(Q)
+    for col, k in enumerate(ctx.index):
+        xp, xm = x0.copy(), x0.copy()
+        xp[k] += h
+        xm[k] -= h
+        Tp, Tm = ch.fk_many(Q, xp), ch.fk_many(Q, xm)
+        fd = np.array([tf.pose_error(T0[i], Tp[i]) - tf.pose_error(T0[i], Tm[i]) for i in range(3)]) / (2 * h)
+        fd[:, 3:] *= ctx.rotation_weight
+        assert np.abs(J[:, :, col] - fd).max() < 1e-7 * max(1.0, np.abs(fd).max()), ctx.names[col]  # O(h^2)
+
+
+def test_pose_data_cramer_rao_matches_monte_carlo_calibrations(ur5_pose):
+    """Position and rotation held-out RMS predicted for 6D data at a designed (greedy) 20-pose set against
+    calibrations from simulated 6D data (models/simulate: noise R exp([v]x), the residual's convention): ratio
+    within 0.9-1.15 (issue 21), the tolerance widened by 3 Monte Carlo errors estimated from the draws."""
+    from kinecal.solvers.observability import design_predicted_rotation_rms
+
+    rng = np.random.default_rng(11)
+    Q, _ = study.design(ur5_pose, "greedy", 20, rng)
+    Q_test = ur5_pose.random(60, np.random.default_rng(4))
+    mc = study.MonteCarlo(ur5_pose, Q_test, compile=False)
+    assert mc.kind == "pose" and mc.noise_rad == pytest.approx(study.NOISE_RAD, rel=1e-14)
+    d = np.array([mc.draw_pose(Q, rng)[:2] for _ in range(120)])
+    assert mc.failed == 0
+    se = 0.5 * np.std(d, axis=0) / np.mean(d, axis=0) / np.sqrt(len(d))
+    ratio = np.sqrt(np.mean(d, axis=0)) / [design_predicted_rms(ur5_pose, Q, Q_test, study.NOISE_M),
+                                           design_predicted_rotation_rms(ur5_pose, Q, Q_test, study.NOISE_M)]
+    assert np.all(se < 0.04) and np.all((ratio > 0.9 - 3 * se) & (ratio < 1.15 + 3 * se)), (ratio, se)
+    assert np.all(np.abs(ratio - 1) < 0.05 + 3 * se), (ratio, se)  # the CRB of a near-linear problem: ~1
+
+
+def test_pose_designs_beat_random_and_bad_pose_options_are_named(ur5_pose):
+    """Every method designs for 6D data (more information than random sets of N); the rotation rms needs a pose
+    design; bad pose options name the option."""
+    from kinecal.solvers.observability import design_predicted_rotation_rms
+
+    rng = np.random.default_rng(2)
+    ld_random = np.mean([ur5_pose.log_det(ur5_pose.random(12, rng)) for _ in range(5)])
+    for method in ("greedy", "exchange", "nlp"):
+        Q, _ = study.design(ur5_pose, method, 12, np.random.default_rng(3), starts=1)
+        assert Q.shape == (12, 6) and ur5_pose.log_det(Q) > ld_random + 1, method
+    with pytest.raises(ObservabilityError, match="measure='pose'"):
+        design_predicted_rotation_rms(PoseDesign(study.chain_for("ur5", "dh"), PoseDesignOptions(n_reference=100)),
+                                      Q, Q, 1e-5)
+    with pytest.raises(PoseDesignError, match="sigma_rot_rad 0.0"):
+        PoseDesign(study.chain_for("ur5", "dh"), PoseDesignOptions(measure="pose", sigma_rot_rad=0.0))
+    with pytest.raises(PoseDesignError, match="unknown measure 'xyz'"):
+        PoseDesign(study.chain_for("ur5", "dh"), PoseDesignOptions(measure="xyz"))
+
+
+def test_design_command_for_pose_data(tmp_path, capsys):
+    p = study.add_arguments(argparse.ArgumentParser())
+    args = p.parse_args(["--robot", "ur5", "--model", "dh", "--poses", "12", "--method", "exchange", "--measure",
+                         "pose", "--noise-deg", "0.002", "--out", str(tmp_path), "--test-poses", "50"])
+    assert study.run(args) == 0
+    info = json.loads((tmp_path / "design.json").read_text())
+    assert info["measure"] == "pose" and info["noise_deg"] == 0.002 and "tool.rz" in info["identifiable"]
+    assert info["predicted_rot_rms_deg"] < info["random_predicted_rot_rms_deg"]
+    assert "predicted held-out rotation RMS" in capsys.readouterr().out
+    bad = p.parse_args(["--poses", "12", "--measure", "pose", "--noise-deg", "-1", "--out", str(tmp_path / "b")])
+    with pytest.raises(PoseDesignError, match="--noise-deg -1.0"):
+        study.run(bad)
