@@ -658,3 +658,112 @@ def run(args) -> int:
 if __name__ == "__main__":
     main(sys.argv[1] if len(sys.argv) > 1 else "kinecal-out/pose_design",
          executor=sys.argv[2] if len(sys.argv) > 2 else "serial")
+
+
+# -- the accuracy bars' upper bound (issue 21 item 5) -------------------------------------------------------------
+BOUND_NS = (10, 20, 30, 40, 60)
+BARS = {"random_over_design": 1.43, "design_N_vs_random_2N": True}
+
+
+def i_optimal_weights(Ms, A, tol=1e-3, max_iter=20000):
+    """Optimal approximate (continuous) I-design over a candidate pool: the weights w (w >= 0, sum 1) minimising
+    phi(w) = trace(M(w)^-1 A), M(w) = sum_i w_i M_i (Ms: C x m x m per-candidate information, A: m x m, the
+    reference set's information mean_t G_t'G_t).
+
+    Multiplicative iterations w_i <- w_i (d_i / phi)^(1/2), d_i = trace(M^-1 A M^-1 M_i) = -dphi/dw_i (so that
+    sum_i w_i d_i = phi); stopping rule: the Kiefer-Wolfowitz equivalence theorem (w optimal iff max_i d_i <= phi),
+    here max_i d_i <= (1 + tol) phi. Returns (w, phi(w), lower, max_i d_i / phi, iterations) with
+    lower = 2 phi - max_i d_i <= min_w phi (phi is convex: phi(w*) >= phi(w) - sum_i (w*_i - w_i) d_i
+    >= 2 phi(w) - max_i d_i), a certified lower bound of the pool's optimum whatever the iterations reached.
+    For N poses of the pool with information M_N = sum of theirs, trace(M_N^-1 A) = phi(uniform on them) / N
+    >= lower / N."""
+    Ms, A = np.asarray(Ms, float), np.asarray(A, float)
+    w = np.full(len(Ms), 1.0 / len(Ms))
+    for it in range(1, max_iter + 1):
+        Minv = np.linalg.inv(np.einsum("i,ijk->jk", w, Ms))
+        B = Minv @ A @ Minv
+        d = np.einsum("jk,ikj->i", B, Ms)
+        phi = float(np.trace(Minv @ A))
+        ratio = float(d.max() / phi)
+        if ratio <= 1 + tol:
+            break
+        w = w * np.sqrt(np.maximum(d, 0) / phi)
+        w /= w.sum()
+    return w, phi, 2 * phi - float(d.max()), ratio, it
+
+
+def _criterion(J, A):
+    """trace((J'J)^-1 A) of a design's stacked (weighted, unscaled) Jacobian J: rows x m."""
+    return float(np.trace(np.linalg.solve(J.T @ J, A)))
+
+
+def accuracy_bound(measure="position", ns=BOUND_NS, pool=4000, draws=50, n_test=200, seed=0, robot="ur5",
+                   model="dh", tol=1e-3, nlp_ns=(), starts=1):
+    """For each N: the predicted (Cramer-Rao) held-out position RMS [mm] of random N-pose designs (RMS over
+    `draws` sets, the study's convention), of random 2N-pose designs, of the DETMAX exchange design over the pool,
+    and the least RMS any N poses of the pool can have, sigma sqrt(c*/N), c* the certified lower bound of the
+    optimal approximate I-design over `pool` allowed random poses (i_optimal_weights; A from the study's test
+    poses). For N in nlp_ns also the NLP design (MultiStart, `starts`; its poses are added to the pool, so that the
+    bound covers it too). Hence the bound on the gain random / design, and whether the two bars (gain >= 1.43; N designed at
+    least as accurate as 2N random) are within reach. measure 'pose': 6D data (the study's pose-data setting), and
+    the rotation RMS [deg] too (its own A, its own bound)."""
+    from kinecal.solvers.observability import design_predicted_rms
+    from kinecal.solvers.pose_search import exchange_indices, greedy_indices
+
+    t0 = time.perf_counter()
+    ctx, Q_test, _ = build_setting(Setting(robot, model, n_test, seed, False, measure))
+    rng = np.random.default_rng(seed + 31337 + (measure == "pose"))
+    C = ctx.random(pool, rng)
+    nlp = {N: design(ctx, "nlp", N, rng, starts=starts)[0] for N in nlp_ns}
+    at = {}  # the NLP designs' rows in the pool
+    for N, Q in nlp.items():
+        at[N] = np.arange(len(C), len(C) + N)
+        C = np.vstack([C, Q])
+    J = ctx.jacobians(C)  # C x rows x m, rotation rows weighted by rotation_weight (unscaled parameters)
+    Gt = ctx.jacobians(Q_test)
+    # scale the columns for conditioning: trace(M^-1 A) is unchanged when M and A are scaled alike
+    Js, Gs = J / ctx.scale, Gt / ctx.scale
+    Ms = np.einsum("cri,crj->cij", Js, Js)
+    As = {"position": np.einsum("tri,trj->ij", Gs[:, :3], Gs[:, :3]) / len(Q_test)}
+    if measure == "pose":
+        Gr = Gs[:, 3:6] / ctx.rotation_weight  # [rad per unit]: with sigma_pos its RMS is in rad
+        As["rotation"] = np.einsum("tri,trj->ij", Gr, Gr) / len(Q_test)
+    units = {"position": (NOISE_M * 1e3, "mm"), "rotation": (float(np.degrees(NOISE_M)), "deg")}
+    out = {"measure": measure, "robot": robot, "model": model, "pool": len(C), "draws": draws, "m": ctx.m,
+           "noise_mm": NOISE_M * 1e3, "rows": []}
+    for what, A in As.items():
+        w, phi, lower, ratio, its = i_optimal_weights(Ms, A, tol=tol)
+        out[f"{what}_c_star"] = {"phi": phi, "lower": lower, "kw_ratio": ratio, "iterations": its,
+                                 "support": int(np.sum(w > 1e-4 / len(w)))}
+        f, unit = units[what]
+        for N in ns:
+            rms = lambda c: f * float(np.sqrt(c))  # noqa: E731
+            rr = np.random.default_rng(seed + 7919 * N + (measure == "pose"))
+            rand = [np.mean([_criterion(Js[rr.choice(pool, n, replace=False)].reshape(-1, ctx.m), A)
+                             for _ in range(draws)]) for n in (N, 2 * N)]
+            gi = greedy_indices(Js, N)
+            ei, _ = exchange_indices(Js, gi)
+            c_greedy, c_exch = (_criterion(Js[i].reshape(-1, ctx.m), A) for i in (gi, ei))
+            bound = rms(lower / N)
+            row = {"what": what, "unit": unit, "N": N, "random_N": rms(rand[0]), "random_2N": rms(rand[1]),
+                   "greedy": rms(c_greedy), "exchange": rms(c_exch), "best_possible": bound,
+                   "gain_exchange": rms(rand[0]) / rms(c_exch), "gain_bound": rms(rand[0]) / bound,
+                   "meets_1_43_possible": bool(rms(rand[0]) / bound >= BARS["random_over_design"]),
+                   "design_N_vs_random_2N_possible": bool(bound <= rms(rand[1])),
+                   "exchange_vs_random_2N": bool(rms(c_exch) <= rms(rand[1])),
+                   "criteria": {"greedy": c_greedy, "exchange": c_exch, "c_star_over_N": lower / N}}
+            if N in nlp:
+                c_nlp = _criterion(Js[at[N]].reshape(-1, ctx.m), A)
+                row.update(nlp=rms(c_nlp), gain_nlp=rms(rand[0]) / rms(c_nlp), nlp_vs_random_2N=bool(rms(c_nlp) <= rms(rand[1])))
+                row["criteria"]["nlp"] = c_nlp
+            out["rows"].append(row)
+            print(f"bound {measure:8s} {what:8s} N={N:3d} random {row['random_N']:.4g} random2N "
+                  f"{row['random_2N']:.4g} exchange {row['exchange']:.4g} best {bound:.4g} {unit}: gain exchange "
+                  f"{row['gain_exchange']:.3f}, bound {row['gain_bound']:.3f}")
+    # design_predicted_rms is the study's prediction: the pool's own formula must agree with it
+    Q10 = C[:max(10, ctx.min_poses)]
+    out["check_prediction_mm"] = [design_predicted_rms(ctx, Q10, Q_test, NOISE_M) * 1e3,
+                                  NOISE_M * 1e3 * float(np.sqrt(_criterion(Js[:len(Q10)].reshape(-1, ctx.m),
+                                                                            As["position"])))]
+    out["elapsed_s"] = time.perf_counter() - t0
+    return out
