@@ -15,7 +15,10 @@ Checks: Monte Carlo / predicted within 0.9-1.15; NLP predicted RMS >= 30% below 
 design beats random 60-pose sets. The pose-data case (summary's ``pose_data``, pose_design_pose_data.csv; the position
 results are those without it): the UR5's tool frame at TOOL_POINT measured in 6D (0.02 mm, 0.001 deg per
 component), every method at N = 20, predicted vs Monte Carlo held-out position and rotation RMS (ratios within
-0.9-1.15). Writes summary.json, pose_design.csv, pose_design_pose_data.csv, heldout_rms.{png,pdf},
+0.9-1.15). The accuracy bars' bound (summary's ``accuracy_bound``, pose_design_bound.csv; accuracy_bound): for
+position and pose data on the UR5 and N in 10..60, the least Cramer-Rao held-out RMS any N poses of a 4000-pose pool
+can have (the optimal approximate I-design, c*/N), against random N and 2N poses, exchange and NLP designs. Writes
+summary.json, pose_design.csv, pose_design_pose_data.csv, pose_design_bound.csv, heldout_rms.{png,pdf},
 observability.{png,pdf}.
 
 Each (robot, N, method) cell (its design and its Monte Carlo draws, from its own seeded stream) is a task of
@@ -423,6 +426,12 @@ def main(out_dir, quick=False, seed=0, executor="serial"):
     # the pose-data (6D) case, apart from the position results (which it leaves as they were)
     summary["pose_data"] = pose_case(draws, n_test, starts, seed, executor)
     pd.DataFrame(summary["pose_data"]["rows"]).to_csv(os.path.join(out_dir, "pose_design_pose_data.csv"), index=False)
+    # the accuracy bars' bound (issue 21 item 5): full table in the full mode, a tiny one in the quick mode
+    bound_kw = dict(ns=(10, 20), pool=300, draws=5, n_test=n_test) if quick else dict(nlp_ns=BOUND_NS)
+    summary["accuracy_bound"] = {m: accuracy_bound(m, seed=seed, **bound_kw) for m in ("position", "pose")}
+    pd.DataFrame([{"measure": m, **{k: v for k, v in r.items() if k != "criteria"}}
+                  for m, b in summary["accuracy_bound"].items() for r in b["rows"]]).to_csv(
+        os.path.join(out_dir, "pose_design_bound.csv"), index=False)
     summary["elapsed_s"] = time.perf_counter() - t0
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=1, default=float)
