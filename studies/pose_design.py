@@ -671,7 +671,7 @@ if __name__ == "__main__":
 
 # -- the accuracy bars' upper bound (issue 21 item 5) -------------------------------------------------------------
 BOUND_NS = (10, 20, 30, 40, 60)
-BARS = {"random_over_design": 1.43, "design_N_vs_random_2N": True}
+BARS = {"random_over_design": 1.43}  # issue 21 item 5; the other bar: RMS_design(N) <= RMS_random(2N)
 
 
 def i_optimal_weights(Ms, A, tol=1e-3, max_iter=20000):
@@ -713,9 +713,9 @@ def accuracy_bound(measure="position", ns=BOUND_NS, pool=4000, draws=50, n_test=
     and the least RMS any N poses of the pool can have, sigma sqrt(c*/N), c* the certified lower bound of the
     optimal approximate I-design over `pool` allowed random poses (i_optimal_weights; A from the study's test
     poses). For N in nlp_ns also the NLP design (MultiStart, `starts`; its poses are added to the pool, so that the
-    bound covers it too). Hence the bound on the gain random / design, and whether the two bars (gain >= 1.43; N designed at
-    least as accurate as 2N random) are within reach. measure 'pose': 6D data (the study's pose-data setting), and
-    the rotation RMS [deg] too (its own A, its own bound)."""
+    bound covers it too). Hence the bound on the gain random / design, and whether the two bars (gain >= 1.43;
+    N designed at least as accurate as 2N random) are within reach. measure 'pose': 6D data (the study's pose-data
+    setting), and the rotation RMS [deg] too (its own A, its own bound)."""
     from kinecal.solvers.observability import design_predicted_rms
     from kinecal.solvers.pose_search import exchange_indices, greedy_indices
 
@@ -763,7 +763,8 @@ def accuracy_bound(measure="position", ns=BOUND_NS, pool=4000, draws=50, n_test=
                    "criteria": {"greedy": c_greedy, "exchange": c_exch, "c_star_over_N": lower / N}}
             if N in nlp:
                 c_nlp = _criterion(Js[at[N]].reshape(-1, ctx.m), A)
-                row.update(nlp=rms(c_nlp), gain_nlp=rms(rand[0]) / rms(c_nlp), nlp_vs_random_2N=bool(rms(c_nlp) <= rms(rand[1])))
+                row.update(nlp=rms(c_nlp), gain_nlp=rms(rand[0]) / rms(c_nlp),
+                           nlp_vs_random_2N=bool(rms(c_nlp) <= rms(rand[1])))
                 row["criteria"]["nlp"] = c_nlp
             out["rows"].append(row)
             print(f"bound {measure:8s} {what:8s} N={N:3d} random {row['random_N']:.4g} random2N "

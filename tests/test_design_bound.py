@@ -24,7 +24,7 @@ def test_i_optimal_weights_match_an_independent_solver_and_satisfy_kiefer_wolfow
     w, phi, lower, ratio, _ = study.i_optimal_weights(Ms, A, tol=1e-6)
     assert abs(w.sum() - 1) < 1e-12 and w.min() >= 0 and abs(phi - _phi(w, Ms, A)) < 1e-9 * phi
     assert ratio <= 1 + 1e-6 and lower <= phi
-    # SLSQP on the simplex (softplus-free: bounds and one equality), an independent formulation of the same optimum
+    # SLSQP on the simplex (bounds and one equality), an independent formulation of the same optimum
     res = minimize(_phi, np.full(len(Ms), 1 / len(Ms)), args=(Ms, A), method="SLSQP", bounds=[(1e-9, 1)] * len(Ms),
                    constraints=[{"type": "eq", "fun": lambda v: v.sum() - 1}], options={"ftol": 1e-14, "maxiter": 500})
     assert res.success and lower <= res.fun * (1 + 1e-9)  # the certified bound is below the true optimum

@@ -267,7 +267,8 @@ def test_quick_pose_design_study(tmp_path, same_on_processes):
     assert pose["gain_random_over_nlp_position"] > 1 and pose["gain_random_over_nlp_rotation"] > 1
     assert os.path.exists(tmp_path / "heldout_rms.png") and os.path.exists(tmp_path / "observability.pdf")
     for m, b in s["accuracy_bound"].items():  # the tiny bound table: no design of the pool beats it
-        assert [r["N"] for r in b["rows"]][:2] == [10, 20] and all(r["gain_bound"] >= r["gain_exchange"] for r in b["rows"])
+        assert [r["N"] for r in b["rows"]][:2] == [10, 20]
+        assert all(r["gain_bound"] >= r["gain_exchange"] for r in b["rows"])
     assert os.path.exists(tmp_path / "pose_design_bound.csv")
 
 
