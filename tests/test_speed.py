@@ -177,21 +177,34 @@ def test_compiled_kinematics_over_many_rows_equal_the_virtual_machines_and_pickl
 
 def test_nested_one_blas_thread_scopes_keep_one_thread_until_the_outer_ends():
     """one_blas_thread inside one_blas_thread costs nothing and must not lift the limit when the inner one ends
-    (the lean inner fits hold one scope around the whole Gauss-Newton loop)."""
-    threadpoolctl = pytest.importorskip("threadpoolctl")
-    from kinecal.solvers.evaluator import one_blas_thread
+    (the lean inner fits hold one scope around the whole Gauss-Newton loop). The BLAS thread count is process-wide
+    state: the check runs in a fresh interpreter, so no other test's thread (a scope still open in a pytest-xdist
+    worker) can change what it reads."""
+    pytest.importorskip("threadpoolctl")
+    import subprocess
+    import sys
+    import textwrap
 
-    def blas_threads():
-        return {i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"}
+    code = textwrap.dedent("""
+        import sys, threadpoolctl
+        from kinecal.solvers.evaluator import one_blas_thread
 
-    before = blas_threads()
-    if not before:
-        pytest.skip("no BLAS library that threadpoolctl controls")
-    with one_blas_thread():
+        def blas_threads():
+            return {i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"}
+
+        before = blas_threads()
+        if not before:
+            print("no BLAS library that threadpoolctl controls"); sys.exit(5)
         with one_blas_thread():
-            assert blas_threads() == {1}
-        assert blas_threads() == {1}
-    assert blas_threads() == before
+            with one_blas_thread():
+                assert blas_threads() == {1}, blas_threads()
+            assert blas_threads() == {1}, ("inner scope lifted the limit", blas_threads())
+        assert blas_threads() == before, ("not restored", before, blas_threads())
+    """)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    if run.returncode == 5:
+        pytest.skip(run.stdout.strip())
+    assert run.returncode == 0, run.stdout + run.stderr
 
 
 def test_two_threads_solving_one_structure_get_their_own_answers():
