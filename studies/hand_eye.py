@@ -302,10 +302,8 @@ def weighting_simulation(cv2, seeds):
     frames (the path's fit of all rows), noise at the levels of that fit's residuals (position per component, rotation
     per marker axis); the same 5-fold pooled held-out RMS per seed. Returns per-seed rows. Designed here, before the
     UR10's held-out numbers of any variant were looked at."""
-    import pandas as pd
-
-    from kinecal.problems import parse_loss, rows_from_arrays
-    from kinecal.problems.hand_eye import flange_poses, noisy_poses, poses_from_y
+    from kinecal.problems import parse_loss
+    from kinecal.problems.hand_eye import flange_poses, poses_from_y
     from .hand_eye_job import _fit
 
     chain, rows = _ur10_rows()
@@ -319,14 +317,7 @@ def weighting_simulation(cv2, seeds):
             out["OpenCV hand-eye Tsai"] = opencv_frames(cv2, "Tsai", flange_poses(chain, tr.q), poses_from_y(tr.y))
         return out
 
-    out = []
-    for s in range(seeds):
-        rng = np.random.default_rng(100 + s)
-        n = len(F)
-        Tn = noisy_poses(T0, rng.normal(0, sig[0], (n, 3)), rng.normal(0, 1, (n, 3)) * np.asarray(sig[1]))
-        for label, (pos, rot) in _pooled_cv(chain, rows_from_arrays(rows.q, Tn, "pose"), fits).items():
-            out.append({"seed": s, "method": label, "pos_rms_mm": pos, "rot_rms_deg": rot})
-    return pd.DataFrame(out)
+    return _simulated_sessions(chain, rows, lambda rng: T0, sig, fits, seeds)
 
 
 JOINT_ERROR = 1e-3  # [m] / [rad] per joint parameter of the chain_levels simulation
@@ -338,10 +329,8 @@ def chain_levels_simulation(cv2, seeds, joint_error=JOINT_ERROR):
     weighting_simulation's configurations, frames and noise, every non-frame parameter of the chain off by
     N(0, joint_error) (m or rad) per seed; the same 5-fold pooled held-out RMS. Per-seed rows. The case the
     principle (issue 16's simulated design, Calibrator.model_noise_levels) is for: decided here, not on the UR10."""
-    import pandas as pd
-
-    from kinecal.problems import parse_loss, rows_from_arrays
-    from kinecal.problems.hand_eye import flange_poses, frame_names, noisy_poses, poses_from_y
+    from kinecal.problems import parse_loss
+    from kinecal.problems.hand_eye import flange_poses, frame_names, poses_from_y
     from .hand_eye_job import _fit
 
     chain, rows = _ur10_rows()
@@ -358,12 +347,27 @@ def chain_levels_simulation(cv2, seeds, joint_error=JOINT_ERROR):
             out["OpenCV hand-eye Tsai"] = opencv_frames(cv2, "Tsai", flange_poses(chain, tr.q), poses_from_y(tr.y))
         return out
 
+    def truth(rng):  # every non-frame parameter off by N(0, joint_error), drawn before the noise
+        x = np.asarray(sol.x, float).copy()
+        x[joints] += rng.normal(0, joint_error, len(joints))
+        return chain.fk_many(rows.q, x)
+
+    return _simulated_sessions(chain, rows, truth, sig, fits, seeds)
+
+
+def _simulated_sessions(chain, rows, truth, sig, fits, seeds):
+    """Per-seed rows (seed, method, pooled held-out RMS) of `fits` on sessions simulated at the rows'
+    configurations: seed s draws rng = default_rng(100 + s), the true poses truth(rng), then noise of sd sig[0] [m]
+    per position component and sig[1] [rad] per marker axis."""
+    import pandas as pd
+
+    from kinecal.problems import rows_from_arrays
+    from kinecal.problems.hand_eye import noisy_poses
+
     out = []
     for s in range(seeds):
         rng = np.random.default_rng(100 + s)
-        x = np.asarray(sol.x, float).copy()
-        x[joints] += rng.normal(0, joint_error, len(joints))
-        T0 = chain.fk_many(rows.q, x)
+        T0 = truth(rng)
         n = len(T0)
         Tn = noisy_poses(T0, rng.normal(0, sig[0], (n, 3)), rng.normal(0, 1, (n, 3)) * np.asarray(sig[1]))
         for label, (pos, rot) in _pooled_cv(chain, rows_from_arrays(rows.q, Tn, "pose"), fits).items():
