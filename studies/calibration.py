@@ -825,7 +825,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     if str(cfg.robot).endswith(".xacro"):  # expanded once; the URDF it gives serves the fit and the exports
         from kinecal.models.xacro_input import urdf_from_xacro
 
-        xacro_source = {"path": cfg.robot, "sha256": _sha256(cfg.robot) if os.path.isfile(cfg.robot) else None,
+        xacro_source = {"path": cfg.robot, "sha256": sha256_file(cfg.robot) if os.path.isfile(cfg.robot) else None,
                         "xacro_args": list(cfg.xacro_arg), "package_dirs": list(cfg.package_dir)}
         cfg = replace(cfg, robot=urdf_from_xacro(cfg.robot, cfg.xacro_arg, cfg.package_dir))
     elif cfg.xacro_arg or cfg.package_dir:
@@ -1028,7 +1028,8 @@ def kinecal_version() -> str:
         return "unknown"
 
 
-def _sha256(path):
+def sha256_file(path) -> str:
+    """sha256 of a file's bytes, read in 1 MiB blocks (hex)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -1036,16 +1037,24 @@ def _sha256(path):
     return h.hexdigest()
 
 
-def provenance(cfg: CalibrateOptions, command=None, config=None) -> dict:
-    """What produced a result: version, command line or config file, date (UTC), sha256 of the data and robot."""
-    def file_record(path):
-        return {"path": path, "sha256": _sha256(path)} if path and os.path.isfile(path) else None
+def file_record(path) -> dict | None:
+    """{'path', 'sha256'} of a file that exists, else None."""
+    return {"path": os.fspath(path), "sha256": sha256_file(path)} if path and os.path.isfile(path) else None
 
-    return {"kinecal_version": kinecal_version(), "command": None if command is None else list(command),
+
+def provenance_record(options: dict, files: dict, command=None, config=None) -> dict:
+    """The provenance every job writes into result.json: version, command line (argv list) or config file
+    ({'path', 'sha256'}), date (UTC, seconds), the input files' records and the options as JSON-ready data."""
+    return {"kinecal_version": kinecal_version(), "command": None if command is None else [str(a) for a in command],
             "config": file_record(config),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "files": {"data": file_record(cfg.data), "robot": file_record(cfg.robot)},
-            "options": cfg.to_json()}
+            "files": files, "options": options}
+
+
+def provenance(cfg: CalibrateOptions, command=None, config=None) -> dict:
+    """What produced a calibration: provenance_record with the data and robot files' hashes and cfg's options."""
+    return provenance_record(cfg.to_json(), {"data": file_record(cfg.data), "robot": file_record(cfg.robot)},
+                             command, config)
 
 
 def skeleton_digest(chain) -> str:

@@ -107,7 +107,7 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
     from kinecal.problems.sensor_check import SensorCheckData, SensorCheckOptions, sensor_check
     from kinecal.solvers import solve
 
-    from .calibration import SolveFailed, _sha256, kinecal_version
+    from .calibration import SolveFailed, kinecal_version, sha256_file
     from .cli import naming_file
     from .datasets import resolve
 
@@ -192,7 +192,7 @@ def check(reference, data, robot=None, base_frame=None, tool_frame=None, measure
         raise SolveFailed(f"the check's solve did not converge ({sol.status}); nothing written")
     nf = len(problem.info["frames"])
     doc = {
-        "reference": os.path.abspath(reference), "data": {"path": data, "sha256": _sha256(data)},
+        "reference": os.path.abspath(reference), "data": {"path": data, "sha256": sha256_file(data)},
         "robot": robot, "base_frame": chain.skeleton.base_frame, "tool_frame": chain.skeleton.tool_frame,
         "model": ref["model"], "measure": measure, "n_rows": len(rows), "rows": [int(i) for i in rows.index],
         "n_observations": int(np.count_nonzero(problem.w)), "n_estimated": int(sol.free.sum()),

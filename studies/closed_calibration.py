@@ -33,7 +33,6 @@ describe the attempt and no result.json, so the presence of result.json means su
 """
 from __future__ import annotations
 
-import datetime
 import hashlib
 import html
 import json
@@ -57,7 +56,7 @@ from kinecal.solvers import solve
 from kinecal.solvers.diagnostics import confounded_with
 from kinecal.solvers.solution import Solution
 
-from .calibration import SolveFailed, kinecal_version
+from .calibration import SolveFailed, provenance_record, sha256_file
 
 D2R = np.pi / 180
 # the files `kinecal calibrate --mechanism` writes (result.json is added after a successful solve)
@@ -97,14 +96,6 @@ class ClosedCalibrateOptions:
 
 
 # -- inputs ---------------------------------------------------------------------------------------------------------
-def _sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _sha256_text(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -117,7 +108,7 @@ def _load_mechanism(mechanism):
     if isinstance(mechanism, (str, os.PathLike)):
         path = os.fspath(mechanism)
         mech = Mechanism.from_toml(path)
-        return mech, path, {"path": path, "sha256": _sha256_file(path)}
+        return mech, path, {"path": path, "sha256": sha256_file(path)}
     raise MechanismError(f"calibrate_closed: mechanism must be a TOML path or a kinecal.models.closed.Mechanism, "
                          f"got {type(mechanism).__name__}")
 
@@ -150,7 +141,7 @@ def _load_data(mech: Mechanism, data):
     path = None
     if isinstance(data, (str, os.PathLike)):
         path = os.fspath(data)
-        df, info = _read_rows(path), {"path": path, "sha256": _sha256_file(path)}
+        df, info = _read_rows(path), {"path": path, "sha256": sha256_file(path)}
     elif isinstance(data, pd.DataFrame):
         df = data.copy()
         info = {"path": None, "sha256": _sha256_text(data.to_csv(index=False))}
@@ -423,16 +414,11 @@ def calibrate_closed(*, mechanism, data, enforce="lagrange", free=None, fix=None
     enf = _enforcement(enforce)
     options = ClosedCalibrateOptions(mechanism=mech_path, data=data_path, enforce=enf.label, free=free, fix=fix,
                                      method=None if method is None else str(method))
-    date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     problem = closed_loop(mech, table, ClosedLoopOptions(enforce=enf, free=free, fix=fix))
     sol = solve(problem, method)
     ans = problem.answer(sol)
     ident, std, sigma2 = _identifiability_and_std(problem, sol, ans)
-    version = kinecal_version()
-    provenance = {"kinecal_version": version, "command": None if command is None else [str(a) for a in command],
-                  "config": None if config is None else {"path": os.fspath(config),
-                                                         "sha256": _sha256_file(config)},
-                  "date": date, "files": {"data": data_info, "robot": mech_info}, "options": options.to_dict()}
+    provenance = provenance_record(options.to_dict(), {"data": data_info, "robot": mech_info}, command, config)
     cal = ClosedCalibration(mechanism=mech, options=options, problem=problem, solution=sol, answer=ans,
                             parameters=_parameters_frame(problem, ans, std, ident),
                             rows=_rows_frame(problem, sol, ans),

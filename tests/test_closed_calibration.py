@@ -15,6 +15,7 @@ from kinecal.solvers import solve as real_solve
 from kinecal.solvers.methods import Ipopt
 from kinecal.studies import closed_calibration as cc
 from kinecal.studies import five_bar as fb
+from kinecal.studies.calibration import kinecal_version
 from kinecal.studies.cli import main as cli_main
 
 ONE_ITERATION = Ipopt(ipopt_options={"ipopt.max_iter": 1})  # stops before convergence: a failed solve
@@ -83,7 +84,7 @@ def test_save_round_trips(lagrange, tmp_path):
     text = (tmp_path / "out" / "result.json").read_text()
     result = json.loads(text, parse_constant=lambda c: pytest.fail(f"result.json holds {c}"))
     assert {k: result[k] for k in summary} == summary
-    assert result["kinecal_version"] == cc.kinecal_version() == result["provenance"]["kinecal_version"]
+    assert result["kinecal_version"] == kinecal_version() == result["provenance"]["kinecal_version"]
     prov = result["provenance"]
     assert set(prov) == {"kinecal_version", "command", "config", "date", "files", "options"}
     assert prov["files"]["data"] == {"path": cal.options.data,
