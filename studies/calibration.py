@@ -408,6 +408,7 @@ class Calibrator:
         self.loss = parse_loss(("cauchy" if cfg.data else "l2") if cfg.loss == "default" else cfg.loss)
         self.row_weights = None  # of the last robust fit
         self.noise_floor = []  # of the last noise_levels: the components its floor decided
+        self.prior_gain = None  # of the last choose_prior: the chosen widths' paired gain over frames only
 
     def method(self, backend=None, **options):
         """The solver method of a back-end name ('ipopt', 'scipy', 'gn'), with Ipopt's log under --verbose."""
@@ -699,23 +700,33 @@ class Calibrator:
             folds.append({"train": tr, "val": va, "frames": self.frames_and_noise(tr, sig, backend="gn"),
                           "omega": None, "x": None})
 
-        def loss_of(x, va):
+        def row_losses(x, va):  # per held-out row: |p_err|^2 / sig_pos^2 (+ |r_err|^2 / mean(sig_rot^2)), summed
+            pos, rot = errors(self.chain, x, va)  # over a row's markers
+            out = np.sum(np.reshape(pos ** 2, (len(va), -1)), axis=1) / sig[0] ** 2
+            if rows.kind == "pose":
+                out = out + np.nan_to_num(np.asarray(rot, float) ** 2) / np.mean(np.square(sig[1]))
+            return out
+
+        def loss_of(x, va):  # the score's own sum (kept as it was: the choice's numbers stay bit-identical)
             pos, rot = errors(self.chain, x, va)
             return float(np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / np.mean(np.square(sig[1]))
                                                             if rows.kind == "pose" else 0.0))
 
         scores = {}  # (i, j) ladder indices -> score
+        row_scores = {}  # (i, j) -> the per-row inner held-out losses whose sum is the score (rows in fold order)
 
         def score(i, j):
             if (i, j) not in scores:
-                total = 0.0
+                total, per_row = 0.0, []
                 for fd in folds:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
                     # robust losses: each fit starts from the fold's previous row weights and estimates
                     x, ok, names = self.inner_fit(fd, PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3)
                     # the next candidate starts where this one ended (neighbouring widths: a few iterations)
                     fd["omega"], fd["x"] = self.row_weights, ({n: float(v) for n, v in zip(names, x)} if ok else None)
+                    per_row.append(row_losses(x, fd["val"]))
                     total += loss_of(x, fd["val"])
                 scores[(i, j)] = total if np.isfinite(total) else np.inf  # a diverged inner fit is never chosen
+                row_scores[(i, j)] = np.concatenate(per_row)
             return scores[(i, j)]
 
         # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
@@ -747,7 +758,14 @@ class Calibrator:
                         if not 0 <= nxt[axis] < len(PRIOR_LADDER) or score(*nxt) >= (1 - MOVE_GAIN) * score(*cur):
                             break
                         cur, moved = tuple(nxt), True
+        frames_rows = np.concatenate([row_losses(fd["frames"][0].x, fd["val"]) for fd in folds])
         frames_score = sum(loss_of(fd["frames"][0].x, fd["val"]) for fd in folds)
+        # the best width pair against frames only, paired on the same inner held-out rows: mean per-row score gain
+        # (> 0: the joints help) and its standard error; result.json records it (the default_method study's
+        # variant (a), a parsimony test toward frames only, was measured on it and not adopted)
+        gain = frames_rows - row_scores[cur]
+        self.prior_gain = {"mean": float(np.mean(gain)), "se": float(np.std(gain, ddof=1) / np.sqrt(len(gain))),
+                           "rows": int(len(gain))} if np.all(np.isfinite(gain)) and len(gain) > 1 else None
         frames_score = frames_score if np.isfinite(frames_score) else np.inf
         # result.json is strict JSON: a diverged candidate's score is written as null
         table = {f"{PRIOR_LADDER[i]:g} mm, {PRIOR_LADDER[j]:g} mrad": (v if np.isfinite(v) else None)
@@ -905,7 +923,9 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
             f"level {frames.noise[0] * 1e3:.3g} mm is an upper bound)")
     for n in (joint_noise or {}).get("notices", ()):
         log(f"notice: {n}")
+    cal.prior_gain = None
     prior_s, prior_scores = prior_for(train, frames[1])
+    prior_gain = cal.prior_gain  # (the cross-validation's choices overwrite it)
     if prior_scores is not None:
         log(f"prior chosen by nested cross-validation over {len(prior_scores)} candidates: {prior_text(prior_s)}"
             + (" (the data do not support the joint parameters: the frames-only model is the answer)"
@@ -946,7 +966,8 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "n_params": len(res.names), "n_params_free": int(res.free.sum()), "rank": res.rank,
         "unidentifiable": list(res.unidentifiable), "fixed_by_diagnostic": list(res.fixed_by_diagnostic),
         "prior": {"mode": mode, **_prior_json(prior_s),
-                  "cv_scores": None if prior_scores is None else {str(k): v for k, v in prior_scores.items()}},
+                  "cv_scores": None if prior_scores is None else {str(k): v for k, v in prior_scores.items()},
+                  "gain_over_frames_only": prior_gain},
         "noise_estimate": {"pos_mm": sig[0] * 1e3,
                            "rot_deg_per_axis": np.degrees(np.broadcast_to(sig[1], 3)).tolist() if kind == "pose" else None},
         "metrics": metrics, "warnings": list(res.warnings), "loss": str(cal.loss), "outliers": outliers,
@@ -1132,6 +1153,7 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
         if hasattr(chain, "with_references"):  # a drift model: each c_ref the mean of the fold's training rows
             cal.chain = chain.with_references(tr.q)
         frames = cal.fold_frames(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
+        cal.prior_gain = None
         s, _ = prior_for(tr, frames[1])
         fr, res, _ = cal.fit(tr, s, frames=frames)
         estimates.append(np.array(res.x, float))
@@ -1149,6 +1171,8 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
                       "success": bool(res.success and fr.success),
                       "joint_noise_deg": None if cal.base_opts.joint_noise_rad is None else
                       [float(np.degrees(v)) for v in cal.base_opts.joint_noise_rad][: cal.chain.n_joints]})
+        if cal.prior_gain is not None:  # --prior auto: the nested choice's per-row gain over frames only
+            folds[-1]["prior_gain_over_frames_only"] = cal.prior_gain
         if hasattr(chain, "with_references"):
             folds[-1]["drift"] = cal.chain.record()  # the fold's references
         log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
