@@ -66,6 +66,11 @@ def test_large_joint_errors_extend_the_grid_beyond_10(tmp_path):
     # the choice: no candidate tried scores more than MOVE_GAIN below it (the search moves only for that gain)
     chosen = tried[f"{prior['sd_mm']:g} mm, {mrad:g} mrad"]
     assert chosen * (1 - MOVE_GAIN) <= min(tried.values())
+    # the paired gain over frames only is per inner held-out row: its mean times the rows is the difference of the
+    # two candidates' scores (sums over the same rows); 60 rows, 5 inner folds: every row held out once
+    gain = prior["gain_over_frames_only"]
+    assert gain["rows"] == 60 and gain["se"] > 0
+    assert gain["mean"] * gain["rows"] == pytest.approx(tried[FRAMES_ONLY] - chosen, rel=1e-9)
 
 
 def test_frames_only_is_chosen_where_the_joints_cannot_be_supported(tmp_path):
@@ -76,6 +81,11 @@ def test_frames_only_is_chosen_where_the_joints_cannot_be_supported(tmp_path):
     cal = calibrate(robot="ur5", data=path, measure="position", log=log.append)
     prior = cal.result["prior"]
     assert prior.get("frames_only") is True and prior["sd_mm"] == 0.0
+    # frames only won: the best width pair's paired gain over it is not positive (leave-one-out: 12 rows)
+    gain = prior["gain_over_frames_only"]
+    assert gain["rows"] == 12 and gain["mean"] <= 0
+    best_pair = min(v for k, v in prior["cv_scores"].items() if k != FRAMES_ONLY)
+    assert gain["mean"] * 12 == pytest.approx(prior["cv_scores"][FRAMES_ONLY] - best_pair, rel=1e-9)
     np.testing.assert_array_equal(cal.solution.x, cal.frames_solution.x)
     assert any("frames-only model is the answer" in m for m in log)
     json.dumps(cal.result, allow_nan=False)
@@ -96,7 +106,20 @@ def test_default_method_study_quick_meets_its_bar(tmp_path):
     # against the truth: the joints at nominal are far off the true robot when its joints carry degrees of error
     import json
 
-    large = next(r for r in json.load(open(tmp_path / "cases.json")) if r["errors"] == "large")
+    cases = json.load(open(tmp_path / "cases.json"))
+    for r in cases:
+        # variant (a), parsimony toward frames only: a fold is switched only where its paired gain is within c SE;
+        # with none switched it is the default itself (the same fold models, the same held-out rows)
+        assert len(r["paired_t"]) == 5 and all(t is not None for t in r["paired_t"])
+        for c in (1, 2):
+            p = r[f"parsimony_{c}se"]
+            assert p["folds_switched"] == sum(t <= c for t in r["paired_t"])
+            if p["folds_switched"] == 0:
+                assert p["ratio"] == pytest.approx(r["ratio"], rel=1e-12)
+                assert p["truth_ratio"] == pytest.approx(r["truth_ratio"], rel=1e-12)
+        assert 0 <= r["ratio_sd"] and r["ratio_lo"] <= r["ratio_hi"]
+    assert s["yardstick"]["12"]["cases"] == 2
+    large = next(r for r in cases if r["errors"] == "large")
     assert large["truth_best_alternative"] != "frames only"
     # 7 deg joint errors: the frames alone are orders of magnitude off the true robot, the calibrated model is not
     assert large["truth"]["frames only"] > 100 * large["truth"]["default"]
@@ -156,3 +179,24 @@ def test_one_rotation_noise_level_is_the_pooled_one(tmp_path):
     single = calibrate(**UR10, data=UR10_CSV, prior="none", rotation_noise="single").result["noise_estimate"]
     v = single["rot_deg_per_axis"]
     assert v[0] == v[1] == v[2] and min(per_axis) < v[0] < max(per_axis)
+
+
+def test_ratio_spread_is_the_sampling_spread_of_a_cv_error_ratio():
+    """The paired bootstrap of sqrt(mean a / mean b): exact ratios do not spread; for independent rows its sd is the
+    delta-method standard error sd(log ratio) x ratio, sd(log ratio)^2 = (v_a / a^2 + v_b / b^2 - 2 c_ab / (a b)) /
+    (4 n), to the Monte Carlo error of 2000 resamples (~2 %) plus the delta method's O(1/n) at n = 400."""
+    from kinecal.studies.default_method import ratio_spread
+
+    rng = np.random.default_rng(5)
+    b = rng.chisquare(3, size=12)
+    assert ratio_spread(4 * b, b, 0) == pytest.approx((0.0, 2.0, 2.0), abs=1e-12)
+    n = 400
+    z = rng.normal(size=(n, 2))
+    a, b = np.exp(z[:, 0]), np.exp(0.6 * z[:, 0] + 0.8 * z[:, 1])  # correlated, positive, skewed
+    C = np.cov(a, b)
+    ratio = np.sqrt(a.mean() / b.mean())
+    se = ratio * np.sqrt((C[0, 0] / a.mean() ** 2 + C[1, 1] / b.mean() ** 2 - 2 * C[0, 1] / (a.mean() * b.mean()))
+                         / (4 * n))
+    sd, lo, hi = ratio_spread(a, b, 1)
+    assert sd == pytest.approx(se, rel=0.08)
+    assert lo < ratio < hi and hi - lo == pytest.approx(2 * 1.96 * se, rel=0.12)
