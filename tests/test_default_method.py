@@ -200,3 +200,27 @@ def test_ratio_spread_is_the_sampling_spread_of_a_cv_error_ratio():
     sd, lo, hi = ratio_spread(a, b, 1)
     assert sd == pytest.approx(se, rel=0.08)
     assert lo < ratio < hi and hi - lo == pytest.approx(2 * 1.96 * se, rel=0.12)
+
+
+def test_the_evidence_of_vanishing_widths_is_that_of_frames_only(tmp_path):
+    """Variant (b)'s log evidence (studies.default_method.log_evidence): as both widths w -> 0 the joints are held at
+    nominal and log Z(w) -> log Z(frames only), the model with no joint parameters (the prior's log det and its
+    normalisation cancel, the profiled noise has the same degrees of freedom); the gap closes as w^2 (the joints'
+    share of J'J + P is w^2 J'J / sig^2): 100x per decade. A wrong sign, log det or dof leaves an O(1) gap."""
+    from kinecal.models import load_robot
+    from kinecal.problems import to_arrays
+    from kinecal.problems.measurements import read_table
+    from kinecal.studies.calibration import CalibrateOptions, Calibrator
+    from kinecal.studies.default_method import log_evidence
+
+    path, _ = _simulated_table(tmp_path, 12, 0.1, 0.01, kind="pose")
+    chain = load_robot("ur5")
+    rows = to_arrays(read_table(path), chain, "pose", None)
+    cal = Calibrator(chain, "pose", CalibrateOptions(robot="ur5", data=path, measure="pose"), log=lambda *a, **kw: None)
+    frames = cal.frames_and_noise(rows)
+    f0 = log_evidence(cal, rows, frames, None, None)[0]
+    gap = {w: log_evidence(cal, rows, frames, w, w)[0] - f0 for w in (1e-7, 1e-8)}
+    assert 0 < gap[1e-8] < 1e-3
+    assert gap[1e-7] / gap[1e-8] == pytest.approx(100, rel=0.05)
+    # and the data do support joint parameters of the simulated size (0.1 mm, 0.17 mrad): far more evidence at 0.1
+    assert log_evidence(cal, rows, frames, 1e-4, 1e-4)[0] > f0 + 10
