@@ -31,8 +31,8 @@ How far the 5 % bar is within reach on a dozen rows (issue 16; summary.json "yar
     paired resamples of the held-out rows (the same rows for both methods);
   - oracle_width_ratio: the CV-error ratio of the fixed width best against the truth (an oracle no rule has);
   - fresh (full run, 12 rows): the widths the default's nested CV chooses on FRESH_SETS fresh, independent 12-row
-    sets of the same robot (same truth, new poses and noise), scored on this case's folds: a rule with more
-    information than any rule that sees only the training rows, yet not the held-out rows.
+    sets of the same robot (same truth, new poses and noise), scored on this case's folds: does a width chosen on
+    a dozen rows carry over to other rows of the same robot?
 Two variants of the nested choice, measured and not adopted (per case in cases.json):
   (a) parsimony toward frames only: keep the joint calibration of an outer fold only if the nested choice's mean
       per-row gain over frames only on the inner held-out rows exceeds c = 1 or 2 standard errors of that paired
