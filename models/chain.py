@@ -165,7 +165,7 @@ class Chain:
         """Poses for each row of Q (N x n): array N x 4 x 4."""
         Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
-        out = np.asarray(self._mapped("fk", len(Q))(Q.T, p))
+        out = self._rows_eval("fk", Q, p, 4)
         return out.reshape(4, len(Q), 4).transpose(1, 0, 2)
 
     def __getstate__(self):
@@ -176,30 +176,46 @@ class Chain:
 
     COMPILE_ROWS = 2000  # from this many rows the kinematics are evaluated by compiled code (models.codegen)
 
-    def _mapped(self, which, n):
+    MAP_ROWS = 1024  # more rows than this are evaluated in blocks of this many (_rows_eval)
+
+    def _mapped(self, which, n, compile=None):
         """self._fk or self._points mapped over n rows, built once per n (cross-validation asks for the same few
-        fold sizes hundreds of times). From COMPILE_ROWS rows on, the compiled function (cached on disk by its
-        structure; CasADi's virtual machine costs ~20 us a row, 0.4 s per call at 20000 rows)."""
+        fold sizes hundreds of times). Compiled when `compile` (default: from COMPILE_ROWS rows on; cached on disk
+        by its structure; CasADi's virtual machine costs ~20 us a row, 0.4 s per call at 20000 rows)."""
         from .common import BoundedCache
 
         cache = self.__dict__.setdefault("_maps", BoundedCache(16))
+        compile = n >= self.COMPILE_ROWS if compile is None else bool(compile)
 
         def build():
             f = self._fk if which == "fk" else self._points
-            if n >= self.COMPILE_ROWS:
+            if compile:
                 from .codegen import compiled
 
                 f = cache.get_or_build((which, "compiled"), lambda: compiled(f)[0])
             return f.map(f"{which}_{n}", "serial", n, [1], [])  # p shared by the rows, not repeated
 
-        return cache.get_or_build((which, n), build)
+        return cache.get_or_build((which, n, compile), build)
+
+    def _rows_eval(self, which, Q, p, rows):
+        """The mapped kinematics over the rows of Q as one (rows x cols) array: up to MAP_ROWS rows in one call,
+        more in blocks of MAP_ROWS and a last block of the rest (building a map costs time in proportion to its
+        rows, ~0.1-0.25 s at 20000; each row's numbers do not depend on the block it is evaluated in)."""
+        N = len(Q)
+        compile = N >= self.COMPILE_ROWS
+        if N <= self.MAP_ROWS:
+            return _call_dense(self._mapped(which, N, compile), Q, p, rows)
+        C = self.MAP_ROWS
+        parts = [_call_dense(self._mapped(which, min(C, N - lo), compile), Q[lo:lo + C], p, rows)
+                 for lo in range(0, N, C)]
+        return np.hstack(parts)  # C-ordered, as one call's result
 
     def points_many(self, Q, p=None) -> np.ndarray:
         """Marker positions for each row of Q: array N x K x 3 (K markers)."""
         Q = self.inputs(Q)
         p = np.asarray(self._p(p), float)
         K = len(self.markers)
-        out = np.asarray(self._mapped("points", len(Q))(Q.T, p))
+        out = self._rows_eval("points", Q, p, 3)
         return out.reshape(3, len(Q), K).transpose(1, 2, 0)
 
     def with_structure(self, model: str) -> "Chain":
@@ -220,3 +236,24 @@ class Chain:
         return (f"Chain({self.name!r}, {self.skeleton.base_frame} -> {self.skeleton.tool_frame}, "
                 f"{self.n_joints} joints, model={self.model}, {len(self.params)} parameters)")
 
+
+def _call_dense(F, Q, p, rows):
+    """F(Q', p) as a (rows x cols) numpy array, F a mapped kinematics Function (inputs: the joints' matrix, the
+    parameter vector). Dense inputs and output: evaluated into a numpy buffer (no DM in between: the DM result and
+    its conversion cost ~5x the evaluation at 20000 rows); otherwise the plain call. The same numbers either way."""
+    if not (len(Q) and F.size1_out(0) == rows and F.sparsity_out(0).is_dense() and F.sparsity_in(0).is_dense()
+            and F.sparsity_in(1).is_dense()):
+        return np.asarray(F(Q.T, p))
+    # a C-ordered (N x n) array is the column-major (n x N) matrix F reads; its (rows x cols) column-major output
+    # is the C-ordered (cols x rows) array `out`
+    Qc = np.ascontiguousarray(Q, dtype=float)
+    pc = np.ascontiguousarray(p, dtype=float).ravel()
+    out = np.empty((F.size2_out(0), rows))
+    buf, ev = F.buffer()
+    buf.set_arg(0, memoryview(Qc))
+    buf.set_arg(1, memoryview(pc))
+    buf.set_res(0, memoryview(out))
+    ev()
+    # C-ordered like the DM's numpy conversion: the callers' reductions (numpy's pairwise sums follow the memory
+    # layout) then give the same bits
+    return np.ascontiguousarray(out.T)

@@ -126,6 +126,35 @@ def _check_urdf_xml(path):
         raise ChainError(f"{path} is not a URDF: its root element is <{root.tag}>, not <robot>")
 
 
+# example-robot-data robots whose model, read from the URDF alone (_model_only), equals (pinocchio's ==) the one
+# erd.load builds: erd.load also reads every visual and collision mesh, about a second of a calibration that needs the
+# kinematics only. tests/test_robots.py compares the two for each name listed; other names take erd.load.
+MODEL_ONLY_ROBOTS = ("ur3", "ur5", "ur10", "tiago", "tiago_no_hand", "panda")
+
+
+def _model_only(name):
+    """pinocchio Model of an example-robot-data robot of MODEL_ONLY_ROBOTS as its loader makes it (the URDF, the
+    loader's free-flyer root, the SRDF's reference postures and rotor parameters) without the geometry; None for
+    other names or when the loader does not have that plain shape."""
+    if name not in MODEL_ONLY_ROBOTS:
+        return None
+    import pinocchio as pin
+    from example_robot_data import utils as erd_utils
+    from example_robot_data.robots_loader import ROBOTS
+
+    L = ROBOTS.get(name)
+    if (L is None or L.__init__ is not erd_utils.RobotLoader.__init__ or not L.urdf_filename or L.sdf_filename
+            or L.free_flyer):
+        return None
+    rel = os.path.join(L.path, L.urdf_subpath, L.urdf_filename)
+    root = L.model_path or erd_utils.getModelPath(rel)
+    model = pin.buildModelFromUrdf(os.path.join(root, rel))
+    if L.srdf_filename:
+        erd_utils.readParamsFromSrdf(model, os.path.join(root, L.path, L.srdf_subpath, L.srdf_filename), False,
+                                     L.has_rotor_parameters, L.ref_posture)
+    return model
+
+
 def load_pinocchio_model(spec):
     """pinocchio Model from a URDF path or an example-robot-data name."""
     import pinocchio as pin
@@ -138,6 +167,9 @@ def load_pinocchio_model(spec):
             return pin.buildModelFromUrdf(str(spec))
         except (RuntimeError, ValueError) as e:  # pinocchio's parse errors
             raise ChainError(f"cannot load URDF {spec}: {e}") from None
+    fast = _model_only(spec)
+    if fast is not None:
+        return fast
     import example_robot_data as erd
 
     try:

@@ -22,7 +22,6 @@ import re
 from dataclasses import dataclass, field
 
 import numpy as np
-import pandas as pd
 
 from kinecal.models import transforms as tf
 from kinecal.models.common import atomic_write
@@ -92,6 +91,8 @@ def read_table(path: str, warn=None) -> pd.DataFrame:
     unit. Joint columns with an angle suffix are converted; a header unit comment applies to measured columns.
     Column names padded with spaces (`` shoulder_pan_joint``, ``x `` as FIGAROH writes them) are stripped, with a
     one-line note: to `warn` if given, else kept in ``df.attrs["notes"]`` for ``to_arrays`` to pass to its own."""
+    import pandas as pd
+
     if not os.path.exists(path):
         raise DataError(f"data file not found: {path}")
     header_units = {}
@@ -158,6 +159,8 @@ def read_table(path: str, warn=None) -> pd.DataFrame:
 
 def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.DataFrame:
     """Column suffixes (_mm, _deg, ...) and header units converted away: metres and radians, plain names."""
+    import pandas as pd
+
     header_units = header_units or {}
     lu = header_units.get("length", "m")
     au = header_units.get("angle", "rad")
@@ -275,6 +278,8 @@ PLAUSIBLE = 1e4  # |value| above this (metres, radians) is a unit or data error,
 
 
 def _numeric(df, col):
+    import pandas as pd
+
     s = pd.to_numeric(df[col], errors="coerce")
     bad = s.isna() & df[col].notna()
     if bad.any():
@@ -297,6 +302,8 @@ def _numeric(df, col):
 def covariate_values(df: pd.DataFrame, column: str) -> np.ndarray:
     """A covariate column of a table (temperature_C, time_s, load_kg, ...: models.drift) as floats, in its own unit.
     Missing column, non-numeric, NaN or infinite values: a DataError naming the column and the rows."""
+    import pandas as pd
+
     if column not in df.columns:
         raise DataError(f"--drift: no column '{column}' in the table and no joint of that name (columns: "
                         f"{_names_text([str(c) for c in df.columns])})")
@@ -319,6 +326,8 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
 
     covariates: table columns read after the joints (Rows.q = joints, then these columns in their own units), for
     a drift model (models.drift); default: the chain's own ``covariate_columns`` (none for a constant chain)."""
+    import pandas as pd
+
     covariates = tuple(getattr(chain, "covariate_columns", ()) if covariates is None else covariates)
     markers = tuple(markers or chain.markers)
     kind, comp_mask = parse_measure(measure, markers)
@@ -577,6 +586,8 @@ def rows_from_arrays(q, T_or_P, kind="pose") -> Rows:
 
 def frame_from_rows(rows: Rows, joint_names, marker_cols=None) -> pd.DataFrame:
     """A measurement table (the documented columns) from Rows."""
+    import pandas as pd
+
     df = pd.DataFrame(rows.q, columns=list(joint_names))
     if rows.kind == "pose":
         df["x"], df["y"], df["z"] = rows.y[:, 0], rows.y[:, 1], rows.y[:, 2]

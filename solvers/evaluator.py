@@ -199,12 +199,29 @@ class LeastSquaresEvaluator:
         self._last_x, self._last = x.copy(), (f, g, H)
         return self._last
 
-    def jacobian_r(self, x) -> np.ndarray:
+    def jacobian_r(self, x, prime: bool = False) -> np.ndarray:
         """The triangular factor R (nx x nx) of the stacked Jacobian J = Q R, by QR of each chunk's Jacobian and
         a final QR of the stacked factors: J'J = R'R, and rank, column norms and base-parameter selection are
-        the same on R as on J, at a memory cost independent of the number of rows."""
+        the same on R as on J, at a memory cost independent of the number of rows.
+        prime: also sum (f, J'r, J'J) from the same chunk passes and keep them as ``evaluate(x)``'s cached answer
+        (a solve that starts at x after its identifiability check then skips one pass over the data). Only where
+        evaluate would run the very same products (several chunks, on one BLAS thread): the same bits."""
+        x = np.asarray(x, float).ravel()
+        prime = prime and len(self._chunks) > 1 and self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS
         with one_blas_thread():
-            Rs = [np.linalg.qr(J, mode="r") for _, J in self._chunk_passes(x)]
+            Rs = []
+            if prime:
+                f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
+            for r, J in self._chunk_passes(x):
+                if prime:  # evaluate's multi-chunk sums, in its order
+                    rv = r.reshape(-1)
+                    f += 0.5 * float(rv @ rv)
+                    g += J.T @ rv
+                    H += J.T @ J
+                Rs.append(np.linalg.qr(J, mode="r"))
+            if prime:
+                self.n_evals += 1
+                self._last_x, self._last = x.copy(), (f, g, H)
             return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
 
     def residuals(self, x) -> np.ndarray:

@@ -209,14 +209,14 @@ class LeastSquaresBackend:
         return self.evaluator.residuals(spec.x0 if x is None else x)
 
     @_serialised
-    def check_identifiability(self, spec, tol=1e-8, preference=None, fix_unprior=False):
+    def check_identifiability(self, spec, tol=1e-8, preference=None, fix_unprior=False, prime=False):
         """(free mask to use, Identifiability of the free columns, notices) at the initial guess. With a prior,
         an unidentifiable parameter that the prior does not cover is an error, or with `fix_unprior` fixed at its
-        initial value (a notice says which)."""
+        initial value (a notice says which). prime: a solve from x0 follows (LeastSquaresEvaluator.jacobian_r)."""
         from .diagnostics import DEFAULT_PREFERENCE
 
         self._load(spec)
-        J = self._identification_r(spec)  # R of J = QR: same rank and base set, n x n whatever the rows
+        J = self._identification_r(spec, prime)  # R of J = QR: same rank and base set, n x n whatever the rows
         free = np.asarray(spec.free, bool)
         names = [n for n, f in zip(spec.x_names, free) if f]
         # at the model's own data, a parameter confounded with another up to a factor (the measured frame's
@@ -261,15 +261,15 @@ class LeastSquaresBackend:
                                     f"(the data do not determine them): {'; '.join(map(str, held))}", held))
         return free, ident, warns
 
-    def _identification_r(self, spec):
+    def _identification_r(self, spec, prime=False):
         """R factor of the Jacobian at x0 that the rank test reads: at the measured data, or, when the problem
         states its measurement model, at y = prediction(x0, q), where the residual is zero and J is the model's
         Jacobian (masked by w) whatever the measured values of the unmeasured components."""
         from kinecal.problems.identifiability import identification_point
 
         x0 = identification_point(spec.x_names, spec.x0)  # drift coefficients at 0: the model's structure
-        if spec.prediction is None:
-            return self.evaluator.jacobian_r(x0)
+        if spec.prediction is None:  # (the loaded data are the problem's: evaluate's cache may be primed)
+            return self.evaluator.jacobian_r(x0, prime=prime)
         y_model = np.asarray(spec.prediction.map(spec.n_rows)(x0, spec.q.T)).T
         self.evaluator.set_data(spec.q, y_model, spec.w)
         try:
@@ -330,7 +330,7 @@ class LeastSquaresBackend:
         ident = None
         if check:
             free, ident, warns = self.check_identifiability(spec, tol=tol, preference=preference,
-                                                            fix_unprior=fix_unprior)
+                                                            fix_unprior=fix_unprior, prime=True)
         prob = _Problem(self.evaluator, spec, free)
         z0 = np.asarray(spec.x0, float)[free]
         t0 = time.perf_counter()

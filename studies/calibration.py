@@ -1215,6 +1215,10 @@ class Calibration:
         """residuals.csv: per row and marker the error sizes, the measured point and the calibrated error vector."""
         import pandas as pd
 
+        return pd.DataFrame(self._residual_columns())
+
+    def _residual_columns(self) -> dict:
+        """The columns of residuals_table as numpy arrays (training rows, then held-out), without pandas."""
         chain, res, fr = self.chain, self.solution, self.frames_solution
         sets = [("train", self.train)] + ([("holdout", self.holdout)] if self.holdout is not None else [])
         tabs = []
@@ -1230,14 +1234,15 @@ class Calibration:
                 est = chain.points_many(rows.q, res.x)
             d = (est - meas).reshape(-1, 3) * 1e3
             m = meas.reshape(-1, 3) * 1e3
-            tabs.append(pd.DataFrame({"set": name, "row": np.repeat(rows.index, K),
-                                      "marker": np.tile(chain.markers, len(rows)) if K > 1 else chain.markers[0],
-                                      "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
-                                      "rot_deg_frames_only": np.degrees(r0) if K == 1 else np.nan,
-                                      "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.nan,
-                                      "x_mm": m[:, 0], "y_mm": m[:, 1], "z_mm": m[:, 2],
-                                      "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]}))
-        return pd.concat(tabs, ignore_index=True)
+            n = len(p0)
+            tabs.append({"set": np.full(n, name, dtype=object), "row": np.repeat(rows.index, K),
+                         "marker": np.tile(chain.markers, len(rows)) if K > 1 else np.full(n, chain.markers[0]),
+                         "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
+                         "rot_deg_frames_only": np.degrees(r0) if K == 1 else np.full(n, np.nan),
+                         "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.full(n, np.nan),
+                         "x_mm": m[:, 0], "y_mm": m[:, 1], "z_mm": m[:, 2],
+                         "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]})
+        return {c: np.concatenate([t[c] for t in tabs]) for c in tabs[0]}
 
     @property
     def rows(self):
@@ -1255,22 +1260,25 @@ class Calibration:
     def save(self, out_dir: str, pdf: bool | None = None) -> str:
         """Write result.json (last: its presence means success), parameters.csv, covariance.csv, residuals.csv,
         residuals_cv.csv (with cross-validation) and the residual figure (PNG; PDF too with `pdf`, by default the
-        option ``pdf``) to out_dir, atomically."""
-        import pandas as pd
-
+        option ``pdf``) to out_dir, atomically. The tables are written without pandas (csv_table: the same bytes as
+        DataFrame.to_csv), so a run on simulated data never imports it."""
+        from .csv_table import write_csv
         from .style import save as save_figure
 
         res = self.solution
         os.makedirs(out_dir, exist_ok=True)
         remove_stale_results(out_dir)  # nothing of a previous run may sit beside these results
+        params = self.result["parameters"]
+        keys = list(dict.fromkeys(k for p in params for k in p))  # the columns DataFrame(records) would make
         _atomic(os.path.join(out_dir, "parameters.csv"),
-                lambda t: pd.DataFrame(self.result["parameters"]).to_csv(t, index=False))
+                lambda t: write_csv(t, {k: [p.get(k) for p in params] for k in keys}))
         if res.covariance is not None:
             names = [n for n, f in zip(res.names, res.free) if f]
+            cov = np.asarray(res.covariance)
             _atomic(os.path.join(out_dir, "covariance.csv"),
-                    lambda t: pd.DataFrame(res.covariance, index=names, columns=names).to_csv(t))
-        df = self.residuals_table()
-        _atomic(os.path.join(out_dir, "residuals.csv"), lambda t: df.to_csv(t, index=False))
+                    lambda t: write_csv(t, {n: cov[:, k] for k, n in enumerate(names)}, index=names))
+        df = self._residual_columns()
+        _atomic(os.path.join(out_dir, "residuals.csv"), lambda t: write_csv(t, df))
         if self.cv_rows is not None:
             _atomic(os.path.join(out_dir, "residuals_cv.csv"), lambda t: self.cv_rows.to_csv(t, index=False))
         from .style import residual_plot

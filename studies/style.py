@@ -32,28 +32,69 @@ def residual_figure(df, stem, title):
     return save(residual_plot(df, title), stem)
 
 
+DENSITY_ABOVE = 4000  # rows: above this the residual figure shows each series as a 2-D histogram, not markers
+DENSITY_BINS = (200, 100)  # (row bins, error bins)
+
+
+def _density(ax, x, v, edges_y, color, label):
+    """Series v over rows x as a 2-D histogram: cells shaded in `color` by their count (log scale: a single row
+    still shows), empty cells blank; a legend entry for it."""
+    from matplotlib.colors import LinearSegmentedColormap, LogNorm, to_rgb
+
+    ok = np.isfinite(v) & (v >= edges_y[0]) & (v <= edges_y[-1])
+    edges_x = np.linspace(-0.5, len(v) - 0.5, DENSITY_BINS[0] + 1)
+    H, _, _ = np.histogram2d(x[ok], v[ok], [edges_x, edges_y])
+    if not H.any():
+        return
+    rgb = to_rgb(color)
+    cmap = LinearSegmentedColormap.from_list("density", [(*rgb, 0.25), (*rgb, 1.0)])
+    ax.pcolormesh(edges_x, edges_y, np.ma.masked_equal(H.T, 0), cmap=cmap, norm=LogNorm(1, max(H.max(), 2)),
+                  shading="flat", rasterized=True)
+    ax.plot([], [], "s", color=color, label=label)
+
+
 def residual_plot(df, title):
-    """Per-row position (and rotation) errors, frames only vs calibrated, training and held-out rows (a figure)."""
+    """Per-row position (and rotation) errors, frames only vs calibrated, training and held-out rows (a figure).
+    `df`: the residuals table (a DataFrame or a mapping of its columns to arrays). Above DENSITY_ABOVE rows each
+    series is a 2-D histogram over (row, error) instead of one marker per row (tens of thousands of markers cost
+    seconds to lay out and draw, and hide each other anyway); the axis label says so."""
     p = plt()
-    has_rot = df["rot_deg_calibrated"].notna().any()
+
+    def col(c):
+        return np.asarray(df[c])
+
+    n = len(col("pos_mm_calibrated"))
+    has_rot = bool((~np.isnan(col("rot_deg_calibrated").astype(float))).any())
+    holdout = col("set") == "holdout"
+    dense = n > DENSITY_ABOVE
     fig, axes = p.subplots(1, 2 if has_rot else 1, figsize=(9 if has_rot else 5.5, 3.4), squeeze=False)
     for ax, (q, unit) in zip(axes[0], [("pos", "mm"), ("rot", "deg")][: 2 if has_rot else 1]):
-        x = np.arange(len(df))
-        # markers, not bars: a few hundred rows stay readable and cheap to draw
-        ax.plot(x, df[f"{q}_{unit}_frames_only"], "o", ms=3.5, label="frames only", color="#999999")
-        ax.plot(x, df[f"{q}_{unit}_calibrated"], "s", ms=3.5, label="calibrated", color="#1f77b4")
-        v = df[[f"{q}_{unit}_frames_only", f"{q}_{unit}_calibrated"]].to_numpy(float).ravel()
+        x = np.arange(n)
+        series = [(col(f"{q}_{unit}_frames_only").astype(float), "frames only", "o", "#999999"),
+                  (col(f"{q}_{unit}_calibrated").astype(float), "calibrated", "s", "#1f77b4")]
+        v = np.column_stack([s[0] for s in series]).ravel()
         v = v[np.isfinite(v) & (v > 0)]
-        if len(v) > 1 and v.max() > 30 * v.min():  # errors that span decades: a log axis shows both
+        log = len(v) > 1 and v.max() > 30 * v.min()  # errors that span decades: a log axis shows both
+        for vals, label, m, color in series:
+            if dense and len(v):
+                top = v.max() * (1 + 1e-9)
+                ey = np.geomspace(v.min(), top, DENSITY_BINS[1] + 1) if log else np.linspace(0, top, DENSITY_BINS[1] + 1)
+                _density(ax, x, vals, ey, color, label)
+            else:  # markers, not bars: a few hundred rows stay readable and cheap to draw
+                ax.plot(x, vals, m, ms=3.5, label=label, color=color)
+        if log:
             ax.set_yscale("log")
         else:
             ax.set_ylim(bottom=0)
-        if (df["set"] == "holdout").any():
-            ax.axvline(np.flatnonzero(df["set"] == "holdout")[0] - 0.5, color="k", lw=0.8, ls="--")
-        ax.set_xlabel("measurement row" + (" (training | held-out)" if (df["set"] == "holdout").any() else ""))
+        if holdout.any():
+            ax.axvline(np.flatnonzero(holdout)[0] - 0.5, color="k", lw=0.8, ls="--")
+        ax.set_xlabel("measurement row" + (" (training | held-out)" if holdout.any() else "")
+                      + (f"\n{n} rows in {DENSITY_BINS[0]} x {DENSITY_BINS[1]} bins, shade: row count (log)"
+                         if dense else ""))
         ax.set_ylabel(f"{'position' if q == 'pos' else 'rotation'} error [{unit}]"
                       + (" (log scale)" if ax.get_yscale() == "log" else ""))
-        ax.legend()
+        # loc="best" tests every histogram cell for overlap (seconds): a fixed corner, see-through
+        ax.legend(**({"loc": "upper right", "framealpha": 0.6} if dense else {}))
     fig.suptitle(title)
     return fig
 
