@@ -10,7 +10,10 @@ Each is ``kinecal.solvers.solve(problem, method, check=False)`` with the method 
 GaussNewton(); times are best of k repeats of ``Solution.solve_s`` (solve only). Build = the least-squares back end
 of the problem's residual (code generation + gcc, or loading the cached shared library), built with the solver and
 compiled-function caches in memory cleared: "cold" once per run with an empty $KINECAL_CACHE, "warm" per N with the
-disk cache filled. Total = problem statement (column spec_s) + warm build + identifiability check + kinecal solve.
+disk cache filled. Total = problem statement (column spec_s) + warm build + ``solve(problem)`` with its
+identifiability check (check_solve_s: wall clock of the call a user makes, best of k, no evaluation cached; the
+check's pass over the data serves the solve's first evaluation); total_parts_s is the sum of the separately timed
+parts (spec + build + check + solve, the check's pass then counted twice).
 Peak memory: tracemalloc peak of Python/numpy allocations during one extra (untimed) kinecal solve, and the process
 max RSS at the end of each N.
 
@@ -97,7 +100,7 @@ def _figure(df, out_dir):
     ax = fig.add_subplot(111)
     for col, label, m in [("kinecal_s", "kinecal (Ipopt, GN Hessian)", "o-"), ("scipy_s", "scipy least_squares (lm)", "s-"),
                           ("gn_s", "plain Gauss-Newton", "^-"), ("build_warm_s", "build, warm cache", "x--"),
-                          ("total_s", "kinecal total (spec+build+check+solve)", "d:")]:
+                          ("total_s", "kinecal total (spec+build+checked solve)", "d:")]:
         ax.loglog(df["poses"], df[col], m, label=label)
     ax.axhline(df["build_cold_s"].dropna().iloc[0], color="k", lw=0.8, ls="--", label="build, cold cache (once)")
     ax.set_xlabel("number of measured poses N [-]")
@@ -113,7 +116,7 @@ def main(out_dir, quick=False, large=True):
     import pandas as pd
 
     from kinecal.models import load_robot
-    from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM, check_identifiability
+    from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM, check_identifiability, solve
 
     os.makedirs(out_dir, exist_ok=True)
     Ns = (100, 1000) if quick else ((100, 1000, 10000, 100000) if large else (100, 1000, 10000))
@@ -140,6 +143,12 @@ def main(out_dir, quick=False, large=True):
             s_reps = reps if (N < 10000 or quick) else (2 if N == 10000 else 1)
             s_s, s_res, _ = _best(backend, problem2, ScipyLM(), s_reps)
             peak = _peak_mb(backend, problem2)
+            cs_s, cs_res = np.inf, None
+            for _ in range(reps):  # check + solve as one call (what users run)
+                backend.evaluator._last_x = None
+                t0 = time.perf_counter()
+                cs_res = solve(problem, IpoptGaussNewton())
+                cs_s = min(cs_s, time.perf_counter() - t0)
 
             dx = float(np.max(np.abs(k_res.x - s_res.x)))
             fr = k_res.free
@@ -147,7 +156,9 @@ def main(out_dir, quick=False, large=True):
             rows.append(dict(
                 poses=N, n_free=int(free.sum()), kinecal_s=k_s, scipy_s=s_s, gn_s=g_s,
                 speedup_vs_scipy=s_s / k_s, build_cold_s=cold_s if N == Ns[0] else np.nan, build_warm_s=warm_s,
-                spec_s=spec_s, check_s=check_s, total_s=spec_s + warm_s + check_s + k_s,
+                spec_s=spec_s, check_s=check_s, check_solve_s=cs_s, total_s=spec_s + warm_s + cs_s,
+                total_parts_s=spec_s + warm_s + check_s + k_s,
+                max_abs_dx_check_solve=float(np.max(np.abs(cs_res.x - k_res.x))),
                 kinecal_iter=k_res.iterations, scipy_nfev=s_res.iterations, gn_iter=g_res.iterations,
                 kinecal_passes=k_passes, gn_passes=g_passes,
                 kinecal_ok=k_res.success, scipy_ok=s_res.success, gn_ok=g_res.success,
@@ -179,7 +190,8 @@ def main(out_dir, quick=False, large=True):
         growth[f"scipy_{a}_to_{b}"] = ratio("scipy_s", a, b)
     big = 10000 if 10000 in by else Ns[-1]
     ga, gb = (1000, 10000) if 10000 in by else (Ns[-2], Ns[-1])
-    agree = bool(all(r.kinecal_ok and r.scipy_ok and r.max_abs_dx_vs_scipy <= AGREE_TOL for r in df.itertuples()))
+    agree = bool(all(r.kinecal_ok and r.scipy_ok and r.max_abs_dx_vs_scipy <= AGREE_TOL
+                     and r.max_abs_dx_check_solve == 0.0 for r in df.itertuples()))  # (same iterates: bit for bit)
     summary = {
         "poses": list(Ns), "quick": bool(quick),
         "speedup_vs_scipy": col("speedup_vs_scipy"),
@@ -203,7 +215,10 @@ def main(out_dir, quick=False, large=True):
             "speedup_ge_15_at_10000": bool(by[big].speedup_vs_scipy >= 15),
             "speedup_ge_5_at_100": bool(by[Ns[0]].speedup_vs_scipy >= 5),
         },
-        "check_s": col("check_s"), "scipy_over_total": {str(N): float(by[N].scipy_s / by[N].total_s) for N in Ns},
+        "check_s": col("check_s"), "check_solve_s": col("check_solve_s"), "total_parts_s": col("total_parts_s"),
+        "scipy_over_total": {str(N): float(by[N].scipy_s / by[N].total_s) for N in Ns},
+        "scipy_over_total_parts": {str(N): float(by[N].scipy_s / by[N].total_parts_s) for N in Ns},
+        "max_abs_dx_check_solve": col("max_abs_dx_check_solve"),
         "estimates_agree": agree, "agree_tol": AGREE_TOL,
         "all_succeeded": bool(df[["kinecal_ok", "scipy_ok", "gn_ok"]].all().all()),
     }
@@ -211,13 +226,15 @@ def main(out_dir, quick=False, large=True):
         json.dump(summary, f, indent=2)
     _figure(df, out_dir)
 
-    show = df[["poses", "kinecal_s", "scipy_s", "gn_s", "speedup_vs_scipy", "build_warm_s", "check_s", "total_s",
+    show = df[["poses", "kinecal_s", "scipy_s", "gn_s", "speedup_vs_scipy", "build_warm_s", "check_s",
+               "check_solve_s", "total_s",
                "kinecal_iter", "scipy_nfev", "gn_iter", "peak_mem_mb", "maxrss_mb", "max_abs_dx_vs_scipy"]]
     print(f"build cold (codegen + gcc, once): {cold_s:.2f} s")
     print(show.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     print("targets:", summary["targets"], "| estimates agree:", agree)
     print(f"at {big} poses: check {by[big].check_s:.3f} s vs solve {by[big].kinecal_s:.3f} s; scipy's solve / kinecal's "
-          f"total (spec+build+check+solve) = {by[big].scipy_s / by[big].total_s:.1f}x; speed-up {by[big].speedup_vs_scipy:.1f}x "
+          f"total (spec+build+solve with its check) = {by[big].scipy_s / by[big].total_s:.1f}x (parts timed apart: "
+          f"{by[big].scipy_s / by[big].total_parts_s:.1f}x); speed-up {by[big].speedup_vs_scipy:.1f}x "
           f"(at {Ns[0]}: {by[Ns[0]].speedup_vs_scipy:.1f}x)")
     return summary
 

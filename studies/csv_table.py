@@ -32,9 +32,11 @@ def _column(v, n):
     if a is not None and a.ndim == 0:
         t = _text(v if not isinstance(v, np.ndarray) else a.item())
         return [t] * n
-    if a is not None and a.dtype.kind in "fiub":  # numeric arrays at once: numpy's repr is the shortest round trip
+    if a is not None and a.dtype.kind in "fiub":
         if len(a) != n:
             raise ValueError(f"column of {len(a)} values in a table of {n} rows")
+        if a.dtype == np.float64:  # Python's repr: the shortest round trip, as numpy's str (pandas' text), 2x faster
+            return ["" if t == "nan" else t for t in map(float.__repr__, a.tolist())]
         t = a.astype(str)
         if a.dtype.kind == "f":
             t[np.isnan(a)] = ""

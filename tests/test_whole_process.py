@@ -1,0 +1,204 @@
+"""The whole calibrate process at scale (issue 17, targets 5, 1 and 3b): what was cut must give the same files and
+numbers as what it replaces, and the parts that changed form (the big-N figure, lazy imports) must still deliver."""
+from __future__ import annotations
+
+import io
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+# -- result tables without pandas: the same bytes as pandas writes --------------------------------------------------
+def _pandas_csv(df, **kw):
+    buf = io.StringIO()
+    df.to_csv(buf, **kw)
+    return buf.getvalue()
+
+
+def _read(path):
+    with open(path, newline="") as f:
+        return f.read()
+
+
+@pytest.mark.parametrize("kw", [dict(measure="pose", poses=40, holdout=7),
+                                dict(measure="position", markers=(1, 2), poses=30, holdout=0, model="dh")],
+                         ids=["pose-holdout", "position-2-markers"])
+def test_saved_tables_are_byte_for_byte_what_pandas_writes(tmp_path, kw):
+    import pandas as pd
+
+    from kinecal.studies import calibrate
+
+    robot = "puma7" if kw.get("model") == "dh" else "ur5"
+    cal = calibrate(robot=robot, seed=3, **kw)
+    cal.save(str(tmp_path))
+    res = cal.solution
+    names = [n for n, f in zip(res.names, res.free) if f]
+    expect = {
+        "parameters.csv": _pandas_csv(pd.DataFrame(cal.result["parameters"]), index=False),
+        "covariance.csv": _pandas_csv(pd.DataFrame(res.covariance, index=names, columns=names)),
+        "residuals.csv": _pandas_csv(cal.residuals_table(), index=False),
+    }
+    for name, text in expect.items():
+        assert _read(tmp_path / name) == text, name
+    table = cal.residuals_table()
+    assert len(table) == (kw["poses"] + kw["holdout"]) * len(kw.get("markers", (1,)))
+    if kw["measure"] == "position":  # NaN columns are empty fields, as pandas writes them
+        assert table["rot_deg_calibrated"].isna().all()
+
+
+def test_csv_writer_edge_values_match_pandas(tmp_path):
+    import pandas as pd
+
+    from kinecal.studies.csv_table import write_csv
+
+    rng = np.random.default_rng(0)
+    f = np.concatenate([rng.normal(size=200) * 10.0 ** rng.integers(-20, 20, 200),
+                        [0.0, -0.0, np.nan, np.inf, -np.inf, 1e16, 9.999999999999999e15, 1e-4, 9.9e-5, 5e-324,
+                         1.7976931348623157e308, 0.1, 1 / 3]])
+    n = len(f)
+    cols = {"f": f, "i": np.arange(n) - 7, "b": np.arange(n) % 3 == 0,
+            "s": np.array([f"a,b {k}" if k % 5 == 0 else ('say "hi"' if k % 7 == 0 else f"r{k}") for k in range(n)],
+                          dtype=object),
+            "const": 4, "maybe": [None if k % 4 else float(k) for k in range(n)]}
+    write_csv(str(tmp_path / "t.csv"), cols)
+    assert _read(tmp_path / "t.csv") == _pandas_csv(pd.DataFrame(cols), index=False)
+    idx = [f"p{k}" for k in range(3)]
+    M = rng.normal(size=(3, 3))
+    write_csv(str(tmp_path / "m.csv"), {c: M[:, k] for k, c in enumerate(idx)}, index=idx)
+    assert _read(tmp_path / "m.csv") == _pandas_csv(pd.DataFrame(M, index=idx, columns=idx))
+
+
+# -- lazy imports: the simulated job never loads pandas; the CLI module loads neither pandas nor matplotlib -------------
+def _fresh(code):
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return p.stdout.strip().splitlines()[-1]
+
+
+def test_importing_the_cli_loads_neither_pandas_nor_matplotlib():
+    out = _fresh("import sys, kinecal.studies.cli, kinecal.problems, kinecal.solvers\n"
+                 "print(sorted(m for m in ('pandas', 'matplotlib', 'pyarrow') if m in sys.modules))")
+    assert out == "[]"
+
+
+def test_a_simulated_calibration_with_its_files_never_imports_pandas(tmp_path):
+    out = _fresh("import os, sys\nfrom kinecal.studies import calibrate\n"
+                 f"cal = calibrate(poses=30, holdout=5)\ncal.save({str(tmp_path)!r})\n"
+                 f"print('pandas' in sys.modules, 'matplotlib' in sys.modules, "
+                 f"sorted(os.listdir({str(tmp_path)!r})))")
+    assert out == ("False True ['covariance.csv', 'parameters.csv', 'residuals.csv', 'residuals.png', "
+                   "'result.json']")
+
+
+# -- the residual figure of many rows: a 2-D histogram that holds every row ---------------------------------------
+def _columns(n, n_hold=0, rot=True):
+    rng = np.random.default_rng(1)
+    pos0, pos1 = rng.lognormal(0.0, 0.3, n), rng.lognormal(-4.0, 0.3, n)
+    pos1[5] = np.nan  # a missing value is left out, not drawn at zero
+    r = (rng.lognormal(-1, 0.2, n), rng.lognormal(-5, 0.2, n)) if rot else (np.full(n, np.nan),) * 2
+    return {"set": np.array(["train"] * (n - n_hold) + ["holdout"] * n_hold, dtype=object),
+            "pos_mm_frames_only": pos0, "pos_mm_calibrated": pos1, "rot_deg_frames_only": r[0],
+            "rot_deg_calibrated": r[1]}
+
+
+def test_the_residual_figure_of_many_rows_is_a_histogram_of_every_row(tmp_path):
+    from matplotlib.collections import QuadMesh
+
+    from kinecal.studies.style import DENSITY_ABOVE, residual_plot, save
+
+    n = DENSITY_ABOVE + 1500
+    cols = _columns(n, n_hold=300)
+    fig = residual_plot(cols, "many rows")
+    axes = fig.axes
+    assert len(axes) == 2
+    for ax, q in zip(axes, ("pos_mm", "rot_deg")):
+        meshes = [c for c in ax.collections if isinstance(c, QuadMesh)]
+        assert len(meshes) == 2  # frames only, calibrated
+        for mesh, kind in zip(meshes, ("frames_only", "calibrated")):
+            v = cols[f"{q}_{kind}"]
+            assert float(np.ma.sum(mesh.get_array())) == np.count_nonzero(np.isfinite(v))  # every finite row
+        assert all(len(line.get_xdata()) <= 2 for line in ax.lines)  # legend proxies and the held-out line only
+        assert ax.get_yscale() == "log"
+        assert "bins" in ax.get_xlabel()
+    paths = save(fig, str(tmp_path / "big"), pdf=False)
+    assert [os.path.basename(p) for p in paths] == ["big.png"] and os.path.getsize(paths[0]) > 10_000
+
+
+def test_the_residual_figure_of_few_rows_keeps_one_marker_per_row():
+    import pandas as pd
+
+    from kinecal.studies.style import residual_plot
+
+    cols = _columns(120, rot=False)
+    for table in (cols, pd.DataFrame(cols)):  # a mapping of arrays or the DataFrame
+        fig = residual_plot(table, "few rows")
+        (ax,) = fig.axes  # position data: no rotation panel
+        assert not ax.collections
+        assert sorted(len(line.get_xdata()) for line in ax.lines) == [120, 120]
+
+
+# -- example-robot-data arms without their meshes: the same pinocchio model -----------------------------------------
+def test_model_only_loading_gives_example_robot_datas_model():
+    import example_robot_data as erd
+
+    from kinecal.models.robots import MODEL_ONLY_ROBOTS, _model_only
+
+    for name in MODEL_ONLY_ROBOTS:
+        m = _model_only(name)
+        assert m is not None and m == erd.load(name).model, name
+    assert _model_only("solo12") is None  # not listed: erd.load
+
+
+# -- kinematics over many rows in blocks: the bits of one call ------------------------------------------------------
+def test_kinematics_in_blocks_equal_one_call_and_pinocchio():
+    import pinocchio as pin
+
+    from kinecal.models import load_robot
+    from kinecal.models.robots import pinocchio_configuration
+
+    chain = load_robot("ur5")
+    rng = np.random.default_rng(4)
+    N = 2 * chain.MAP_ROWS + 37  # two full blocks and a short one, compiled (N >= COMPILE_ROWS)
+    assert N >= chain.COMPILE_ROWS
+    Q = rng.uniform(-np.pi, np.pi, (N, chain.n_joints))
+    p = chain.params.nominal
+    T = chain.fk_many(Q, p)
+    one = np.asarray(chain._mapped("fk", N)(Q.T, p))  # one call over all rows, its DM converted
+    assert np.array_equal(T, one.reshape(4, N, 4).transpose(1, 0, 2))
+    assert T.transpose(1, 0, 2).flags.c_contiguous  # the layout of one call's result (reductions follow it)
+    pm, data = chain.pin_model, chain.pin_model.createData()
+    fid = pm.getFrameId(chain.skeleton.tool_frame)
+    for i in (0, chain.MAP_ROWS, N - 1):  # a row of each block against pinocchio at nominal parameters
+        pin.framesForwardKinematics(pm, data, pinocchio_configuration(pm, chain, Q[i]))
+        assert np.allclose(T[i], data.oMf[fid].homogeneous, atol=1e-12)
+
+
+# -- the identifiability check primes the solve's first evaluation --------------------------------------------------
+def test_the_checks_pass_serves_the_first_evaluation_with_the_same_bits():
+    from kinecal.solvers import IpoptGaussNewton, check_identifiability, clear_caches, solve
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.studies.bench_open_chain import _problem
+    from kinecal.models import load_robot
+
+    chain = load_robot("ur5", model="placement")
+    problem, _, _ = _problem(chain, 3000, seed=5)
+    clear_caches()
+    backend = least_squares_backend(problem)
+    ev = backend.evaluator
+    backend.check_identifiability(problem, prime=True)
+    assert len(ev._chunks) > 1  # (one chunk: its buffer serves a repeated x anyway)
+    primed = ev.evaluate(problem.x0)
+    n0 = ev.n_evals
+    ev._last_x = None
+    fresh = ev.evaluate(problem.x0)
+    assert ev.n_evals == n0 + 1  # the primed answer came from the cache, this one from a pass
+    assert primed[0] == fresh[0] and np.array_equal(primed[1], fresh[1]) and np.array_equal(primed[2], fresh[2])
+    # the whole solve: check then solve in one call = the check, then a solve from an empty cache
+    a = solve(problem, IpoptGaussNewton())
+    free, _, _ = check_identifiability(problem)
+    ev._last_x = None
+    b = solve(problem.with_free(free), IpoptGaussNewton(), check=False)
+    assert np.array_equal(a.x, b.x) and a.iterations == b.iterations
