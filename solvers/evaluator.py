@@ -77,9 +77,16 @@ class LeastSquaresEvaluator:
         self._maps: dict = {}
         self.info = {"compiled": info["compiled"], "compile_s": info["compile_s"], "cache": info.get("cache"),
                      "build_s": time.perf_counter() - t0}
+        self._r_fun = None  # residuals alone (built on first use: evaluate_f)
+        self._r_bufs = None
+        self._f_x = self._f_last = None  # x and f of the last residual-only pass
+        self._f_pending = False  # the last point asked for f alone has not been asked for its gradient (yet)
+        self._f_cheap = False  # f requests take residual-only passes (after a rejected trial point)
+        self.n_f_evals = 0
         self._bufs = None
         self._bound = None  # the buffer whose inputs are the single chunk's arrays
         self._last_x = None
+        self._prev_x = self._prev = None  # the full evaluation before the last (a solver's accepted point)
         self._x_at = None  # x of the residuals and Jacobians now in the buffers
         self.n_evals = 0
 
@@ -108,14 +115,15 @@ class LeastSquaresEvaluator:
                 for k, args in enumerate(self._chunks):
                     part = w[k * C:(k + 1) * C]
                     args[2][: len(part)] = part  # padded rows keep weight zero
-                self._last_x = self._x_at = None
+                self.clear_cache()
             return
         N = len(q)
         C = self.chunk_rows(N)
         n_chunks = max(1, -(-N // C))
         self._C, self._N = C, N
         self._q, self._y, self._w = q, y, w
-        self._last_x = self._x_at = None
+        self.clear_cache()
+        self._r_bufs = None  # the residual-only buffer is made for these chunks on first use
         # the chunks' inputs: a (rows x k) C-ordered array is the column-major (k x rows) matrix CasADi expects
         self._chunks = []
         for k in range(n_chunks):
@@ -176,8 +184,28 @@ class LeastSquaresEvaluator:
     def evaluate(self, x):
         """(f, J'r, J'J) at x (all parameters); cached for repeated calls at the same x."""
         x = np.asarray(x, float).ravel()
+        self._f_pending = False  # the point asked for f is now asked for more: it was accepted
+        if self._f_cheap and self._f_x is not None and np.array_equal(x, self._f_x):
+            self._f_cheap = False  # a residual-only point was accepted: back to full passes for f
+        return self._evaluate(x)
+
+    def clear_cache(self):
+        """Forget every evaluation kept for a repeated x (new data; a benchmark timing solves from scratch)."""
+        self._last_x = self._prev_x = self._x_at = self._f_x = None
+        self._f_pending = self._f_cheap = False
+
+    def _keep(self, x, fgh):
+        """Keep (f, J'r, J'J) at x as the last full evaluation, the one before it as the previous: Ipopt returns its
+        last accepted point after rejected trials (evaluated too), and its Solution's statistics ask for it again."""
+        self._prev_x, self._prev = self._last_x, getattr(self, "_last", None)
+        self._last_x, self._last = x.copy(), fgh
+        return fgh
+
+    def _evaluate(self, x):
         if self._last_x is not None and np.array_equal(x, self._last_x):
             return self._last
+        if self._prev_x is not None and np.array_equal(x, self._prev_x):
+            return self._prev
         with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
             if len(self._chunks) == 1:  # small data (cross-validation folds): no accumulators, no generator
                 r, J = self._single_pass(x)
@@ -196,8 +224,53 @@ class LeastSquaresEvaluator:
                     g += J.T @ rv
                     H += J.T @ J
         self.n_evals += 1
-        self._last_x, self._last = x.copy(), (f, g, H)
-        return self._last
+        return self._keep(x, (f, g, H))
+
+    def evaluate_f(self, x) -> float:
+        """f = 0.5 sum |r|^2 at x, the same bits as ``evaluate(x)[0]``, for a solver that asks for f first and for
+        the gradient only at an accepted point (Ipopt's line search). A full pass serves an accepted point's
+        gradient and Hessian from the cache; once a point asked for f was not asked for more (a rejected trial:
+        Ipopt at 10^4 rows ends with 3-4 of them at the rounding floor), f requests take passes of the residuals
+        alone (their own function, compiled and cached like the other; about a third of a full pass and no
+        products) until such a point is accepted. One chunk: evaluate (its buffer already serves a repeated x)."""
+        x = np.asarray(x, float).ravel()
+        if len(self._chunks) == 1 or any(k is not None and np.array_equal(x, k) for k in (self._last_x, self._prev_x)):
+            return self._evaluate(x)[0]
+        if self._f_x is not None and np.array_equal(x, self._f_x):
+            return self._f_last
+        if self._f_pending:  # the last point asked for f got no gradient request: it was rejected
+            self._f_cheap = True
+        self._f_pending = True
+        if not self._f_cheap:
+            return self._evaluate(x)[0]
+        if self._r_bufs is None:
+            if self._r_fun is None:
+                nx = self.nx
+                xs = ca.SX.sym("x", nx)
+                qs, ys, ws = (ca.SX.sym(n, k) for n, k in (("q", self.nq), ("y", self.ny), ("w", self.nr)))
+                r = ca.Function("kc_r_row", [xs, qs, ys, ws], [ca.densify(self.residual(xs, qs, ys, ws))])
+                self._r_fun = compiled(r, self.info["compiled"])[0]
+            F = self._r_fun.map(f"r_{self._C}", "serial", self._C, [0], [])
+            out = np.zeros((self._C, self.nr))
+            xbuf = np.zeros(self.nx)
+            buf, ev = F.buffer()
+            buf.set_arg(0, memoryview(xbuf))
+            buf.set_res(0, memoryview(out))
+            self._r_bufs = (buf, ev, xbuf, out)
+        buf, ev, xbuf, out = self._r_bufs
+        xbuf[:] = x
+        f = 0.0
+        # evaluate's multi-chunk sum, in its order and BLAS-thread setting: the same bits
+        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+            for args in self._chunks:
+                for i, a in enumerate(args):
+                    buf.set_arg(i + 1, memoryview(a))
+                ev()
+                rv = out.reshape(-1)
+                f += 0.5 * float(rv @ rv)
+        self.n_f_evals += 1
+        self._f_x, self._f_last = x.copy(), f
+        return f
 
     def jacobian_r(self, x, prime: bool = False) -> np.ndarray:
         """The triangular factor R (nx x nx) of the stacked Jacobian J = Q R, by QR of each chunk's Jacobian and
@@ -221,7 +294,7 @@ class LeastSquaresEvaluator:
                 Rs.append(np.linalg.qr(J, mode="r"))
             if prime:
                 self.n_evals += 1
-                self._last_x, self._last = x.copy(), (f, g, H)
+                self._keep(x, (f, g, H))
             return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
 
     def residuals(self, x) -> np.ndarray:

@@ -42,6 +42,12 @@ class _Problem:
         x[self.free] = np.asarray(z, float).ravel()
         return x
 
+    def f(self, z):
+        """The objective alone (fgh's f, the same bits; a residual-only pass when not cached)."""
+        x = self.full(z)
+        d = x - self.mu
+        return self.ev.evaluate_f(x) + 0.5 * np.sum(np.where(self._has_prec, self.prec * d * d, 0.0))
+
     def fgh(self, z):
         x = self.full(z)
         f, g, H = self.ev.evaluate(x)
@@ -71,6 +77,9 @@ class _Current:
 
     def fgh(self, z):
         return self.prob.fgh(z)
+
+    def f(self, z):
+        return self.prob.f(z)
 
 
 def _callbacks(prob, n: int):
@@ -143,8 +152,8 @@ def _callbacks(prob, n: int):
         def get_sparsity_out(self, i):
             return ca.Sparsity.dense(1, 1)
 
-        def eval(self, arg):
-            return [prob.fgh(arg[0])[0]]
+        def eval(self, arg):  # f alone: a line search's trial point needs no Jacobian (most are rejected)
+            return [prob.f(arg[0])]
 
         def has_jacobian(self):
             return True

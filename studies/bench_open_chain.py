@@ -69,7 +69,7 @@ def _best(backend, problem, method, repeats):
     best, res, passes = np.inf, None, 0
     for _ in range(repeats):
         n0 = backend.evaluator.n_evals
-        backend.evaluator._last_x = None  # no evaluation cached from a previous solve
+        backend.evaluator.clear_cache()  # no evaluation cached from a previous solve
         res = solve(problem, method, check=False)
         passes = backend.evaluator.n_evals - n0
         best = min(best, res.solve_s)
@@ -79,7 +79,7 @@ def _best(backend, problem, method, repeats):
 def _peak_mb(backend, problem):
     from kinecal.solvers import solve
 
-    backend.evaluator._last_x = None
+    backend.evaluator.clear_cache()
     tracemalloc.start()
     try:
         solve(problem, check=False)
@@ -145,7 +145,7 @@ def main(out_dir, quick=False, large=True):
             peak = _peak_mb(backend, problem2)
             cs_s, cs_res = np.inf, None
             for _ in range(reps):  # check + solve as one call (what users run)
-                backend.evaluator._last_x = None
+                backend.evaluator.clear_cache()
                 t0 = time.perf_counter()
                 cs_res = solve(problem, IpoptGaussNewton())
                 cs_s = min(cs_s, time.perf_counter() - t0)

@@ -192,13 +192,49 @@ def test_the_checks_pass_serves_the_first_evaluation_with_the_same_bits():
     assert len(ev._chunks) > 1  # (one chunk: its buffer serves a repeated x anyway)
     primed = ev.evaluate(problem.x0)
     n0 = ev.n_evals
-    ev._last_x = None
+    ev.clear_cache()
     fresh = ev.evaluate(problem.x0)
     assert ev.n_evals == n0 + 1  # the primed answer came from the cache, this one from a pass
     assert primed[0] == fresh[0] and np.array_equal(primed[1], fresh[1]) and np.array_equal(primed[2], fresh[2])
     # the whole solve: check then solve in one call = the check, then a solve from an empty cache
     a = solve(problem, IpoptGaussNewton())
     free, _, _ = check_identifiability(problem)
-    ev._last_x = None
+    ev.clear_cache()
     b = solve(problem.with_free(free), IpoptGaussNewton(), check=False)
     assert np.array_equal(a.x, b.x) and a.iterations == b.iterations
+
+
+def test_f_alone_after_a_rejected_point_is_a_residual_pass_with_the_same_bits():
+    from kinecal.models import load_robot
+    from kinecal.solvers import clear_caches
+    from kinecal.solvers.least_squares import _Problem
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.studies.bench_open_chain import _problem
+
+    chain = load_robot("ur5", model="placement")
+    problem, _, _ = _problem(chain, 3000, seed=6)
+    problem = problem.with_prior(problem.x0, np.full(len(problem.x0), 1e-3))  # f with a prior term
+    clear_caches()
+    backend = least_squares_backend(problem)
+    backend.check_identifiability(problem)  # loads the data
+    ev = backend.evaluator
+    rng = np.random.default_rng(7)
+    xs = [problem.x0 + rng.normal(0, 1e-3, len(problem.x0)) for _ in range(4)]
+    ev.clear_cache()
+    f0 = ev.evaluate_f(xs[0])  # a full pass (no point rejected yet)
+    assert ev.n_f_evals == 0
+    f1 = ev.evaluate_f(xs[1])  # xs[0] was never asked for its gradient: rejected, so residuals alone from here
+    f2 = ev.evaluate_f(xs[2])
+    assert ev.n_f_evals == 2
+    ev.evaluate(xs[2])  # accepted: f requests take full passes again
+    ev.evaluate_f(xs[3])
+    assert ev.n_f_evals == 2
+    for x, f in zip(xs, (f0, f1, f2)):
+        ev.clear_cache()
+        assert f == ev.evaluate(x)[0]  # bit for bit
+    prob = _Problem(ev, problem, np.ones(len(problem.x0), bool))
+    ev.clear_cache()
+    prob.f(xs[0]), prob.f(xs[1])  # the second by a residual-only pass
+    fr = prob.f(xs[3])
+    ev.clear_cache()
+    assert fr == prob.fgh(xs[3])[0]  # the prior term added the same way
