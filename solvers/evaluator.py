@@ -192,14 +192,25 @@ class LeastSquaresEvaluator:
     def clear_cache(self):
         """Forget every evaluation kept for a repeated x (new data; a benchmark timing solves from scratch)."""
         self._last_x = self._prev_x = self._x_at = self._f_x = None
+        self._last_r = self._prev_r = None
         self._f_pending = self._f_cheap = False
 
-    def _keep(self, x, fgh):
+    def _keep(self, x, fgh, r_all=None):
         """Keep (f, J'r, J'J) at x as the last full evaluation, the one before it as the previous: Ipopt returns its
-        last accepted point after rejected trials (evaluated too), and its Solution's statistics ask for it again."""
-        self._prev_x, self._prev = self._last_x, getattr(self, "_last", None)
-        self._last_x, self._last = x.copy(), fgh
+        last accepted point after rejected trials (evaluated too), and its Solution's statistics ask for it again.
+        r_all: the residuals of that pass (several chunks: N x nr, for residuals(x) without another pass)."""
+        self._prev_x, self._prev, self._prev_r = self._last_x, getattr(self, "_last", None), getattr(self, "_last_r",
+                                                                                                     None)
+        self._last_x, self._last, self._last_r = x.copy(), fgh, r_all
         return fgh
+
+    def _r_store(self):
+        """An N x nr array for a pass's residuals: the previous evaluation's, recycled (it is being dropped)."""
+        old = getattr(self, "_prev_r", None)
+        if old is not None and old.shape == (self._N, self.nr) and old is not getattr(self, "_last_r", None):
+            self._prev_x = self._prev = self._prev_r = None  # forgotten before it is overwritten
+            return old
+        return np.empty((self._N, self.nr))
 
     def _evaluate(self, x):
         if self._last_x is not None and np.array_equal(x, self._last_x):
@@ -218,11 +229,15 @@ class LeastSquaresEvaluator:
                 H += 0.0
             else:
                 f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
-                for r, J in self._chunk_passes(x):
+                r_all, C, N = self._r_store(), self._C, self._N
+                for k, (r, J) in enumerate(self._chunk_passes(x)):
                     rv = r.reshape(-1)
                     f += 0.5 * float(rv @ rv)
                     g += J.T @ rv
                     H += J.T @ J
+                    r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
+                self.n_evals += 1
+                return self._keep(x, (f, g, H), r_all)
         self.n_evals += 1
         return self._keep(x, (f, g, H))
 
@@ -285,20 +300,26 @@ class LeastSquaresEvaluator:
             Rs = []
             if prime:
                 f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
-            for r, J in self._chunk_passes(x):
+                r_all, C, N = self._r_store(), self._C, self._N
+            for k, (r, J) in enumerate(self._chunk_passes(x)):
                 if prime:  # evaluate's multi-chunk sums, in its order
                     rv = r.reshape(-1)
                     f += 0.5 * float(rv @ rv)
                     g += J.T @ rv
                     H += J.T @ J
+                    r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
                 Rs.append(np.linalg.qr(J, mode="r"))
             if prime:
                 self.n_evals += 1
-                self._keep(x, (f, g, H))
+                self._keep(x, (f, g, H), r_all)
             return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
 
     def residuals(self, x) -> np.ndarray:
-        """Residuals (N x nr), rows in data order."""
+        """Residuals (N x nr), rows in data order (a copy; from the last or previous evaluation's pass when at its x)."""
+        x = np.asarray(x, float).ravel()
+        for kx, kr in ((self._last_x, getattr(self, "_last_r", None)), (self._prev_x, getattr(self, "_prev_r", None))):
+            if kr is not None and np.array_equal(x, kx):
+                return kr.copy()
         return np.vstack([r.copy() for r, _ in self._chunk_passes(x)])[: self._N]
 
     def residuals_and_jacobian(self, x):

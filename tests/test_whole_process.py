@@ -238,3 +238,28 @@ def test_f_alone_after_a_rejected_point_is_a_residual_pass_with_the_same_bits():
     fr = prob.f(xs[3])
     ev.clear_cache()
     assert fr == prob.fgh(xs[3])[0]  # the prior term added the same way
+
+
+def test_residuals_at_an_evaluated_point_come_from_its_pass_with_the_same_bits():
+    from kinecal.models import load_robot
+    from kinecal.solvers import clear_caches
+    from kinecal.solvers.methods import least_squares_backend
+    from kinecal.studies.bench_open_chain import _problem
+
+    chain = load_robot("ur5", model="placement")
+    problem, _, _ = _problem(chain, 2100, seed=8)  # chunks with a padded last one
+    clear_caches()
+    backend = least_squares_backend(problem)
+    backend.check_identifiability(problem)
+    ev = backend.evaluator
+    rng = np.random.default_rng(9)
+    xs = [problem.x0 + rng.normal(0, 1e-3, len(problem.x0)) for _ in range(3)]
+    for x in xs:
+        ev.evaluate(x)
+    kept = [ev.residuals(x) for x in xs[1:]]  # the last two evaluations: no pass
+    ev.clear_cache()
+    fresh = [ev.residuals(x) for x in xs[1:]]
+    assert all(a.shape == (2100, ev.nr) and np.array_equal(a, b) for a, b in zip(kept, fresh))
+    kept[0][:] = 0.0  # a copy: the kept residuals are not the caller's
+    ev.evaluate(xs[1])
+    assert np.array_equal(ev.residuals(xs[1]), fresh[0])
