@@ -2,7 +2,6 @@
 of which): the null-space texts against the construction's null vector (closed form), read back into numbers and
 checked against J v = 0; what absorbs a parameter against the combination that built its column, in the
 unit-scaled coefficients the docstring defines. Written for the mutants mutmut left alive (tests/MUTANTS.md)."""
-import re
 
 import numpy as np
 import pytest

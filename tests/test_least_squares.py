@@ -435,3 +435,45 @@ def test_the_per_component_rms_is_over_the_measured_rows_only(case):
     assert sol.residual_rms["x1"] == pytest.approx(np.sqrt(np.mean(r[10:, 0] ** 2)), rel=1e-6)
     assert sol.residual_rms["y1"] == pytest.approx(np.sqrt(np.mean(r[:, 1] ** 2)), rel=1e-6)
     assert np.isnan(sol.residual_rms["z1"])
+
+
+def test_gauss_newton_on_a_linear_problem_counts_its_steps(case):
+    """Only the base translation free: the positions are affine in it, the residual is linear, and the loop lands on
+    the closed-form least-squares estimate in a few steps (the first damped by 1e-6: it leaves 1e-6 of the initial
+    error); each iteration evaluates one trial step, so the iterations reported are the evaluations after the
+    first."""
+    from kinecal.solvers.least_squares import _gauss_newton, _Problem
+    from kinecal.solvers.methods import least_squares_backend
+
+    chain, Q, rows, _ = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=("base.x", "base.y", "base.z"), sigma_pos_m=SIG))
+    backend = least_squares_backend(problem)
+    backend._load(problem)
+    prob = _Problem(backend.evaluator, problem, problem.free)
+    calls = []
+
+    class Counted:
+        def fgh(self, z):
+            calls.append(1)
+            return prob.fgh(z)
+
+    z0 = np.asarray(problem.x0, float)[problem.free] + 0.05
+    z, status, it, ok = _gauss_newton(Counted(), z0)
+    assert status == "converged" and ok and it == len(calls) - 1 and 2 <= it <= 4
+    # the limit counts the same iterations: reached exactly at it, one short at it - 1
+    assert _gauss_newton(prob, z0, max_iter=it)[1:] == ("converged", it, True)
+    assert _gauss_newton(prob, z0, max_iter=it - 1)[1:] == ("max_iter", it - 1, False)
+    # closed form: p = t + (the rest), so t = the mean over rows of (measured - the model without t)
+    x = problem.x0.copy()
+    P0 = chain.points_many(Q, x)[:, 0, :] - x[:3]
+    assert np.abs(z - (rows.y[:, :3] - P0).mean(axis=0)).max() < 1e-12
+
+
+def test_an_unknown_back_end_is_refused_by_name(case):
+    from kinecal.solvers.methods import least_squares_backend
+
+    chain, _, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    with pytest.raises(ValueError) as e:
+        least_squares_backend(problem).solve(problem, backend="newton")
+    assert str(e.value) == "unknown backend 'newton'; use ipopt, scipy or gn"
