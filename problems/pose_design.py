@@ -20,6 +20,8 @@ and the NLP over the N x n joint values is
            box_lo <= p(q_i, x_nominal) <= box_hi          (optional workspace box of the first marker, metres)
            q_i allowed by the cell                         (optional ``constraints``: collision-free, visible;
                                                             problems/pose_constraints.py)
+           g_cell(q_i) >= 0                                (with constraints and ``nlp_constraints``: their smooth
+                                                            conservative approximation, problems/cell_nlp.py)
 
 The per-pose term is one CasADi Function mapped over the N poses, so the graph does not grow with N. This module
 states the problem: the design context ``PoseDesign`` (identifiable set and column scales of a reference set,
@@ -30,10 +32,13 @@ the discrete searches over a candidate set ``GreedySelection`` and ``ExchangeSel
 solvers/pose_search.py. A rank-deficient start raises RankDeficientDesignError naming the parameters it cannot
 identify, before any optimisation.
 
-The cell's constraints are a filter, not NLP constraints (coal's distances are neither CasADi expressions nor
-smooth): ``feasible(Q)`` says which configurations are allowed, random designs (and so the reference set, the
-starts and the candidate sets) are rejection-sampled under it, the selectors only choose allowed candidates, and
-MultiStart repairs the NLP's answer (solvers/pose_search.repair). Without constraints nothing changes.
+The cell's constraints are, first, a filter (coal's distances are neither CasADi expressions nor smooth):
+``feasible(Q)`` says which configurations are allowed, random designs (and so the reference set, the starts and the
+candidate sets) are rejection-sampled under it, the selectors only choose allowed candidates, and MultiStart repairs
+the poses of the NLP's answer that the exact check refuses (solvers/pose_search.repair). Inside the NLP they enter
+as smooth conservative inequalities (problems/cell_nlp.py: sphere chains enclosing the links, the sensor's cone and
+window), so the NLP's answer seldom needs a repair; the exact check stays the final word. Without constraints
+nothing changes.
 """
 from __future__ import annotations
 
@@ -84,6 +89,9 @@ class PoseDesignOptions:
     measure: str = "position"
     sigma_pos_m: float = 2e-5  # measurement sd of a position component [m]
     sigma_rot_rad: float = float(np.deg2rad(1e-3))  # ... of a rotation component [rad] (0.001 deg)
+    # with constraints: their smooth conservative approximation (problems/cell_nlp.py) as inequalities of the NLP
+    # (False: the NLP does not see them, every refused pose is repaired afterwards)
+    nlp_constraints: bool = True
 
 
 class PoseDesign:
@@ -127,6 +135,7 @@ class PoseDesign:
             raise PoseDesignError(f"{chain.name}: no free parameter is seen by {self.measure} measurements")
         Qref = self.random(self.options.n_reference, np.random.default_rng(self.options.seed),
                            purpose="the reference set (identifiable parameters, column scales)")
+        self._Qref = Qref  # allowed by the constraints: they loosen the cell's NLP rows (cell_constraints)
         idx = [chain.params.index(nm) for nm in asked]
         Jref = self._jac_all(Qref)[:, :, idx].reshape(-1, len(idx))
         ident = identifiability(Jref, asked, tol=self.options.tol)
@@ -144,6 +153,9 @@ class PoseDesign:
         self.scale = frozen_array(np.sqrt(np.mean(Jid.reshape(-1, self.m) ** 2, axis=0)))
         # what the NLP's Functions are built from (the nominal parameters and the limits are data, not structure)
         extra = (("pose", self.rotation_weight),) if self.measure == "pose" else ()  # position: as before
+        self.cell = None  # the cell's constraints in the NLP (built on first use): problems/cell_nlp.py
+        if self.options.constraints is not None and self.options.nlp_constraints:
+            extra += (("cell", self.options.constraints.key),)
         self.fingerprint = fingerprint("pose_design", chain.fingerprint, self.names, self.scale, self.box is not None,
                                        *extra)
 
@@ -222,9 +234,19 @@ class PoseDesign:
         P = self.positions(Q)
         return np.all((P >= self.box[0]) & (P <= self.box[1]), axis=1)
 
+    def cell_constraints(self):
+        """The CellConstraints (problems/cell_nlp.py) of the options' constraints, or None (no constraints, or
+        ``nlp_constraints`` off), its rows loosened where the reference set's allowed poses violate them."""
+        if self.cell is None and self.options.constraints is not None and self.options.nlp_constraints:
+            from .cell_nlp import CellConstraints
+
+            self.cell = CellConstraints(self.chain, self.options.constraints).loosen(self._Qref, self.x_nominal)
+        return self.cell
+
     def nlp_functions(self, N: int, criterion: str):
-        """f(x, p) and g(x, p) (None without a box) of the design NLP: x = the N x n joint values row by row,
-        p = the nominal parameters."""
+        """f(x, p) and g(x, p) (None without a box or cell constraints) of the design NLP: x = the N x n joint
+        values row by row, p = the nominal parameters; g = the box rows (3 per pose) then the cell's rows
+        (``cell_constraints().n`` per pose, pose by pose)."""
         return self._maps.get_or_build(("nlp", N, criterion), lambda: self._nlp_functions(N, criterion))
 
     def _nlp_functions(self, N, criterion):
@@ -239,10 +261,16 @@ class PoseDesign:
         M = total(ca.reshape(X, n, N), P)
         f = -ca.log(ca.det(M)) if criterion == "D" else ca.trace(ca.inv(M))
         F = ca.Function("kc_design_f", [X, P], [f])
-        G = None
+        G, parts = None, []
         if self.box is not None:
             pos = self._pos.map("kc_design_pos", "serial", N, [1], [])
-            G = ca.Function("kc_design_g", [X, P], [ca.vec(pos(ca.reshape(X, n, N), P))])
+            parts.append(ca.vec(pos(ca.reshape(X, n, N), P)))
+        cell = self.cell_constraints()
+        if cell is not None and cell.n:
+            gc = cell.function.map("kc_design_cell", "serial", N, [1], [])
+            parts.append(ca.vec(gc(ca.reshape(X, n, N), P)))
+        if parts:
+            G = ca.Function("kc_design_g", [X, P], [ca.vertcat(*parts)])
         return F, G
 
     # -- criteria -------------------------------------------------------------------------------------------
@@ -360,7 +388,7 @@ class PoseDesignProblem(NlpProblem):
     def answer(self, solution) -> np.ndarray:
         """The designed N x n joint configurations [rad, m for prismatic joints] of a solution (check
         ``solution.success``: a failed search returns its start). With the context's constraints (collision,
-        visibility), which the NLP does not see, every pose is checked: PoseDesignError naming the poses the cell
+        visibility), which the NLP sees at most approximately, every pose is checked exactly: PoseDesignError naming the poses the cell
         does not allow (solve with MultiStart, the default then, or a selector: they repair or filter)."""
         Q = self.configurations(solution.x)
         if self.context.options.constraints is not None:
@@ -369,12 +397,12 @@ class PoseDesignProblem(NlpProblem):
                 raise PoseDesignError(
                     f"{solution.method}: {len(bad)} of {len(Q)} designed poses are not allowed by the cell's "
                     f"constraints (poses {', '.join(map(str, bad[:10]))}{' ...' if len(bad) > 10 else ''}); the "
-                    f"NLP alone does not see them: solve with MultiStart (it repairs them) or a selector")
+                    f"NLP alone does not see them exactly: solve with MultiStart (it repairs them) or a selector")
         return Q
 
     def default_method(self):
-        """The name of solve()'s method when none is given: 'multistart' under constraints (Ipopt alone ignores
-        them; MultiStart repairs the refused poses), else None (the NLP's default, Ipopt). A name, not the method:
+        """The name of solve()'s method when none is given: 'multistart' under constraints (Ipopt alone sees at most
+        their approximation; MultiStart repairs the poses the exact check refuses), else None (the NLP's default, Ipopt). A name, not the method:
         problems state, solvers/ maps the name (solvers.solve.default_method)."""
         return None if self.context.options.constraints is None else "multistart"
 
@@ -420,8 +448,17 @@ def pose_design(chain, data, options: PoseDesignOptions | None = None, context: 
     F, G = ctx.nlp_functions(N, opts.criterion)
     g_kw = {}
     if G is not None:
-        g_kw = dict(g=G, lbg=np.tile(ctx.box[0], N), ubg=np.tile(ctx.box[1], N),
-                    g_names=tuple(f"workspace{i}[{c}]" for i in range(N) for c in "xyz"))
+        lbg, ubg, names = [], [], []
+        if ctx.box is not None:
+            lbg.append(np.tile(ctx.box[0], N))
+            ubg.append(np.tile(ctx.box[1], N))
+            names += [f"workspace{i}[{c}]" for i in range(N) for c in "xyz"]
+        cell = ctx.cell_constraints()
+        if cell is not None and cell.n:  # g_cell(q_i) >= lower
+            lbg.append(np.tile(cell.lower, N))
+            ubg.append(np.full(N * cell.n, np.inf))
+            names += [f"cell{i}[{nm}]" for i in range(N) for nm in cell.names]
+        g_kw = dict(g=G, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg), g_names=tuple(names))
     return PoseDesignProblem(
         name="pose_design",
         x_names=tuple(f"pose{i}.{j}" for i in range(N) for j in chain.joint_names),

@@ -64,12 +64,14 @@ class MultiStart:
         inits = [problem.configurations(problem.x0)]
         inits += [ctx.random(N, rng) for _ in range(max(0, self.starts - 1))]
         constrained = ctx.options.constraints is not None
-        # the NLP does not see collisions or visibility: its infeasible poses are repaired from this feasible pool
+        # the NLP sees at most a conservative approximation of collisions and visibility (problems/cell_nlp.py): the
+        # poses the exact check refuses are repaired from this feasible pool
         pool = ctx.random(max(20 * N, 200), rng) if constrained else None
         method = Ipopt(ipopt_options={**POSE_DESIGN_IPOPT, **dict(self.ipopt_options or {})})
         t0 = time.perf_counter()
         sols, values, repaired, best, best_f = [], [], [], None, np.inf
-        for Q in inits:
+        best_k = None
+        for k_start, Q in enumerate(inits):
             ctx.check(Q, "start design")
             sol = method.run(problem.with_start(Q))
             sols.append(sol)
@@ -82,11 +84,12 @@ class MultiStart:
             if ctx.box is not None and not constrained and sol.constraint_violation > 1e-6:
                 continue  # not inside the workspace box (a repaired design is inside by construction)
             if np.isfinite(fval) and fval < best_f:
-                best, best_f = (sol, Qs), fval
+                best, best_f, best_k = (sol, Qs), fval, k_start
         elapsed = time.perf_counter() - t0
         extra = {"solutions": tuple(sols), "criterion_values": tuple(values)}
         if constrained:
-            extra["repaired"] = tuple(repaired)
+            extra["repaired"] = tuple(repaired)  # per start: its NLP answer's poses the exact check refused
+            extra["best_start"] = best_k
         iterations = sum(s.iterations for s in sols)
         if best is None:
             return replace(sols[0], method="multistart", x=problem.x0, x0=problem.x0, success=False,

@@ -130,9 +130,10 @@ class MonteCarlo:
         return self.heldout_mse(sol.x, x_true), bool(sol.success)
 
 
-def design(ctx, method, N, rng, candidates=None, starts=4):
+def design(ctx, method, N, rng, candidates=None, starts=4, info=None):
     """(Q, seconds) of one design method on a PoseDesign context: 'random', 'greedy', 'exchange' (candidate set:
-    max(20 N, 200) random poses unless given) or 'nlp' (MultiStart from `starts` random designs)."""
+    max(20 N, 200) random poses unless given) or 'nlp' (MultiStart from `starts` random designs). `info`, a dict,
+    receives the NLP's facts under the cell's constraints (``nlp_facts``)."""
     from kinecal.problems.pose_design import PoseDesignError
     from kinecal.solvers import solve
     from kinecal.solvers.pose_search import ExchangeSelection, GreedySelection, MultiStart
@@ -154,7 +155,26 @@ def design(ctx, method, N, rng, candidates=None, starts=4):
     sol = solve(problem, search)
     if not sol.success:
         raise PoseDesignError(sol.status)
+    if info is not None and method == "nlp":
+        info.update(nlp_facts(ctx, sol))
     return problem.answer(sol), time.perf_counter() - t0
+
+
+def nlp_facts(ctx, sol) -> dict:
+    """What the cell's constraints did in a MultiStart design (empty without constraints): per start, how many
+    poses of the NLP's answer the exact check refused (``nlp_infeasible_exact``, each then repaired), the start
+    chosen, and the NLP's own cell rows (problems/cell_nlp.py; None when the NLP does not see the cell)."""
+    if ctx.options.constraints is None or "repaired" not in sol.extra:
+        return {}
+    cell = ctx.cell_constraints()
+    k = sol.extra["best_start"]
+    return {"cell_in_nlp": None if cell is None else {
+                "rows_per_pose": cell.n, "sphere_pairs_per_pose": cell.n_spheres,
+                "spheres": {b.name: len(b.centres) for b in cell.bodies.values()},
+                "loosened_sphere_pairs": cell.loosened},
+            "nlp_infeasible_exact": list(sol.extra["repaired"]), "best_start": k,
+            "repaired": int(sol.extra["repaired"][k]) if k is not None else None,
+            "nlp_status": [s.status for s in sol.extra["solutions"]]}
 
 
 @dataclass(frozen=True)
@@ -481,6 +501,9 @@ def add_arguments(parser):
                            "point (--tool-mm) [mm] (default 10); with --collision")
     cell.add_argument("--sensor", default=None, metavar="SENSOR.toml",
                       help="camera or tracker: only poses where it sees the measured point")
+    cell.add_argument("--no-cell-nlp", action="store_true",
+                      help="the NLP does not see the cell's constraints (by default their smooth conservative "
+                           "approximation, problems/cell_nlp.py); its refused poses are all repaired afterwards")
     cell.add_argument("--joint-speed", default="30", metavar="DEG_PER_S",
                       help="joint speed(s) for the measuring order and time: one value or one per joint "
                            "[deg/s; mm/s for prismatic joints]")
@@ -586,10 +609,12 @@ def run(args) -> int:
                                               workspace_lo_m=_mm3(args.workspace_lo_mm, "--workspace-lo-mm"),
                                               workspace_hi_m=_mm3(args.workspace_hi_mm, "--workspace-hi-mm"),
                                               constraints=constraints, measure=measure,
+                                              nlp_constraints=not getattr(args, "no_cell_nlp", False),
                                               sigma_pos_m=args.noise_mm / 1e3, sigma_rot_rad=np.deg2rad(noise_deg)))
     rng = np.random.default_rng(args.seed)
     cand = ctx.random(args.candidates, rng) if args.candidates is not None else None
-    Q, design_s = design(ctx, args.method, args.poses, rng, candidates=cand, starts=args.starts)
+    facts = {}
+    Q, design_s = design(ctx, args.method, args.poses, rng, candidates=cand, starts=args.starts, info=facts)
     ctx.check(Q, f"the {args.method} design")
     ok = ctx.feasible(Q)
     if not ok.all():  # the searches only return allowed poses: this is the exact check on what is written
@@ -627,7 +652,7 @@ def run(args) -> int:
             "random_predicted_rms_mm": pred_random * 1e3, "random_draws": RANDOM_BASELINE_DRAWS,
             "gain_random_over_design": pred_random / pred, **rot,
             "design_s": design_s, "identifiable": list(ctx.names), "criteria": crit.as_dict(), "poses_csv": csv,
-            "constraints": None if constraints is None else constraints.describe(),
+            "constraints": None if constraints is None else constraints.describe(), **facts,
             "order": {"method": "nearest neighbour + 2-opt, open path, move time max_j |dq_j| / speed_j",
                       "joint_speed": speeds.tolist(), "joint_speed_units": [f"{u}/s" for u in units],
                       "design_index": tour.order.tolist(), "move_time_s": tour.time_s,

@@ -443,8 +443,9 @@ def test_the_tool_from_the_flange_to_the_measured_point_is_a_collision_body(tmp_
 
 
 def test_solving_the_constrained_nlp_directly_never_gives_poses_the_cell_refuses(tmp_path):
-    """Ipopt alone does not see the cell: answer() then raises, naming the poses; solve()'s default under
-    constraints is MultiStart (which repairs them)."""
+    """Ipopt alone, on an NLP that does not see the cell (nlp_constraints=False; with it, the cell's rows are only
+    an approximation): answer() raises, naming the poses; solve()'s default under constraints is MultiStart
+    (which repairs them)."""
     from kinecal.problems.pose_design import PoseDesignError, pose_design
     from kinecal.solvers import Ipopt
     from kinecal.solvers.pose_search import MultiStart
@@ -453,7 +454,7 @@ def test_solving_the_constrained_nlp_directly_never_gives_poses_the_cell_refuses
     chain = study.chain_for("ur5", "dh")
     c = cell_constraints(chain, "ur5", collision=True, environment=_write(tmp_path / "cell.toml", CELL),
                          sensor=_sensor(tmp_path, "cam.toml", "world", [1500, 0, 600], [0, -90, 0], 35, [300, 3000]))
-    opts = PoseDesignOptions(n_reference=150, constraints=c)
+    opts = PoseDesignOptions(n_reference=150, constraints=c, nlp_constraints=False)
     ctx = PoseDesign(chain, opts)
     p = pose_design(chain, ctx.random(12, np.random.default_rng(0)), opts, context=ctx)
     assert isinstance(default_method(p), MultiStart)
