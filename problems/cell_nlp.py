@@ -95,7 +95,8 @@ def placements(chain, q) -> list:
         S = np.asarray(jd.S, float).reshape(6, -1)
         if jm.nv != 1 or S.shape != (6, 1):
             raise PoseConstraintError(f"joint '{pm.names[i]}': {jm.shortname()} is not a 1-dof joint; the NLP's "
-                                      f"collision constraints need revolute or prismatic joints")
+                                      f"collision constraints need revolute or prismatic joints (--no-cell-nlp: "
+                                      f"the exact check and the repair only)")
         lin, ang = S[:3, 0], S[3:, 0]
         qj = q[ours[i]]
         if np.linalg.norm(lin) < 1e-12 and abs(np.linalg.norm(ang) - 1) < 1e-12:
@@ -302,13 +303,13 @@ class CellConstraints:
 
     def loosen(self, Q_allowed, x):
         """Shift each sphere pair's g_k by the smallest value it takes over configurations the exact check allows
-        (offset_k = min(0, min_i g_k(q_i)); the row is then softmin_k(g_k - offset_k)), then each row's bound
-        likewise (lower = min(0, min_i row(q_i)): the soft minimum of several shifted g_k near 0 is below 0 by up to
-        t log K, and visibility rows have no spheres): where spheres that enclose a link cannot follow it close to another body (a flat link base
-        over the table, the forearm's elbow end beside the tool), g_k would forbid allowed poses, and even every
-        pose (a pair that only joints it does not see could move apart). Per sphere pair, so that one coarse
-        sphere does not loosen its link's others. Loosened rows are no longer conservative: the exact check and
-        the repair catch what they let through (``loosened``: how many sphere pairs, by how much at most)."""
+        (offset_k = min(0, min_i g_k(q_i)); the row is then softmin_k(g_k - offset_k)), then each row's bound likewise
+        (lower = min(0, min_i row(q_i)): the soft minimum of several shifted g_k near 0 is below 0 by up to t log K, and
+        visibility rows have no spheres): where spheres that enclose a link cannot follow it close to another body (a
+        flat link base over the table, the forearm's elbow end beside the tool), g_k would forbid allowed poses, and
+        even every pose (a pair that only joints it does not see could move apart). Per sphere pair, so that one coarse
+        sphere does not loosen its link's others. Loosened rows are no longer conservative: the exact check and the
+        repair catch what they let through (``loosened``: how many sphere pairs, by how much at most)."""
         Q_allowed = np.atleast_2d(np.asarray(Q_allowed, float))
         if self.n_spheres and len(Q_allowed):
             G = np.asarray(self.sphere_function.map(len(Q_allowed))(Q_allowed.T)).reshape(self.n_spheres, -1)

@@ -388,8 +388,9 @@ class PoseDesignProblem(NlpProblem):
     def answer(self, solution) -> np.ndarray:
         """The designed N x n joint configurations [rad, m for prismatic joints] of a solution (check
         ``solution.success``: a failed search returns its start). With the context's constraints (collision,
-        visibility), which the NLP sees at most approximately, every pose is checked exactly: PoseDesignError naming the poses the cell
-        does not allow (solve with MultiStart, the default then, or a selector: they repair or filter)."""
+        visibility), which the NLP sees at most approximately, every pose is checked exactly: PoseDesignError naming the
+        poses the cell does not allow (solve with MultiStart, the default then, or a selector: they repair or
+        filter)."""
         Q = self.configurations(solution.x)
         if self.context.options.constraints is not None:
             bad = np.flatnonzero(~self.context.feasible(Q))
@@ -402,8 +403,8 @@ class PoseDesignProblem(NlpProblem):
 
     def default_method(self):
         """The name of solve()'s method when none is given: 'multistart' under constraints (Ipopt alone sees at most
-        their approximation; MultiStart repairs the poses the exact check refuses), else None (the NLP's default, Ipopt). A name, not the method:
-        problems state, solvers/ maps the name (solvers.solve.default_method)."""
+        their approximation; MultiStart repairs the poses the exact check refuses), else None (the NLP's default,
+        Ipopt). A name, not the method: problems state, solvers/ maps the name (solvers.solve.default_method)."""
         return None if self.context.options.constraints is None else "multistart"
 
 
@@ -446,7 +447,7 @@ def pose_design(chain, data, options: PoseDesignOptions | None = None, context: 
         ctx.check(Q0, "start design")  # before optimising: a rank-deficient start has log det = -inf
     N, n = Q0.shape
     F, G = ctx.nlp_functions(N, opts.criterion)
-    g_kw = {}
+    g_kw, cell_key = {}, ""
     if G is not None:
         lbg, ubg, names = [], [], []
         if ctx.box is not None:
@@ -458,6 +459,7 @@ def pose_design(chain, data, options: PoseDesignOptions | None = None, context: 
             lbg.append(np.tile(cell.lower, N))
             ubg.append(np.full(N * cell.n, np.inf))
             names += [f"cell{i}[{nm}]" for i in range(N) for nm in cell.names]
+            cell_key = ":cell:" + fingerprint(cell.offsets)  # the rows' shifts are part of g (built solvers)
         g_kw = dict(g=G, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg), g_names=tuple(names))
     return PoseDesignProblem(
         name="pose_design",
@@ -466,7 +468,7 @@ def pose_design(chain, data, options: PoseDesignOptions | None = None, context: 
         x0=np.clip(Q0, ctx.lower, ctx.upper).ravel(), free=np.ones(N * n, bool),
         lbx=np.tile(ctx.lower, N), ubx=np.tile(ctx.upper, N),
         f=F, p=ctx.x_nominal, expand=False, hessian="limited-memory",  # det/inv of M: an MX graph, L-BFGS
-        fingerprint=f"pose_design:{ctx.fingerprint}:{N}:{opts.criterion}",
+        fingerprint=f"pose_design:{ctx.fingerprint}:{N}:{opts.criterion}" + cell_key,
         info={"chain": chain.name, "model": chain.model, "criterion": opts.criterion, "n_poses": N,
               "n_identifiable": ctx.m},
         context=ctx, n_poses=N, criterion=opts.criterion, **g_kw)
