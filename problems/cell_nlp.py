@@ -57,6 +57,10 @@ INFLATION_M = 0.005  # the largest radius a sphere chain adds to its capsule (pr
 SURFACE_SPACING_M = 0.005  # the spacing of a mesh's surface points (they are spacing / sqrt(3) from the surface)
 SLAB_M = 0.05  # the largest slab width of a mesh's sphere cover
 BOX_SMOOTHING_M = 1e-3  # d and eps of the box distance
+# the NLP's rows are g >= ROW_MARGIN_M (``bound``): Ipopt ends on active rows within its tolerance (1e-8 below them,
+# more at an acceptable point), and the exact tests have none (an optimum at the viewing-angle limit, 1e-8 past it,
+# is not visible)
+ROW_MARGIN_M = 1e-5
 SOFTMIN_M = 0.002  # the temperature of the soft minimum over a pair's sphere pairs (one NLP row per checked pair)
 
 
@@ -291,7 +295,8 @@ class CellConstraints:
         self.sphere_function = ca.Function("kc_cell_spheres", [q], [self._spheres])  # every sphere pair's g_k
         self.n_spheres = len(spheres)
         self._build(np.zeros(self.n_spheres))
-        self.lower = np.zeros(self.n)  # the rows' lower bounds: g >= lower (0 but for loosened visibility rows)
+        self.lower = np.zeros(self.n)  # the rows' lower bounds: g >= lower (``loosen``; the NLP's: ``bound``)
+        self._ref_min = np.full(self.n, np.inf)
 
     def _build(self, offsets):
         """The rows: per checked pair softmin_k(g_k - offset_k), then the visibility rows."""
@@ -315,8 +320,16 @@ class CellConstraints:
             G = np.asarray(self.sphere_function.map(len(Q_allowed))(Q_allowed.T)).reshape(self.n_spheres, -1)
             self._build(np.minimum(0.0, G.min(axis=1)))
         if self.n and len(Q_allowed):
-            self.lower = np.minimum(0.0, self.values(Q_allowed, x).min(axis=0))
+            self._ref_min = self.values(Q_allowed, x).min(axis=0)
+            self.lower = np.minimum(0.0, self._ref_min)
         return self
+
+    @property
+    def bound(self) -> np.ndarray:
+        """The NLP's lower bounds of the rows: ROW_MARGIN_M, or the smallest value of the row over the allowed
+        reference poses when that is smaller (a row the chain's joints cannot change, such as a link over the table
+        that only turns about the vertical, must stay satisfiable)."""
+        return np.minimum(ROW_MARGIN_M, self._ref_min)
 
     @property
     def loosened(self) -> dict:

@@ -455,8 +455,8 @@ def pose_design(chain, data, options: PoseDesignOptions | None = None, context: 
             ubg.append(np.tile(ctx.box[1], N))
             names += [f"workspace{i}[{c}]" for i in range(N) for c in "xyz"]
         cell = ctx.cell_constraints()
-        if cell is not None and cell.n:  # g_cell(q_i) >= lower
-            lbg.append(np.tile(cell.lower, N))
+        if cell is not None and cell.n:  # g_cell(q_i) >= lower + a margin
+            lbg.append(np.tile(cell.bound, N))
             ubg.append(np.full(N * cell.n, np.inf))
             names += [f"cell{i}[{nm}]" for i in range(N) for nm in cell.names]
             cell_key = ":cell:" + fingerprint(cell.offsets)  # the rows' shifts are part of g (built solvers)

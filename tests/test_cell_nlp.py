@@ -155,15 +155,28 @@ max_angle_deg = 75
     np.testing.assert_array_equal(rows_ok[away], exact[away])
 
 
-def test_the_nlp_with_the_cell_needs_fewer_repairs_on_a_ur5_with_a_table(ur5, tmp_path):
-    """The issue's case: the UR5 over a table, 10 mm clearance. With the cell's rows in the NLP, every designed
-    pose passes the independent check (coal's distances on the exact model) and fewer poses of the NLP's answers
-    are refused by the exact check than without them (here, N = 12 and 2 starts: 0 of 24 against 12 of 24; at
-    N = 20 and 4 starts, 2 of 80 against 44 of 80)."""
+CAMERA = """position_mm = [1500, 0, 600]
+rpy_deg = [0, -90, 0]
+half_angle_deg = 35
+distance_mm = [300, 3000]
+[marker]
+normal = [0, 0, 1]
+max_angle_deg = 80
+"""
+
+
+@pytest.mark.parametrize("sensor", [False, True], ids=["table", "table+camera"])
+def test_the_nlp_with_the_cell_needs_fewer_repairs_on_a_ur5_with_a_table(ur5, tmp_path, sensor):
+    """The issue's case: the UR5 over a table, 10 mm clearance (and a camera whose viewing-angle limit the
+    optimum presses against). With the cell's rows in the NLP, every designed pose passes the independent check
+    (coal's distances on the exact model; Visibility's exact test) and fewer poses of the NLP's answers are
+    refused by the exact check than without them (table, N = 12 and 2 starts: 0 of 24 against 12 of 24; at N = 20
+    and 4 starts, 2 of 80 against 44 of 80)."""
     import pinocchio as pin
 
     env = _write(tmp_path / "table.toml", "clearance_mm = 10\n[table]\nheight_mm = -5\n")
-    c = cell_constraints(ur5, "ur5", collision=True, environment=env)
+    cam = _write(tmp_path / "camera.toml", CAMERA) if sensor else None
+    c = cell_constraints(ur5, "ur5", collision=True, environment=env, sensor=cam)
     refused, designs = {}, {}
     for on in (False, True):
         ctx = PoseDesign(ur5, PoseDesignOptions(n_reference=150, constraints=c, nlp_constraints=on))
@@ -179,3 +192,5 @@ def test_the_nlp_with_the_cell_needs_fewer_repairs_on_a_ur5_with_a_table(ur5, tm
     for q in designs[True]:
         pin.computeDistances(col.model, data, col.geometry, gd, pinocchio_configuration(col.model, ur5, q))
         assert min(r.min_distance for r in gd.distanceResults) >= 0.010 - 1e-6
+    if sensor:
+        assert c.visibility.visible(designs[True]).all()
