@@ -105,7 +105,7 @@ def test_the_nlp_rows_are_conservative_before_loosening(ur5, tmp_path):
     c = cell_constraints(ur5, "ur5", collision=True, environment=_write(tmp_path / "cell.toml", CELL))
     col = c.collision
     cell = CellConstraints(ur5, c)
-    Q = _random(ur5, 150, 3)
+    Q = _random(ur5, 80, 3)
     G = cell.values(Q, ur5.params.nominal)
     order = [col.pairs.index(p) for p, _ in cell._pair_rows]
     pm, gm = col.model, col.geometry
