@@ -257,3 +257,52 @@ def _call_dense(F, Q, p, rows):
     # C-ordered like the DM's numpy conversion: the callers' reductions (numpy's pairwise sums follow the memory
     # layout) then give the same bits
     return np.ascontiguousarray(out.T)
+
+
+# -- the whole tree at the nominal geometry (collision geometry hangs on every link, not only the chain's) -------
+def _axis_rotation(axis, angle):
+    """Rodrigues: I + sin(t) [a]x + (1 - cos(t)) [a]x^2 about the unit axis a (numbers) by the angle t (SX)."""
+    a = np.asarray(axis, float)
+    K = ca.DM([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return ca.DM.eye(3) + ca.sin(angle) * K + (1 - ca.cos(angle)) * (K @ K)
+
+
+def _homogeneous_sx(R, p):
+    return ca.vertcat(ca.horzcat(R, p), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
+
+
+def tree_placements(chain, q) -> list:
+    """oMi of every joint of the chain's pinocchio model at the NOMINAL geometry (4 x 4 CasADi expressions of the
+    chain's joint values q; what collision geometry hangs on, branches off the chain included),
+    joint 0 the world: the joint placements times exp(S q_j) for the chain's joints (1-dof revolute or prismatic,
+    S their motion subspace), the neutral configuration's relative placement for the others."""
+    import pinocchio as pin
+
+    pm = chain.pin_model
+    data = pm.createData()
+    pin.forwardKinematics(pm, data, pin.neutral(pm))
+    ours = {j.pin_index: k for k, j in enumerate(chain.skeleton.joints)}
+    out = [ca.DM(np.eye(4))]
+    for i in range(1, pm.njoints):
+        parent = out[pm.parents[i]]
+        if i not in ours:
+            rel = data.oMi[pm.parents[i]].inverse() * data.oMi[i]  # neutral: the motion there is fixed
+            out.append(parent @ ca.DM(rel.homogeneous))
+            continue
+        jm = pm.joints[i]
+        jd = jm.createData()
+        jm.calc(jd, pin.neutral(pm)[jm.idx_q:jm.idx_q + jm.nq])
+        S = np.asarray(jd.S, float).reshape(6, -1)
+        if jm.nv != 1 or S.shape != (6, 1):
+            raise ChainError(f"joint '{pm.names[i]}': {jm.shortname()} is not a 1-dof joint")
+        lin, ang = S[:3, 0], S[3:, 0]
+        qj = q[ours[i]]
+        if np.linalg.norm(lin) < 1e-12 and abs(np.linalg.norm(ang) - 1) < 1e-12:
+            motion = _homogeneous_sx(_axis_rotation(ang, qj), ca.DM.zeros(3, 1))
+        elif np.linalg.norm(ang) < 1e-12 and abs(np.linalg.norm(lin) - 1) < 1e-12:
+            motion = _homogeneous_sx(ca.DM.eye(3), ca.DM(lin) * qj)
+        else:
+            raise ChainError(f"joint '{pm.names[i]}': {jm.shortname()} is neither a revolute nor a prismatic joint "
+                             f"(motion subspace {S.ravel().tolist()})")
+        out.append(parent @ ca.DM(pm.jointPlacements[i].homogeneous) @ motion)
+    return out

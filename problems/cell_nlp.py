@@ -29,7 +29,7 @@ distance). Obstacles, per sphere (centre x, radius R) of a moved geometry:
   from the box is |max(u, 0)| >= |s(u)| - sqrt(3) eps / 2, so  g = |s(u)| - sqrt(3) eps / 2 - R - c >= 0  implies the
   sphere is c away from the box (inside the box g < 0).
 
-The positions come from the URDF's pinocchio model written again in CasADi (``placements``: the product of the joint
+The positions come from the URDF's pinocchio model in CasADi (models.chain.tree_placements: the product of the joint
 placements and the joint motions exp(S q) of each 1-dof revolute or prismatic joint; the joints outside the chain at
 their neutral values), the same kinematics coal's check uses.
 
@@ -64,54 +64,17 @@ ROW_MARGIN_M = 1e-5
 SOFTMIN_M = 0.002  # the temperature of the soft minimum over a pair's sphere pairs (one NLP row per checked pair)
 
 
-# -- pinocchio's kinematics in CasADi -------------------------------------------------------------------------------
-def _rotation(axis, angle):
-    """Rodrigues: I + sin(t) [a]x + (1 - cos(t)) [a]x^2 about the unit axis a (numbers) by the angle t (SX)."""
-    a = np.asarray(axis, float)
-    K = ca.DM([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return ca.DM.eye(3) + ca.sin(angle) * K + (1 - ca.cos(angle)) * (K @ K)
-
-
-def _homogeneous(R, p):
-    return ca.vertcat(ca.horzcat(R, p), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
-
-
 def placements(chain, q) -> list:
-    """oMi of every joint of the chain's pinocchio model (4 x 4 CasADi expressions of the chain's joint values q),
-    joint 0 the world: the joint placements times exp(S q_j) for the chain's joints (1-dof revolute or prismatic,
-    S their motion subspace), the neutral configuration's relative placement for the others."""
-    import pinocchio as pin
+    """oMi of every joint of the chain's pinocchio model (models.chain.tree_placements), the joint-type error
+    pointing to --no-cell-nlp."""
+    from kinecal.models.chain import tree_placements
+    from kinecal.models.skeleton import ChainError
 
-    pm = chain.pin_model
-    data = pm.createData()
-    pin.forwardKinematics(pm, data, pin.neutral(pm))
-    ours = {j.pin_index: k for k, j in enumerate(chain.skeleton.joints)}
-    out = [ca.DM(np.eye(4))]
-    for i in range(1, pm.njoints):
-        parent = out[pm.parents[i]]
-        if i not in ours:
-            rel = data.oMi[pm.parents[i]].inverse() * data.oMi[i]  # neutral: the motion there is fixed
-            out.append(parent @ ca.DM(rel.homogeneous))
-            continue
-        jm = pm.joints[i]
-        jd = jm.createData()
-        jm.calc(jd, pin.neutral(pm)[jm.idx_q:jm.idx_q + jm.nq])
-        S = np.asarray(jd.S, float).reshape(6, -1)
-        if jm.nv != 1 or S.shape != (6, 1):
-            raise PoseConstraintError(f"joint '{pm.names[i]}': {jm.shortname()} is not a 1-dof joint; the NLP's "
-                                      f"collision constraints need revolute or prismatic joints (--no-cell-nlp: "
-                                      f"the exact check and the repair only)")
-        lin, ang = S[:3, 0], S[3:, 0]
-        qj = q[ours[i]]
-        if np.linalg.norm(lin) < 1e-12 and abs(np.linalg.norm(ang) - 1) < 1e-12:
-            motion = _homogeneous(_rotation(ang, qj), ca.DM.zeros(3, 1))
-        elif np.linalg.norm(ang) < 1e-12 and abs(np.linalg.norm(lin) - 1) < 1e-12:
-            motion = _homogeneous(ca.DM.eye(3), ca.DM(lin) * qj)
-        else:
-            raise PoseConstraintError(f"joint '{pm.names[i]}': {jm.shortname()} is neither a revolute nor a "
-                                      f"prismatic joint (motion subspace {S.ravel().tolist()})")
-        out.append(parent @ ca.DM(pm.jointPlacements[i].homogeneous) @ motion)
-    return out
+    try:
+        return tree_placements(chain, q)
+    except ChainError as e:
+        raise PoseConstraintError(f"{e} (the NLP's collision constraints need revolute or prismatic joints; "
+                                  f"--no-cell-nlp: the exact check and the repair only)") from None
 
 
 # -- capsules and sphere chains -------------------------------------------------------------------------------------
@@ -235,7 +198,7 @@ def bodies(check) -> dict:
 
 
 class CellConstraints:
-    """The smooth conservative cell constraints of one design context (module docstring).
+    """The smooth cell constraints of one design context (module docstring): conservative until ``loosen``.
 
     ``function``: CasADi Function g(q, x) -> n_g x 1 (q the chain's joints [rad], x the chain's parameters, used by
     the visibility rows); the constraint is g >= 0. ``names``: one per row ('a / b [i,j]', 'a / obstacle:table [i]',
