@@ -260,17 +260,6 @@ def _call_dense(F, Q, p, rows):
 
 
 # -- the whole tree at the nominal geometry (collision geometry hangs on every link, not only the chain's) -------
-def _axis_rotation(axis, angle):
-    """Rodrigues: I + sin(t) [a]x + (1 - cos(t)) [a]x^2 about the unit axis a (numbers) by the angle t (SX)."""
-    a = np.asarray(axis, float)
-    K = ca.DM([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return ca.DM.eye(3) + ca.sin(angle) * K + (1 - ca.cos(angle)) * (K @ K)
-
-
-def _homogeneous_sx(R, p):
-    return ca.vertcat(ca.horzcat(R, p), ca.DM([[0.0, 0.0, 0.0, 1.0]]))
-
-
 def tree_placements(chain, q) -> list:
     """oMi of every joint of the chain's pinocchio model at the NOMINAL geometry (4 x 4 CasADi expressions of the
     chain's joint values q; what collision geometry hangs on, branches off the chain included),
@@ -298,9 +287,9 @@ def tree_placements(chain, q) -> list:
         lin, ang = S[:3, 0], S[3:, 0]
         qj = q[ours[i]]
         if np.linalg.norm(lin) < 1e-12 and abs(np.linalg.norm(ang) - 1) < 1e-12:
-            motion = _homogeneous_sx(_axis_rotation(ang, qj), ca.DM.zeros(3, 1))
+            motion = tf.axis_angle(tuple(ang), qj)
         elif np.linalg.norm(ang) < 1e-12 and abs(np.linalg.norm(lin) - 1) < 1e-12:
-            motion = _homogeneous_sx(ca.DM.eye(3), ca.DM(lin) * qj)
+            motion = tf.trans(*(float(v) * qj for v in lin))
         else:
             raise ChainError(f"joint '{pm.names[i]}': {jm.shortname()} is neither a revolute nor a prismatic joint "
                              f"(motion subspace {S.ravel().tolist()})")

@@ -1,27 +1,34 @@
 """The cell's constraints (problems/pose_constraints.py) as smooth CasADi inequalities g(q) >= 0 for the design NLP.
 
 coal's exact distances are not CasADi expressions (and are not smooth where the closest features change), so the
-NLP sees a conservative approximation and the exact check stays the final word (solvers/pose_search.repair).
+NLP sees a smooth approximation and the exact check stays the final word (solvers/pose_search.repair).
 
 Collision. Every robot geometry of the exact checker (its links' meshes or primitives and the tool capsule) is
-enclosed, once, in a capsule in its pinocchio joint's frame: the axis is the first principal direction of the
-geometry's vertices (mesh vertices, box corners; capsules, cylinders and spheres are taken as they are), the radius
-r the largest distance of a vertex from the axis segment, and the segment's ends pulled in as far as the end caps
-still contain every vertex. A capsule is convex, so containing the vertices it contains the mesh. Each capsule
-(segment of length L, radius r) is then covered by a chain of k spheres centred at k evenly spaced points of the
-segment, both ends included (spacing h = L / (k - 1)), of radius R = sqrt(r^2 + h^2 / 4): a point within r of the
-segment is within r of its closest segment point, which is within h / 2 of a centre along the axis, so within R of
-that centre (the caps: within r of an end, which is a centre). k is the smallest such that R - r <= `inflation_m`.
+covered, once, by spheres fixed in its pinocchio joint's frame (``bodies``):
+- a mesh: points of its surface, every surface point within s / sqrt(3) of one of them (``surface_points``, s = 5 mm),
+  cut into slabs <= 50 mm wide along their first principal axis; one sphere per slab, centred at the middle of the
+  slab's bounding box, its radius the largest distance of a slab point plus s / sqrt(3) (``sphere_cover``): the
+  spheres contain the mesh's surface, so a body they do not reach is outside the mesh's closed surface;
+- a primitive (box, capsule, cylinder, sphere): the capsule that contains it (``enclosing_capsule``: axis by PCA of
+  its vertices, radius r the largest distance of a vertex from the axis segment, the ends pulled in while the caps
+  still hold every vertex; a capsule is convex), covered by k spheres evenly spaced on the segment (spacing h, ends
+  included) of radius R = sqrt(r^2 + h^2 / 4) (a point within r of the segment is within R of a centre), k the
+  smallest with R - r <= `inflation_m` (``sphere_chain``).
 Why spheres rather than the capsule-capsule distance: the segment-segment distance has clamps (its gradient jumps
-where the closest points reach an end), a sphere pair's distance is smooth. Per checked pair (a, b), for every two
-spheres i of a and j of b, with c = the clearance,
+where the closest points reach an end), a sphere pair's distance is smooth. For every two spheres i of a and j of b
+of a checked pair (a, b), with c = the clearance,
 
-    g = (|x_i - x_j|^2 - (R_i + R_j + c)^2) / (2 (R_i + R_j + c)) >= 0,
+    g_k = (|x_i - x_j|^2 - (R_i + R_j + c)^2) / (2 (R_i + R_j + c)),
 
-smooth everywhere (no square root), equal to |x_i - x_j| - R_i - R_j - c to first order at the boundary, and
-g >= 0 exactly when the spheres are c apart. Since the spheres contain the geometry, g >= 0 for all sphere pairs
-implies coal's distance >= c (a lower bound of the exact distance: sphere distance <= capsule distance <= mesh
-distance). Obstacles, per sphere (centre x, radius R) of a moved geometry:
+smooth (no square root), equal to |x_i - x_j| - R_i - R_j - c to first order at the boundary, and g_k >= 0 exactly
+when the spheres are c apart. The pair's ONE row is the soft minimum of its g_k (``softmin``, t = 2 mm, a lower
+bound of min_k g_k), so row >= 0 implies every g_k >= 0 and, the spheres containing the geometry, coal's distance
+>= c (sphere distance <= mesh distance). ``loosen`` then shifts each g_k by the smallest value it takes over the
+allowed reference poses where that is negative (spheres that cannot follow a flat link base over the table, say,
+would forbid allowed poses): loosened rows are no longer conservative (``loosened`` says how many sphere pairs, by how
+much at most; UR5 in the README's cell: 94 of 436, at most 54 mm), and the exact check and the repair catch what
+they let through.
+Obstacles, per sphere (centre x, radius R) of a moved geometry:
 - table (the half-space z <= h):  g = x_z - h - R - c  (exact for the sphere);
 - sphere obstacle (centre o, radius rho):  as a sphere pair;
 - box (centre o, rotation B, half sides e):  u = |B'(x - o)|_d - e with |t|_d = sqrt(t^2 + d^2) - d <= |t|
@@ -201,7 +208,7 @@ class CellConstraints:
     """The smooth cell constraints of one design context (module docstring): conservative until ``loosen``.
 
     ``function``: CasADi Function g(q, x) -> n_g x 1 (q the chain's joints [rad], x the chain's parameters, used by
-    the visibility rows); the constraint is g >= 0. ``names``: one per row ('a / b [i,j]', 'a / obstacle:table [i]',
+    the visibility rows); the constraint is g >= 0. ``names``: one per row ('a / b', 'a / obstacle:table',
     'visible: cone', ...). ``capsule_distances(q)``: per checked pair, the smallest sphere-pair distance minus
     radii [m] (the lower bound of coal's distance that the rows impose)."""
 

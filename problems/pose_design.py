@@ -21,7 +21,7 @@ and the NLP over the N x n joint values is
            q_i allowed by the cell                         (optional ``constraints``: collision-free, visible;
                                                             problems/pose_constraints.py)
            g_cell(q_i) >= 0                                (with constraints and ``nlp_constraints``: their smooth
-                                                            conservative approximation, problems/cell_nlp.py)
+                                                            approximation, problems/cell_nlp.py)
 
 The per-pose term is one CasADi Function mapped over the N poses, so the graph does not grow with N. This module
 states the problem: the design context ``PoseDesign`` (identifiable set and column scales of a reference set,
@@ -36,9 +36,9 @@ The cell's constraints are, first, a filter (coal's distances are neither CasADi
 ``feasible(Q)`` says which configurations are allowed, random designs (and so the reference set, the starts and the
 candidate sets) are rejection-sampled under it, the selectors only choose allowed candidates, and MultiStart repairs
 the poses of the NLP's answer that the exact check refuses (solvers/pose_search.repair). Inside the NLP they enter
-as smooth conservative inequalities (problems/cell_nlp.py: sphere chains enclosing the links, the sensor's cone and
-window), so the NLP's answer seldom needs a repair; the exact check stays the final word. Without constraints
-nothing changes.
+as smooth inequalities (problems/cell_nlp.py: spheres covering the links, loosened where they forbid allowed reference
+poses; the sensor's cone and window), so the NLP's answer seldom needs a repair; the exact check stays the final
+word. Without constraints nothing changes.
 """
 from __future__ import annotations
 
@@ -89,7 +89,7 @@ class PoseDesignOptions:
     measure: str = "position"
     sigma_pos_m: float = 2e-5  # measurement sd of a position component [m]
     sigma_rot_rad: float = float(np.deg2rad(1e-3))  # ... of a rotation component [rad] (0.001 deg)
-    # with constraints: their smooth conservative approximation (problems/cell_nlp.py) as inequalities of the NLP
+    # with constraints: their smooth approximation (problems/cell_nlp.py) as inequalities of the NLP
     # (False: the NLP does not see them, every refused pose is repaired afterwards)
     nlp_constraints: bool = True
 

@@ -502,7 +502,7 @@ def add_arguments(parser):
     cell.add_argument("--sensor", default=None, metavar="SENSOR.toml",
                       help="camera or tracker: only poses where it sees the measured point")
     cell.add_argument("--no-cell-nlp", action="store_true",
-                      help="the NLP does not see the cell's constraints (by default their smooth conservative "
+                      help="the NLP does not see the cell's constraints (by default their smooth "
                            "approximation, problems/cell_nlp.py); its refused poses are all repaired afterwards")
     cell.add_argument("--joint-speed", default="30", metavar="DEG_PER_S",
                       help="joint speed(s) for the measuring order and time: one value or one per joint "
