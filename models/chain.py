@@ -240,7 +240,16 @@ class Chain:
 def _call_dense(F, Q, p, rows):
     """F(Q', p) as a (rows x cols) numpy array, F a mapped kinematics Function (inputs: the joints' matrix, the
     parameter vector). Dense inputs and output: evaluated into a numpy buffer (no DM in between: the DM result and
-    its conversion cost ~5x the evaluation at 20000 rows); otherwise the plain call. The same numbers either way."""
+    its conversion cost ~5x the evaluation at 20000 rows); otherwise the plain call. The same numbers either way.
+    Q must be (F's rows x F's inputs per row) and p hold F's parameter count: the buffer would read past a short one
+    and misread a wide or long one (wrong poses, no error), so the sizes are checked first (ChainError)."""
+    Q = np.asarray(Q)
+    n_in, n_rows, n_p = F.size1_in(0), F.size2_in(0), F.nnz_in(1)
+    if Q.ndim != 2 or Q.shape != (n_rows, n_in):
+        raise ChainError(f"joint rows: expected {n_rows} x {n_in} (rows x inputs per row), got "
+                         f"{' x '.join(map(str, Q.shape))}")
+    if np.size(p) != n_p:
+        raise ChainError(f"parameter vector: expected {n_p} values, got {np.size(p)}")
     if not (len(Q) and F.size1_out(0) == rows and F.sparsity_out(0).is_dense() and F.sparsity_in(0).is_dense()
             and F.sparsity_in(1).is_dense()):
         return np.asarray(F(Q.T, p))

@@ -135,3 +135,23 @@ def test_chain_fingerprint_is_a_value_of_the_structure():
     assert a is not b and a.fingerprint == b.fingerprint
     others = [load_robot("ur5", model="mdh"), load_robot("ur10", model="dh"), load_robot("ur5", model="placement")]
     assert len({a.fingerprint, *(c.fingerprint for c in others)}) == 4
+
+
+@pytest.mark.parametrize("many", ["fk_many", "points_many"])
+def test_wrong_sized_rows_or_parameters_are_an_error_never_numbers(many):
+    """A Q with an extra column or a p of the wrong length once went straight into CasADi's buffers: wrong poses
+    (wide Q, long p) or a raw CasADi error (short p). Each must be a ChainError naming expected and given sizes."""
+    chain = load_robot("ur5")
+    f = getattr(chain, many)
+    rng = np.random.default_rng(0)
+    Q = rng.uniform(-1, 1, (5, chain.n_joints))
+    p = np.asarray(chain.params.nominal, float)
+    f(Q, p)  # the right sizes work
+    with pytest.raises(ChainError, match=rf"expected 5 x {chain.n_joints} .*got 5 x {chain.n_joints + 1}"):
+        f(np.hstack([Q, Q[:, :1]]), p)
+    with pytest.raises(ChainError, match=rf"expected {p.size} values, got {p.size + 1}"):
+        f(Q, np.append(p, 0.1))
+    with pytest.raises(ChainError, match=rf"expected {p.size} values, got {p.size - 1}"):
+        f(Q, p[:-1])
+    with pytest.raises(ChainError, match=rf"got 5 x {chain.n_joints - 1}"):
+        f(Q[:, :-1], p)
