@@ -4,7 +4,8 @@ None as an empty field).
 
 The calibrate job writes its result tables with it: importing pandas (with pyarrow, which pandas loads when it is
 installed) costs ~100 MB of resident memory and a few tenths of a second, on a path (simulated data, the default
-job) that needs no DataFrame otherwise. tests/test_csv_table.py compares the bytes with pandas' own.
+job) that needs no DataFrame otherwise. tests/test_whole_process.py (test_csv_writer_edge_values_match_pandas)
+compares the bytes with pandas' own.
 """
 from __future__ import annotations
 
@@ -15,22 +16,49 @@ import numpy as np
 
 
 def _text(v) -> str:
-    """One field as pandas writes it: floats by repr (shortest round trip; NaN empty), bools and ints by str."""
+    """One field of an object column as pandas writes it: None and NaN empty, a Python float by repr (shortest
+    round trip), anything else by str (numpy scalars by their own dtype's shortest text: np.float32(0.1) is 0.1)."""
     if v is None:
         return ""
     if isinstance(v, (float, np.floating)):
-        v = float(v)
-        return "" if math.isnan(v) else repr(v)
+        if math.isnan(v):
+            return ""
+        return repr(v) if isinstance(v, float) else str(v)
     if isinstance(v, np.generic):  # numpy ints and bools: their Python value's text
         return str(v.item())
     return str(v)
 
 
+def _infer(vals):
+    """A list's values as pandas' DataFrame constructor types them (its object-to-dtype inference): numpy scalars
+    of one numeric or bool dtype -> that dtype; bools only -> bool; ints only -> int64; numbers mixed with floats,
+    NaN or None -> float64 (None a NaN); anything else (strings, bools mixed with other values, all None) -> None,
+    an object column written value by value."""
+    if not vals:
+        return None
+    kinds = {type(x) for x in vals}
+    if len(kinds) == 1 and issubclass(next(iter(kinds)), np.generic) and np.asarray(vals[0]).dtype.kind in "fiub":
+        return np.array(vals, dtype=np.asarray(vals[0]).dtype)
+    if all(isinstance(x, (bool, np.bool_)) for x in vals):
+        return np.array(vals, dtype=bool)
+    if all(x is None or (isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_)))
+           for x in vals):
+        if all(isinstance(x, (int, np.integer)) for x in vals):
+            try:
+                return np.array(vals, dtype=np.int64)
+            except OverflowError:  # beyond int64: pandas keeps such a column as objects
+                return None
+        if any(x is not None for x in vals):
+            return np.array([np.nan if x is None else float(x) for x in vals])
+    return None
+
+
 def _column(v, n):
     """A column as a list of n field texts (a scalar is repeated, as a DataFrame broadcasts it)."""
-    a = np.asarray(v) if not isinstance(v, (list, tuple)) else None
-    if a is not None and a.ndim == 0:
-        t = _text(v if not isinstance(v, np.ndarray) else a.item())
+    a = np.asarray(v) if not isinstance(v, (list, tuple)) else _infer(list(v))
+    if a is not None and a.ndim == 0:  # a scalar: typed as its own one-value column (np.float32(0.1) -> 0.1)
+        t = _column(a.reshape(1), 1)[0] if a.dtype.kind in "fiub" else _text(v if not isinstance(v, np.ndarray)
+                                                                              else a.item())
         return [t] * n
     if a is not None and a.dtype.kind in "fiub":
         if len(a) != n:
@@ -41,7 +69,7 @@ def _column(v, n):
         if a.dtype.kind == "f":
             t[np.isnan(a)] = ""
         return t.tolist()
-    vals = list(v) if a is None else list(a)
+    vals = list(v) if a is None else list(a)  # an object column (pandas keeps an object array's dtype)
     if len(vals) != n:
         raise ValueError(f"column of {len(vals)} values in a table of {n} rows")
     return [_text(x) for x in vals]

@@ -69,6 +69,17 @@ def test_csv_writer_edge_values_match_pandas(tmp_path):
     M = rng.normal(size=(3, 3))
     write_csv(str(tmp_path / "m.csv"), {c: M[:, k] for k, c in enumerate(idx)}, index=idx)
     assert _read(tmp_path / "m.csv") == _pandas_csv(pd.DataFrame(M, index=idx, columns=idx))
+    # lists typed as pandas types them: ints with None or floats -> float64 (1.0), numpy scalars by their dtype
+    # (float32 0.1, not 0.10000000149011612), bools with others and strings with numbers -> objects
+    f32 = np.float32(0.1)
+    lists = {"int_none": [1, None, 3], "int_float": [1, 2.5, 3], "npint_float": [np.int64(1), 2.5, 3],
+             "nan_int": [np.nan, 1, 2], "ints": [1, 2, -3], "big": [2 ** 70, 1, 2], "f32": [f32, f32 * 2, f32],
+             "f32_none": [f32, None, f32], "f32_py": [f32, 0.2, 1], "i32": [np.int32(1), np.int32(2), np.int32(3)],
+             "f16": [np.float16(0.1)] * 3, "bool_none": [True, None, False], "bool_int": [True, 1, 0],
+             "bools": [True, False, np.bool_(True)], "str_num": ["a", 1.0, f32], "str_int": ["a", 1, None],
+             "none": [None] * 3, "f32_scalar": f32, "int_scalar": 7, "obj": np.array([1, None, f32], dtype=object)}
+    write_csv(str(tmp_path / "l.csv"), lists)
+    assert _read(tmp_path / "l.csv") == _pandas_csv(pd.DataFrame(lists), index=False)
 
 
 # -- lazy imports: the simulated job never loads pandas; the CLI module loads neither pandas nor matplotlib -------------
