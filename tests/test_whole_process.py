@@ -82,7 +82,7 @@ def test_csv_writer_edge_values_match_pandas(tmp_path):
     assert _read(tmp_path / "l.csv") == _pandas_csv(pd.DataFrame(lists), index=False)
 
 
-# -- lazy imports: the simulated job never loads pandas; the CLI module loads neither pandas nor matplotlib -------------
+# -- lazy imports: the simulated job (without --cv) never loads pandas; the CLI module loads neither pandas nor matplotlib -------------
 def _fresh(code):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -95,13 +95,18 @@ def test_importing_the_cli_loads_neither_pandas_nor_matplotlib():
     assert out == "[]"
 
 
-def test_a_simulated_calibration_with_its_files_never_imports_pandas(tmp_path):
+def test_a_simulated_calibration_without_cv_with_its_files_never_imports_pandas(tmp_path):
     out = _fresh("import os, sys\nfrom kinecal.studies import calibrate\n"
                  f"cal = calibrate(poses=30, holdout=5)\ncal.save({str(tmp_path)!r})\n"
                  f"print('pandas' in sys.modules, 'matplotlib' in sys.modules, "
                  f"sorted(os.listdir({str(tmp_path)!r})))")
     assert out == ("False True ['covariance.csv', 'parameters.csv', 'residuals.csv', 'residuals.png', "
                    "'result.json']")
+    # the README limits the claim to runs without --cv: the cross-validation's per-fold tables are DataFrames
+    out = _fresh("import sys\nfrom kinecal.studies import calibrate\n"
+                 f"cal = calibrate(robot='ur5', poses=30, cv=3)\ncal.save({str(tmp_path / 'cv')!r})\n"
+                 "print('pandas' in sys.modules)")
+    assert out == "True"
 
 
 # -- the residual figure of many rows: a 2-D histogram that holds every row ---------------------------------------
