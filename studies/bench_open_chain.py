@@ -63,15 +63,17 @@ def _build(problem):
 
 def _best(backend, problem, method, repeats):
     """Best-of-`repeats` solve time of ``solve(problem, method, check=False)`` on the built `backend` (the one the
-    solver cache hands out); returns (best_s, last Solution, evaluator passes of the last solve)."""
+    solver cache hands out); returns (best_s, last Solution, evaluator passes of the last solve: full passes
+    (residuals, J'r, J'J), residual-only passes (f alone, after a rejected trial point))."""
     from kinecal.solvers import solve
 
-    best, res, passes = np.inf, None, 0
+    ev = backend.evaluator
+    best, res, passes = np.inf, None, (0, 0)
     for _ in range(repeats):
-        n0 = backend.evaluator.n_evals
-        backend.evaluator.clear_cache()  # no evaluation cached from a previous solve
+        n0, nf0 = ev.n_evals, ev.n_f_evals
+        ev.clear_cache()  # no evaluation cached from a previous solve
         res = solve(problem, method, check=False)
-        passes = backend.evaluator.n_evals - n0
+        passes = (ev.n_evals - n0, ev.n_f_evals - nf0)
         best = min(best, res.solve_s)
     return best, res, passes
 
@@ -138,8 +140,8 @@ def main(out_dir, quick=False, large=True):
             check_s = time.perf_counter() - t0
             problem2 = problem.with_free(free)
 
-            k_s, k_res, k_passes = _best(backend, problem2, IpoptGaussNewton(), reps)
-            g_s, g_res, g_passes = _best(backend, problem2, GaussNewton(), reps)
+            k_s, k_res, (k_passes, k_f_passes) = _best(backend, problem2, IpoptGaussNewton(), reps)
+            g_s, g_res, (g_passes, _) = _best(backend, problem2, GaussNewton(), reps)
             s_reps = reps if (N < 10000 or quick) else (2 if N == 10000 else 1)
             s_s, s_res, _ = _best(backend, problem2, ScipyLM(), s_reps)
             peak = _peak_mb(backend, problem2)
@@ -160,7 +162,7 @@ def main(out_dir, quick=False, large=True):
                 total_parts_s=spec_s + warm_s + check_s + k_s,
                 max_abs_dx_check_solve=float(np.max(np.abs(cs_res.x - k_res.x))),
                 kinecal_iter=k_res.iterations, scipy_nfev=s_res.iterations, gn_iter=g_res.iterations,
-                kinecal_passes=k_passes, gn_passes=g_passes,
+                kinecal_passes=k_passes, kinecal_f_passes=k_f_passes, gn_passes=g_passes,
                 kinecal_ok=k_res.success, scipy_ok=s_res.success, gn_ok=g_res.success,
                 kinecal_status=k_res.status, max_abs_dx_vs_scipy=dx,
                 max_abs_dx_gn_vs_scipy=float(np.max(np.abs(g_res.x - s_res.x))),

@@ -37,4 +37,7 @@ def test_bench_open_chain_quick(tmp_path):
     for r in df.itertuples():
         assert r.kinecal_iter <= r.gn_iter + 1 and r.kinecal_iter <= 4, (r.poses, r.kinecal_iter, r.gn_iter)
         assert r.kinecal_passes <= r.gn_passes + 1 and r.kinecal_passes < r.scipy_nfev, r
+        # the residual-only passes (f alone, after a rejected trial point) are counted beside the full ones
+        assert isinstance(r.kinecal_f_passes, int) and r.kinecal_f_passes >= 0, r
+        assert r.kinecal_passes + r.kinecal_f_passes < r.scipy_nfev, r
         assert s["iterations"][str(r.poses)]["kinecal"] == r.kinecal_iter
