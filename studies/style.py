@@ -36,13 +36,23 @@ DENSITY_ABOVE = 4000  # rows: above this the residual figure shows each series a
 DENSITY_BINS = (200, 100)  # (row bins, error bins)
 
 
-def _density(ax, x, v, edges_y, color, label):
-    """Series v over rows x as a 2-D histogram: cells shaded in `color` by their count (log scale: a single row
-    still shows), empty cells blank; a legend entry for it."""
+def _row_edges(sets, n_bins):
+    """About n_bins row-bin edges over rows 0..n-1 (edges at half rows) with an edge at every change of `sets`
+    (the train/held-out split): each run of one set gets max(1, round(len / width)) equal bins, width = n / n_bins,
+    so no bin holds rows of both sets."""
+    n = len(sets)
+    cuts = [0] + [int(i) for i in np.flatnonzero(sets[1:] != sets[:-1]) + 1] + [n]
+    width = n / n_bins
+    edges = [np.linspace(lo - 0.5, hi - 0.5, max(1, round((hi - lo) / width)) + 1) for lo, hi in zip(cuts, cuts[1:])]
+    return np.concatenate([edges[0]] + [e[1:] for e in edges[1:]])
+
+
+def _density(ax, x, v, edges_x, edges_y, color, label):
+    """Series v over rows x as a 2-D histogram over the given edges: cells shaded in `color` by their count (log
+    scale: a single row still shows), empty cells blank; a legend entry for it."""
     from matplotlib.colors import LinearSegmentedColormap, LogNorm, to_rgb
 
     ok = np.isfinite(v) & (v >= edges_y[0]) & (v <= edges_y[-1])
-    edges_x = np.linspace(-0.5, len(v) - 0.5, DENSITY_BINS[0] + 1)
     H, _, _ = np.histogram2d(x[ok], v[ok], [edges_x, edges_y])
     if not H.any():
         return
@@ -79,7 +89,7 @@ def residual_plot(df, title):
             if dense and len(v):
                 top = v.max() * (1 + 1e-9)
                 ey = np.geomspace(v.min(), top, DENSITY_BINS[1] + 1) if log else np.linspace(0, top, DENSITY_BINS[1] + 1)
-                _density(ax, x, vals, ey, color, label)
+                _density(ax, x, vals, _row_edges(holdout, DENSITY_BINS[0]), ey, color, label)
             else:  # markers, not bars: a few hundred rows stay readable and cheap to draw
                 ax.plot(x, vals, m, ms=3.5, label=label, color=color)
         if log:

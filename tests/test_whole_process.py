@@ -136,6 +136,13 @@ def test_the_residual_figure_of_many_rows_is_a_histogram_of_every_row(tmp_path):
         for mesh, kind in zip(meshes, ("frames_only", "calibrated")):
             v = cols[f"{q}_{kind}"]
             assert float(np.ma.sum(mesh.get_array())) == np.count_nonzero(np.isfinite(v))  # every finite row
+            # no row bin holds rows of both sets (the split at row n - 300 falls inside a uniform bin of n / 200)
+            ex = mesh.get_coordinates()[0, :, 0]
+            assert ex[0] == -0.5 and ex[-1] == n - 0.5 and np.all(np.diff(ex) > 0)
+            held = cols["set"] == "holdout"
+            b = np.searchsorted(ex, np.arange(n), side="right") - 1
+            assert all(len(set(held[b == k])) <= 1 for k in range(len(ex) - 1))
+            assert abs(len(ex) - 1 - 200) <= 2  # about DENSITY_BINS[0] bins still
         assert all(len(line.get_xdata()) <= 2 for line in ax.lines)  # legend proxies and the held-out line only
         assert ax.get_yscale() == "log"
         assert "bins" in ax.get_xlabel()
