@@ -128,7 +128,8 @@ def _check_urdf_xml(path):
 
 # example-robot-data robots whose model, read from the URDF alone (_model_only), equals (pinocchio's ==) the one
 # erd.load builds: erd.load also reads every visual and collision mesh, about a second of a calibration that needs the
-# kinematics only. tests/test_robots.py compares the two for each name listed; other names take erd.load.
+# kinematics only. tests/test_whole_process.py (test_model_only_loading_gives_example_robot_datas_model) compares
+# the two for each name listed; other names take erd.load.
 MODEL_ONLY_ROBOTS = ("ur3", "ur5", "ur10", "tiago", "tiago_no_hand", "panda")
 
 
