@@ -212,6 +212,26 @@ class LeastSquaresEvaluator:
             return old
         return np.empty((self._N, self.nr))
 
+    def _sum_passes(self, passes, full=True, each=None):
+        """Sums over chunk passes (r, J), in chunk order: f = 0.5 sum |r|^2 and, `full`, J'r and J'J (each from +0.0)
+        with the residuals copied into one N x nr array (padded rows dropped); returns f, or (f, J'r, J'J, r_all).
+        each(J): called on each chunk's Jacobian (jacobian_r's QR). The one place these sums are written: evaluate,
+        jacobian_r(prime) and evaluate_f give the same bits because they run the same additions in the same order."""
+        f = 0.0
+        if full:
+            g, H = np.zeros(self.nx), np.zeros((self.nx, self.nx))
+            r_all, C, N = self._r_store(), self._C, self._N
+        for k, (r, J) in enumerate(passes):
+            rv = r.reshape(-1)
+            f += 0.5 * float(rv @ rv)
+            if full:
+                g += J.T @ rv
+                H += J.T @ J
+                r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
+            if each is not None:
+                each(J)
+        return (f, g, H, r_all) if full else f
+
     def _evaluate(self, x):
         if self._last_x is not None and np.array_equal(x, self._last_x):
             return self._last
@@ -228,14 +248,7 @@ class LeastSquaresEvaluator:
                 H = J.T @ J
                 H += 0.0
             else:
-                f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
-                r_all, C, N = self._r_store(), self._C, self._N
-                for k, (r, J) in enumerate(self._chunk_passes(x)):
-                    rv = r.reshape(-1)
-                    f += 0.5 * float(rv @ rv)
-                    g += J.T @ rv
-                    H += J.T @ J
-                    r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
+                f, g, H, r_all = self._sum_passes(self._chunk_passes(x))
                 self.n_evals += 1
                 return self._keep(x, (f, g, H), r_all)
         self.n_evals += 1
@@ -274,15 +287,17 @@ class LeastSquaresEvaluator:
             self._r_bufs = (buf, ev, xbuf, out)
         buf, ev, xbuf, out = self._r_bufs
         xbuf[:] = x
-        f = 0.0
-        # evaluate's multi-chunk sum, in its order and BLAS-thread setting: the same bits
-        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+
+        def passes():
             for args in self._chunks:
                 for i, a in enumerate(args):
                     buf.set_arg(i + 1, memoryview(a))
                 ev()
-                rv = out.reshape(-1)
-                f += 0.5 * float(rv @ rv)
+                yield out, None
+
+        # evaluate's multi-chunk sum, in its order and BLAS-thread setting: the same bits
+        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+            f = self._sum_passes(passes(), full=False)
         self.n_f_evals += 1
         self._f_x, self._f_last = x.copy(), f
         return f
@@ -298,20 +313,17 @@ class LeastSquaresEvaluator:
         prime = prime and len(self._chunks) > 1 and self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS
         with one_blas_thread():
             Rs = []
-            if prime:
-                f, g, H = 0.0, np.zeros(self.nx), np.zeros((self.nx, self.nx))
-                r_all, C, N = self._r_store(), self._C, self._N
-            for k, (r, J) in enumerate(self._chunk_passes(x)):
-                if prime:  # evaluate's multi-chunk sums, in its order
-                    rv = r.reshape(-1)
-                    f += 0.5 * float(rv @ rv)
-                    g += J.T @ rv
-                    H += J.T @ J
-                    r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
+
+            def qr(J):
                 Rs.append(np.linalg.qr(J, mode="r"))
-            if prime:
+
+            if prime:  # evaluate's multi-chunk sums, in its order
+                f, g, H, r_all = self._sum_passes(self._chunk_passes(x), each=qr)
                 self.n_evals += 1
                 self._keep(x, (f, g, H), r_all)
+            else:
+                for _, J in self._chunk_passes(x):
+                    qr(J)
             return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
 
     def residuals(self, x) -> np.ndarray:
