@@ -69,9 +69,20 @@ def test_csv_writer_edge_values_match_pandas(tmp_path):
     M = rng.normal(size=(3, 3))
     write_csv(str(tmp_path / "m.csv"), {c: M[:, k] for k, c in enumerate(idx)}, index=idx)
     assert _read(tmp_path / "m.csv") == _pandas_csv(pd.DataFrame(M, index=idx, columns=idx))
+    # lists typed as pandas types them: ints with None or floats -> float64 (1.0), numpy scalars by their dtype
+    # (float32 0.1, not 0.10000000149011612), bools with others and strings with numbers -> objects
+    f32 = np.float32(0.1)
+    lists = {"int_none": [1, None, 3], "int_float": [1, 2.5, 3], "npint_float": [np.int64(1), 2.5, 3],
+             "nan_int": [np.nan, 1, 2], "ints": [1, 2, -3], "big": [2 ** 70, 1, 2], "f32": [f32, f32 * 2, f32],
+             "f32_none": [f32, None, f32], "f32_py": [f32, 0.2, 1], "i32": [np.int32(1), np.int32(2), np.int32(3)],
+             "f16": [np.float16(0.1)] * 3, "bool_none": [True, None, False], "bool_int": [True, 1, 0],
+             "bools": [True, False, np.bool_(True)], "str_num": ["a", 1.0, f32], "str_int": ["a", 1, None],
+             "none": [None] * 3, "f32_scalar": f32, "int_scalar": 7, "obj": np.array([1, None, f32], dtype=object)}
+    write_csv(str(tmp_path / "l.csv"), lists)
+    assert _read(tmp_path / "l.csv") == _pandas_csv(pd.DataFrame(lists), index=False)
 
 
-# -- lazy imports: the simulated job never loads pandas; the CLI module loads neither pandas nor matplotlib -------------
+# -- lazy imports: the simulated job (without --cv) never loads pandas; the CLI module loads neither pandas nor matplotlib -------------
 def _fresh(code):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -84,13 +95,18 @@ def test_importing_the_cli_loads_neither_pandas_nor_matplotlib():
     assert out == "[]"
 
 
-def test_a_simulated_calibration_with_its_files_never_imports_pandas(tmp_path):
+def test_a_simulated_calibration_without_cv_with_its_files_never_imports_pandas(tmp_path):
     out = _fresh("import os, sys\nfrom kinecal.studies import calibrate\n"
                  f"cal = calibrate(poses=30, holdout=5)\ncal.save({str(tmp_path)!r})\n"
                  f"print('pandas' in sys.modules, 'matplotlib' in sys.modules, "
                  f"sorted(os.listdir({str(tmp_path)!r})))")
     assert out == ("False True ['covariance.csv', 'parameters.csv', 'residuals.csv', 'residuals.png', "
                    "'result.json']")
+    # the README limits the claim to runs without --cv: the cross-validation's per-fold tables are DataFrames
+    out = _fresh("import sys\nfrom kinecal.studies import calibrate\n"
+                 f"cal = calibrate(robot='ur5', poses=30, cv=3)\ncal.save({str(tmp_path / 'cv')!r})\n"
+                 "print('pandas' in sys.modules)")
+    assert out == "True"
 
 
 # -- the residual figure of many rows: a 2-D histogram that holds every row ---------------------------------------
@@ -120,6 +136,13 @@ def test_the_residual_figure_of_many_rows_is_a_histogram_of_every_row(tmp_path):
         for mesh, kind in zip(meshes, ("frames_only", "calibrated")):
             v = cols[f"{q}_{kind}"]
             assert float(np.ma.sum(mesh.get_array())) == np.count_nonzero(np.isfinite(v))  # every finite row
+            # no row bin holds rows of both sets (the split at row n - 300 falls inside a uniform bin of n / 200)
+            ex = mesh.get_coordinates()[0, :, 0]
+            assert ex[0] == -0.5 and ex[-1] == n - 0.5 and np.all(np.diff(ex) > 0)
+            held = cols["set"] == "holdout"
+            b = np.searchsorted(ex, np.arange(n), side="right") - 1
+            assert all(len(set(held[b == k])) <= 1 for k in range(len(ex) - 1))
+            assert abs(len(ex) - 1 - 200) <= 2  # about DENSITY_BINS[0] bins still
         assert all(len(line.get_xdata()) <= 2 for line in ax.lines)  # legend proxies and the held-out line only
         assert ax.get_yscale() == "log"
         assert "bins" in ax.get_xlabel()
