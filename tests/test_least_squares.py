@@ -477,3 +477,100 @@ def test_an_unknown_back_end_is_refused_by_name(case):
     with pytest.raises(ValueError) as e:
         least_squares_backend(problem).solve(problem, backend="newton")
     assert str(e.value) == "unknown backend 'newton'; use ipopt, scipy or gn"
+
+
+class _Counted:
+    """A (f, g, H) problem whose evaluations are counted: the loop evaluates once at the start and once per trial
+    step, so the rejected steps are the evaluations less the iterations less one."""
+
+    def __init__(self, fgh):
+        self.calls, self._fgh = 0, fgh
+
+    def fgh(self, z):
+        self.calls += 1
+        return self._fgh(np.asarray(z, float))
+
+
+def _rosenbrock(z):
+    """Rosenbrock's function as a residual r = (10 (z2 - z1^2), 1 - z1): f = r'r / 2, g = J'r, H = J'J (the
+    Gauss-Newton Hessian), minimum f = 0 at (1, 1)."""
+    r = np.array([10 * (z[1] - z[0] ** 2), 1 - z[0]])
+    J = np.array([[-20 * z[0], 10.0], [-1.0, 0.0]])
+    return 0.5 * r @ r, J.T @ r, J.T @ J
+
+
+def test_gauss_newton_rejects_overshooting_steps_and_still_reaches_the_minimum():
+    """From Rosenbrock's start (-1.2, 1) the full Gauss-Newton step lands at (1, -3.84), f 1171 against 12.1: the
+    loop must reject it and raise the damping lam (H + lam D is then a shorter, more gradient-like step) until a
+    step descends, and still end at the closed-form minimum (1, 1). Kills the damping's sign (H - lam D: the
+    damped steps go uphill, nothing is accepted) and any early 'converged' exit taken on an ordinary rejection."""
+    from kinecal.solvers.least_squares import _gauss_newton
+
+    f0 = _rosenbrock(np.array([-1.2, 1.0]))[0]
+    assert _rosenbrock(np.array([1.0, -3.84]))[0] > 90 * f0  # the undamped first step overshoots (hand-computed)
+    prob = _Counted(_rosenbrock)
+    z, status, it, ok = _gauss_newton(prob, [-1.2, 1.0])
+    assert (status, ok) == ("converged", True) and it < 100
+    assert prob.calls - 1 - it >= 1  # at least one step rejected
+    assert np.abs(z - 1.0).max() < 1e-8  # f = 0 at (1, 1) only; GN converges quadratically there
+
+
+def test_gauss_newton_from_far_off_on_a_ur5_rejects_steps_and_lands_on_ipopts_minimum(case):
+    """UR5 positions, the identifiable parameters started 1 rad / 1 m (one normal draw) off: the first Gauss-Newton
+    steps overshoot and are rejected, and the loop ends on the minimum Ipopt finds from the same start and the one
+    from the nominal start (the same objective and the same modelled positions: the angles may differ by pi or
+    2 pi, an equivalent parametrisation of the same rotations)."""
+    from kinecal.solvers.least_squares import _gauss_newton, _Problem
+    from kinecal.solvers.methods import least_squares_backend
+
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    backend = least_squares_backend(problem)
+    backend._load(problem)
+    inner = _Problem(backend.evaluator, problem, problem.free)
+    prob = _Counted(inner.fgh)
+    x0 = problem.x0.copy()
+    x0[problem.free] += np.random.default_rng(1).standard_normal(problem.free.sum())
+    z, status, it, ok = _gauss_newton(prob, x0[problem.free])
+    assert ok and status == "converged"
+    assert prob.calls - 1 - it >= 1  # at least one step rejected
+    far, near = solve(problem.with_x0(x0), check=False), solve(problem, check=False)
+    assert far.success and near.success
+    f = inner.fgh(z)[0]
+    assert f == pytest.approx(far.objective, rel=1e-9) and f == pytest.approx(near.objective, rel=1e-9)
+    # the same positions: 1e-9 m, far below the 0.1 mm noise and the solver tolerance's effect
+    assert np.abs(chain.points_many(Q, inner.full(z)) - chain.points_many(Q, near.x)).max() < 1e-9
+
+
+def test_gauss_newton_stops_at_the_start_when_a_step_below_rounding_raises_f():
+    """At the minimum of a fit the predicted decrease of the undamped step, g'H^-1 g / 2, is below rounding, and a
+    trial point's f can come out higher than f by rounding: the loop must then stop at once, at the start, with
+    success (raising the damping would only make steps that rounding decides). The stand-in: a linear fit
+    r = A z - b with residual left at the minimum (f* about 100), started at z* + d with d chosen so that the predicted
+    decrease is half the loop's threshold tol f, and every point other than the start evaluated 2 tol f too high (a
+    rounding error larger than the true decrease). Then the loop returns (the start, 'converged', 1, True) after one
+    trial; a threshold 3 times lower (the quadratic term's sign), relative to 1 / f, or a damping test lam < 1e-6
+    instead of <= (the first trial has lam = 1e-6) send it on raising lam until it gives up with 'no descent'."""
+    from kinecal.solvers.least_squares import _gauss_newton
+
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((40, 3))
+    b = rng.standard_normal(40) * 2.5
+    zs = np.linalg.lstsq(A, b, rcond=None)[0]
+    H = A.T @ A
+    fs = 0.5 * np.sum((A @ zs - b) ** 2)
+    assert 50 < fs < 500
+    tol = 1e-13
+    d = rng.standard_normal(3)
+    d *= np.sqrt(0.5 * tol * fs / (0.5 * d @ H @ d))  # predicted decrease 0.5 d'Hd = 0.5 tol f*
+    z0 = zs + d
+
+    def fgh(z):
+        r = A @ z - b
+        f = 0.5 * r @ r
+        return (f if np.array_equal(z, z0) else f + 2 * tol * fs), A.T @ r, H
+
+    prob = _Counted(fgh)
+    z, status, it, ok = _gauss_newton(prob, z0, tol=tol)
+    assert (status, it, ok) == ("converged", 1, True) and prob.calls == 2
+    assert np.array_equal(z, z0)
