@@ -1,0 +1,89 @@
+"""studies/calibration.py's fold rules: the nested prior choice's inner folds (5, or leave-one-out when 5-fold inner
+training sets would hold fewer measured components than free parameters), the least rows it accepts, and the bounds
+of --cv. Written for the mutants mutmut left alive in choose_prior and cross_validate (tests/MUTANTS.md); the
+references are the rules as the docstrings state them, computed here from the rows, and the same search run with its
+fold count given explicitly."""
+import numpy as np
+import pytest
+
+from kinecal.models import load_robot
+from kinecal.problems import DataError
+from kinecal.studies import calibrate
+from kinecal.studies.calibration import CalibrateOptions, Calibrator, load_data
+
+
+def _table(tmp_path, n, seed=0):
+    from kinecal.studies.default_method import simulate_table
+
+    path = str(tmp_path / f"sim_{n}_{seed}.csv")
+    simulate_table((1.0, 0.5), n, "position", seed, path)  # 1 mm / 0.5 deg joint errors, UR5 positions
+    return path
+
+
+def _calibrator(path):
+    cfg = CalibrateOptions(robot="ur5", data=path, measure="position")
+    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
+    rows = load_data(cfg, chain, lambda *a, **k: None)[0]
+    cal = Calibrator(chain, rows.kind, cfg, lambda *a, **k: None)
+    return cal, rows, cal.frames_and_noise(rows)[1]
+
+
+@pytest.mark.parametrize("n", [12, 60])
+def test_the_inner_fold_count_follows_the_documented_rule(tmp_path, n):
+    """k = n (leave-one-out) when 0.8 x the measured components < the free parameters, else 5: the default's
+    table of scores is the one of that k given explicitly, and not the other's (so the count is what decides)."""
+    cal, rows, sig = _calibrator(_table(tmp_path, n))
+    n_free = int(np.count_nonzero(cal.spec(rows).free))
+    measured = int(np.count_nonzero(rows.mask))
+    loo = 0.8 * measured < n_free
+    assert loo == (n == 12)  # the two cases: 12 rows x 3 components below the free count, 60 rows above
+    k = n if loo else 5
+    choice, table = cal.choose_prior(rows, sig)
+    assert (choice, table) == cal.choose_prior(rows, sig, k=k)
+    other = cal.choose_prior(rows, sig, k=5 if loo else 6)[1]
+    assert other != table
+
+
+def test_the_nested_choice_needs_five_rows(tmp_path):
+    """Five rows are enough (leave-one-out over 5 folds of one row); four are refused, naming the count and the
+    alternatives."""
+    cal, rows, sig = _calibrator(_table(tmp_path, 5))
+    choice, table = cal.choose_prior(rows, sig)
+    assert table and all(v is None or np.isfinite(v) for v in table.values())
+    with pytest.raises(DataError) as e:
+        cal.choose_prior(rows.subset(np.arange(4)), sig)
+    assert str(e.value) == ("--prior auto chooses the prior width by cross-validation inside the 4 training rows: "
+                            "at least 5 rows are needed; give the width (--prior-mm/--prior-deg) or use --prior none")
+
+
+def test_cv_accepts_two_to_n_folds_and_refuses_the_rest(tmp_path):
+    """--cv K: 2 <= K <= the number of rows. K = 2 and K = n (leave-one-out) run, every row held out once; K = n + 1
+    is refused with the bound in the message, and so is K < 2 by cross_validate itself (the options refuse --cv 1
+    before it: a direct caller gets the same one-line error)."""
+    from kinecal.studies.calibration import cross_validate
+
+    path = _table(tmp_path, 8)
+    kw = dict(robot="ur5", data=path, measure="position", prior_mm=1.0, prior_deg=0.5, loss="l2")
+    for k in (2, 8):
+        c = calibrate(**kw, cv=k)
+        folds = c.result["cv_folds"]
+        assert len(folds) == k and sorted(i for f in folds for i in f["rows"]) == list(range(8))
+        assert not any("prior_gain_over_frames_only" in f for f in folds)  # a given width: no nested choice
+    with pytest.raises(DataError) as e:
+        calibrate(**kw, cv=9)
+    assert str(e.value) == "--cv 9: need 2 <= K <= 8 (the number of rows)"
+    rows = _calibrator(path)[1]
+    for k in (1, 0, -2):
+        with pytest.raises(DataError) as e:
+            cross_validate(None, rows, k, None, None, None, None)
+        assert str(e.value) == f"--cv {k}: need 2 <= K <= 8 (the number of rows)"
+
+
+def test_each_cv_fold_records_its_own_nested_choice(tmp_path):
+    """--prior auto under --cv: every fold chooses its width inside its own training rows, and records that
+    choice's paired gain over frames only, one term per inner held-out row: the fold's training rows (6 of 12
+    with K = 2), not the main fit's 12."""
+    c = calibrate(robot="ur5", data=_table(tmp_path, 12), measure="position", cv=2)
+    assert c.result["prior"]["mode"] == "auto" and c.result["prior"]["gain_over_frames_only"]["rows"] == 12
+    folds = c.result["cv_folds"]
+    assert [f["prior_gain_over_frames_only"]["rows"] for f in folds] == [6, 6]
