@@ -574,3 +574,22 @@ def test_gauss_newton_stops_at_the_start_when_a_step_below_rounding_raises_f():
     z, status, it, ok = _gauss_newton(prob, z0, tol=tol)
     assert (status, it, ok) == ("converged", 1, True) and prob.calls == 2
     assert np.array_equal(z, z0)
+
+
+def test_gauss_newton_gives_up_when_no_damping_descends():
+    """A start that every other evaluated point lies above (a kink of f that the Gauss-Newton model, a smooth
+    quadratic with g != 0, does not see; the predicted decrease above the early exit's threshold): each trial is
+    rejected and the damping raised tenfold from 1e-6 until it passes 1e12, lam = 1e-6, ..., 1e13 (20 trials), then
+    the loop stops at the start with 'no descent' and no success."""
+    from kinecal.solvers.least_squares import _gauss_newton
+
+    z0 = np.array([0.3, -0.2])
+
+    def fgh(z):  # f = |z|^2 / 2 as the model says, but 1 higher anywhere but at the start
+        f = 0.5 * z @ z
+        return (f if np.array_equal(z, z0) else f + 1.0), z.copy(), np.eye(2)
+
+    prob = _Counted(fgh)
+    z, status, it, ok = _gauss_newton(prob, z0)
+    assert (status, it, ok) == ("no descent", 1, False) and np.array_equal(z, z0)
+    assert prob.calls == 1 + 20
