@@ -87,3 +87,53 @@ def test_each_cv_fold_records_its_own_nested_choice(tmp_path):
     assert c.result["prior"]["mode"] == "auto" and c.result["prior"]["gain_over_frames_only"]["rows"] == 12
     folds = c.result["cv_folds"]
     assert [f["prior_gain_over_frames_only"]["rows"] for f in folds] == [6, 6]
+
+
+def _pose_table(tmp_path, n, seed=1):
+    from kinecal.studies.default_method import simulate_table
+
+    path = str(tmp_path / f"pose_{n}_{seed}.csv")
+    simulate_table((1.0, 0.5), n, "pose", seed, path)
+    return path
+
+
+def test_pose_data_paired_gain_sums_to_the_difference_of_the_scores(tmp_path):
+    """Pose data: the nested choice's per-row losses (position and rotation terms) summed over the inner held-out
+    rows are the candidates' scores, so the paired gain's mean x rows is the frames-only score less the chosen
+    pair's (two computations of one sum: per row, and the score's own)."""
+    from kinecal.studies.calibration import FRAMES_ONLY
+
+    c = calibrate(robot="ur5", data=_pose_table(tmp_path, 30), measure="pose")
+    prior, gain = c.result["prior"], c.result["prior"]["gain_over_frames_only"]
+    tried = prior["cv_scores"]
+    if prior.get("frames_only"):
+        chosen = min(v for k, v in tried.items() if k != FRAMES_ONLY)
+    else:
+        chosen = tried[f"{prior['sd_mm']:g} mm, {np.radians(prior['sd_deg']) * 1e3:g} mrad"]
+    assert gain["rows"] == 30
+    assert gain["mean"] * gain["rows"] == pytest.approx(tried[FRAMES_ONLY] - chosen, rel=1e-9)
+
+
+def test_cv_rows_are_each_folds_held_out_errors(tmp_path):
+    """cv_rows, one row per held-out data row: the calibrated columns against the fold's own estimates
+    (cv_parameters) through the chain's forward kinematics and scipy's rotation angle of R_meas' R, in mm and deg;
+    the frames-only columns' RMS per fold against the fold record's."""
+    from scipy.spatial.transform import Rotation
+
+    c = calibrate(robot="ur5", data=_pose_table(tmp_path, 15), measure="pose", prior_mm=1.0, prior_deg=0.5, cv=3,
+                  loss="l2")
+    rows, cvr, folds = c.train, c.cv_rows, c.result["cv_folds"]
+    assert sorted(cvr.row) == list(range(15)) and list(rows.index) == list(range(15))
+    for f in range(3):
+        sub = cvr[cvr.fold == f]
+        T = c.chain.fk_many(rows.q[sub.row.to_numpy()], c.cv_parameters.loc[f].to_numpy())
+        y = rows.y[sub.row.to_numpy()]
+        pos = np.linalg.norm(T[:, :3, 3] - y[:, :3], axis=1) * 1e3
+        Rm = y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
+        rot = np.degrees(Rotation.from_matrix(np.matmul(Rm.transpose(0, 2, 1), T[:, :3, :3])).magnitude())
+        np.testing.assert_allclose(sub.pos_mm_calibrated, pos, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(sub.rot_deg_calibrated, rot, rtol=0, atol=1e-7)
+        fo = folds[f]["frames_only"]
+        assert np.sqrt(np.mean(sub.pos_mm_frames_only ** 2)) == pytest.approx(fo["pos_rms_mm"], rel=1e-12)
+        assert np.sqrt(np.mean(sub.rot_deg_frames_only ** 2)) == pytest.approx(fo["rot_rms_deg"], rel=1e-12)
+        assert fo["pos_rms_mm"] > folds[f]["calibrated"]["pos_rms_mm"]  # two different models' errors
