@@ -113,9 +113,11 @@ def test_the_plain_gauss_newton_loop_stops_on_its_iteration_limit(case):
     assert np.abs(z - solve(problem).x[problem.free]).max() < 1e-9
 
 
-def test_the_prior_is_centred_on_its_mean_with_nonzero_nominal_values():
+@pytest.mark.parametrize("method", ["ipopt", "scipy", "gn"])
+def test_the_prior_is_centred_on_its_mean_with_nonzero_nominal_values(method):
     """A DH model's nominal lengths are not zero (placement errors are): the MAP estimate is stationary for
-    J'r + P (x - mu) with mu the nominal values, and its objective holds 0.5 (x - mu)' P (x - mu)."""
+    J'r + P (x - mu) with mu the nominal values, and its objective holds 0.5 (x - mu)' P (x - mu); by each back end
+    (scipy's takes the prior as extra residual rows sqrt(P) (x - mu), the others as terms of f, g and H)."""
     rng = np.random.default_rng(32)
     chain = load_robot("ur5", model="dh")
     Q = simulate.random_configurations(chain, 25, rng)
@@ -123,7 +125,8 @@ def test_the_prior_is_centred_on_its_mean_with_nonzero_nominal_values():
     rows = simulate.measure(chain, Q, truth, "position", SIG, 0, rng)
     problem = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=SIG, prior_sd_m=2e-3, prior_sd_rad=2e-3,
                                                           prior_frames=True))
-    sol = solve(problem)
+    sol = solve(problem, {"ipopt": IpoptGaussNewton, "scipy": ScipyLM, "gn": GaussNewton}[method]())
+    assert sol.success
     fr = sol.free
     mu = chain.params.nominal
     assert np.abs(mu[fr & np.isfinite(problem.prior_sd)]).max() > 0.05  # link lengths of 0.1-0.4 m
