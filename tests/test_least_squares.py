@@ -113,9 +113,11 @@ def test_the_plain_gauss_newton_loop_stops_on_its_iteration_limit(case):
     assert np.abs(z - solve(problem).x[problem.free]).max() < 1e-9
 
 
-def test_the_prior_is_centred_on_its_mean_with_nonzero_nominal_values():
+@pytest.mark.parametrize("method", ["ipopt", "scipy", "gn"])
+def test_the_prior_is_centred_on_its_mean_with_nonzero_nominal_values(method):
     """A DH model's nominal lengths are not zero (placement errors are): the MAP estimate is stationary for
-    J'r + P (x - mu) with mu the nominal values, and its objective holds 0.5 (x - mu)' P (x - mu)."""
+    J'r + P (x - mu) with mu the nominal values, and its objective holds 0.5 (x - mu)' P (x - mu); by each back end
+    (scipy's takes the prior as extra residual rows sqrt(P) (x - mu), the others as terms of f, g and H)."""
     rng = np.random.default_rng(32)
     chain = load_robot("ur5", model="dh")
     Q = simulate.random_configurations(chain, 25, rng)
@@ -123,7 +125,8 @@ def test_the_prior_is_centred_on_its_mean_with_nonzero_nominal_values():
     rows = simulate.measure(chain, Q, truth, "position", SIG, 0, rng)
     problem = open_chain_ls(chain, rows, OpenChainOptions(sigma_pos_m=SIG, prior_sd_m=2e-3, prior_sd_rad=2e-3,
                                                           prior_frames=True))
-    sol = solve(problem)
+    sol = solve(problem, {"ipopt": IpoptGaussNewton, "scipy": ScipyLM, "gn": GaussNewton}[method]())
+    assert sol.success
     fr = sol.free
     mu = chain.params.nominal
     assert np.abs(mu[fr & np.isfinite(problem.prior_sd)]).max() > 0.05  # link lengths of 0.1-0.4 m
@@ -477,3 +480,119 @@ def test_an_unknown_back_end_is_refused_by_name(case):
     with pytest.raises(ValueError) as e:
         least_squares_backend(problem).solve(problem, backend="newton")
     assert str(e.value) == "unknown backend 'newton'; use ipopt, scipy or gn"
+
+
+class _Counted:
+    """A (f, g, H) problem whose evaluations are counted: the loop evaluates once at the start and once per trial
+    step, so the rejected steps are the evaluations less the iterations less one."""
+
+    def __init__(self, fgh):
+        self.calls, self._fgh = 0, fgh
+
+    def fgh(self, z):
+        self.calls += 1
+        return self._fgh(np.asarray(z, float))
+
+
+def _rosenbrock(z):
+    """Rosenbrock's function as a residual r = (10 (z2 - z1^2), 1 - z1): f = r'r / 2, g = J'r, H = J'J (the
+    Gauss-Newton Hessian), minimum f = 0 at (1, 1)."""
+    r = np.array([10 * (z[1] - z[0] ** 2), 1 - z[0]])
+    J = np.array([[-20 * z[0], 10.0], [-1.0, 0.0]])
+    return 0.5 * r @ r, J.T @ r, J.T @ J
+
+
+def test_gauss_newton_rejects_overshooting_steps_and_still_reaches_the_minimum():
+    """From Rosenbrock's start (-1.2, 1) the full Gauss-Newton step lands at (1, -3.84), f 1171 against 12.1: the
+    loop must reject it and raise the damping lam (H + lam D is then a shorter, more gradient-like step) until a
+    step descends, and still end at the closed-form minimum (1, 1). Kills the damping's sign (H - lam D: the
+    damped steps go uphill, nothing is accepted) and any early 'converged' exit taken on an ordinary rejection."""
+    from kinecal.solvers.least_squares import _gauss_newton
+
+    f0 = _rosenbrock(np.array([-1.2, 1.0]))[0]
+    assert _rosenbrock(np.array([1.0, -3.84]))[0] > 90 * f0  # the undamped first step overshoots (hand-computed)
+    prob = _Counted(_rosenbrock)
+    z, status, it, ok = _gauss_newton(prob, [-1.2, 1.0])
+    assert (status, ok) == ("converged", True) and it < 100
+    assert prob.calls - 1 - it >= 1  # at least one step rejected
+    assert np.abs(z - 1.0).max() < 1e-8  # f = 0 at (1, 1) only; GN converges quadratically there
+
+
+def test_gauss_newton_from_far_off_on_a_ur5_rejects_steps_and_lands_on_ipopts_minimum(case):
+    """UR5 positions, the identifiable parameters started 1 rad / 1 m (one normal draw) off: the first Gauss-Newton
+    steps overshoot and are rejected, and the loop ends on the minimum Ipopt finds from the same start and the one
+    from the nominal start (the same objective and the same modelled positions: the angles may differ by pi or
+    2 pi, an equivalent parametrisation of the same rotations)."""
+    from kinecal.solvers.least_squares import _gauss_newton, _Problem
+    from kinecal.solvers.methods import least_squares_backend
+
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG))
+    backend = least_squares_backend(problem)
+    backend._load(problem)
+    inner = _Problem(backend.evaluator, problem, problem.free)
+    prob = _Counted(inner.fgh)
+    x0 = problem.x0.copy()
+    x0[problem.free] += np.random.default_rng(1).standard_normal(problem.free.sum())
+    z, status, it, ok = _gauss_newton(prob, x0[problem.free])
+    assert ok and status == "converged"
+    assert prob.calls - 1 - it >= 1  # at least one step rejected
+    far, near = solve(problem.with_x0(x0), check=False), solve(problem, check=False)
+    assert far.success and near.success
+    f = inner.fgh(z)[0]
+    assert f == pytest.approx(far.objective, rel=1e-9) and f == pytest.approx(near.objective, rel=1e-9)
+    # the same positions: 1e-9 m, far below the 0.1 mm noise and the solver tolerance's effect
+    assert np.abs(chain.points_many(Q, inner.full(z)) - chain.points_many(Q, near.x)).max() < 1e-9
+
+
+def test_gauss_newton_stops_at_the_start_when_a_step_below_rounding_raises_f():
+    """At the minimum of a fit the predicted decrease of the undamped step, g'H^-1 g / 2, is below rounding, and a
+    trial point's f can come out higher than f by rounding: the loop must then stop at once, at the start, with
+    success (raising the damping would only make steps that rounding decides). The stand-in: a linear fit
+    r = A z - b with residual left at the minimum (f* about 100), started at z* + d with d chosen so that the predicted
+    decrease is half the loop's threshold tol f, and every point other than the start evaluated 2 tol f too high (a
+    rounding error larger than the true decrease). Then the loop returns (the start, 'converged', 1, True) after one
+    trial; a threshold 3 times lower (the quadratic term's sign), relative to 1 / f, or a damping test lam < 1e-6
+    instead of <= (the first trial has lam = 1e-6) send it on raising lam until it gives up with 'no descent'."""
+    from kinecal.solvers.least_squares import _gauss_newton
+
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((40, 3))
+    b = rng.standard_normal(40) * 2.5
+    zs = np.linalg.lstsq(A, b, rcond=None)[0]
+    H = A.T @ A
+    fs = 0.5 * np.sum((A @ zs - b) ** 2)
+    assert 50 < fs < 500
+    tol = 1e-13
+    d = rng.standard_normal(3)
+    d *= np.sqrt(0.5 * tol * fs / (0.5 * d @ H @ d))  # predicted decrease 0.5 d'Hd = 0.5 tol f*
+    z0 = zs + d
+
+    def fgh(z):
+        r = A @ z - b
+        f = 0.5 * r @ r
+        return (f if np.array_equal(z, z0) else f + 2 * tol * fs), A.T @ r, H
+
+    prob = _Counted(fgh)
+    z, status, it, ok = _gauss_newton(prob, z0, tol=tol)
+    assert (status, it, ok) == ("converged", 1, True) and prob.calls == 2
+    assert np.array_equal(z, z0)
+
+
+def test_gauss_newton_gives_up_when_no_damping_descends():
+    """A start that every other evaluated point lies above (a kink of f that the Gauss-Newton model, a smooth
+    quadratic with g != 0, does not see; the predicted decrease above the early exit's threshold): each trial is
+    rejected and the damping raised tenfold from 1e-6 until it passes 1e12, lam = 1e-6, ..., 1e13 (20 trials), then
+    the loop stops at the start with 'no descent' and no success."""
+    from kinecal.solvers.least_squares import _gauss_newton
+
+    z0 = np.array([0.3, -0.2])
+
+    def fgh(z):  # f = |z|^2 / 2 as the model says, but 1 higher anywhere but at the start
+        f = 0.5 * z @ z
+        return (f if np.array_equal(z, z0) else f + 1.0), z.copy(), np.eye(2)
+
+    prob = _Counted(fgh)
+    z, status, it, ok = _gauss_newton(prob, z0)
+    assert (status, it, ok) == ("no descent", 1, False) and np.array_equal(z, z0)
+    assert prob.calls == 1 + 20
