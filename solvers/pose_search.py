@@ -64,8 +64,8 @@ class MultiStart:
         inits = [problem.configurations(problem.x0)]
         inits += [ctx.random(N, rng) for _ in range(max(0, self.starts - 1))]
         constrained = ctx.options.constraints is not None
-        # the NLP sees at most a conservative approximation of collisions and visibility (problems/cell_nlp.py): the
-        # poses the exact check refuses are repaired from this feasible pool
+        # the NLP sees at most a smooth approximation of collisions and visibility (problems/cell_nlp.py, loosened where
+        # it would forbid allowed poses): the poses the exact check refuses are repaired from this feasible pool
         pool = ctx.random(max(20 * N, 200), rng) if constrained else None
         method = Ipopt(ipopt_options={**POSE_DESIGN_IPOPT, **dict(self.ipopt_options or {})})
         t0 = time.perf_counter()
