@@ -137,3 +137,43 @@ def test_cv_rows_are_each_folds_held_out_errors(tmp_path):
         assert np.sqrt(np.mean(sub.pos_mm_frames_only ** 2)) == pytest.approx(fo["pos_rms_mm"], rel=1e-12)
         assert np.sqrt(np.mean(sub.rot_deg_frames_only ** 2)) == pytest.approx(fo["rot_rms_deg"], rel=1e-12)
         assert fo["pos_rms_mm"] > folds[f]["calibrated"]["pos_rms_mm"]  # two different models' errors
+
+
+def test_each_candidates_score_is_that_of_its_labelled_widths_fitted_by_ipopt(tmp_path):
+    """The nested choice's table {'L mm, A mrad': score}: the score of a label is, summed over the inner folds (row
+    i held out by fold i mod 5), |p_err|^2 / sig_pos^2 of the held-out rows at the MAP fit of the fold's training rows
+    with a prior of L mm on lengths and A mrad on angles. Recomputed here by the ordinary fit (Ipopt, with its check,
+    not the lean inner Gauss-Newton path) for the best, an off-diagonal and the tightest label: a width fitted under another label
+    (L and A swapped, a neighbour's width, another unit) gives another score. Plain l2, so no reweighting start
+    matters; the fits agree to the Gauss-Newton tolerance, far below the scores' differences between labels."""
+    from kinecal.studies.calibration import PRIOR_LADDER, errors
+
+    path = _table(tmp_path, 60, seed=3)
+    cfg = CalibrateOptions(robot="ur5", data=path, measure="position", loss="l2")
+    chain = load_robot(cfg.robot, cfg.base_frame, cfg.tool_frame, cfg.model, cfg.markers, cfg.compliance)
+    rows = load_data(cfg, chain, lambda *a, **k: None)[0]
+    cal = Calibrator(chain, rows.kind, cfg, lambda *a, **k: None)
+    sig = cal.frames_and_noise(rows)[1]
+    _, scores = cal.choose_prior(rows, sig)
+    labels = {f"{L:g} mm, {A:g} mrad": (L, A) for L in PRIOR_LADDER for A in PRIOR_LADDER}
+    tried = [k for k in scores if k in labels]
+    off = [k for k in tried if labels[k][0] != labels[k][1]]
+    assert off, "the coordinate search tried no off-diagonal pair on these data: choose other data"
+    idx = np.arange(len(rows))
+
+    def refit_score(L, A):
+        total = 0.0
+        for f in range(5):
+            tr, va = rows.subset(idx[idx % 5 != f]), rows.subset(idx[idx % 5 == f])
+            frames = cal.frames_and_noise(tr, sig, backend="gn")
+            sol = cal.fit(tr, (L * 1e-3, A * 1e-3), frames=frames)[1]
+            pos, _ = errors(chain, sol.x, va)
+            total += float(np.sum(pos ** 2) / sig[0] ** 2)
+        return total
+
+    # the best label, an off-diagonal one, and the tightest lengths tried (where the length prior binds hardest)
+    for label in (min(tried, key=lambda k: scores[k]), off[0], min(tried, key=lambda k: labels[k])):
+        assert refit_score(*labels[label]) == pytest.approx(scores[label], rel=1e-5), label
+    # the check can fail: the off-diagonal label's widths swapped score otherwise, by far more than the tolerance
+    L, A = labels[off[0]]
+    assert abs(refit_score(A, L) - scores[off[0]]) > 1e-3 * scores[off[0]]
