@@ -765,6 +765,11 @@ def accuracy_bound(measure="position", ns=BOUND_NS, pool=4000, draws=50, n_test=
     units = {"position": (NOISE_M * 1e3, "mm"), "rotation": (float(np.degrees(NOISE_M)), "deg")}
     out = {"measure": measure, "robot": robot, "model": model, "pool": len(C), "draws": draws, "m": ctx.m,
            "noise_mm": NOISE_M * 1e3, "rows": []}
+    # the greedy and exchange designs depend on the pool, not on the criterion's test matrix A: one search per N
+    selected = {}
+    for N in ns:
+        gi = greedy_indices(Js, N)
+        selected[N] = (gi, exchange_indices(Js, gi)[0])
     for what, A in As.items():
         w, phi, lower, ratio, its = i_optimal_weights(Ms, A, tol=tol)
         out[f"{what}_c_star"] = {"phi": phi, "lower": lower, "kw_ratio": ratio, "iterations": its,
@@ -775,8 +780,7 @@ def accuracy_bound(measure="position", ns=BOUND_NS, pool=4000, draws=50, n_test=
             rr = np.random.default_rng(seed + 7919 * N + (measure == "pose"))
             rand = [np.mean([_criterion(Js[rr.choice(pool, n, replace=False)].reshape(-1, ctx.m), A)
                              for _ in range(draws)]) for n in (N, 2 * N)]
-            gi = greedy_indices(Js, N)
-            ei, _ = exchange_indices(Js, gi)
+            gi, ei = selected[N]
             c_greedy, c_exch = (_criterion(Js[i].reshape(-1, ctx.m), A) for i in (gi, ei))
             bound = rms(lower / N)
             row = {"what": what, "unit": unit, "N": N, "random_N": rms(rand[0]), "random_2N": rms(rand[1]),
