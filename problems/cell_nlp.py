@@ -221,6 +221,7 @@ class CellConstraints:
         col = constraints.collision if constraints is not None else None
         vis = constraints.visibility if constraints is not None else None
         self.bodies = {}
+        oMi = None  # the tree's placements, built once: collision and a link-mounted sensor share them
         if col is not None:
             self.bodies = bodies(col)
             oMi = placements(chain, q)
@@ -256,7 +257,7 @@ class CellConstraints:
                 self._pair_rows.append(((a, b), slice(first, len(dist))))
             self._dist = ca.Function("kc_cell_dist", [q], [ca.vertcat(*dist) if dist else ca.DM.zeros(0, 1)])
         if vis is not None:
-            rows, n_vis = _visibility_rows(chain, vis, q, x, world_base)
+            rows, n_vis = _visibility_rows(chain, vis, q, x, world_base, oMi)
             names += n_vis
         self.names = tuple(names)
         self.n = len(names)
@@ -344,7 +345,7 @@ def _obstacle_row(o, xc, R, c):
     return d - c, d
 
 
-def _visibility_rows(chain, vis, q, x, world_base):
+def _visibility_rows(chain, vis, q, x, world_base, oMi=None):
     s = vis.sensor
     Wb = ca.DM(np.asarray(vis._world_base if world_base is None else world_base, float))
     Tm = Wb @ chain.symbolic_fk(q, x)
@@ -353,7 +354,7 @@ def _visibility_rows(chain, vis, q, x, world_base):
     if s.frame != "world":
         pm = chain.pin_model
         f = pm.getFrameId(s.frame)
-        oMi = placements(chain, q)
+        oMi = placements(chain, q) if oMi is None else oMi
         T = oMi[pm.frames[f].parentJoint] @ ca.DM(pm.frames[f].placement.homogeneous) @ T
     v = p - T[:3, 3]
     d2 = ca.sumsqr(v)
