@@ -700,17 +700,16 @@ class Calibrator:
             folds.append({"train": tr, "val": va, "frames": self.frames_and_noise(tr, sig, backend="gn"),
                           "omega": None, "x": None})
 
-        def row_losses(x, va):  # per held-out row: |p_err|^2 / sig_pos^2 (+ |r_err|^2 / mean(sig_rot^2)), summed
-            pos, rot = errors(self.chain, x, va)  # over a row's markers
-            out = np.sum(np.reshape(pos ** 2, (len(va), -1)), axis=1) / sig[0] ** 2
+        def losses(x, va):
+            """(per held-out row: |p_err|^2 / sig_pos^2 (+ |r_err|^2 / mean(sig_rot^2)), summed over its markers;
+            the score: the same summed as it always was, so that the choice's numbers stay bit-identical)."""
+            pos, rot = errors(self.chain, x, va)  # one kinematics pass for both
+            per_row = np.sum(np.reshape(pos ** 2, (len(va), -1)), axis=1) / sig[0] ** 2
             if rows.kind == "pose":
-                out = out + np.nan_to_num(np.asarray(rot, float) ** 2) / np.mean(np.square(sig[1]))
-            return out
-
-        def loss_of(x, va):  # the score's own sum (kept as it was: the choice's numbers stay bit-identical)
-            pos, rot = errors(self.chain, x, va)
-            return float(np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / np.mean(np.square(sig[1]))
-                                                            if rows.kind == "pose" else 0.0))
+                per_row = per_row + np.nan_to_num(np.asarray(rot, float) ** 2) / np.mean(np.square(sig[1]))
+            total = float(np.sum(pos ** 2) / sig[0] ** 2 + (np.nansum(rot ** 2) / np.mean(np.square(sig[1]))
+                                                             if rows.kind == "pose" else 0.0))
+            return per_row, total
 
         scores = {}  # (i, j) ladder indices -> score
         row_scores = {}  # (i, j) -> the per-row inner held-out losses whose sum is the score (rows in fold order)
@@ -723,8 +722,9 @@ class Calibrator:
                     x, ok, names = self.inner_fit(fd, PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3)
                     # the next candidate starts where this one ended (neighbouring widths: a few iterations)
                     fd["omega"], fd["x"] = self.row_weights, ({n: float(v) for n, v in zip(names, x)} if ok else None)
-                    per_row.append(row_losses(x, fd["val"]))
-                    total += loss_of(x, fd["val"])
+                    r, t = losses(x, fd["val"])
+                    per_row.append(r)
+                    total += t
                 scores[(i, j)] = total if np.isfinite(total) else np.inf  # a diverged inner fit is never chosen
                 row_scores[(i, j)] = np.concatenate(per_row)
             return scores[(i, j)]
@@ -758,8 +758,9 @@ class Calibrator:
                         if not 0 <= nxt[axis] < len(PRIOR_LADDER) or score(*nxt) >= (1 - MOVE_GAIN) * score(*cur):
                             break
                         cur, moved = tuple(nxt), True
-        frames_rows = np.concatenate([row_losses(fd["frames"][0].x, fd["val"]) for fd in folds])
-        frames_score = sum(loss_of(fd["frames"][0].x, fd["val"]) for fd in folds)
+        frames_losses = [losses(fd["frames"][0].x, fd["val"]) for fd in folds]
+        frames_rows = np.concatenate([r for r, _ in frames_losses])
+        frames_score = sum(t for _, t in frames_losses)
         # the best width pair against frames only, paired on the same inner held-out rows: mean per-row score gain
         # (> 0: the joints help) and its standard error; result.json records it (the default_method study's
         # variant (a), a parsimony test toward frames only, was measured on it and not adopted)
