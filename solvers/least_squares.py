@@ -278,7 +278,8 @@ class LeastSquaresBackend:
 
         x0 = identification_point(spec.x_names, spec.x0)  # drift coefficients at 0: the model's structure
         if spec.prediction is None:  # (the loaded data are the problem's: evaluate's cache may be primed)
-            return self.evaluator.jacobian_r(x0, prime=prime)
+            # primed only where the solve starts: with nonzero drift slopes in x0 the rank test reads J elsewhere
+            return self.evaluator.jacobian_r(x0, prime=prime and np.array_equal(x0, spec.x0))
         y_model = np.asarray(spec.prediction.map(spec.n_rows)(x0, spec.q.T)).T
         self.evaluator.set_data(spec.q, y_model, spec.w)
         try:
