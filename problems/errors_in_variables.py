@@ -182,9 +182,11 @@ def profile_nll(problem, x) -> float:
     all weights zero contribute 0). ``problem`` must be an EIV open_chain_ls problem (info['eiv'])."""
     fr, fl = problem.info["eiv_functions"]
     N = problem.n_rows
+    # the maps over the N rows built once per structure and N (a profile search calls this at every point)
+    fr_N, fl_N = _CACHE.get_or_build(("map", problem.fingerprint, N), lambda: (fr.map(N), fl.map(N)))
     args = (np.asarray(x, float), problem.q.T, problem.y.T, problem.w.T)
-    r = np.asarray(fr.map(N)(*args))
-    ld = np.asarray(fl.map(N)(*args))
+    r = np.asarray(fr_N(*args))
+    ld = np.asarray(fl_N(*args))
     return float(np.sum(r ** 2) + np.sum(ld))
 
 
