@@ -234,6 +234,13 @@ class PoseDesign:
         P = self.positions(Q)
         return np.all((P >= self.box[0]) & (P <= self.box[1]), axis=1)
 
+    def allowed_means(self) -> str:
+        """What an allowed configuration is, for messages: 'inside the workspace box and collision-free and ...'."""
+        c = self.options.constraints
+        asked = (["inside the workspace box"] if self.box is not None else []) + ([] if c is None else [
+            w for w, part in (("collision-free", c.collision), ("visible to the sensor", c.visibility)) if part])
+        return " and ".join(asked)
+
     def cell_constraints(self):
         """The CellConstraints (problems/cell_nlp.py) of the options' constraints, or None (no constraints, or
         ``nlp_constraints`` off), its rows loosened where the reference set's allowed poses violate them."""
@@ -333,11 +340,8 @@ class PoseDesign:
                 break  # nothing allowed in 2000 draws: say why now rather than after 200 batches
         if self.options.constraints is None:
             raise PoseDesignError(f"only {len(out)} of {N} random configurations fall inside the workspace box")
-        c = self.options.constraints
-        why = c.reasons(Q[self.inside_box(Q)][:200])
-        asked = (["inside the workspace box"] if self.box is not None else []) + [
-            w for w, part in (("collision-free", c.collision), ("visible to the sensor", c.visibility)) if part]
-        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations drawn are {' and '.join(asked)}; "
+        why = self.options.constraints.reasons(Q[self.inside_box(Q)][:200])
+        raise PoseDesignError(f"only {len(out)} of {drawn} random configurations drawn are {self.allowed_means()}; "
                               f"{purpose} needs {N} (most often: {why or 'outside the box'})")
 
     def candidate_jacobians(self, candidates, N: int | None) -> np.ndarray:

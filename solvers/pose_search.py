@@ -208,10 +208,7 @@ def _allowed(ctx, C, N, method):
         return None
     allowed = ctx.feasible(C)
     if allowed.sum() < N:
-        c = ctx.options.constraints
-        asked = (["inside the workspace box"] if ctx.box is not None else []) + [
-            w for w, part in (("collision-free", c.collision), ("visible to the sensor", c.visibility)) if part]
-        raise MethodError(f"{method}: only {int(allowed.sum())} of {len(C)} candidates are {' and '.join(asked)}, "
+        raise MethodError(f"{method}: only {int(allowed.sum())} of {len(C)} candidates are {ctx.allowed_means()}, "
                           f"{N} are needed")
     return allowed
 
