@@ -91,9 +91,10 @@ class HandEye:
         return out_dir
 
 
-def noise_from_residuals(chain, rows, sol, robust: bool):
+def noise_from_residuals(chain, rows, sol, robust: bool, n_free=None):
     """(sd position [m], sd per rotation axis [rad]) of a fit's residuals (kinecal.problems row errors of the
-    rows it was fitted to), dof-corrected by the free parameters; medians for a robust loss."""
+    rows it was fitted to), dof-corrected by the free parameters (``n_free``, default the solution's free count;
+    dof = 1 - n_free / (6 N), at least 0.2); medians for a robust loss (|dp| / 1.5382, |rv| / 0.6745)."""
     from kinecal.problems.hand_eye import poses_from_y
 
     T_pred = chain.fk_many(rows.q, sol.x)  # the chain rows' model X F Z
@@ -102,7 +103,7 @@ def noise_from_residuals(chain, rows, sol, robust: bool):
 
     dp = T_pred[:, :3, 3] - T_m[:, :3, 3]
     rv = tf.rotation_logs(np.matmul(T_m[:, :3, :3].transpose(0, 2, 1), T_pred[:, :3, :3]))
-    dof = max(1.0 - int(sol.free.sum()) / (6.0 * len(rows)), 0.2)
+    dof = max(1.0 - (int(sol.free.sum()) if n_free is None else int(n_free)) / (6.0 * len(rows)), 0.2)
     if robust:
         sm = np.median(np.linalg.norm(dp, axis=1)) / 1.5382 / np.sqrt(dof)
         sr = np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)
@@ -126,9 +127,7 @@ def chain_noise_levels(chain, crows, sig_frames, x0):
     squares; Cauchy here so that flipped detections do not set the levels). `crows`: the chain rows (chain_rows).
     When the rows cannot support the full chain (fewer measured components than free parameters, or fewer than
     rank + 3: calibrate's test) or its fit fails, the frames-only levels stay."""
-    from kinecal.models import transforms as tf
     from kinecal.problems import parse_loss
-    from kinecal.problems.hand_eye import poses_from_y
     from kinecal.problems.open_chain_ls import OpenChainOptions, open_chain_ls
     from kinecal.solvers import solve
     from kinecal.solvers.diagnostics import IdentifiabilityError
@@ -142,14 +141,9 @@ def chain_noise_levels(chain, crows, sig_frames, x0):
     rank = min(int(res.free.sum()), int(res.rank)) if res.rank else int(res.free.sum())
     if not res.success or int(crows.mask.sum()) - rank < 3:
         return sig_frames, "too few rows for the full chain" if res.success else "the full-chain fit failed"
-    T_pred, T_m = chain.fk_many(crows.q, res.x), poses_from_y(crows.y)
-    dp = T_pred[:, :3, 3] - T_m[:, :3, 3]
-    rv = tf.rotation_logs(np.matmul(T_m[:, :3, :3].transpose(0, 2, 1), T_pred[:, :3, :3]))
-    dof = max(1.0 - rank / (6.0 * len(crows)), 0.2)
-    sm = np.median(np.linalg.norm(dp, axis=1)) / 1.5382 / np.sqrt(dof)
-    sr = np.median(np.abs(rv), axis=0) / 0.6745 / np.sqrt(dof)
-    sm = min(max(float(sm), 1e-7), sig_frames[0])
-    sr = np.minimum(np.maximum(sr, 1e-8), np.broadcast_to(np.asarray(sig_frames[1], float), 3))
+    sm, sr = noise_from_residuals(chain, crows, res, True, n_free=rank)
+    sm = min(sm, sig_frames[0])
+    sr = np.minimum(sr, np.broadcast_to(np.asarray(sig_frames[1], float), 3))
     return (sm, tuple(float(v) for v in sr)), None
 
 
