@@ -1291,17 +1291,25 @@ class Calibration:
         return (f"{os.path.basename(self.result['robot'])} ({self.result['model']} model, {self.result['measure']} "
                 f"data, {len(self.train)} training rows): per-row error, frames only vs calibrated")
 
-    def save(self, out_dir: str, pdf: bool | None = None) -> str:
+    def save(self, out_dir: str, pdf: bool | None = None, figure_worker=None) -> str:
         """Write result.json (last: its presence means success), parameters.csv, covariance.csv, residuals.csv,
         residuals_cv.csv (with cross-validation) and the residual figure (PNG; PDF too with `pdf`, by default the
         option ``pdf``) to out_dir, atomically. The tables are written without pandas (csv_table: the same bytes as
-        DataFrame.to_csv), so a run on simulated data never imports it."""
+        DataFrame.to_csv), so a run on simulated data never imports it. figure_worker: a started
+        figure_worker.FigureWorker draws the figure (the same bytes) while the tables are written here; without one
+        it is drawn in this process. A figure that cannot be drawn or written is a style.FigureError (no
+        result.json)."""
         from .csv_table import write_csv
-        from .style import save as save_figure
+        from .style import render_residual_figure
 
         res = self.solution
         os.makedirs(out_dir, exist_ok=True)
         remove_stale_results(out_dir)  # nothing of a previous run may sit beside these results
+        df = self._residual_columns()
+        pdf = self.options.pdf if pdf is None else pdf
+        stem = os.path.join(out_dir, "residuals")
+        if figure_worker is not None:  # sent first: it draws while the tables below are written
+            figure_worker.residual_figure(df, self._title(), stem, pdf=bool(pdf))
         params = self.result["parameters"]
         keys = list(dict.fromkeys(k for p in params for k in p))  # the columns DataFrame(records) would make
         _atomic(os.path.join(out_dir, "parameters.csv"),
@@ -1311,14 +1319,13 @@ class Calibration:
             cov = np.asarray(res.covariance)
             _atomic(os.path.join(out_dir, "covariance.csv"),
                     lambda t: write_csv(t, {n: cov[:, k] for k, n in enumerate(names)}, index=names))
-        df = self._residual_columns()
         _atomic(os.path.join(out_dir, "residuals.csv"), lambda t: write_csv(t, df))
         if self.cv_rows is not None:
             _atomic(os.path.join(out_dir, "residuals_cv.csv"), lambda t: self.cv_rows.to_csv(t, index=False))
-        from .style import residual_plot
-
-        pdf = self.options.pdf if pdf is None else pdf
-        save_figure(residual_plot(df, self._title()), os.path.join(out_dir, "residuals"), pdf=bool(pdf))
+        if figure_worker is None:
+            render_residual_figure(df, self._title(), stem, pdf=bool(pdf))
+        else:
+            figure_worker.wait()
 
         def dump(t):
             with open(t, "w") as f:

@@ -158,6 +158,26 @@ def _one_line_warnings():
 
 
 def main(argv=None) -> int:
+    worker = _figure_worker(sys.argv[1:] if argv is None else list(argv))  # first: its imports overlap ours
+    try:
+        return _main(argv, worker)
+    finally:
+        if worker is not None:
+            worker.close()
+
+
+def _figure_worker(argv):
+    """For `kinecal calibrate` of an open chain, a process that draws the residual figure (studies/figure_worker.py:
+    the same bytes), started before anything is imported; None for other commands, or when matplotlib is loaded
+    already (a second run in one process: drawing here is then cheaper), or when no process can be started."""
+    if argv[:1] != ["calibrate"] or "--mechanism" in argv or "matplotlib.pyplot" in sys.modules:
+        return None
+    from .figure_worker import FigureWorker
+
+    return FigureWorker.start(log=print)
+
+
+def _main(argv, worker) -> int:
     import os
 
     p = _parser()
@@ -191,7 +211,7 @@ def main(argv=None) -> int:
                    "check": "check", "handeye": "hand_eye_job"}[args.cmd]
             return importlib.import_module(f"kinecal.studies.{mod}").run(args)
         if args.cmd == "calibrate":
-            return _calibrate_command(args, sys.argv[1:] if argv is None else list(argv))
+            return _calibrate_command(args, sys.argv[1:] if argv is None else list(argv), worker)
         if args.cmd == "identify":
             from .plugins import load_plugin
             from .model_study import identify_report
@@ -334,8 +354,10 @@ def _version() -> str:
         return "unknown"
 
 
-def _calibrate_command(args, argv) -> int:
-    """kinecal calibrate: options from --config and the flags, the Calibration object, its files."""
+def _calibrate_command(args, argv, worker=None) -> int:
+    """kinecal calibrate: options from --config and the flags, the Calibration object, its files (the residual
+    figure drawn by `worker`, a started figure_worker.FigureWorker, when given). A figure that cannot be written is
+    one line and exit status 1 (no result.json)."""
     import os
 
     from .calibration import DEFAULT_OUT, SolveFailed, calibrate, options_from_args, print_table, remove_stale_results
@@ -383,7 +405,13 @@ def _calibrate_command(args, argv) -> int:
     except SolveFailed as e:
         error(e)
         return 3
-    cal.save(out)
+    from .style import FigureError
+
+    try:
+        cal.save(out, figure_worker=worker)
+    except FigureError as e:  # a full disk, a folder named residuals.png: the user's to fix, not a bug
+        error(e)
+        return 1
     print_table(cal.result)
     print(f"results in {out}/ (result.json, parameters.csv, residuals.csv, residuals.png"
           + (", residuals.pdf" if opts.pdf else "") + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")

@@ -27,6 +27,20 @@ def save(fig, stem, pdf=True):
     return paths
 
 
+class FigureError(RuntimeError):
+    """A figure could not be drawn or written; the message names the file and the underlying error."""
+
+
+def render_residual_figure(columns, title, stem, pdf=False):
+    """residual_plot(columns, title) written to stem.png (and stem.pdf with pdf); returns the paths written. Any
+    failure is a FigureError naming stem.png and the error's type and text: the same message whether this runs in
+    the calibrate job's process or in its figure worker (studies/figure_worker.py)."""
+    try:
+        return save(residual_plot(columns, title), stem, pdf=pdf)
+    except Exception as e:
+        raise FigureError(f"the residual figure {stem}.png could not be written: {type(e).__name__}: {e}") from e
+
+
 def residual_figure(df, stem, title):
     """residual_plot written to stem.png and stem.pdf."""
     return save(residual_plot(df, title), stem)

@@ -1,0 +1,141 @@
+"""The residual figure drawn in a second process, so that matplotlib's import (~0.5 s) and the drawing run on
+another core while the calibrate job imports, fits and writes its tables.
+
+    worker = FigureWorker.start()          # None when no process can be started: draw in-process then
+    ...                                     # the job's imports and fits; the worker imports matplotlib meanwhile
+    worker.residual_figure(columns, title, stem, pdf)   # returns at once: the request is sent by a thread
+    ...                                     # the tables are written
+    paths = worker.wait()                   # the worker's FigureError raised here, with the same text
+    worker.close()
+
+The worker (``python -m kinecal.studies.figure_worker``) draws with the same function as the in-process path,
+style.render_residual_figure, in the same interpreter and matplotlib, so the files are the same bytes (the PDF
+holds its creation date, to the second, as matplotlib writes it in-process too; SOURCE_DATE_EPOCH fixes it).
+Requests and replies are pickled tuples on the worker's stdin and a private copy of its stdout (anything it prints
+goes to stderr). It exits at end of input: when the parent closes the pipe or dies, never lingering. A worker that
+stops without an answer (killed, crashed) costs a one-line note and the figure is drawn in-process.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import threading
+
+from .style import FigureError, render_residual_figure
+
+
+class FigureWorker:
+    """The parent's handle on one worker process; one request at a time."""
+
+    def __init__(self, proc, log=None):
+        self._proc = proc
+        self._log = log or (lambda m: print(m, file=sys.stderr))
+        self._job = None  # the arguments of the request in flight (kept to draw in-process if the worker stops)
+        self._sender = None
+        self._used = False
+
+    @classmethod
+    def start(cls, log=None) -> FigureWorker | None:
+        """A worker started now (it imports matplotlib at once), or None when no process can be started."""
+        try:
+            # its own session: a Ctrl-C at the terminal stops the parent, whose exit ends the worker's input
+            proc = subprocess.Popen([sys.executable, "-m", "kinecal.studies.figure_worker"], stdin=subprocess.PIPE,
+                                    stdout=subprocess.PIPE, start_new_session=True)
+        except (OSError, ValueError, subprocess.SubprocessError):
+            return None
+        return cls(proc, log)
+
+    def residual_figure(self, columns, title, stem, pdf=False):
+        """Ask for style.render_residual_figure(columns, title, stem, pdf); returns at once (wait() for the paths).
+        columns: the residuals table's columns (arrays); stem: the file path without extension."""
+        if self._job is not None:
+            raise RuntimeError("FigureWorker: wait() for the previous figure first")
+        self._job = (columns, title, os.path.abspath(stem), bool(pdf))
+        self._used = True
+        request = pickle.dumps(("residual", self._job), protocol=pickle.HIGHEST_PROTOCOL)
+
+        def send():  # a thread: megabytes into a pipe the worker reads only after its imports must not block us
+            try:
+                self._proc.stdin.write(request)
+                self._proc.stdin.flush()
+            except (OSError, ValueError):  # it has stopped: wait() finds no answer and draws in-process
+                pass
+
+        self._sender = threading.Thread(target=send, name="kinecal-figure-request", daemon=True)
+        self._sender.start()
+
+    def wait(self) -> list[str]:
+        """The paths the worker wrote; its rendering error as the FigureError the in-process drawing raises (same
+        text); a worker that stopped without answering: a one-line note and the figure drawn here."""
+        job, self._job = self._job, None
+        if job is None:
+            raise RuntimeError("FigureWorker: no figure was asked for")
+        self._sender.join()
+        try:
+            reply = pickle.load(self._proc.stdout)
+        except (EOFError, OSError, pickle.UnpicklingError):
+            reply = None
+        if isinstance(reply, tuple) and reply[:1] == ("ok",):
+            return list(reply[1])
+        if isinstance(reply, tuple) and reply[:1] == ("error",):
+            raise FigureError(reply[1])
+        status = self._proc.poll()
+        self._log(f"note: the figure process stopped without drawing the residual figure (exit status "
+                  f"{'unknown' if status is None else status}); drawing it in this process")
+        return render_residual_figure(*job)
+
+    def close(self):
+        """End the worker: idle ones at once; one that was asked for a figure after it has answered and read the
+        end of its input (it writes no file after this returns)."""
+        proc = self._proc
+        if self._used and self._job is not None:  # asked but never waited for: let it finish writing its files
+            self._sender.join()
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass
+        if not self._used:  # still importing, or idle: nothing of it is wanted
+            proc.kill()
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def main() -> int:
+    """The worker: import matplotlib, then answer each pickled request on stdin until its end."""
+    reply = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # a stray print (a library's) goes to stderr, never into the replies
+    try:
+        from .style import plt
+
+        plt()  # the import and the style, ahead of the request
+    except Exception:  # noqa: BLE001  the request reports it, as the in-process drawing would
+        pass
+    requests = sys.stdin.buffer
+    while True:
+        try:
+            kind, job = pickle.load(requests)
+        except EOFError:
+            return 0
+        try:
+            answer = ("ok", render_residual_figure(*job)) if kind == "residual" else (
+                "error", f"figure worker: unknown request {kind!r}")
+        except FigureError as e:
+            answer = ("error", str(e))
+        pickle.dump(answer, reply, protocol=pickle.HIGHEST_PROTOCOL)
+        reply.flush()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
