@@ -158,23 +158,21 @@ def _one_line_warnings():
 
 
 def main(argv=None) -> int:
-    worker = _figure_worker(sys.argv[1:] if argv is None else list(argv))  # first: its imports overlap ours
-    try:
-        return _main(argv, worker)
-    finally:
-        if worker is not None:
-            worker.close()
+    return _main(argv, _figure_worker(sys.argv[1:] if argv is None else list(argv)))  # first: its imports overlap ours
 
 
 def _figure_worker(argv):
-    """For `kinecal calibrate` of an open chain, a process that draws the residual figure (studies/figure_worker.py:
-    the same bytes), started before anything is imported; None for other commands, or when matplotlib is loaded
-    already (a second run in one process: drawing here is then cheaper), or when no process can be started."""
-    if argv[:1] != ["calibrate"] or "--mechanism" in argv or "matplotlib.pyplot" in sys.modules:
+    """For `kinecal calibrate` of an open chain, the process that draws the residual figure (studies/figure_worker.py:
+    the same bytes), started before anything else is imported and reused by later runs in this process; None for
+    other commands, when matplotlib is loaded here already (drawing here is then as cheap), or when no process can
+    be started."""
+    if argv[:1] != ["calibrate"] or "--mechanism" in argv:
         return None
-    from .figure_worker import FigureWorker
+    from . import figure_worker
 
-    return FigureWorker.start(log=print)
+    if "matplotlib.pyplot" in sys.modules and not (figure_worker._SHARED and figure_worker._SHARED.alive()):
+        return None
+    return figure_worker.shared_worker(log=print)
 
 
 def _main(argv, worker) -> int:

@@ -17,6 +17,7 @@ stops without an answer (killed, crashed) costs a one-line note and the figure i
 """
 from __future__ import annotations
 
+import atexit
 import os
 import pickle
 import subprocess
@@ -24,6 +25,11 @@ import sys
 import threading
 
 from .style import FigureError, render_residual_figure
+
+
+def command() -> list[str]:
+    """The worker's command line: this interpreter, this module."""
+    return [sys.executable, "-m", "kinecal.studies.figure_worker"]
 
 
 class FigureWorker:
@@ -34,15 +40,13 @@ class FigureWorker:
         self._log = log or (lambda m: print(m, file=sys.stderr))
         self._job = None  # the arguments of the request in flight (kept to draw in-process if the worker stops)
         self._sender = None
-        self._used = False
 
     @classmethod
     def start(cls, log=None) -> FigureWorker | None:
         """A worker started now (it imports matplotlib at once), or None when no process can be started."""
         try:
             # its own session: a Ctrl-C at the terminal stops the parent, whose exit ends the worker's input
-            proc = subprocess.Popen([sys.executable, "-m", "kinecal.studies.figure_worker"], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, start_new_session=True)
+            proc = subprocess.Popen(command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
         except (OSError, ValueError, subprocess.SubprocessError):
             return None
         return cls(proc, log)
@@ -50,10 +54,12 @@ class FigureWorker:
     def residual_figure(self, columns, title, stem, pdf=False):
         """Ask for style.render_residual_figure(columns, title, stem, pdf); returns at once (wait() for the paths).
         columns: the residuals table's columns (arrays); stem: the file path without extension."""
-        if self._job is not None:
-            raise RuntimeError("FigureWorker: wait() for the previous figure first")
+        if self._job is not None:  # a request its caller never waited for (its save failed): done with first
+            try:
+                self.wait()
+            except FigureError:
+                pass
         self._job = (columns, title, os.path.abspath(stem), bool(pdf))
-        self._used = True
         request = pickle.dumps(("residual", self._job), protocol=pickle.HIGHEST_PROTOCOL)
 
         def send():  # a thread: megabytes into a pipe the worker reads only after its imports must not block us
@@ -86,30 +92,51 @@ class FigureWorker:
                   f"{'unknown' if status is None else status}); drawing it in this process")
         return render_residual_figure(*job)
 
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
     def close(self):
-        """End the worker: idle ones at once; one that was asked for a figure after it has answered and read the
-        end of its input (it writes no file after this returns)."""
+        """End the worker: an idle one at once; one asked for a figure that was not waited for after it has
+        written its files and read the end of its input."""
         proc = self._proc
-        if self._used and self._job is not None:  # asked but never waited for: let it finish writing its files
+        if self._job is not None:  # asked but never waited for (a table failed to write): let it finish
             self._sender.join()
-        try:
-            proc.stdin.close()
-        except OSError:
-            pass
-        if not self._used:  # still importing, or idle: nothing of it is wanted
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                pass
+        if proc.poll() is None:  # idle or still importing: nothing of it is wanted
             proc.kill()
-        try:
-            proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
+        proc.wait()
+        for f in (proc.stdin, proc.stdout):
+            try:
+                f.close()
+            except OSError:
+                pass
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+_SHARED: FigureWorker | None = None
+
+
+def shared_worker(log=None) -> FigureWorker | None:
+    """This process's one worker: started on the first call, reused by later ones (many runs in one process, a
+    test session's, pay its start once), closed at exit; None when no process can be started."""
+    global _SHARED
+    if _SHARED is None or not _SHARED.alive():
+        _SHARED = FigureWorker.start(log)
+        if _SHARED is not None:
+            atexit.register(_SHARED.close)
+    return _SHARED
 
 
 def main() -> int:

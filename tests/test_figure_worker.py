@@ -1,0 +1,123 @@
+"""studies/figure_worker.py: the residual figure drawn in a second process is the in-process drawing's bytes; a
+worker that cannot start or that stops falls back to drawing here; its rendering error is the in-process error's
+text, one line from the CLI; it ends with its parent."""
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from kinecal.studies import figure_worker
+from kinecal.studies.figure_worker import FigureWorker
+from kinecal.studies.style import DENSITY_ABOVE, FigureError, render_residual_figure
+
+
+def _columns(n, n_hold):
+    """A residuals table's plotted columns: train then held-out rows, errors over decades (a log axis)."""
+    rng = np.random.default_rng(7)
+    return {"set": np.array(["train"] * (n - n_hold) + ["holdout"] * n_hold, dtype=object),
+            "pos_mm_frames_only": rng.lognormal(0.0, 0.3, n), "pos_mm_calibrated": rng.lognormal(-4.0, 0.3, n),
+            "rot_deg_frames_only": rng.lognormal(-1, 0.2, n), "rot_deg_calibrated": rng.lognormal(-5, 0.2, n)}
+
+
+def _bytes(paths):
+    return [open(p, "rb").read() for p in paths]
+
+
+def test_the_worker_draws_the_in_process_bytes_and_raises_its_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")  # the PDF's creation date, else the second it is written
+    worker = FigureWorker.start()
+    assert worker is not None
+    try:
+        # markers (few rows) and the 2-D histogram (above DENSITY_ABOVE rows), PNG and PDF
+        for n, n_hold, pdf in ((120, 30, True), (DENSITY_ABOVE + 50, 400, False)):
+            cols = _columns(n, n_hold)
+            worker.residual_figure(cols, f"{n} rows", str(tmp_path / f"w{n}"), pdf=pdf)
+            there = worker.wait()
+            here = render_residual_figure(cols, f"{n} rows", str(tmp_path / f"h{n}"), pdf=pdf)
+            assert [os.path.basename(p)[1:] for p in there] == [os.path.basename(p)[1:] for p in here]
+            assert len(here) == (2 if pdf else 1)
+            assert _bytes(there) == _bytes(here)
+        # a file that cannot be written: the in-process FigureError's text, raised by wait()
+        (tmp_path / "bad.png").mkdir()
+        cols = _columns(20, 5)
+        with pytest.raises(FigureError) as here:
+            render_residual_figure(cols, "t", str(tmp_path / "bad"))
+        worker.residual_figure(cols, "t", str(tmp_path / "bad"))
+        with pytest.raises(FigureError) as there:
+            worker.wait()
+        assert str(there.value) == str(here.value)
+        assert "bad.png" in str(here.value) and "IsADirectoryError" in str(here.value)
+    finally:
+        worker.close()
+    assert not worker.alive()
+
+
+def test_a_worker_that_stops_is_replaced_by_drawing_here_with_a_note(tmp_path):
+    notes = []
+    worker = FigureWorker.start(log=notes.append)
+    worker._proc.kill()  # a crash, an OOM kill
+    worker._proc.wait()
+    cols = _columns(50, 10)
+    worker.residual_figure(cols, "t", str(tmp_path / "w"))
+    there = worker.wait()
+    assert len(notes) == 1 and "drawing it in this process" in notes[0] and "\n" not in notes[0]
+    assert _bytes(there) == _bytes(render_residual_figure(cols, "t", str(tmp_path / "h")))
+    worker.close()
+
+
+def test_a_worker_that_cannot_start_leaves_the_cli_drawing_here(tmp_path, monkeypatch, capsys):
+    from kinecal.studies.calibration import Calibration
+    from kinecal.studies.cli import main
+
+    monkeypatch.setattr(figure_worker, "command", lambda: [str(tmp_path / "no-such-python")])
+    monkeypatch.setattr(figure_worker, "_SHARED", None)
+    assert FigureWorker.start() is None and figure_worker.shared_worker() is None
+    saved, save = [], Calibration.save
+    monkeypatch.setattr(Calibration, "save", lambda self, *a, **k: saved.append(self) or save(self, *a, **k))
+    pyplot = sys.modules.pop("matplotlib.pyplot", None)  # as in a fresh `kinecal` process: it would start one
+    try:
+        assert main(["calibrate", "--poses", "20", "--holdout", "5", "--out", str(tmp_path / "out")]) == 0
+    finally:
+        if pyplot is not None and "matplotlib.pyplot" not in sys.modules:
+            sys.modules["matplotlib.pyplot"] = pyplot
+    capsys.readouterr()
+    (cal,) = saved
+    here = render_residual_figure(cal._residual_columns(), cal._title(), str(tmp_path / "here"))
+    assert _bytes([tmp_path / "out" / "residuals.png"]) == _bytes(here)
+
+
+def test_a_rendering_error_in_the_worker_is_one_line_from_the_cli(tmp_path):
+    out = tmp_path / "out"
+    (out / "residuals.png").mkdir(parents=True)  # savefig cannot write there
+    p = subprocess.run([sys.executable, "-m", "kinecal.studies.cli", "calibrate", "--poses", "20", "--holdout", "5",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 1, p.stderr
+    assert "Traceback" not in p.stderr
+    lines = p.stderr.strip().splitlines()
+    with pytest.raises(FigureError) as here:
+        render_residual_figure(_columns(20, 5), "t", str(out / "residuals"))
+    assert lines[-1] == f"kinecal: error: {here.value}"
+    assert not (out / "result.json").exists()  # its presence means success
+
+
+def test_the_worker_ends_with_its_parent(tmp_path):
+    # the parent dies without closing anything (os._exit: no atexit); the worker sees the end of its input
+    p = subprocess.run([sys.executable, "-c", "import os\nfrom kinecal.studies.figure_worker import FigureWorker\n"
+                        "w = FigureWorker.start()\nprint(w._proc.pid, flush=True)\nos._exit(0)"],
+                       capture_output=True, text=True, timeout=120)
+    pid = int(p.stdout.split()[-1])
+    deadline = time.monotonic() + 60
+
+    def gone():
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().split(")")[-1].split()[0] == "Z"  # exited, not yet reaped by its new parent
+        except FileNotFoundError:
+            return True
+
+    while not gone() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert gone()
