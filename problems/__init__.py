@@ -10,9 +10,7 @@ from .metrics import pose_distance, row_errors, rms_metrics
 from .open_chain_ls import OpenChainOptions, open_chain_ls, residual_function
 from .frames import register_frames
 from . import simulate
-# every problem module registers itself on import: `kinecal problems` lists them all
-from . import (closed_loop, hand_eye, inverse_compensation, perturbation_evaluation, pose_design,  # noqa: E402,F401
-               sensor_check, single_point)
+# the other problem modules register themselves when imported: on first lookup or listing (registry.BUILTIN_MODULES)
 
 __all__ = ["register", "register_example", "build", "example", "get_problem", "problem_names", "summary", "describe",
            "UnknownProblemError", "LeastSquaresProblem", "NlpProblem", "ProblemError", "Loss", "LossError",

@@ -13,6 +13,9 @@ solved by name.
 """
 from __future__ import annotations
 
+import importlib
+import sys
+
 from kinecal.models.registry import Registry, UnknownNameError
 
 
@@ -24,8 +27,33 @@ _PROBLEMS = Registry("problem", UnknownProblemError, attribute="problem_name")
 _EXAMPLES: dict = {}
 
 
+# kinecal's own problems beyond open_chain_ls and the modules that register them: a module is imported (and so
+# registers) when one of its problems is first looked up, or at the first listing, not with kinecal.problems: an
+# open-chain calibration uses none of them, and their imports cost every run ~0.1 s (tests check this table against
+# the modules' @register lines)
+BUILTIN_MODULES = {"closed_loop": "closed_loop", "hand_eye": "hand_eye", "hand_eye_motion": "hand_eye",
+                   "inverse_compensation": "inverse_compensation", "perturbation_evaluation": "perturbation_evaluation",
+                   "pose_design": "pose_design", "sensor_check": "sensor_check",
+                   "single_point_fixture": "single_point", "single_point_fixture_combined": "single_point"}
+
+
+def _load_builtin(name: str):
+    """Import the kinecal module that registers problem `name`, when it is one and not imported yet (a module being
+    imported is in sys.modules already: its own @register lines do not import it again)."""
+    module = BUILTIN_MODULES.get(name)
+    if module is not None and f"kinecal.problems.{module}" not in sys.modules:
+        importlib.import_module(f"kinecal.problems.{module}")
+
+
+def _load_builtins():
+    for name in BUILTIN_MODULES:
+        _load_builtin(name)
+
+
 def register(name: str):
-    """Decorator: ``@register("open_chain_ls")`` on a builder ``(chain, data, options) -> problem``."""
+    """Decorator: ``@register("open_chain_ls")`` on a builder ``(chain, data, options) -> problem``. A plugin's
+    problem named as one of kinecal's is an error here, as ever: kinecal's is registered first."""
+    _load_builtin(name)
     return _PROBLEMS.register(name)
 
 
@@ -39,6 +67,9 @@ def register_example(name: str):
 
 
 def get_problem(name: str):
+    _load_builtin(name)
+    if name not in _PROBLEMS.names():
+        _load_builtins()  # the error lists every registered name
     return _PROBLEMS.get(name)
 
 
@@ -56,6 +87,7 @@ def example(name: str):
 
 
 def problem_names() -> list[str]:
+    _load_builtins()
     return _PROBLEMS.names()
 
 
