@@ -6,7 +6,7 @@ another core while the calibrate job imports, fits and writes its tables.
     worker.residual_figure(columns, title, stem, pdf)   # returns at once: the request is sent by a thread
     ...                                     # the tables are written
     paths = worker.wait()                   # the worker's FigureError raised here, with the same text
-    worker.close()
+    worker.close()                          # (the CLI keeps one per process: shared_worker(), closed at exit)
 
 The worker (``python -m kinecal.studies.figure_worker``) draws with the same function as the in-process path,
 style.render_residual_figure, in the same interpreter and matplotlib, so the files are the same bytes (the PDF
