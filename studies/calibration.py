@@ -27,6 +27,7 @@ import json
 import os
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import partial
 from typing import NamedTuple
 
 import numpy as np
@@ -106,6 +107,19 @@ def parse_joint_noise(text):
 def _joint_noise(text):
     parse_joint_noise(text)  # validated; kept as text (config files and provenance show it as given)
     return ",".join(f"{k}={v}" for k, v in text.items()) if isinstance(text, dict) else str(text).strip()
+
+
+def _jobs(text):
+    """--jobs N (N >= 1) or auto (None: the available cores)."""
+    if isinstance(text, str) and text.strip().lower() == "auto":
+        return None
+    try:
+        n = float(text)
+    except (TypeError, ValueError):
+        n = None
+    if isinstance(text, bool) or n is None or not np.isfinite(n) or n != int(n) or n < 1:
+        raise OptionError(f"must be a whole number >= 1 or auto, got {text!r}")
+    return int(n)
 
 
 def opt(default, help, kind=None, choices=None, metavar=None, parse=None, action=None, cli=True):
@@ -200,6 +214,10 @@ class CalibrateOptions:
     out: str | None = opt(None, f"output directory [{DEFAULT_OUT}]", kind=str)
     pdf: bool = opt(False, "write the residual figure as PDF too (PNG only by default: the PDF takes longer to "
                            "draw than the calibration of a small data set)", action="store_true")
+    jobs: int | None = opt(None, "processes for the --cv folds and the main fit, run side by side (forked; "
+                                 "Linux and other systems with a safe fork, else one): a number, or auto = the "
+                                 "cores this process may use; changes no number [auto]", kind=int, parse=_jobs,
+                           metavar="N|auto")
     no_plausibility: bool = opt(False, "skip the plausibility checks of units and frames before and after the "
                                        "frames-only fit (joint values against the limits, positions against the "
                                        "reach, the frames-only residual against the reach): for the rare real case "
@@ -830,7 +848,16 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     """Calibrate a serial robot; returns a Calibration. ``kwargs`` are the options (CalibrateOptions field names,
     the CLI flags with underscores); ``options`` a CalibrateOptions to start from. ``log``: a callable for progress
     messages (None: silent). ``command`` / ``config``: the command line and config file, recorded as provenance.
-    Raises SolveFailed (with ``.calibration``) when the solve does not converge; input errors name the culprit."""
+    Raises SolveFailed (with ``.calibration``) when the solve does not converge; input errors name the culprit.
+    ``jobs`` (an option): the --cv folds run beside the main fit on forked processes (studies.parallel), with the
+    numbers of the serial run."""
+    from .parallel import FoldUnits
+
+    with FoldUnits() as units:  # (its workers are stopped however this returns)
+        return _calibrate(units, options, log=log, command=command, config=config, **kwargs)
+
+
+def _calibrate(units, options, *, log, command, config, **kwargs):
     if kwargs:
         try:
             options = CalibrateOptions.from_mapping(kwargs, where="calibrate()", base=options)
@@ -908,6 +935,9 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
     frames = cal.frames_and_noise(train, sim_sig)
     if cfg.data and not cfg.no_plausibility:
         check_frames_residual(chain, frames[0], train)
+    if 2 <= cfg.cv <= len(train):  # the folds start now, beside the main fit: each reads only the state of here
+        units.start(partial(cv_fold, cal, cal.chain, train, fold_of_rows(len(train), cfg.cv, cfg.cv_seed), sim_sig,
+                            prior_for), cfg.cv, cfg.jobs)
     # errors in variables, in this order: the joint noise (with the sensor levels it implies), the prior, the fit
     joint_noise = None
     jn_mode = parse_joint_noise(cfg.joint_noise)
@@ -953,7 +983,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         metrics["nominal"], metrics["holdout"] = None, None
     cv = None
     if cfg.cv:
-        cv = cross_validate(cal, train, cfg.cv, mode, sim_sig, prior_for, log, seed=cfg.cv_seed)
+        cv = cross_validate(cal, train, cfg.cv, mode, sim_sig, prior_for, log, seed=cfg.cv_seed, units=units)
         metrics["cv"] = {"frames_only": cv["frames_only"], "calibrated": cv["calibrated"]}
     else:
         metrics["cv"] = None
@@ -1075,7 +1105,8 @@ def provenance_record(options: dict, files: dict, command=None, config=None) -> 
 
 def provenance(cfg: CalibrateOptions, command=None, config=None) -> dict:
     """What produced a calibration: provenance_record with the data and robot files' hashes and cfg's options."""
-    return provenance_record(cfg.to_json(), {"data": file_record(cfg.data), "robot": file_record(cfg.robot)},
+    options = {k: v for k, v in cfg.to_json().items() if k != "jobs"}  # how many processes ran it changes nothing
+    return provenance_record(options, {"data": file_record(cfg.data), "robot": file_record(cfg.robot)},
                              command, config)
 
 
@@ -1143,9 +1174,36 @@ def fold_of_rows(n, k, seed=None) -> np.ndarray:
     return folds if seed is None else np.random.default_rng(seed).permutation(folds)
 
 
-def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
+def cv_fold(cal, chain, rows, fold, sim_sig, prior_for, f) -> dict:
+    """Cross-validation fold f of `rows` (fold: each row's fold, fold_of_rows): its frames and noise levels, prior
+    choice and fit from its training rows only, and the errors of both fits on its held-out rows, as plain data
+    (a forked worker sends it back: studies.parallel). `chain`: the job's chain (a drift model's references are
+    set again from the training rows); the Calibrator's state is restored after, so the fold reads only what the
+    job's start left there (the fold's joint noise, with --joint-noise auto, is estimated again first)."""
+    idx = np.arange(len(rows))
+    tr, va = rows.subset(idx[fold != f]), rows.subset(idx[fold == f])
+    opts0 = cal.base_opts
+    try:
+        if hasattr(chain, "with_references"):  # a drift model: each c_ref the mean of the fold's training rows
+            cal.chain = chain.with_references(tr.q)
+        frames = cal.fold_frames(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
+        cal.prior_gain = None
+        s, _ = prior_for(tr, frames[1])
+        fr, res, _ = cal.fit(tr, s, frames=frames)
+        p1, r1 = errors(cal.chain, fr.x, va)
+        p2, r2 = errors(cal.chain, res.x, va)
+        return {"prior": s, "x": np.array(res.x, float), "frames_only": (p1, r1), "calibrated": (p2, r2),
+                "success": bool(res.success and fr.success), "joint_noise_rad": cal.base_opts.joint_noise_rad,
+                "prior_gain": cal.prior_gain, "drift": cal.chain.record() if hasattr(chain, "with_references")
+                else None}
+    finally:
+        cal.base_opts, cal.chain = opts0, chain
+
+
+def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None, units=None):
     """K-fold CV (fold_of_rows); every fold's choices (prior width included, a drift model's references c_ref)
-    from its training rows only."""
+    from its training rows only (cv_fold). units: a started studies.parallel.FoldUnits whose results are these
+    folds' (forked workers), else the folds run here, one after the other."""
     n = len(rows)
     if k < 2 or k > n:
         from kinecal.problems import DataError
@@ -1153,45 +1211,40 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None):
         raise DataError(f"--cv {k}: need 2 <= K <= {n} (the number of rows)")
     import pandas as pd
 
-    idx, fold = np.arange(n), fold_of_rows(n, k, seed)
+    fold = fold_of_rows(n, k, seed)
+    if units is None or units.work is None:
+        from .parallel import FoldUnits
+
+        units = FoldUnits().start(partial(cv_fold, cal, cal.chain, rows, fold, sim_sig, prior_for), k, jobs=1)
     estimates = []
     pos_f, rot_f, pos_c, rot_c, folds, per_row = [], [], [], [], [], []
-    opts0 = cal.base_opts  # --joint-noise auto: each fold estimates its own; the main fit's is restored after
     chain = cal.chain
-    for f in range(k):
-        tr, va = rows.subset(idx[fold != f]), rows.subset(idx[fold == f])
-        if hasattr(chain, "with_references"):  # a drift model: each c_ref the mean of the fold's training rows
-            cal.chain = chain.with_references(tr.q)
-        frames = cal.fold_frames(tr, sim_sig)  # once per fold, shared by the prior choice and the fit
-        cal.prior_gain = None
-        s, _ = prior_for(tr, frames[1])
-        fr, res, _ = cal.fit(tr, s, frames=frames)
-        estimates.append(np.array(res.x, float))
-        p1, r1 = errors(cal.chain, fr.x, va)
-        p2, r2 = errors(cal.chain, res.x, va)
+    for f, out in enumerate(units.results()):
+        va = rows.subset(np.arange(n)[fold == f])
+        s = out["prior"]
+        estimates.append(out["x"])
+        (p1, r1), (p2, r2) = out["frames_only"], out["calibrated"]
         pos_f.append(p1), rot_f.append(r1), pos_c.append(p2), rot_c.append(r2)
         K = len(p1) // len(va)  # position data: one error per marker
         per_row.append(pd.DataFrame({
-            "row": np.repeat(va.index, K).astype(int), "marker": np.tile(cal.chain.markers, len(va)) if K > 1
-            else cal.chain.markers[0], "fold": f, "pos_mm_frames_only": p1 * 1e3, "pos_mm_calibrated": p2 * 1e3,
+            "row": np.repeat(va.index, K).astype(int), "marker": np.tile(chain.markers, len(va)) if K > 1
+            else chain.markers[0], "fold": f, "pos_mm_frames_only": p1 * 1e3, "pos_mm_calibrated": p2 * 1e3,
             "rot_deg_frames_only": np.degrees(r1) if K == 1 else np.nan,
             "rot_deg_calibrated": np.degrees(r2) if K == 1 else np.nan}))
+        jn = out["joint_noise_rad"]
         folds.append({"fold": f, "rows": [int(i) for i in rows.index[fold == f]], "prior": _prior_json(s),
                       "frames_only": rms_metrics(p1, r1), "calibrated": rms_metrics(p2, r2),
-                      "success": bool(res.success and fr.success),
-                      "joint_noise_deg": None if cal.base_opts.joint_noise_rad is None else
-                      [float(np.degrees(v)) for v in cal.base_opts.joint_noise_rad][: cal.chain.n_joints]})
-        if cal.prior_gain is not None:  # --prior auto: the nested choice's per-row gain over frames only
-            folds[-1]["prior_gain_over_frames_only"] = cal.prior_gain
-        if hasattr(chain, "with_references"):
-            folds[-1]["drift"] = cal.chain.record()  # the fold's references
+                      "success": out["success"],
+                      "joint_noise_deg": None if jn is None else [float(np.degrees(v)) for v in jn][: chain.n_joints]})
+        if out["prior_gain"] is not None:  # --prior auto: the nested choice's per-row gain over frames only
+            folds[-1]["prior_gain_over_frames_only"] = out["prior_gain"]
+        if out["drift"] is not None:
+            folds[-1]["drift"] = out["drift"]  # the fold's references
         log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
             f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {prior_text(s)})")
-    cal.base_opts = opts0
-    cal.chain = chain
     cat = np.concatenate
     return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
-            "folds": folds, "estimates": pd.DataFrame(estimates, columns=list(cal.chain.params.names))
+            "folds": folds, "estimates": pd.DataFrame(estimates, columns=list(chain.params.names))
             .rename_axis("fold"), "per_row_pos_mm": (cat(pos_c) * 1e3).tolist(),
             "rows": pd.concat(per_row, ignore_index=True).sort_values(["row", "marker"], kind="stable")
             .reset_index(drop=True)}

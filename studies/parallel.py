@@ -1,0 +1,252 @@
+"""Independent units of one calibrate job (the --cv folds) on forked worker processes, beside the main fit.
+
+A ``--cv K`` job is K + 1 independent computations: the main fit (frames, joint noise, prior choice, fit) and
+the K folds, each of which makes every choice from its own training rows (studies.calibration.cross_validate).
+``FoldUnits.start(work, k, jobs)`` forks ``jobs - 1`` workers *before* the main fit, while the process still holds
+the state every fold starts from; the workers and then the parent (once its main fit is done) take the folds in
+order from one shared counter, so the long folds are spread however they fall. ``FoldUnits.results()`` yields
+each fold's plain data (arrays, dicts) in fold order, as soon as that fold and every fold before it are done:
+progress lines keep their order and the numbers are those of the serial loop, fold by fold (a fold reads no
+state another unit leaves behind: see cross_validate).
+
+Why fork: a spawned interpreter re-imports numpy, CasADi, pinocchio and pandas (~1 s), about what the folds take.
+Where fork is not available or not safe (Windows; macOS, whose system libraries are not fork-safe; inside a
+daemonic process, which may not have children) the folds run serially in this process. Threads before fork: the
+fork happens in calibrate()'s own thread, outside any kinecal BLAS scope; OpenBLAS stops its thread pool around a
+fork (pthread_atfork) and the child starts it again on demand, and threadpoolctl's limit is a value in the library
+that the child inherits. The workers print nothing themselves (a kinecal warning goes to the shared stderr).
+
+Errors: an exception in a fold reaches the parent with its type and message (and a note with the worker's
+traceback), raised when the folds before it are done, as the serial loop would raise it: the first failing fold in
+fold order wins. A worker killed by a signal is a WorkerDied naming its fold. Ctrl-C: the workers ignore SIGINT
+and the parent, which gets the KeyboardInterrupt, terminates them (``close``, also on any error of the main fit).
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import signal
+import sys
+import traceback
+
+from .calibration import OptionError, SolveFailed
+
+
+class WorkerDied(SolveFailed):
+    """A worker process of the calibrate job died (killed by a signal, out of memory): nothing is a result."""
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system says, else the CPU count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def fork_available() -> bool:
+    """Fork is offered and safe here: not Windows, not macOS, not a daemonic worker process."""
+    if sys.platform.startswith(("win", "darwin")) or "fork" not in mp.get_all_start_methods():
+        return False
+    return not mp.current_process().daemon
+
+
+def resolve_jobs(jobs, n_units: int) -> int:
+    """Processes to use for n_units independent units: `jobs` (None: the available cores), at most n_units."""
+    if jobs is None:
+        jobs = available_cores()
+    if isinstance(jobs, bool) or int(jobs) != jobs or jobs < 1:
+        raise OptionError(f"--jobs must be a whole number >= 1 (or auto), got {jobs!r}")
+    return max(1, min(int(jobs), n_units))
+
+
+def _portable(exc, f, k):
+    """(exception or None, description) to send to the parent: the exception itself when it pickles to the same
+    type and message, else its class's module and name and its message (rebuilt by _rebuild)."""
+    tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+    note = f"raised in cross-validation fold {f + 1}/{k}, worker process {os.getpid()}:\n{tb}"
+    try:
+        back = pickle.loads(pickle.dumps(exc))
+        if type(back) is type(exc) and str(back) == str(exc):
+            return exc, note
+    except Exception:  # an exception whose arguments do not pickle: sent by name and message
+        pass
+    return None, (type(exc).__module__, type(exc).__qualname__, str(exc), note)
+
+
+def _rebuild(sent, desc):
+    """The exception a worker sent: itself, or one of the same class (found by module and name) with the same
+    message; a class that cannot be found or built becomes a RuntimeError with its name in the message."""
+    if sent is not None:
+        exc, note = sent, desc
+    else:
+        module, name, msg, note = desc
+        try:
+            cls = sys.modules[module]
+            for part in name.split("."):
+                cls = getattr(cls, part)
+            exc = cls.__new__(cls)
+            BaseException.__init__(exc, msg)
+            if str(exc) != msg:
+                raise TypeError
+        except Exception:
+            exc = RuntimeError(f"{module}.{name}: {msg}")
+    exc.add_note(note)
+    return exc
+
+
+def _worker(conn, work, take, parent_pid, k):
+    """Take folds from the shared counter until none is left, send ('done', f, ok, payload) for each."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which terminates the workers
+    try:
+        while os.getppid() == parent_pid:  # (an orphan stops after its fold)
+            f = take()
+            if f is None:
+                break
+            try:
+                msg = ("done", f, True, work(f))
+            except Exception as e:  # every failure travels to the parent, which raises it in fold order
+                msg = ("done", f, False, _portable(e, f, k))
+            conn.send(msg)
+    except (BrokenPipeError, EOFError, OSError):  # the parent is gone or closed the pipe: nothing to report to
+        pass
+    finally:
+        conn.close()
+
+
+class FoldUnits:
+    """The folds of one job on forked workers (module docstring); serial when started with one job."""
+
+    def __init__(self):
+        self.workers = []  # [(process, connection, slot)]
+        self.work, self.k = None, 0
+        self.here = []  # the folds this process computed (all of them when serial), in the order it did them
+
+    @property
+    def parallel(self) -> bool:
+        return bool(self.workers)
+
+    def start(self, work, k: int, jobs=None):
+        """Fork min(jobs, k + 1) - 1 workers (jobs None: the available cores) that run ``work(f)`` for the folds
+        f = 0 .. k-1 they take; work(f) returns picklable plain data. No workers when fork is not available."""
+        self.work, self.k = work, k
+        n = resolve_jobs(jobs, k + 1)
+        if n <= 1 or not fork_available():
+            return self
+        ctx = mp.get_context("fork")
+        self._next = ctx.RawValue("i", 0)  # the next fold to take
+        self._claimed = ctx.RawArray("i", [-1] * (n - 1))  # the fold each worker took last (a dead worker's fold)
+        self._lock = ctx.Lock()
+        for slot in range(n - 1):
+            parent_end, child_end = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_worker, args=(child_end, work, self._taker(slot), os.getpid(), k), daemon=True,
+                            name=f"kinecal-cv-{slot + 1}")
+            p.start()
+            child_end.close()
+            self.workers.append((p, parent_end, slot))
+        return self
+
+    def _taker(self, slot):
+        def take():
+            with self._lock:
+                f = self._next.value
+                if f >= self.k:
+                    return None
+                self._next.value = f + 1
+                if slot is not None:
+                    self._claimed[slot] = f
+                return f
+
+        return take
+
+    def _stop_taking(self):
+        with self._lock:
+            self._next.value = self.k
+
+    def results(self):
+        """Each fold's work(f), f = 0 .. k-1 in order: computed here (serial), or gathered from the workers and
+        from this process's own share. A failed fold raises its exception when every fold before it is done."""
+        if not self.workers:
+            for f in range(self.k):
+                self.here.append(f)
+                yield self.work(f)
+            return
+        from multiprocessing.connection import wait
+
+        take_here = self._taker(None)
+        done = {}  # fold -> (ok, payload or exception)
+        live = {p.sentinel: (p, conn, slot) for p, conn, slot in self.workers}
+        readers = {conn: slot for _, conn, slot in self.workers}
+
+        def receive(conn):
+            try:
+                _, f, ok, payload = conn.recv()
+            except (EOFError, OSError):  # the worker closed its end (finished, or died: its sentinel says which)
+                readers.pop(conn, None)
+                return
+            done[f] = (True, payload) if ok else (False, _rebuild(*payload))
+            if not ok:
+                self._stop_taking()  # the serial loop would stop at the first failure: no new folds
+
+        def bury(sentinel):
+            p, conn, slot = live.pop(sentinel)
+            while conn in readers and conn.poll():  # what it sent before it ended
+                receive(conn)
+            p.join()
+            f = self._claimed[slot]
+            if p.exitcode != 0 and f >= 0 and f not in done:
+                code = p.exitcode
+                how = (f"was killed by signal {signal.Signals(-code).name}" if code < 0 and -code in
+                       signal.valid_signals() else f"exited with code {code}")
+                done[f] = (False, WorkerDied(f"cross-validation fold {f + 1}/{self.k}: its worker process (pid "
+                                             f"{p.pid}) {how}; nothing is a result"))
+                self._stop_taking()
+
+        def collect(timeout):
+            for ready in wait(list(readers) + list(live), timeout):
+                if ready in readers:
+                    receive(ready)
+                elif ready in live:
+                    bury(ready)
+
+        nxt = 0
+        while nxt < self.k:
+            if nxt in done:
+                ok, value = done.pop(nxt)
+                if not ok:
+                    raise value
+                yield value
+                nxt += 1
+                continue
+            collect(0)
+            if nxt in done:
+                continue
+            f = take_here()
+            if f is not None:  # this process takes a fold too (it has finished its main fit)
+                self.here.append(f)
+                try:
+                    done[f] = (True, self.work(f))
+                except Exception as e:
+                    done[f] = (False, e)
+                    self._stop_taking()
+                continue
+            if not live and not readers:  # every fold taken, no one left to finish nxt
+                raise WorkerDied(f"cross-validation fold {nxt + 1}/{self.k}: no worker process returned it")
+            collect(None)
+
+    def close(self):
+        """Stop and reap the workers (after the results, or on an error or Ctrl-C in the parent)."""
+        for p, conn, _ in self.workers:
+            if p.is_alive():
+                p.terminate()
+        for p, conn, _ in self.workers:
+            p.join()
+            conn.close()
+        self.workers = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
