@@ -226,6 +226,8 @@ def test_jobs_option(monkeypatch):
     otherwise, naming the flag. Without a safe fork the folds run serially."""
     assert CalibrateOptions(jobs="auto").jobs is None and CalibrateOptions(jobs="3").jobs == 3
     assert CalibrateOptions(jobs=2).jobs == 2
+    assert CalibrateOptions.from_mapping({"jobs": "auto"}).jobs is None  # a config file's key
+    assert CalibrateOptions.from_mapping({"jobs": 4}).jobs == 4
     for bad in ("0", "1.5", "many", -1):
         with pytest.raises(OptionError, match=r"^--jobs must be a whole number >= 1 or auto"):
             CalibrateOptions(jobs=bad)
