@@ -13,7 +13,8 @@ state another unit leaves behind: see cross_validate).
 
 Why fork: a spawned interpreter re-imports numpy, CasADi, pinocchio and pandas (~1 s), about what the folds take.
 Where fork is not available or not safe (Windows; macOS, whose system libraries are not fork-safe; inside a
-daemonic process, which may not have children) the folds run serially in this process. Threads before fork: the
+daemonic process, which may not have children; beside other Python threads, e.g. a user's program calling
+calibrate() from one of its threads) the folds run serially in this process. Threads before fork: the
 fork happens in calibrate()'s own thread, outside any kinecal BLAS scope; OpenBLAS stops its thread pool around a
 fork (pthread_atfork) and the child starts it again on demand, and threadpoolctl's limit is a value in the library
 that the child inherits. The workers print nothing themselves (a kinecal warning goes to the shared stderr).
@@ -30,6 +31,7 @@ import os
 import pickle
 import signal
 import sys
+import threading
 import traceback
 
 from .calibration import OptionError, SolveFailed
@@ -48,10 +50,12 @@ def available_cores() -> int:
 
 
 def fork_available() -> bool:
-    """Fork is offered and safe here: not Windows, not macOS, not a daemonic worker process."""
+    """Fork is offered and safe here: not Windows, not macOS, not a daemonic worker process, and no other Python
+    thread running (a thread inside BLAS or the allocator at the fork leaves its lock held in the child: measured,
+    3 of 8 runs of a fork beside a thread looping on 600x600 products hung; the folds then run serially)."""
     if sys.platform.startswith(("win", "darwin")) or "fork" not in mp.get_all_start_methods():
         return False
-    return not mp.current_process().daemon
+    return not mp.current_process().daemon and threading.active_count() == 1
 
 
 def resolve_jobs(jobs, n_units: int) -> int:

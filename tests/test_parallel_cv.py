@@ -194,30 +194,37 @@ def test_ctrl_c_stops_the_workers():
 
 
 def test_no_hang_when_threads_run_at_the_fork():
-    """Fork while OpenBLAS's thread pool has just run a large product, inside a threadpoolctl one-thread scope of
-    kinecal's, and while another Python thread keeps calling BLAS and allocating: the workers' BLAS products are
-    right and the run ends (a deadlock would hit the timeout)."""
+    """Fork right after OpenBLAS's thread pool has run a large product, inside a threadpoolctl one-thread scope of
+    kinecal's and outside it, five times: the workers' BLAS products are right and the run ends (a deadlock would
+    hit the timeout). Beside another Python thread that keeps calling BLAS and allocating, a fork can leave a lock
+    held in the child (measured: 3 of 8 such runs hung): there the folds run serially in this process, still
+    right."""
     code = _script("""
         from kinecal.solvers.evaluator import one_blas_thread
         A = np.random.default_rng(0).normal(size=(600, 600))
-        A @ A  # OpenBLAS's threads have run
+        def work(f):
+            B = A[: 300 + f, :300]
+            return float(np.abs(B @ B.T - np.einsum("ik,jk->ij", B, B)).max())
+        for _ in range(5):
+            A @ A  # OpenBLAS's threads have run
+            for scope in (one_blas_thread, contextlib.nullcontext):
+                with scope():
+                    with parallel.FoldUnits().start(work, 6, 3) as u:
+                        assert len(u.workers) == 2
+                        assert max(u.results()) < 1e-9
         stop = False
         def busy():
             while not stop:
                 (A @ A.T).sum(); [object() for _ in range(1000)]
         t = threading.Thread(target=busy, daemon=True)
         t.start()
-        def work(f):
-            B = A[: 300 + f, :300]
-            return float(np.abs(B @ B.T - np.einsum("ik,jk->ij", B, B)).max())
-        for scope in (one_blas_thread, contextlib.nullcontext):
-            with scope():
-                with parallel.FoldUnits().start(work, 6, 3) as u:
-                    assert max(u.results()) < 1e-9
+        with parallel.FoldUnits().start(work, 6, 3) as u:
+            assert u.workers == []  # another thread runs: no fork
+            assert max(u.results()) < 1e-9
         stop = True
         print("done", flush=True)
     """)
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "done" in r.stdout, r.stderr
 
 
