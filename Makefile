@@ -24,16 +24,18 @@ test: $(STAMP)
 clean:
 	rm -rf kinecal-out .pytest_cache
 
-# make mutation: mutmut over solvers/, problems/ and the calibrate job, each mutant against MUTATION_TESTS (not in CI:
-# hours on 2 cores for the whole set; narrow it, e.g. make mutation MUTATE=problems/loss.py
-# MUTATION_TESTS=tests/test_robust.py). Survivors: .venv/bin/mutmut results, .venv/bin/mutmut show ID; reviewed in
-# tests/MUTANTS.md. mutmut edits the files in place while it runs: do not edit or commit the tree meanwhile. The
-# compiled-code cache is kept across mutants (it is keyed by the generated code: a mutant that changes it compiles anew).
+# make mutation: every mutmut mutant of MUTATE against the tests that execute its line (tests/mutation/run.py: one
+# coverage pass of MUTATION_TESTS with per-test contexts maps lines to tests; mutants go into package copies under
+# .mutation/, never the tree; JOBS workers; results in .mutation/results.json, a rerun resumes). Not in CI: hours
+# for the whole set on 2 cores; narrow it, e.g. make mutation MUTATE=solvers/nlp.py MUTATION_TESTS=tests/test_nlp_solver.py.
+# Summary: $(BIN)/python tests/mutation/run.py --mutate FILE --summary; one mutant: --show FILE:ID. Reviewed in
+# tests/MUTANTS.md. MUTATION_ARGS passes more options (--ids 55-149, --retry survived, --extra TESTS; see --help).
 MUTATE ?= solvers/,problems/,studies/calibration.py
 MUTATION_TESTS ?= tests
+JOBS ?= 2
+MUTATION_ARGS ?=
 .PHONY: mutation
 mutation: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[test,dask,xacro,mutation]'
-	-KINECAL_CACHE="$${KINECAL_CACHE:-$(CURDIR)/.mutmut-kinecal-cache}" $(BIN)/mutmut run --paths-to-mutate '$(MUTATE)' \
-	    --tests-dir tests --runner '$(BIN)/python -m pytest -x -q -p no:cacheprovider $(MUTATION_TESTS)'
-	$(BIN)/mutmut results
+	nice -n 19 $(BIN)/python tests/mutation/run.py --mutate '$(MUTATE)' --tests $(MUTATION_TESTS) --jobs $(JOBS) \
+	    $(MUTATION_ARGS)
