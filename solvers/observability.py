@@ -53,7 +53,7 @@ def column_scale(J_reference) -> np.ndarray:
     J = _as_jacobian(J_reference, "J_reference")
     c = np.sqrt(np.mean(J * J, axis=0))
     if np.any(c <= 1e-300):
-        raise ObservabilityError(f"columns {list(np.flatnonzero(c <= 1e-300))} of the reference Jacobian are zero: "
+        raise ObservabilityError(f"columns {np.flatnonzero(c <= 1e-300).tolist()} of the reference Jacobian are zero: "
                                  f"those parameters are not seen by the reference poses")
     return c
 

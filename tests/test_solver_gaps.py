@@ -1,0 +1,99 @@
+"""Tests written for the mutants of solvers/ that survived tests/mutation/run.py or sat on lines no test executed
+(issue 24; tests/MUTANTS.md names each mutant). Each checks a documented behaviour against a reference computed here
+(a closed form, the message the code promises), not the code's own arithmetic."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from kinecal.problems import NlpProblem
+from kinecal.solvers import Ipopt, solve
+
+
+def _quadratic(name="q", n=2):
+    """min 0.5 |x - p|^2: the minimum is x = p."""
+    x, p = ca.MX.sym("x", n), ca.MX.sym("p", n)
+    f = ca.Function("f", [x, p], [0.5 * ca.sumsqr(x - p)])
+    return NlpProblem(name=name, x_names=tuple(f"x{i}" for i in range(n)), units=("m",) * n, x0=np.zeros(n),
+                      free=np.ones(n, bool), f=f, p=np.arange(1.0, n + 1))
+
+
+def test_an_nlp_without_an_objective_is_refused_by_name():
+    # solvers/nlp.py: the refusal of a problem with no f(x, p) (its line was executed by no test)
+    problem = NlpProblem(name="no_objective", x_names=("a",), units=("m",), x0=np.zeros(1), free=np.ones(1, bool),
+                         f=None)
+    with pytest.raises(ValueError) as e:
+        solve(problem, Ipopt())
+    assert str(e.value) == "no_objective: the problem has no objective function f(x, p)"
+
+
+# -- solvers/observability.py: column_scale and the refusals (no test called them) --------------------------------
+def test_column_scale_is_the_rms_of_each_column_per_row_and_refuses_unseen_columns():
+    from kinecal.solvers.observability import ObservabilityError, column_scale, criteria
+
+    J = np.array([[3.0, 1.0, 0.0], [4.0, -1.0, 2.0]])
+    assert np.array_equal(column_scale(J), np.sqrt([12.5, 1.0, 2.0]))  # sqrt((9 + 16) / 2), ...
+    # per pose (poses x rows x parameters): the poses stacked
+    assert np.array_equal(column_scale(J.reshape(2, 1, 3)), column_scale(J))
+    # a design scaled by the fixed scale of itself is the design scaled by its own column RMS
+    R = np.random.default_rng(1).normal(size=(12, 4)) * [1.0, 10.0, 0.1, 3.0]
+    assert criteria(R, scale=column_scale(R)) == criteria(R)
+    with pytest.raises(ObservabilityError) as e:
+        column_scale(np.array([[1.0, 0.0, 2.0], [3.0, 0.0, 1.0]]))
+    assert str(e.value) == ("columns [1] of the reference Jacobian are zero: those parameters are not seen by the "
+                            "reference poses")
+    with pytest.raises(ObservabilityError) as e:
+        column_scale(np.ones(3))
+    assert str(e.value) == ("J_reference must be (rows x parameters) or (poses x rows x parameters) with at least "
+                            "one parameter, got shape (3,)")
+
+
+def test_observability_refusals_name_what_is_wrong():
+    from kinecal.solvers.observability import (ObservabilityError, criteria, criteria_from_singular_values,
+                                               parameter_covariance, position_crb)
+
+    cases = [
+        (lambda: criteria_from_singular_values([], 3), "no singular values: there is no parameter to identify"),
+        (lambda: criteria_from_singular_values([2.0, 1.0], 0), "n_poses must be >= 1, got 0"),
+        (lambda: criteria(np.eye(3), scale=[1.0, 1.0]), "scale has 2 entries for 3 parameters"),
+        (lambda: parameter_covariance(np.eye(3), 0.0), "sigma_m must be > 0, got 0.0"),
+        (lambda: position_crb(np.zeros((4, 3, 2)), np.eye(3)), "G_test must be (poses x 3 x 3), got (4, 3, 2)"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ObservabilityError) as e:
+            call()
+        assert str(e.value) == message
+    # one pose is enough (the boundary of the n_poses rule): O1 = (s1 s2)^(1/2) / sqrt(1)
+    assert criteria_from_singular_values([4.0, 1.0], 1).O1 == pytest.approx(2.0, rel=1e-15)
+
+
+# -- solvers/solution.py: lookups by name and the table ---------------------------------------------------------
+def test_solution_lookups_by_name_and_the_table():
+    res = solve(_quadratic("quad", 2), Ipopt())
+    with pytest.raises(KeyError) as e:
+        res.value("nope")
+    assert e.value.args[0] == "quad: no parameter named 'nope'"
+    with pytest.raises(KeyError) as e:
+        res.multiplier("loop")
+    assert e.value.args[0] == "quad: no constraint named 'loop'"
+    t = res.table()
+    assert list(t.columns) == ["name", "unit", "initial", "estimate", "std", "free"]
+    assert list(t["name"]) == ["x0", "x1"] and list(t["unit"]) == ["m", "m"]
+    assert np.array_equal(t["initial"], [0.0, 0.0]) and np.allclose(t["estimate"], [1.0, 2.0], atol=1e-9)
+    assert t["std"].isna().all() and t["free"].all()  # a general NLP computes no standard errors
+
+
+# -- solvers/methods.py: the methods refuse the problems they do not solve ----------------------------------------
+def test_methods_refuse_the_other_kind_of_problem_by_name():
+    from kinecal.problems import example
+    from kinecal.problems.loss import Loss
+    from kinecal.solvers import GaussNewton, MethodError
+
+    with pytest.raises(MethodError) as e:
+        solve(_quadratic("general"), GaussNewton())
+    assert str(e.value) == "GaussNewton solves least-squares problems; 'general' is a general NLP (use Ipopt())"
+    ls = example("open_chain_ls")
+    robust = ls.with_loss(Loss("huber"))
+    with pytest.raises(MethodError) as e:
+        solve(robust, Ipopt())
+    assert str(e.value) == (f"Ipopt() with the exact Hessian solves the l2 loss; '{robust.name}' has loss "
+                            f"{robust.loss}: use IpoptGaussNewton()")
