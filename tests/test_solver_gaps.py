@@ -97,3 +97,33 @@ def test_methods_refuse_the_other_kind_of_problem_by_name():
         solve(robust, Ipopt())
     assert str(e.value) == (f"Ipopt() with the exact Hessian solves the l2 loss; '{robust.name}' has loss "
                             f"{robust.loss}: use IpoptGaussNewton()")
+
+
+# -- solvers/profile.py: the refusals and a factor stopped at its upper bound ------------------------------------
+def test_noise_scale_searches_refuse_zero_joint_noise_and_say_when_a_bound_decided():
+    from dataclasses import replace
+
+    from kinecal.models import load_robot
+    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+    from kinecal.problems.errors_in_variables import JointNoiseError
+    from kinecal.solvers import GaussNewton
+    from kinecal.solvers.profile import estimate_joint_noise_scale, estimate_noise_scales
+
+    ur5 = load_robot("ur5", model="placement")
+    rng = np.random.default_rng(5)
+    Q = simulate.random_configurations(ur5, 60, rng)
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(ur5, Q, truth, "position", 2e-5, 0, rng)
+    rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(0.03))  # 0.03 deg on every joint
+    none = open_chain_ls(ur5, rows, OpenChainOptions(sigma_pos_m=2e-5, joint_noise_rad=0.0))
+    for search in (estimate_joint_noise_scale, estimate_noise_scales):
+        with pytest.raises(JointNoiseError) as e:
+            search(none)
+        assert str(e.value) == "estimating the joint noise needs a positive starting sd on some joint"
+    p = open_chain_ls(ur5, rows, OpenChainOptions(sigma_pos_m=2e-5, joint_noise_rad=np.radians(0.01)))
+    p = p.with_free(solve(p, GaussNewton(compile=False, stats=False)).free)
+    # the joint factor capped at 1 (0.01 deg, a third of the simulated 0.03): it ends at the cap, and the sensor
+    # factor, which must then carry the joints' share (~0.03 deg x 0.5 m ~ 13 x the 2e-5 m sensor sd), at its cap 2
+    r = estimate_noise_scales(p, GaussNewton(check=False, stats=False, compile=False), c_bounds=(1e-3, 1.0))
+    assert r.at_bound == {"sensor": "upper", "joints": "upper"}
+    assert r.c == pytest.approx(1.0, rel=0.03) and r.a == pytest.approx(2.0, rel=0.03)
