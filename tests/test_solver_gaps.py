@@ -127,3 +127,36 @@ def test_noise_scale_searches_refuse_zero_joint_noise_and_say_when_a_bound_decid
     r = estimate_noise_scales(p, GaussNewton(check=False, stats=False, compile=False), c_bounds=(1e-3, 1.0))
     assert r.at_bound == {"sensor": "upper", "joints": "upper"}
     assert r.c == pytest.approx(1.0, rel=0.03) and r.a == pytest.approx(2.0, rel=0.03)
+
+
+# -- solvers/evaluator.py: without threadpoolctl the one-thread scope is a no-op ----------------------------------
+def test_one_blas_thread_without_threadpoolctl_is_a_plain_context(monkeypatch):
+    import contextlib
+    import sys
+
+    from kinecal.solvers import evaluator
+
+    monkeypatch.setitem(sys.modules, "threadpoolctl", None)  # `import threadpoolctl` raises ImportError
+    monkeypatch.setattr(evaluator, "_BLAS", None)
+    scope = evaluator.one_blas_thread()
+    assert isinstance(scope, contextlib.nullcontext) and evaluator._BLAS is False
+    with scope:
+        assert float(np.ones(3) @ np.ones(3)) == 3.0
+    assert isinstance(evaluator.one_blas_thread(), contextlib.nullcontext)  # and stays so (no second import)
+
+
+# -- solvers/pose_search.py: the tour of one pose and bad joint speeds --------------------------------------------
+def test_a_tour_of_one_pose_and_joint_speeds_that_are_not_positive():
+    from kinecal.solvers import MethodError
+    from kinecal.solvers.pose_search import joint_tour, move_times
+
+    t = joint_tour(np.array([[0.1, -0.2, 0.3]]), 1.0)
+    assert t.order.tolist() == [0] and t.move_s.shape == (0,) and t.time_s == 0.0
+    assert t.travel.tolist() == [0.0, 0.0, 0.0]
+    Q = np.array([[0.0, 0.0], [0.3, -0.1]])
+    assert move_times(Q, [1.0, 0.05]).tolist() == [[0.0, 2.0], [2.0, 0.0]]  # max(0.3 / 1, 0.1 / 0.05)
+    for speed in (0.0, [1.0, -1.0], [1.0, np.inf]):
+        with pytest.raises(MethodError) as e:
+            move_times(Q, speed)
+        got = np.broadcast_to(np.asarray(speed, float), (2,)).tolist()
+        assert str(e.value) == f"joint speeds must be positive and finite, got {got}"
