@@ -160,3 +160,18 @@ def test_a_tour_of_one_pose_and_joint_speeds_that_are_not_positive():
             move_times(Q, speed)
         got = np.broadcast_to(np.asarray(speed, float), (2,)).tolist()
         assert str(e.value) == f"joint speeds must be positive and finite, got {got}"
+
+
+# -- solvers/nlp.py: the Hessian option reaches Ipopt -------------------------------------------------------------
+def test_ipopt_takes_the_newton_step_with_the_exact_hessian_and_not_with_limited_memory():
+    """min 0.5 sum d_i (x_i - p_i)^2 with d = 1, 1e2, 1e4: Newton's step (the exact Hessian diag(d)) lands on x = p
+    in one iteration; a quasi-Newton (L-BFGS) start from a scaled identity cannot, on so badly scaled a quadratic."""
+    x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 3)
+    d = np.array([1.0, 1e2, 1e4])
+    f = ca.Function("f", [x, p], [0.5 * ca.sum1(d * (x - p) ** 2)])
+    problem = NlpProblem(name="scaled", x_names=("a", "b", "c"), units=("m",) * 3, x0=np.zeros(3),
+                         free=np.ones(3, bool), f=f, p=np.array([1.0, -2.0, 3.0]))
+    exact, lbfgs = solve(problem, Ipopt(hessian="exact")), solve(problem, Ipopt(hessian="limited-memory"))
+    assert exact.success and lbfgs.success
+    assert exact.iterations == 1 and lbfgs.iterations > 3
+    assert np.abs(exact.x - [1.0, -2.0, 3.0]).max() < 1e-9 and np.abs(lbfgs.x - [1.0, -2.0, 3.0]).max() < 1e-6
