@@ -175,3 +175,29 @@ def test_ipopt_takes_the_newton_step_with_the_exact_hessian_and_not_with_limited
     assert exact.success and lbfgs.success
     assert exact.iterations == 1 and lbfgs.iterations > 3
     assert np.abs(exact.x - [1.0, -2.0, 3.0]).max() < 1e-9 and np.abs(lbfgs.x - [1.0, -2.0, 3.0]).max() < 1e-6
+
+
+def test_multistart_skips_starts_that_end_outside_the_workspace_box_and_says_when_none_is_left():
+    # solvers/pose_search.py MultiStart: a start whose NLP answer leaves the box is passed over (the next start may
+    # still win); with no start left, a failure that says why. Ipopt held to 0 iterations: each answer is its start.
+    from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions
+    from kinecal.solvers.pose_search import MultiStart
+    from kinecal.studies import pose_design as study
+
+    chain = study.chain_for("ur5", "dh")
+    box = PoseDesign(chain, PoseDesignOptions(n_reference=200, workspace_lo_m=(-1, -1, 0.2),
+                                              workspace_hi_m=(1, 1, 0.6)))
+    C = PoseDesign(chain, PoseDesignOptions(n_reference=200)).random(400, np.random.default_rng(3))
+    Q0 = C[box.positions(C)[:, 2] < 0.0][:10]  # a start below the box (random starts are drawn inside it)
+    assert len(Q0) == 10
+    problem = box.problem(Q0)
+    hold = {"ipopt.max_iter": 0}
+    one = solve(problem, MultiStart(starts=1, rng=1, ipopt_options=hold))
+    assert not one.success and one.objective == np.inf and np.array_equal(one.x, problem.x0)
+    assert one.status == ("no start of the pose-design NLP (N = 10) ended inside the workspace box with a finite "
+                          "criterion: statuses ['Maximum_Iterations_Exceeded']")
+    two = solve(problem, MultiStart(starts=2, rng=1, ipopt_options=hold))
+    first, second = two.extra["solutions"]
+    assert first.constraint_violation > 0.1 and second.constraint_violation < 1e-9
+    assert two.success and two.objective == two.extra["criterion_values"][1]
+    assert np.allclose(problem.answer(two), problem.configurations(second.x), atol=1e-12)

@@ -9,8 +9,9 @@
    (file, line) the node ids of the tests that executed it (in setup, call or teardown); the same run records each
    test's duration and outcome (tests/mutation/durations_plugin.py). The pass runs on an unmutated copy of the
    package laid out as the mutants' copies are. The map is kept in the work folder and built again when a source
-   or test file changes (--keep-map keeps it; --extra adds tests the map does not know yet). Lines executed only at import (module constants, `def` lines and
-   their defaults, decorators) are mapped to every test that executes some line of the module.
+   or test file changes (--keep-map keeps it; --extra adds tests the map does not know yet). Lines executed only
+   at import (module constants, `def` lines and their defaults, decorators) are mapped to every test that executes
+   some line of the module. Code run only in subprocesses (the CLI tests that start `kinecal`) is not seen.
 2. The mutants: mutmut 2.5.1's own mutation code (`list_mutations`, `mutate`) on the file's source, so the i-th
    mutant of a file here is the i-th of a fresh mutmut cache holding that file alone (the ids of MUTANTS.md's
    earlier sections). Each is written into a worker's copy of the package (`<work>/copies/wN/kinecal/...`, first on
@@ -199,13 +200,19 @@ def diff_of(src, new):
                    if l[:1] in "+-" and not l.startswith(("+++", "---"))).rstrip("\n")
 
 
+_PARSED = {}
+
+
 def statement_line(src, line):
     """The first line of the statement holding `line` (coverage records statements by their first line), or None
     when `line` is in no statement (a docstring, a blank)."""
     from coverage.python import PythonParser
 
-    p = PythonParser(text=src)
-    p.parse_source()
+    key = _sha(src)
+    p = _PARSED.get(key)
+    if p is None:  # one parse a file (a parse a mutant made preparing a module's mutants take minutes)
+        p = _PARSED[key] = PythonParser(text=src)
+        p.parse_source()
     first = p.first_line(line)
     return first if first in p.statements else None
 
@@ -383,6 +390,7 @@ def main(argv=None):
     ap.add_argument("--retry", default="", help="statuses to run again, comma-separated (e.g. survived,error)")
     a = ap.parse_args(argv)
     tests = a.tests if a.tests else DEFAULT_TESTS
+    a.work = os.path.abspath(a.work)  # the copies' paths are compared with the imported modules' (absolute)
     os.makedirs(a.work, exist_ok=True)
     rpath = os.path.join(a.work, a.results)
     res = load_results(rpath)
