@@ -80,6 +80,15 @@ def test_solution_lookups_by_name_and_the_table():
     assert list(t["name"]) == ["x0", "x1"] and list(t["unit"]) == ["m", "m"]
     assert np.array_equal(t["initial"], [0.0, 0.0]) and np.allclose(t["estimate"], [1.0, 2.0], atol=1e-9)
     assert t["std"].isna().all() and t["free"].all()  # a general NLP computes no standard errors
+    # a least-squares fit's table carries its standard errors (NaN where a parameter is fixed)
+    from kinecal.problems import example
+    from kinecal.solvers import GaussNewton
+
+    ls = solve(example("open_chain_ls"), GaussNewton(compile=False))
+    t = ls.table()
+    assert np.array_equal(t["std"].to_numpy(), ls.std_errors, equal_nan=True)
+    assert not t["free"].all() and t["std"][~t["free"]].isna().all() and t["std"][t["free"]].gt(0).all()
+    assert np.array_equal(t["estimate"], ls.x) and list(t["name"]) == list(ls.names)
 
 
 # -- solvers/methods.py: the methods refuse the problems they do not solve ----------------------------------------
