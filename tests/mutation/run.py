@@ -195,6 +195,14 @@ def mutated(src, filename, mid):
     return mutate(Context(source=src, mutation_id=mid, filename=filename))[0]
 
 
+def _compiles(new, filename):
+    try:
+        compile(new, filename, "exec")
+        return True
+    except SyntaxError:
+        return False
+
+
 def diff_of(src, new):
     return "".join(l for l in difflib.unified_diff(src.splitlines(True), new.splitlines(True), n=0)
                    if l[:1] in "+-" and not l.startswith(("+++", "---"))).rstrip("\n")
@@ -425,25 +433,22 @@ def main(argv=None):
             if old and old["status"] not in retry:
                 continue
             mid = mids[i - 1]
-            new = mutated(src, f, mid)
             line = mid.line_number + 1
-            rec = {"line": line, "diff": diff_of(src, new)}
-            try:
-                compile(new, f, "exec")
-            except SyntaxError as err:
-                e["mutants"][str(i)] = dict(rec, status="invalid", detail=str(err))
-                continue
             stmt = statement_line(src, line)
             names, chosen, how = select_tests(m, f, stmt, a.budget, a.whole) if stmt or a.whole else ([], [], None)
             if not chosen and not a.extra:
-                e["mutants"][str(i)] = dict(rec, status="not covered", tests_selected=len(names))
+                new = mutated(src, f, mid)
+                status = "invalid" if not _compiles(new, f) else "not covered"
+                e["mutants"][str(i)] = {"line": line, "diff": diff_of(src, new), "status": status,
+                                        "tests_selected": len(names)}
                 continue
             chosen = chosen + [t for t in a.extra if t not in chosen]
+            rec = {"line": line, "tests_selected": len(names), "tests_run": len(chosen), "selected_by": how}
             if a.extra:
                 rec["extra"] = list(a.extra)
             t = sum(m["seconds"].get(n, 0.0) for n in chosen)
-            jobs.append((f, i, src, new, chosen, dict(rec, tests_selected=len(names), tests_run=len(chosen),
-                                                      selected_by=how), a.timeout_base + a.timeout_factor * t))
+            # the mutated source is made by the worker thread (a parse a mutant: minutes for a few modules)
+            jobs.append((f, i, src, mid, chosen, rec, a.timeout_base + a.timeout_factor * t))
     save_results(res, rpath)
     print(f"{len(jobs)} mutants to run with {a.jobs} workers", flush=True)
     workers = Workers(a.work, a.jobs)
@@ -451,10 +456,15 @@ def main(argv=None):
     done = [0]
 
     def one(job):
-        f, i, src, new, chosen, rec, timeout = job
+        f, i, src, mid, chosen, rec, timeout = job
         if workers.stopping:
             return
-        status, detail, dt = run_one(workers, a.work, f, src, new, chosen, timeout)
+        new = mutated(src, f, mid)
+        rec = dict(rec, diff=diff_of(src, new))
+        if not _compiles(new, f):
+            status, detail, dt = "invalid", "the mutated file does not compile", 0.0
+        else:
+            status, detail, dt = run_one(workers, a.work, f, src, new, chosen, timeout)
         if status is None:
             return
         with lock:
