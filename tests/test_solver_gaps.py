@@ -202,7 +202,8 @@ def test_multistart_skips_starts_that_end_outside_the_workspace_box_and_says_whe
     problem = box.problem(Q0)
     hold = {"ipopt.max_iter": 0}
     one = solve(problem, MultiStart(starts=1, rng=1, ipopt_options=hold))
-    assert not one.success and one.objective == np.inf and np.array_equal(one.x, problem.x0)
+    assert not one.success and one.method == "multistart" and one.objective == np.inf
+    assert np.array_equal(one.x, problem.x0) and np.array_equal(one.x0, problem.x0)
     assert one.status == ("no start of the pose-design NLP (N = 10) ended inside the workspace box with a finite "
                           "criterion: statuses ['Maximum_Iterations_Exceeded']")
     two = solve(problem, MultiStart(starts=2, rng=1, ipopt_options=hold))
