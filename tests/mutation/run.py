@@ -395,6 +395,8 @@ def main(argv=None):
                     help="use the stored line map even if a file changed since (e.g. tests added for survivors)")
     ap.add_argument("--extra", nargs="*", default=[],
                     help="tests run after the selected ones for every mutant (new tests, not in the map yet)")
+    ap.add_argument("--extra-only", action="store_true",
+                    help="run only the --extra tests (to check that new tests kill given survivors)")
     ap.add_argument("--retry", default="", help="statuses to run again, comma-separated (e.g. survived,error)")
     a = ap.parse_args(argv)
     tests = a.tests if a.tests else DEFAULT_TESTS
@@ -442,6 +444,8 @@ def main(argv=None):
                 e["mutants"][str(i)] = {"line": line, "diff": diff_of(src, new), "status": status,
                                         "tests_selected": len(names)}
                 continue
+            if a.extra_only:
+                chosen = []
             chosen = chosen + [t for t in a.extra if t not in chosen]
             rec = {"line": line, "tests_selected": len(names), "tests_run": len(chosen), "selected_by": how}
             if a.extra:
