@@ -213,16 +213,19 @@ def test_multistart_skips_starts_that_end_outside_the_workspace_box_and_says_whe
     assert np.allclose(problem.answer(two), problem.configurations(second.x), atol=1e-12)
 
 
-def test_an_nlp_without_data_and_with_a_fixed_parameter():
-    """min 0.5 |x - a|^2 s.t. x0 + x1 + x2 = 6 with no data p (f and g take a 0 x 1 p) and x2 held at 0.5: the two
-    free ones share the constraint's excess, x_i = a_i + mu with mu = (6 - 0.5 - a0 - a1) / 2 = 1.25."""
-    x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 0)
-    a = np.array([1.0, 2.0, 4.0])
+def test_an_nlp_without_data_and_with_fixed_parameters():
+    """min 0.5 |x - a|^2 s.t. sum x = 6 with no data p (f and g take a 0 x 1 p) and x2, x3 held at 0.5 and -1 (two
+    different values: a fixed-value vector of the wrong length would be broadcast from one): the free ones share the
+    constraint's excess, x_i = a_i + mu with mu = (6 - 0.5 + 1 - a0 - a1) / 2 = 1.75."""
+    x, p = ca.MX.sym("x", 4), ca.MX.sym("p", 0)
+    a = np.array([1.0, 2.0, 4.0, 0.0])
     f = ca.Function("f", [x, p], [0.5 * ca.sumsqr(x - a)])
     g = ca.Function("g", [x, p], [ca.sum1(x) - 6.0])
-    problem = NlpProblem(name="nodata", x_names=("a", "b", "c"), units=("m",) * 3, x0=np.array([0.0, 0.0, 0.5]),
-                         free=np.array([True, True, False]), f=f, g=g, lbg=np.zeros(1), ubg=np.zeros(1))
+    problem = NlpProblem(name="nodata", x_names=("a", "b", "c", "d"), units=("m",) * 4,
+                         x0=np.array([0.0, 0.0, 0.5, -1.0]), free=np.array([True, True, False, False]), f=f, g=g,
+                         lbg=np.zeros(1), ubg=np.zeros(1))
     assert problem.p is None
     res = solve(problem, Ipopt())
-    assert res.success and np.abs(res.x - [2.25, 3.25, 0.5]).max() < 1e-9 and res.x[2] == 0.5
+    assert res.success and np.abs(res.x - [2.75, 3.75, 0.5, -1.0]).max() < 1e-9
+    assert res.x[2] == 0.5 and res.x[3] == -1.0
     assert res.constraint_violation < 1e-9 and list(res.multipliers) == ["g[0]"]  # unnamed: g[i]
