@@ -229,3 +229,29 @@ def test_an_nlp_without_data_and_with_fixed_parameters():
     assert res.success and np.abs(res.x - [2.75, 3.75, 0.5, -1.0]).max() < 1e-9
     assert res.x[2] == 0.5 and res.x[3] == -1.0
     assert res.constraint_violation < 1e-9 and list(res.multipliers) == ["g[0]"]  # unnamed: g[i]
+
+
+def test_joint_noise_scale_below_the_start_its_default_method_and_the_lower_bound():
+    """A joint noise of 0.01 deg started at 0.03 deg: the factor is about 1/3 (below 1, inside the default bounds
+    1e-3..1e3; 180 position components give its sd ~ 5 %), the default method is the documented Gauss-Newton without
+    check or statistics (the same numbers), and bounds that exclude 1/3 end at the lower one and say so."""
+    from dataclasses import replace
+
+    from kinecal.models import load_robot
+    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+    from kinecal.solvers import GaussNewton
+    from kinecal.solvers.profile import estimate_joint_noise_scale
+
+    ur5 = load_robot("ur5", model="placement")
+    rng = np.random.default_rng(5)
+    Q = simulate.random_configurations(ur5, 60, rng)
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(ur5, Q, truth, "position", 2e-5, 0, rng)
+    rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(0.01))
+    p = open_chain_ls(ur5, rows, OpenChainOptions(sigma_pos_m=2e-5, joint_noise_rad=np.radians(0.03)))
+    p = p.with_free(solve(p, GaussNewton(compile=False, stats=False)).free)
+    est = estimate_joint_noise_scale(p)
+    assert est.c == pytest.approx(1 / 3, rel=0.15) and est.at_bound is None
+    assert est.c == estimate_joint_noise_scale(p, GaussNewton(check=False, stats=False)).c
+    low = estimate_joint_noise_scale(p, bounds=(0.5, 1e3))
+    assert low.at_bound == "lower" and low.c == pytest.approx(0.5, rel=0.03)
