@@ -255,3 +255,15 @@ def test_joint_noise_scale_below_the_start_its_default_method_and_the_lower_boun
     assert est.c == estimate_joint_noise_scale(p, GaussNewton(check=False, stats=False)).c
     low = estimate_joint_noise_scale(p, bounds=(0.5, 1e3))
     assert low.at_bound == "lower" and low.c == pytest.approx(0.5, rel=0.03)
+
+
+def test_nlp_build_and_solve_times_are_within_the_wall_clock_of_the_call():
+    import time
+
+    from kinecal.solvers import clear_caches
+
+    clear_caches()  # the back end is built in this call
+    t0 = time.perf_counter()
+    res = solve(_quadratic("timed", 3), Ipopt())
+    wall = time.perf_counter() - t0
+    assert 0.0 < res.build_s <= wall and 0.0 < res.solve_s <= wall and res.build_s + res.solve_s <= wall
