@@ -267,3 +267,22 @@ def test_nlp_build_and_solve_times_are_within_the_wall_clock_of_the_call():
     res = solve(_quadratic("timed", 3), Ipopt())
     wall = time.perf_counter() - t0
     assert 0.0 < res.build_s <= wall and 0.0 < res.solve_s <= wall and res.build_s + res.solve_s <= wall
+
+
+def test_nlp_solution_failure_violation_and_objective_history():
+    """The badly scaled quadratic of the Hessian test: Ipopt's objective history starts at f(x0) and ends at the
+    reported objective (one entry per iteration and the start); held to 2 L-BFGS iterations the solve fails and says
+    so; an unconstrained problem has no violation and no multipliers."""
+    x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 3)
+    d, target = np.array([1.0, 1e2, 1e4]), np.array([1.0, -2.0, 3.0])
+    f = ca.Function("f", [x, p], [0.5 * ca.sum1(d * (x - p) ** 2)])
+    problem = NlpProblem(name="scaled", x_names=("a", "b", "c"), units=("m",) * 3, x0=np.zeros(3),
+                         free=np.ones(3, bool), f=f, p=target)
+    f0 = 0.5 * np.sum(d * target ** 2)
+    ok = solve(problem, Ipopt(hessian="exact"))
+    h = ok.extra["objective_history"]
+    assert len(h) == ok.iterations + 1 == 2 and h[0] == pytest.approx(f0, rel=1e-12) and h[-1] == ok.objective
+    assert ok.objective < 1e-12 and ok.constraint_violation == 0.0 and dict(ok.multipliers) == {}
+    held = solve(problem, Ipopt(hessian="limited-memory", ipopt_options={"ipopt.max_iter": 2}))
+    assert not held.success and held.status == "Maximum_Iterations_Exceeded" and held.iterations == 2
+    assert np.all(np.isfinite(held.x)) and held.objective > 1e-6
