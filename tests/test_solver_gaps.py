@@ -286,3 +286,24 @@ def test_nlp_solution_failure_violation_and_objective_history():
     held = solve(problem, Ipopt(hessian="limited-memory", ipopt_options={"ipopt.max_iter": 2}))
     assert not held.success and held.status == "Maximum_Iterations_Exceeded" and held.iterations == 2
     assert np.all(np.isfinite(held.x)) and held.objective > 1e-6
+
+
+# -- solvers/root_solve.py: the refusals' whole messages ---------------------------------------------------------
+def test_four_touch_root_refusals_in_full():
+    from kinecal.problems import registry
+    from kinecal.problems import single_point as sp
+    from kinecal.solvers import MethodError
+    from kinecal.solvers.root_solve import FourTouchRoot
+    from kinecal.studies import single_point as study
+
+    ls = registry.example("open_chain_ls")
+    with pytest.raises(MethodError) as e:
+        solve(ls, FourTouchRoot())
+    assert str(e.value) == (f"FourTouchRoot solves a single_point_fixture problem (its touches wT_s, point_index, "
+                            f"points); '{ls.name}' is a {type(ls).__name__}")
+    T, S = study.report_touches(10.0), study.fixture_points(10.0)
+    five = sp.single_point_fixture(None, sp.FixtureData(np.concatenate([T, T[:1]]), np.array([0, 1, 2, 3, 0]), S))
+    with pytest.raises(sp.FixtureError) as e:
+        solve(five, FourTouchRoot())
+    assert str(e.value) == ("the four-touch solve needs exactly four touches of four different fixture points, got 5 "
+                            "touch(es) of point(s) S0, S1, S2, S3, S0")
