@@ -136,6 +136,9 @@ def test_noise_scale_searches_refuse_zero_joint_noise_and_say_when_a_bound_decid
     r = estimate_noise_scales(p, GaussNewton(check=False, stats=False, compile=False), c_bounds=(1e-3, 1.0))
     assert r.at_bound == {"sensor": "upper", "joints": "upper"}
     assert r.c == pytest.approx(1.0, rel=0.03) and r.a == pytest.approx(2.0, rel=0.03)
+    # the one-factor search capped at 2 (log10 2 > 0: the upper test is on the distance below it, not a sum)
+    capped = estimate_joint_noise_scale(p, GaussNewton(check=False, stats=False, compile=False), bounds=(1e-3, 2.0))
+    assert capped.at_bound == "upper" and capped.c == pytest.approx(2.0, rel=0.03)
 
 
 # -- solvers/evaluator.py: without threadpoolctl the one-thread scope is a no-op ----------------------------------
@@ -307,3 +310,24 @@ def test_four_touch_root_refusals_in_full():
         solve(five, FourTouchRoot())
     assert str(e.value) == ("the four-touch solve needs exactly four touches of four different fixture points, got 5 "
                             "touch(es) of point(s) S0, S1, S2, S3, S0")
+
+
+def test_four_touch_root_objective_is_in_units_of_sigma_and_its_time_is_measured():
+    """The objective 0.5 sum |touch error / sigma|^2: the same touches with sigma doubled give a quarter of it; the
+    solve time lies within the call's wall clock."""
+    import time
+
+    from kinecal.problems import single_point as sp
+    from kinecal.solvers.root_solve import FourTouchRoot
+    from kinecal.studies import single_point as study
+
+    rng = np.random.default_rng(4)
+    T = study.report_touches(10.0).copy()
+    T[:, :3, 3] += rng.normal(scale=0.05, size=(4, 3))  # touches off by 0.05 in: a nonzero touch residual
+    data = sp.FixtureData(T, np.arange(4), study.fixture_points(10.0))
+    t0 = time.perf_counter()
+    one = solve(sp.single_point_fixture(None, data), FourTouchRoot())
+    wall = time.perf_counter() - t0
+    two = solve(sp.single_point_fixture(None, data, sp.FixtureOptions(sigma=2.0)), FourTouchRoot())
+    assert one.objective > 1e-6 and two.objective == pytest.approx(one.objective / 4, rel=1e-12)
+    assert 0.0 < one.solve_s <= wall
