@@ -330,4 +330,8 @@ def test_four_touch_root_objective_is_in_units_of_sigma_and_its_time_is_measured
     wall = time.perf_counter() - t0
     two = solve(sp.single_point_fixture(None, data, sp.FixtureOptions(sigma=2.0)), FourTouchRoot())
     assert one.objective > 1e-6 and two.objective == pytest.approx(one.objective / 4, rel=1e-12)
+    # and its value: the touch errors wT_s,i sT_o S_k(i) - X from the estimate's X and sT_o (sigma 1)
+    X, sT_o, S = one.x[:3], one.extra["sT_o"], study.fixture_points(10.0)
+    err = [(Ti @ sT_o @ np.r_[S[k], 1.0])[:3] - X for Ti, k in zip(T, range(4))]
+    assert one.objective == pytest.approx(0.5 * np.sum(np.square(err)), rel=1e-9)
     assert 0.0 < one.solve_s <= wall
