@@ -39,6 +39,11 @@ D2R = np.pi / 180
 PRIOR_LADDER = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 PRIOR_GRID = (0.01, 0.1, 1.0, 10.0, 100.0)  # the first, coarse scan: a decade apart
 MOVE_GAIN = 0.01  # the coordinate search moves from one width pair to the next only for a 1 % lower CV score
+# prior_score='linearised': the search re-linearised at its choice at most this many times (the choice repeats
+# after 1-2 on the data measured); LINEARISE_AT: the first linearisation point, the exact inner fits at the
+# search's first candidate ("first") or the folds' frames-only fits ("frames"), chosen on simulated data
+LINEARISED_PASSES = 4
+LINEARISE_AT = "frames"
 FRAMES_ONLY = "frames only"  # the candidate "no joint calibration": the frames-only model is the answer
 DEFAULT_OUT = os.path.join("kinecal-out", "calibrate")
 
@@ -155,6 +160,10 @@ class CalibrateOptions:
                      choices=("default", "auto", "none"))
     prior_mm: float | None = opt(None, "prior sd on lengths [mm] (sets the width, no CV)", kind=float)
     prior_deg: float | None = opt(None, "prior sd on angles [deg]", kind=float)
+    prior_score: str = opt("exact", "--prior auto: score each candidate width pair by exact refits in the inner "
+                                    "folds (exact) or by one Gauss-Newton step from each inner fold's fit, "
+                                    "re-linearised at the chosen pair until the choice repeats (linearised: a small "
+                                    "linear solve per candidate) [exact]", choices=("exact", "linearised"))
     compliance: tuple = opt((), "joints that bend under gravity: adds <joint>.k [rad/(N m)], with gravity torques "
                                 "from the URDF inertias (e.g. shoulder_lift_joint,elbow_joint)", parse=_name_tuple,
                             metavar="JOINTS")
@@ -669,6 +678,53 @@ class Calibrator:
                                                      gn.robust_rounds, 1e-2, fold["omega"])
         return x, ok, problem.x_names
 
+    def linear_fold(self, fold, sig):
+        """The LinearFold of an inner fold (choose_prior's dict) at x_f = its last exact inner fit fold["x_fit"], or
+        its frames-only fit when x_fit is None.
+
+        Training rows: the inner fit's problem (same rows, noise weights, free set, prior mean mu), residual r_i and
+        Jacobian J_i of row i at x_f, and the robust loss's row weights w_i = w(|r_i|) there (l2: 1; trim: the fit's
+        0 or 1), frozen: g = sum w_i J_i' r_i, H = sum w_i J_i' J_i, as the next reweighted Gauss-Newton round from
+        x_f would use them. (The loss's curvature along each residual, rho'' = w + s w' clipped at 0, in H instead:
+        measured on the default_method cases, far worse, up to 1000x the exact CV error on large errors; not kept.)
+        Held-out rows: scaled by sig (positions 1 / sig_pos, rotations 1 / sqrt(mean(sig_rot^2)), exact joints), so
+        that a row's squared residual norm is its loss in choose_prior."""
+        from kinecal.problems.open_chain_ls import prior_sd_vector
+        from kinecal.solvers.methods import GaussNewton, least_squares_backend
+        from kinecal.solvers.robust import reweighted, row_norms
+
+        if "linear" not in fold:  # the same problems at every linearisation point
+            gn = GaussNewton()
+            sig_m, sig_r = fold["frames"].noise  # the inner fit's weights (inner_fit)
+            problem = self.spec(fold["train"], sigma_pos_m=sig_m, sigma_rot_rad=sig_r, prior_sd_m=1.0,
+                                prior_sd_rad=1.0).with_loss(self.loss)
+            val = self.spec(fold["val"], sigma_pos_m=sig[0], joint_noise_rad=None,
+                            sigma_rot_rad=float(np.sqrt(np.mean(np.square(sig[1])))))
+            unit = replace(self.base_opts, prior_sd_m=1.0, prior_sd_rad=None)
+            masks = (np.isfinite(prior_sd_vector(self.chain, unit)),
+                     np.isfinite(prior_sd_vector(self.chain, replace(unit, prior_sd_m=None, prior_sd_rad=1.0))))
+            fold["linear"] = (problem, least_squares_backend(problem, gn.chunk, gn.compile), val,
+                              least_squares_backend(val, gn.chunk, gn.compile), masks)
+        problem, be, val, be_v, (is_len, is_ang) = fold["linear"]
+        x = np.array(fold["frames"].solution.x if fold["x_fit"] is None else fold["x_fit"], float)
+        free = np.asarray(problem.free, bool)
+        w0 = problem.w
+        r, J = be.jacobian(problem, x)  # N x nr, (N nr) x nx
+        J = J[:, free]
+        N, nr = r.shape
+        loss = self.loss
+        if loss.kind == "l2":
+            w_row = np.ones(N)
+        elif loss.kind == "trim" and fold["x_fit"] is not None:
+            w_row = np.asarray(fold["omega"], float)  # the fit's trimmed set
+        else:
+            w_row = reweighted(loss, row_norms(r, w0), w0)
+        wr = np.repeat(w_row, nr)
+        g, H = J.T @ (wr * r.ravel()), (J * wr[:, None]).T @ J
+        r_v, J_v = be_v.jacobian(val, x)
+        d = x - np.asarray(problem.prior_mean, float)
+        return LinearFold(g, H, d[free], is_len[free].astype(float), is_ang[free].astype(float), r_v, J_v[:, free])
+
     def choose_prior(self, rows, sig, k=None):
         """The prior widths by K-fold cross-validation inside `rows`; returns (choice, scores).
 
@@ -698,7 +754,7 @@ class Calibrator:
         for f in range(k):
             tr, va = rows.subset(idx[idx % k != f]), rows.subset(idx[idx % k == f])
             folds.append({"train": tr, "val": va, "frames": self.frames_and_noise(tr, sig, backend="gn"),
-                          "omega": None, "x": None})
+                          "omega": None, "x": None, "x_fit": None})
 
         def losses(x, va):
             """(per held-out row: |p_err|^2 / sig_pos^2 (+ |r_err|^2 / mean(sig_rot^2)), summed over its markers;
@@ -714,50 +770,59 @@ class Calibrator:
         scores = {}  # (i, j) ladder indices -> score
         row_scores = {}  # (i, j) -> the per-row inner held-out losses whose sum is the score (rows in fold order)
 
+        def exact(i, j):
+            """(score, per-row losses) of the pair by exact inner refits; leaves each fold's fit in fd["x"]."""
+            total, per_row = 0.0, []
+            for fd in folds:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
+                # robust losses: each fit starts from the fold's previous row weights and estimates
+                x, ok, names = self.inner_fit(fd, PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3)
+                # the next candidate starts where this one ended (neighbouring widths: a few iterations)
+                fd["omega"], fd["x"] = self.row_weights, ({n: float(v) for n, v in zip(names, x)} if ok else None)
+                fd["x_fit"] = x
+                r, t = losses(x, fd["val"])
+                per_row.append(r)
+                total += t
+            return (total if np.isfinite(total) else np.inf), np.concatenate(per_row)  # a diverged fit: never chosen
+
         def score(i, j):
             if (i, j) not in scores:
-                total, per_row = 0.0, []
-                for fd in folds:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
-                    # robust losses: each fit starts from the fold's previous row weights and estimates
-                    x, ok, names = self.inner_fit(fd, PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3)
-                    # the next candidate starts where this one ended (neighbouring widths: a few iterations)
-                    fd["omega"], fd["x"] = self.row_weights, ({n: float(v) for n, v in zip(names, x)} if ok else None)
-                    r, t = losses(x, fd["val"])
-                    per_row.append(r)
-                    total += t
-                scores[(i, j)] = total if np.isfinite(total) else np.inf  # a diverged inner fit is never chosen
-                row_scores[(i, j)] = np.concatenate(per_row)
+                scores[(i, j)], row_scores[(i, j)] = exact(i, j)
             return scores[(i, j)]
 
-        # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
-        # predict worse than both ends), extended by decades while its best is at an end
-        diag = [PRIOR_LADDER.index(v) for v in PRIOR_GRID]
-        for i in diag:
-            score(i, i)
-        while True:
-            b = min(diag, key=lambda i: scores[(i, i)])
-            if b == diag[-1] and b + 2 < len(PRIOR_LADDER):
-                diag.append(b + 2)
-                score(b + 2, b + 2)
-            elif b == diag[0] and b - 2 >= 0:
-                diag.insert(0, b - 2)
-                score(b - 2, b - 2)
-            else:
-                break
-        cur = (b, b)
-        moved = True
-        while moved:  # coordinate search: lengths, then angles, one ladder step at a time
-            moved = False
-            for axis in (0, 1):
-                for step in (1, -1):
-                    while True:
-                        nxt = list(cur)
-                        nxt[axis] += step
-                        # a move must gain 1 %: on flat stretches a smaller gain is the inner folds' noise, and
-                        # following it walks one width to the ladder's end
-                        if not 0 <= nxt[axis] < len(PRIOR_LADDER) or score(*nxt) >= (1 - MOVE_GAIN) * score(*cur):
-                            break
-                        cur, moved = tuple(nxt), True
+        mode = self.cfg.prior_score
+        if mode == "exact":
+            cur = _prior_search(score)
+        else:  # linearised: one linear solve per candidate, re-linearised at the choice until it repeats
+            done = []  # the linearisation points, in order; each has its exact score
+            if LINEARISE_AT == "first":
+                done.append((PRIOR_LADDER.index(PRIOR_GRID[0]),) * 2)  # the search's first candidate
+                score(*done[0])  # exact inner fits there: the first linearisation point
+            else:  # the folds' frames-only fits (the joints at nominal)
+                for fd in folds:
+                    fd["x_fit"], fd["omega"] = None, None
+            for _ in range(LINEARISED_PASSES):
+                models = [self.linear_fold(fd, sig) for fd in folds]
+                lin = {}
+
+                def lin_score(i, j):
+                    if (i, j) not in lin:
+                        lin[(i, j)], _ = _linear_score(models, PRIOR_LADDER[i] * 1e-3, PRIOR_LADDER[j] * 1e-3)
+                    return lin[(i, j)]
+
+                cur = _prior_search(lin_score)
+                if done and cur == done[-1]:  # a fixed point: the search from its own fits returns it
+                    break
+                if cur in done:  # a cycle: the best of its points by their exact scores
+                    cur = min(done, key=lambda c: scores[c])
+                    break
+                score(*cur)  # exact inner fits at the new point: the next linearisation point
+                done.append(cur)
+            else:  # the passes ran out
+                cur = min(done, key=lambda c: scores[c])
+            exact_scores = dict(scores)
+            scores.clear()
+            scores.update(lin)
+            scores.update({c: exact_scores[c] for c in done})  # the linearisation points' scores are exact
         frames_losses = [losses(fd["frames"][0].x, fd["val"]) for fd in folds]
         frames_rows = np.concatenate([r for r, _ in frames_losses])
         frames_score = sum(t for _, t in frames_losses)
@@ -775,6 +840,78 @@ class Calibrator:
         if frames_score <= scores[cur]:
             return FRAMES_ONLY, table
         return (PRIOR_LADDER[cur[0]] * 1e-3, PRIOR_LADDER[cur[1]] * 1e-3), table
+
+
+
+def _prior_search(score) -> tuple:
+    """The search of Calibrator.choose_prior over PRIOR_LADDER index pairs (i on lengths, j on angles), for a score
+    function (i, j) -> float that caches its values: the diagonal i = j on PRIOR_GRID, extended by two ladder steps
+    (a decade) while its best is at an end, then a coordinate search from the best diagonal pair, one ladder step at a
+    time in lengths then in angles, each move only for a score MOVE_GAIN lower, until neither moves. The pair."""
+    # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
+    # predict worse than both ends), extended by decades while its best is at an end
+    diag = [PRIOR_LADDER.index(v) for v in PRIOR_GRID]
+    for i in diag:
+        score(i, i)
+    while True:
+        b = min(diag, key=lambda i: score(i, i))
+        if b == diag[-1] and b + 2 < len(PRIOR_LADDER):
+            diag.append(b + 2)
+            score(b + 2, b + 2)
+        elif b == diag[0] and b - 2 >= 0:
+            diag.insert(0, b - 2)
+            score(b - 2, b - 2)
+        else:
+            break
+    cur = (b, b)
+    moved = True
+    while moved:  # coordinate search: lengths, then angles, one ladder step at a time
+        moved = False
+        for axis in (0, 1):
+            for step in (1, -1):
+                while True:
+                    nxt = list(cur)
+                    nxt[axis] += step
+                    # a move must gain 1 %: on flat stretches a smaller gain is the inner folds' noise, and
+                    # following it walks one width to the ladder's end
+                    if not 0 <= nxt[axis] < len(PRIOR_LADDER) or score(*nxt) >= (1 - MOVE_GAIN) * score(*cur):
+                        break
+                    cur, moved = tuple(nxt), True
+    return cur
+
+
+class LinearFold(NamedTuple):
+    """One inner fold linearised at x_f (Calibrator.linear_fold): over the free parameters, the training rows'
+    Gauss-Newton terms g = J' W r and H = J' W J (W the robust row weights at x_f), the prior's offset d = x_f - mu and
+    which parameters are lengths / angles; the held-out rows' scaled residuals r_v (N_v x nr) and Jacobian J_v
+    (N_v nr x n_free) at x_f."""
+
+    g: np.ndarray
+    H: np.ndarray
+    d: np.ndarray
+    is_len: np.ndarray
+    is_ang: np.ndarray
+    r_v: np.ndarray
+    J_v: np.ndarray
+
+
+def _linear_score(models, sd_m, sd_rad):
+    """(score, per-row losses) of the width pair (sd_m [m] on lengths, sd_rad [rad] on angles) from the inner folds'
+    LinearFolds. With P = diag(is_len / sd_m^2 + is_ang / sd_rad^2), the one-step estimate of the fold's MAP fit is
+    dx = -(H + P)^-1 (g + P d) and the held-out rows' predicted scaled residuals r_v + J_v dx; a row's loss is its
+    squared norm, |p_err|^2 / sig_pos^2 + |r_err|^2 / mean(sig_rot^2), as choose_prior's exact losses."""
+    total, per_row = 0.0, []
+    for m in models:
+        P = m.is_len / sd_m ** 2 + m.is_ang / sd_rad ** 2
+        try:
+            dx = -np.linalg.solve(m.H + np.diag(P), m.g + P * m.d)
+        except np.linalg.LinAlgError:  # singular: no estimate, never chosen
+            return np.inf, np.full(sum(len(k.r_v) for k in models), np.inf)
+        pred = m.r_v + (m.J_v @ dx).reshape(m.r_v.shape)
+        r = np.sum(pred ** 2, axis=1)
+        per_row.append(r)
+        total += float(np.sum(r))
+    return (total if np.isfinite(total) else np.inf), np.concatenate(per_row)
 
 
 # -------------------------------------------------------------------------------------------------------------
@@ -966,7 +1103,7 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "n_poses_train": len(train), "n_poses_holdout": 0 if hold is None else len(hold),
         "n_params": len(res.names), "n_params_free": int(res.free.sum()), "rank": res.rank,
         "unidentifiable": list(res.unidentifiable), "fixed_by_diagnostic": list(res.fixed_by_diagnostic),
-        "prior": {"mode": mode, **_prior_json(prior_s),
+        "prior": {"mode": mode, **_prior_json(prior_s), "score": cfg.prior_score if mode == "auto" else None,
                   "cv_scores": None if prior_scores is None else {str(k): v for k, v in prior_scores.items()},
                   "gain_over_frames_only": prior_gain},
         "noise_estimate": {"pos_mm": sig[0] * 1e3,
