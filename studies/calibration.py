@@ -723,7 +723,8 @@ class Calibrator:
         g, H = J.T @ (wr * r.ravel()), (J * wr[:, None]).T @ J
         r_v, J_v = be_v.jacobian(val, x)
         d = x - np.asarray(problem.prior_mean, float)
-        return LinearFold(g, H, d[free], is_len[free].astype(float), is_ang[free].astype(float), r_v, J_v[:, free])
+        return LinearFold(g, H, d[free], is_len[free].astype(float), is_ang[free].astype(float), r_v, J_v[:, free], x,
+                          free, problem.x_names, None if loss.kind == "l2" else w_row)
 
     def choose_prior(self, rows, sig, k=None):
         """The prior widths by K-fold cross-validation inside `rows`; returns (choice, scores).
@@ -815,6 +816,12 @@ class Calibrator:
                 if cur in done:  # a cycle: the best of its points by their exact scores
                     cur = min(done, key=lambda c: scores[c])
                     break
+                for fd, m in zip(folds, models):  # start the exact fits at the one-step estimates (a few rounds)
+                    dx = _linear_step(m, PRIOR_LADDER[cur[0]] * 1e-3, PRIOR_LADDER[cur[1]] * 1e-3)
+                    if dx is not None and np.all(np.isfinite(dx)):
+                        x1 = m.x.copy()
+                        x1[m.free] += dx
+                        fd["x"], fd["omega"] = dict(zip(m.names, (float(v) for v in x1))), m.w_row
                 score(*cur)  # exact inner fits at the new point: the next linearisation point
                 done.append(cur)
             else:  # the passes ran out
@@ -893,6 +900,20 @@ class LinearFold(NamedTuple):
     is_ang: np.ndarray
     r_v: np.ndarray
     J_v: np.ndarray
+    x: np.ndarray  # x_f, every parameter
+    free: np.ndarray  # the free mask (g, H, d, J_v's columns)
+    names: tuple  # of x
+    w_row: np.ndarray  # the training rows' robust weights at x_f (None: l2)
+
+
+def _linear_step(m, sd_m, sd_rad):
+    """The one-step estimate's dx over m's free parameters for the width pair (module: _linear_score), or None when
+    H + P is singular."""
+    P = m.is_len / sd_m ** 2 + m.is_ang / sd_rad ** 2
+    try:
+        return -np.linalg.solve(m.H + np.diag(P), m.g + P * m.d)
+    except np.linalg.LinAlgError:
+        return None
 
 
 def _linear_score(models, sd_m, sd_rad):
@@ -902,10 +923,8 @@ def _linear_score(models, sd_m, sd_rad):
     squared norm, |p_err|^2 / sig_pos^2 + |r_err|^2 / mean(sig_rot^2), as choose_prior's exact losses."""
     total, per_row = 0.0, []
     for m in models:
-        P = m.is_len / sd_m ** 2 + m.is_ang / sd_rad ** 2
-        try:
-            dx = -np.linalg.solve(m.H + np.diag(P), m.g + P * m.d)
-        except np.linalg.LinAlgError:  # singular: no estimate, never chosen
+        dx = _linear_step(m, sd_m, sd_rad)
+        if dx is None:  # singular: no estimate, never chosen
             return np.inf, np.full(sum(len(k.r_v) for k in models), np.inf)
         pred = m.r_v + (m.J_v @ dx).reshape(m.r_v.shape)
         r = np.sum(pred ** 2, axis=1)
