@@ -44,6 +44,9 @@ MOVE_GAIN = 0.01  # the coordinate search moves from one width pair to the next 
 # search's first candidate ("first") or the folds' frames-only fits ("frames"), chosen on simulated data
 LINEARISED_PASSES = 4
 LINEARISE_AT = "frames"
+# prior_score='linearised': then the exact coordinate search from the linearised choice (without it the choice moved
+# the CV error by +0.5 % and +2.6 % in two of the default_method study's 24 cases, large errors on 12 pose rows)
+POLISH = True
 FRAMES_ONLY = "frames only"  # the candidate "no joint calibration": the frames-only model is the answer
 DEFAULT_OUT = os.path.join("kinecal-out", "calibrate")
 
@@ -826,10 +829,12 @@ class Calibrator:
                 done.append(cur)
             else:  # the passes ran out
                 cur = min(done, key=lambda c: scores[c])
+            if POLISH:  # the exact coordinate search from there: its neighbours by exact refits (warm: cur's fits)
+                cur = _prior_search(score, start=cur)
             exact_scores = dict(scores)
             scores.clear()
             scores.update(lin)
-            scores.update({c: exact_scores[c] for c in done})  # the linearisation points' scores are exact
+            scores.update(exact_scores)  # every pair fitted exactly (linearisation points, the polish) is exact
         frames_losses = [losses(fd["frames"][0].x, fd["val"]) for fd in folds]
         frames_rows = np.concatenate([r for r, _ in frames_losses])
         frames_score = sum(t for _, t in frames_losses)
@@ -850,27 +855,30 @@ class Calibrator:
 
 
 
-def _prior_search(score) -> tuple:
+def _prior_search(score, start=None) -> tuple:
     """The search of Calibrator.choose_prior over PRIOR_LADDER index pairs (i on lengths, j on angles), for a score
     function (i, j) -> float that caches its values: the diagonal i = j on PRIOR_GRID, extended by two ladder steps
     (a decade) while its best is at an end, then a coordinate search from the best diagonal pair, one ladder step at a
-    time in lengths then in angles, each move only for a score MOVE_GAIN lower, until neither moves. The pair."""
-    # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
-    # predict worse than both ends), extended by decades while its best is at an end
-    diag = [PRIOR_LADDER.index(v) for v in PRIOR_GRID]
-    for i in diag:
-        score(i, i)
-    while True:
-        b = min(diag, key=lambda i: score(i, i))
-        if b == diag[-1] and b + 2 < len(PRIOR_LADDER):
-            diag.append(b + 2)
-            score(b + 2, b + 2)
-        elif b == diag[0] and b - 2 >= 0:
-            diag.insert(0, b - 2)
-            score(b - 2, b - 2)
-        else:
-            break
-    cur = (b, b)
+    time in lengths then in angles, each move only for a score MOVE_GAIN lower, until neither moves. The pair.
+    start: a pair to run the coordinate search from instead (no diagonal)."""
+    if start is None:
+        # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
+        # predict worse than both ends), extended by decades while its best is at an end
+        diag = [PRIOR_LADDER.index(v) for v in PRIOR_GRID]
+        for i in diag:
+            score(i, i)
+        while True:
+            b = min(diag, key=lambda i: score(i, i))
+            if b == diag[-1] and b + 2 < len(PRIOR_LADDER):
+                diag.append(b + 2)
+                score(b + 2, b + 2)
+            elif b == diag[0] and b - 2 >= 0:
+                diag.insert(0, b - 2)
+                score(b - 2, b - 2)
+            else:
+                break
+        start = (b, b)
+    cur = tuple(start)
     moved = True
     while moved:  # coordinate search: lengths, then angles, one ladder step at a time
         moved = False
