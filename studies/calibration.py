@@ -44,9 +44,6 @@ MOVE_GAIN = 0.01  # the coordinate search moves from one width pair to the next 
 # search's first candidate ("first") or the folds' frames-only fits ("frames"), chosen on simulated data
 LINEARISED_PASSES = 4
 LINEARISE_AT = "frames"
-# prior_score='linearised': then the exact coordinate search from the linearised choice (without it the choice moved
-# the CV error by +0.5 % and +2.6 % in two of the default_method study's 24 cases, large errors on 12 pose rows)
-POLISH = True
 FRAMES_ONLY = "frames only"  # the candidate "no joint calibration": the frames-only model is the answer
 DEFAULT_OUT = os.path.join("kinecal-out", "calibrate")
 
@@ -166,7 +163,8 @@ class CalibrateOptions:
     prior_score: str = opt("exact", "--prior auto: score each candidate width pair by exact refits in the inner "
                                     "folds (exact) or by one Gauss-Newton step from each inner fold's fit, "
                                     "re-linearised at the chosen pair until the choice repeats (linearised: a small "
-                                    "linear solve per candidate) [exact]", choices=("exact", "linearised"))
+                                    "linear solve per candidate) [exact]",
+                           choices=("exact", "linearised"))
     compliance: tuple = opt((), "joints that bend under gravity: adds <joint>.k [rad/(N m)], with gravity torques "
                                 "from the URDF inertias (e.g. shoulder_lift_joint,elbow_joint)", parse=_name_tuple,
                             metavar="JOINTS")
@@ -742,7 +740,19 @@ class Calibrator:
         scores: {"L mm, A mrad": score, ..., "frames only": score} in the order tried. k: the inner folds, by
         default 5, or leave-one-out when 5-fold inner training sets (80 % of the rows) would hold fewer measured
         components than free parameters: below that count the width that predicts best for the inner sets is not
-        the one for all the rows (measured on a dozen rows: default_method study)."""
+        the one for all the rows (measured on a dozen rows: default_method study).
+
+        cfg.prior_score: 'exact' scores each candidate by exact inner refits (inner_fit, warm-started along the
+        search). 'linearised': each inner fold is linearised at x_f (linear_fold), first its frames-only fit, and a
+        candidate with prior precision P = diag(1 / sd^2) costs one linear solve per fold: the one-step estimate
+        dx = -(J'WJ + P)^-1 (J'W r + P (x_f - mu)) (W the robust row weights at x_f, frozen) and the predicted held-out
+        residuals r_v + J_v dx, scored as above (_linear_score). The same search runs on these scores; at its choice
+        the folds are refitted exactly (started at the one-step estimates) and the search re-run on the new
+        linearisation, until it returns its own linearisation point (or a pair already visited: then the visited
+        pair with the lowest exact score; at most LINEARISED_PASSES passes). (An exact coordinate search from that
+        pair after it, measured on the default_method cases and both real files: the same choices but in one fold of
+        one case, +50-110 % exact fits; not kept.) The table: the last linearisation's scores, exact at the
+        linearisation points."""
         n = len(rows)
         if k is None:
             n_free = int(np.count_nonzero(self.spec(rows).free))
@@ -829,12 +839,10 @@ class Calibrator:
                 done.append(cur)
             else:  # the passes ran out
                 cur = min(done, key=lambda c: scores[c])
-            if POLISH:  # the exact coordinate search from there: its neighbours by exact refits (warm: cur's fits)
-                cur = _prior_search(score, start=cur)
             exact_scores = dict(scores)
             scores.clear()
             scores.update(lin)
-            scores.update(exact_scores)  # every pair fitted exactly (linearisation points, the polish) is exact
+            scores.update(exact_scores)  # the linearisation points' scores are exact
         frames_losses = [losses(fd["frames"][0].x, fd["val"]) for fd in folds]
         frames_rows = np.concatenate([r for r, _ in frames_losses])
         frames_score = sum(t for _, t in frames_losses)
@@ -855,30 +863,27 @@ class Calibrator:
 
 
 
-def _prior_search(score, start=None) -> tuple:
+def _prior_search(score) -> tuple:
     """The search of Calibrator.choose_prior over PRIOR_LADDER index pairs (i on lengths, j on angles), for a score
     function (i, j) -> float that caches its values: the diagonal i = j on PRIOR_GRID, extended by two ladder steps
     (a decade) while its best is at an end, then a coordinate search from the best diagonal pair, one ladder step at a
-    time in lengths then in angles, each move only for a score MOVE_GAIN lower, until neither moves. The pair.
-    start: a pair to run the coordinate search from instead (no diagonal)."""
-    if start is None:
-        # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
-        # predict worse than both ends), extended by decades while its best is at an end
-        diag = [PRIOR_LADDER.index(v) for v in PRIOR_GRID]
-        for i in diag:
-            score(i, i)
-        while True:
-            b = min(diag, key=lambda i: score(i, i))
-            if b == diag[-1] and b + 2 < len(PRIOR_LADDER):
-                diag.append(b + 2)
-                score(b + 2, b + 2)
-            elif b == diag[0] and b - 2 >= 0:
-                diag.insert(0, b - 2)
-                score(b - 2, b - 2)
-            else:
-                break
-        start = (b, b)
-    cur = tuple(start)
+    time in lengths then in angles, each move only for a score MOVE_GAIN lower, until neither moves. The pair."""
+    # the diagonal, a decade apart (the score need not be unimodal: widths that half-fit large joint errors can
+    # predict worse than both ends), extended by decades while its best is at an end
+    diag = [PRIOR_LADDER.index(v) for v in PRIOR_GRID]
+    for i in diag:
+        score(i, i)
+    while True:
+        b = min(diag, key=lambda i: score(i, i))
+        if b == diag[-1] and b + 2 < len(PRIOR_LADDER):
+            diag.append(b + 2)
+            score(b + 2, b + 2)
+        elif b == diag[0] and b - 2 >= 0:
+            diag.insert(0, b - 2)
+            score(b - 2, b - 2)
+        else:
+            break
+    cur = (b, b)
     moved = True
     while moved:  # coordinate search: lengths, then angles, one ladder step at a time
         moved = False
