@@ -750,9 +750,9 @@ class Calibrator:
         the folds are refitted exactly (started at the one-step estimates) and the search re-run on the new
         linearisation, until it returns its own linearisation point (or a pair already visited: then the visited
         pair with the lowest exact score; at most LINEARISED_PASSES passes). (An exact coordinate search from that
-        pair after it, measured on the default_method cases and both real files: the same choices but in one fold of
-        one case, +50-110 % exact fits; not kept.) The table: the last linearisation's scores, exact at the
-        linearisation points."""
+        pair after it, measured on 17 of the default_method cases and both real files: CV and model errors within
+        0.01 % of these, the same real-file choices, 2-3x the exact fits; not kept.) The table: the last
+        linearisation's scores, exact at the linearisation points."""
         n = len(rows)
         if k is None:
             n_free = int(np.count_nonzero(self.spec(rows).free))
