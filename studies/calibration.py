@@ -39,9 +39,10 @@ D2R = np.pi / 180
 PRIOR_LADDER = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 PRIOR_GRID = (0.01, 0.1, 1.0, 10.0, 100.0)  # the first, coarse scan: a decade apart
 MOVE_GAIN = 0.01  # the coordinate search moves from one width pair to the next only for a 1 % lower CV score
-# prior_score='linearised': the search re-linearised at its choice at most this many times (the choice repeats
-# after 1-2 on the data measured); LINEARISE_AT: the first linearisation point, the exact inner fits at the
-# search's first candidate ("first") or the folds' frames-only fits ("frames"), chosen on simulated data
+# prior_score='linearised': the search re-linearised at its choice at most this many times (2.3-2.5 passes per
+# choice on average on the real files); LINEARISE_AT: the first linearisation point, the exact inner fits at the
+# search's first candidate ("first") or the folds' frames-only fits ("frames"; on 12 simulated default_method cases
+# measured with both: the same CV error in 9, within 0.4 % of each other in the other 3; 5 exact fits fewer a choice)
 LINEARISED_PASSES = 4
 LINEARISE_AT = "frames"
 FRAMES_ONLY = "frames only"  # the candidate "no joint calibration": the frames-only model is the answer
@@ -785,7 +786,8 @@ class Calibrator:
         row_scores = {}  # (i, j) -> the per-row inner held-out losses whose sum is the score (rows in fold order)
 
         def exact(i, j):
-            """(score, per-row losses) of the pair by exact inner refits; leaves each fold's fit in fd["x"]."""
+            """(score, per-row losses) of the pair by exact inner refits; leaves each fold's fit in fd["x"] (the next
+            fit's start) and fd["x_fit"] (a linearisation point)."""
             total, per_row = 0.0, []
             for fd in folds:  # inner fits: the plain GN loop on the same NLP (same optimum, less overhead)
                 # robust losses: each fit starts from the fold's previous row weights and estimates
@@ -860,7 +862,6 @@ class Calibrator:
         if frames_score <= scores[cur]:
             return FRAMES_ONLY, table
         return (PRIOR_LADDER[cur[0]] * 1e-3, PRIOR_LADDER[cur[1]] * 1e-3), table
-
 
 
 def _prior_search(score) -> tuple:
