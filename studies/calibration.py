@@ -688,7 +688,7 @@ class Calibrator:
         Jacobian J_i of row i at x_f, and the robust loss's row weights w_i = w(|r_i|) there (l2: 1; trim: the fit's
         0 or 1), frozen: g = sum w_i J_i' r_i, H = sum w_i J_i' J_i, as the next reweighted Gauss-Newton round from
         x_f would use them. (The loss's curvature along each residual, rho'' = w + s w' clipped at 0, in H instead:
-        measured on the default_method cases, far worse, up to 1000x the exact CV error on large errors; not kept.)
+        measured on 7 seed-0 default_method cases: 1.07x to 3400x the exact CV error in 5, equal in 2; not kept.)
         Held-out rows: scaled by sig (positions 1 / sig_pos, rotations 1 / sqrt(mean(sig_rot^2)), exact joints), so
         that a row's squared residual norm is its loss in choose_prior."""
         from kinecal.problems.open_chain_ls import prior_sd_vector
@@ -752,7 +752,7 @@ class Calibrator:
         linearisation, until it returns its own linearisation point (or a pair already visited: then the visited
         pair with the lowest exact score; at most LINEARISED_PASSES passes). (An exact coordinate search from that
         pair after it, measured on 17 of the default_method cases and both real files: CV and model errors within
-        0.01 % of these, the same real-file choices, 2-3x the exact fits; not kept.) The table: the last
+        0.01 % of these, the same real-file choices, 3-3.6x the exact fits; not kept.) The table: the last
         linearisation's scores, exact at the linearisation points."""
         n = len(rows)
         if k is None:
