@@ -1136,7 +1136,8 @@ def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None
         "n_poses_train": len(train), "n_poses_holdout": 0 if hold is None else len(hold),
         "n_params": len(res.names), "n_params_free": int(res.free.sum()), "rank": res.rank,
         "unidentifiable": list(res.unidentifiable), "fixed_by_diagnostic": list(res.fixed_by_diagnostic),
-        "prior": {"mode": mode, **_prior_json(prior_s), "score": cfg.prior_score if mode == "auto" else None,
+        "prior": {"mode": mode, **_prior_json(prior_s),
+                  "score": cfg.prior_score if mode == "auto" else None,  # how the nested choice scored its widths
                   "cv_scores": None if prior_scores is None else {str(k): v for k, v in prior_scores.items()},
                   "gain_over_frames_only": prior_gain},
         "noise_estimate": {"pos_mm": sig[0] * 1e3,
