@@ -115,8 +115,8 @@ def _joint_noise(text):
     return ",".join(f"{k}={v}" for k, v in text.items()) if isinstance(text, dict) else str(text).strip()
 
 
-def _jobs(text):
-    """--jobs N (N >= 1) or auto (None: the available cores)."""
+def parse_jobs(text):
+    """--jobs N (N >= 1) or auto (None: the available cores); also the check of studies.parallel.resolve_jobs."""
     if isinstance(text, str) and text.strip().lower() == "auto":
         return None
     try:
@@ -227,7 +227,7 @@ class CalibrateOptions:
                            "draw than the calibration of a small data set)", action="store_true")
     jobs: int | None = opt(None, "processes for the --cv folds and the main fit, run side by side (forked; "
                                  "Linux and other systems with a safe fork, else one): a number, or auto = the "
-                                 "cores this process may use; changes no number [auto]", kind=int, parse=_jobs,
+                                 "cores this process may use; changes no number [auto]", kind=int, parse=parse_jobs,
                            metavar="N|auto")
     no_plausibility: bool = opt(False, "skip the plausibility checks of units and frames before and after the "
                                        "frames-only fit (joint values against the limits, positions against the "
@@ -1651,8 +1651,8 @@ class Calibration:
 
 def remove_stale_results(out_dir):
     """A failed or different rerun must not leave a previous result behind."""
-    for stale in ("result.json", "covariance.csv", "residuals_cv.csv", "residuals.pdf"):
-        if os.path.exists(os.path.join(out_dir, stale)):
+    for stale in ("result.json", "covariance.csv", "residuals_cv.csv", "residuals.png", "residuals.pdf"):
+        if os.path.isfile(os.path.join(out_dir, stale)):  # (a folder of that name is the save's error to report)
             os.remove(os.path.join(out_dir, stale))
 
 

@@ -166,8 +166,8 @@ def _figure_worker(argv):
     the same bytes), started before anything else is imported and reused by later runs in this process; None for
     other commands, when matplotlib is loaded here already (drawing here is then as cheap), or when no process can
     be started."""
-    if argv[:1] != ["calibrate"] or "--mechanism" in argv:
-        return None
+    if argv[:1] != ["calibrate"] or any(a in ("-h", "--help") or a.startswith("--mechanism") for a in argv):
+        return None  # (a closed chain writes no residual figure; a mechanism set in a --config file: started unused)
     from . import figure_worker
 
     if "matplotlib.pyplot" in sys.modules and not (figure_worker._SHARED and figure_worker._SHARED.alive()):
@@ -359,6 +359,7 @@ def _calibrate_command(args, argv, worker=None) -> int:
     import os
 
     from .calibration import DEFAULT_OUT, SolveFailed, calibrate, options_from_args, print_table, remove_stale_results
+    from .parallel import WorkerDied
 
     opts = options_from_args(args, args.config)
     out = opts.out or (os.path.join("kinecal-out", "calibrate_closed") if opts.mechanism else DEFAULT_OUT)
@@ -403,6 +404,9 @@ def _calibrate_command(args, argv, worker=None) -> int:
     except SolveFailed as e:
         error(e)
         return 3
+    except WorkerDied as e:  # a fold's process killed (out of memory, a signal): no solve failed, nothing written
+        error(e)
+        return 1
     from .style import FigureError
 
     try:

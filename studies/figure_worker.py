@@ -75,14 +75,21 @@ class FigureWorker:
     def wait(self) -> list[str]:
         """The paths the worker wrote; its rendering error as the FigureError the in-process drawing raises (same
         text); a worker that stopped without answering: a one-line note and the figure drawn here."""
-        job, self._job = self._job, None
+        job = self._job
         if job is None:
             raise RuntimeError("FigureWorker: no figure was asked for")
-        self._sender.join()
         try:
-            reply = pickle.load(self._proc.stdout)
-        except (EOFError, OSError, pickle.UnpicklingError):
-            reply = None
+            self._sender.join()
+            try:
+                reply = pickle.load(self._proc.stdout)
+            except (EOFError, OSError, pickle.UnpicklingError):
+                reply = None
+        except BaseException:  # interrupted (Ctrl-C) with the reply unread or half read: the pipe's next bytes
+            self._job = None  # are no longer a reply to the next request, so this worker is retired (a new one
+            self._proc.kill()  # is started by shared_worker) rather than answering the next request with this one
+            self._proc.wait()
+            raise
+        self._job = None
         if isinstance(reply, tuple) and reply[:1] == ("ok",):
             return list(reply[1])
         if isinstance(reply, tuple) and reply[:1] == ("error",):

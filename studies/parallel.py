@@ -34,11 +34,12 @@ import sys
 import threading
 import traceback
 
-from .calibration import OptionError, SolveFailed
+from .calibration import OptionError, parse_jobs
 
 
-class WorkerDied(SolveFailed):
-    """A worker process of the calibrate job died (killed by a signal, out of memory): nothing is a result."""
+class WorkerDied(RuntimeError):
+    """A worker process of the calibrate job died (killed by a signal, out of memory): nothing is a result. Not a
+    SolveFailed: no solve failed, and there is no attempt to report (the CLI: one line, exit status 1)."""
 
 
 def available_cores() -> int:
@@ -62,8 +63,10 @@ def resolve_jobs(jobs, n_units: int) -> int:
     """Processes to use for n_units independent units: `jobs` (None: the available cores), at most n_units."""
     if jobs is None:
         jobs = available_cores()
-    if isinstance(jobs, bool) or int(jobs) != jobs or jobs < 1:
-        raise OptionError(f"--jobs must be a whole number >= 1 (or auto), got {jobs!r}")
+    try:
+        jobs = parse_jobs(jobs)  # the option's own check and message
+    except OptionError as e:
+        raise OptionError(f"--jobs {e}") from None
     return max(1, min(int(jobs), n_units))
 
 
@@ -92,8 +95,11 @@ def _rebuild(sent, desc):
             cls = sys.modules[module]
             for part in name.split("."):
                 cls = getattr(cls, part)
-            exc = cls.__new__(cls)
-            BaseException.__init__(exc, msg)
+            try:  # its constructor with the message, so that what __init__ sets exists (e.g. .summary)
+                exc = cls(msg)
+            except Exception:
+                exc = cls.__new__(cls)
+                BaseException.__init__(exc, msg)
             if str(exc) != msg:
                 raise TypeError
         except Exception:

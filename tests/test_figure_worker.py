@@ -68,6 +68,30 @@ def test_a_worker_that_stops_is_replaced_by_drawing_here_with_a_note(tmp_path):
     worker.close()
 
 
+def test_an_interrupted_wait_retires_the_worker_so_no_reply_answers_the_wrong_request(tmp_path, monkeypatch):
+    """Ctrl-C while waiting for figure A leaves A's reply in the pipe: the worker is retired, and figure B is drawn
+    (here, with the note) at B's path, not answered with A's reply."""
+    notes = []
+    worker = FigureWorker.start(log=notes.append)
+    cols = _columns(40, 10)
+    worker.residual_figure(cols, "a", str(tmp_path / "a"))
+    real_load = figure_worker.pickle.load
+
+    def interrupted(f):
+        monkeypatch.setattr(figure_worker.pickle, "load", real_load)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(figure_worker.pickle, "load", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        worker.wait()
+    assert not worker.alive()
+    worker.residual_figure(cols, "b", str(tmp_path / "b"))
+    there = worker.wait()
+    assert [os.path.basename(p) for p in there] == ["b.png"] and len(notes) == 1
+    assert _bytes(there) == _bytes(render_residual_figure(cols, "b", str(tmp_path / "h")))
+    worker.close()
+
+
 def test_a_worker_that_cannot_start_leaves_the_cli_drawing_here(tmp_path, monkeypatch, capsys):
     from kinecal.studies.calibration import Calibration
     from kinecal.studies.cli import main
@@ -121,3 +145,18 @@ def test_the_worker_ends_with_its_parent(tmp_path):
     while not gone() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert gone()
+
+
+def test_a_rerun_removes_the_previous_runs_figure_first(tmp_path):
+    """A rerun whose figure then fails must not leave the previous run's PNG beside its new tables; a folder of
+    that name is not removed (the save reports it)."""
+    from kinecal.studies.calibration import remove_stale_results
+
+    for name in ("result.json", "residuals.png", "residuals.pdf", "residuals_cv.csv"):
+        (tmp_path / name).write_text("old")
+    (tmp_path / "parameters.csv").write_text("old")  # rewritten by every run, kept until then
+    remove_stale_results(str(tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["parameters.csv"]
+    (tmp_path / "residuals.png").mkdir()
+    remove_stale_results(str(tmp_path))
+    assert (tmp_path / "residuals.png").is_dir()

@@ -150,9 +150,37 @@ def test_the_first_failing_fold_in_fold_order_wins_and_types_survive(monkeypatch
     assert type(back) is Unpicklable and str(back) == "kept" and "fold 3/6" in back.__notes__[0]
 
 
+class WithField(ValueError):
+    def __init__(self, msg, summary=None):
+        super().__init__(msg)
+        self.summary = summary  # what a handler reads (as SolveFailed.summary)
+        self.lock = __import__("threading").Lock()  # the exception does not pickle
+
+
+def test_an_exception_rebuilt_by_name_has_the_fields_its_constructor_sets():
+    exc, desc = parallel._portable(WithField("no pickle", {"a": 1}), 0, 5)
+    assert exc is None  # sent by name and message
+    back = parallel._rebuild(exc, desc)
+    assert type(back) is WithField and str(back) == "no pickle" and back.summary is None
+
+
+def test_a_dead_worker_is_one_line_and_exit_status_1_from_the_cli(tmp_path, monkeypatch, capsys):
+    from kinecal.studies import calibration, cli
+
+    def dies(*a, **k):
+        raise parallel.WorkerDied("cross-validation fold 2/5: its worker process (pid 1) was killed by signal "
+                                  "SIGKILL; nothing is a result")
+
+    monkeypatch.setattr(calibration, "calibrate", dies)
+    assert cli.main(["calibrate", "--robot", "ur5", "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("was killed by signal SIGKILL; nothing is a result") and "\n" not in err
+    assert not (tmp_path / "o" / "result.json").exists()
+
+
 def test_a_killed_worker_is_an_error_naming_its_fold(monkeypatch):
-    """The worker that takes fold 4 kills itself (SIGKILL): WorkerDied (a SolveFailed: the CLI's one-line error
-    and exit code 3) names fold 4/6 and the signal. Folds 1-3 were delivered before it, fold 5 and 6 never."""
+    """The worker that takes fold 4 kills itself (SIGKILL): WorkerDied (not a SolveFailed: no solve failed; the
+    CLI's one-line error and exit status 1) names fold 4/6 and the signal. Folds 1-3 were delivered before it, fold 5 and 6 never."""
     got = []
     with _units(monkeypatch, "kill", jobs=2) as u, pytest.raises(parallel.WorkerDied) as e:
         for o in u.results():
