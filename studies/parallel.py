@@ -108,9 +108,24 @@ def _rebuild(sent, desc):
     return exc
 
 
+def _die_with_parent():
+    """Linux: this process gets SIGKILL when its parent dies (prctl PR_SET_PDEATHSIG), so that a parent killed
+    mid-fold leaves no worker finishing its fold (nor holding the figure worker's input open); elsewhere the
+    orphan check between folds does."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker(conn, work, take, parent_pid, k):
     """Take folds from the shared counter until none is left, send ('done', f, ok, payload) for each."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which terminates the workers
+    _die_with_parent()
     try:
         while os.getppid() == parent_pid:  # (an orphan stops after its fold)
             f = take()

@@ -271,3 +271,29 @@ def test_jobs_option(monkeypatch):
     monkeypatch.setattr(parallel, "fork_available", lambda: False)
     with parallel.FoldUnits().start(_work, 3, 4) as u:
         assert u.workers == [] and [o["pid"] for o in u.results()] == [os.getpid()] * 3
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_die_with_a_killed_parent():
+    """A parent SIGKILLed mid-fold: its fold workers are gone at once (not finishing a 30 s fold as orphans, nor
+    holding the figure worker's input open)."""
+    code = _script("""
+        def work(f):
+            time.sleep(30)
+            return f
+        with parallel.FoldUnits().start(work, 3, 2) as u:
+            print(" ".join(str(p.pid) for p, _, _ in u.workers), flush=True)
+            list(u.results())
+    """)
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    pids = [int(x) for x in p.stdout.readline().split()]
+    assert pids
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        alive = [q for q in pids if os.path.exists(f"/proc/{q}") and open(f"/proc/{q}/stat").read().split()[2] != "Z"]
+        if not alive:
+            break
+        time.sleep(0.05)
+    assert not alive
