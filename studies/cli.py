@@ -158,7 +158,32 @@ def _one_line_warnings():
 
 
 def main(argv=None) -> int:
-    return _main(argv, _figure_worker(sys.argv[1:] if argv is None else list(argv)))  # first: its imports overlap ours
+    rc = _main(argv, _figure_worker(sys.argv[1:] if argv is None else list(argv)))  # first: its imports overlap ours
+    if argv is None:  # the command itself (console script, python -m): a caller passing argv gets rc back
+        _end_process(rc)
+    return rc
+
+
+def _end_process(rc):
+    """End the command's process now: the atexit handlers (the figure worker's close, multiprocessing's, logging's
+    flush), stdout and stderr flushed, then os._exit(rc), skipping the interpreter's teardown of its modules
+    (numpy, CasADi, pandas, pinocchio: ~0.2 s CPU after the last output, for nothing). Safe because every output
+    file is written and closed (atomically) before _main returns and the fold workers are reaped there; a
+    non-daemon thread still running, or a stream that cannot be flushed (a closed pipe), returns to the normal exit,
+    which joins that thread or reports that stream."""
+    import atexit
+    import os
+    import threading
+
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        return
+    atexit._run_exitfuncs()  # what the normal exit runs first (the handlers cannot run twice: they are cleared)
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        return
+    os._exit(rc if isinstance(rc, int) else 0)
 
 
 def _figure_worker(argv):
