@@ -54,6 +54,12 @@ def _one_thread_scope():
             _ONE_THREAD[0] -= 1
 
 
+def _same(a, b) -> bool:
+    """np.array_equal(a, b) for a float array a and a kept float array b or None (False): the same answer without
+    its argument conversions (the inner fits ask it ~2 10^4 times)."""
+    return b is not None and a.shape == b.shape and bool((a == b).all())
+
+
 class LeastSquaresEvaluator:
     """Sum over rows of a per-row residual: f = 0.5 sum |r|^2, gradient J'r and Gauss-Newton Hessian J'J."""
 
@@ -168,9 +174,9 @@ class LeastSquaresEvaluator:
     def _single_pass(self, x):
         """_chunk_passes for one chunk: its inputs stay bound to the buffer after the first call (set_data makes a
         new buffer when the data change)."""
-        buf, ev = self._bufs
-        if self._x_at is not None and np.array_equal(x, self._x_at):
+        if _same(x, self._x_at):
             return self._outs  # already evaluated at x (the residuals of a reweighting, then the solve's start)
+        buf, ev = self._bufs
         self._x_at = None
         self._xbuf[:] = x
         if self._bound is not buf:
@@ -185,7 +191,7 @@ class LeastSquaresEvaluator:
         """(f, J'r, J'J) at x (all parameters); cached for repeated calls at the same x."""
         x = np.asarray(x, float).ravel()
         self._f_pending = False  # the point asked for f is now asked for more: it was accepted
-        if self._f_cheap and self._f_x is not None and np.array_equal(x, self._f_x):
+        if self._f_cheap and _same(x, self._f_x):
             self._f_cheap = False  # a residual-only point was accepted: back to full passes for f
         return self._evaluate(x)
 
@@ -233,9 +239,9 @@ class LeastSquaresEvaluator:
         return (f, g, H, r_all) if full else f
 
     def _evaluate(self, x):
-        if self._last_x is not None and np.array_equal(x, self._last_x):
+        if _same(x, self._last_x):
             return self._last
-        if self._prev_x is not None and np.array_equal(x, self._prev_x):
+        if _same(x, self._prev_x):
             return self._prev
         with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
             if len(self._chunks) == 1:  # small data (cross-validation folds): no accumulators, no generator

@@ -35,29 +35,36 @@ class _Problem:
         self._has_prec = self.prec > 0
         self._diag_prec = np.diag(self.prec)
         self._all_free = bool(self.free.all())
-        self._ix = None if self._all_free else np.ix_(self.free, self.free)
+        # integer indices select the same entries as the mask, with less work per call (fgh runs ~10^4 times)
+        self._idx = np.flatnonzero(self.free)
+        self._ix = None if self._all_free else np.ix_(self._idx, self._idx)
 
     def full(self, z):
         x = self.x_full.copy()
-        x[self.free] = np.asarray(z, float).ravel()
+        x[self._idx] = np.asarray(z, float).ravel()
         return x
+
+    def _prior_f(self, x):
+        """0.5 sum_i prec_i (x_i - mu_i)^2 over the parameters with a prior (np.add.reduce: np.sum's pairwise sum
+        of a 1-D array, without its dispatch)."""
+        d = x - self.mu
+        return 0.5 * np.add.reduce(np.where(self._has_prec, self.prec * d * d, 0.0)), d
 
     def f(self, z):
         """The objective alone (fgh's f, the same bits; a residual-only pass when not cached)."""
         x = self.full(z)
-        d = x - self.mu
-        return self.ev.evaluate_f(x) + 0.5 * np.sum(np.where(self._has_prec, self.prec * d * d, 0.0))
+        return self.ev.evaluate_f(x) + self._prior_f(x)[0]
 
     def fgh(self, z):
         x = self.full(z)
         f, g, H = self.ev.evaluate(x)
-        d = x - self.mu
-        f = f + 0.5 * np.sum(np.where(self._has_prec, self.prec * d * d, 0.0))
+        p, d = self._prior_f(x)
+        f = f + p
         g = g + self.prec * d
         H = H + self._diag_prec
         if self._all_free:
             return f, g, H
-        return f, g[self.free], H[self._ix]
+        return f, g[self._idx], H[self._ix]
 
 
 def _at_minimum(f, g, H, rel=1e-10) -> bool:

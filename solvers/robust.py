@@ -88,6 +88,15 @@ def robust_gn_estimate(backend, problem, max_rounds: int = 30, change_tol: float
     weights, the same numbers; for the inner fits of a cross-validation. Row weights: None for l2 (as
     Solution.row_weights), ones when the first reweighted solve failed (the plain fit is returned, as
     solve_robust does)."""
+    from .evaluator import one_blas_thread
+
+    # one BLAS-thread scope for all the rounds (gn_estimate's own scopes are then free; entering one costs ~20 us):
+    # the products run on one thread either way, and the residuals and row norms between rounds use no BLAS
+    with one_blas_thread():
+        return _robust_gn_estimate(backend, problem, max_rounds, change_tol, omega0)
+
+
+def _robust_gn_estimate(backend, problem, max_rounds, change_tol, omega0):
     loss: Loss = problem.loss
     w0 = problem.w
     free = np.asarray(problem.free, bool)
