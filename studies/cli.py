@@ -170,11 +170,14 @@ def _end_process(rc):
     (numpy, CasADi, pandas, pinocchio: ~0.2 s CPU after the last output, for nothing). Safe because every output
     file is written and closed (atomically) before _main returns and the fold workers are reaped there; a
     non-daemon thread still running, or a stream that cannot be flushed (a closed pipe), returns to the normal exit,
-    which joins that thread or reports that stream."""
+    which joins that thread or reports that stream; so does a process under a profiler or tracer (python -m cProfile
+    writes its statistics after main returns)."""
     import atexit
     import os
     import threading
 
+    if sys.getprofile() is not None or sys.gettrace() is not None:
+        return
     if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
         return
     atexit._run_exitfuncs()  # what the normal exit runs first (the handlers cannot run twice: they are cleared)

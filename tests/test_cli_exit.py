@@ -1,0 +1,35 @@
+"""The command's end of process (cli._end_process): os._exit after the atexit handlers and flushed streams, so
+nothing printed or registered is lost, and the exit status is main's."""
+import os
+import subprocess
+import sys
+
+from kinecal.studies.cli import main
+
+SCRIPT = """
+import atexit, sys
+from kinecal.studies.cli import main
+atexit.register(lambda: print("handler ran", flush=False))
+sys.argv = ["kinecal"] + sys.argv[1:]
+sys.exit(main())
+"""
+
+
+def _run(*argv):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout block-buffered, as in a pipe
+    return subprocess.run([sys.executable, "-c", SCRIPT, *argv], capture_output=True, text=True, timeout=120,
+                          env=env)
+
+
+def test_the_command_ends_with_its_output_and_atexit_handlers(capsys):
+    assert main(["data"]) == 0  # argv given: main returns (the in-process reference)
+    expected = capsys.readouterr().out
+    p = _run("data")  # argv from sys.argv: the command's own end of process
+    assert p.returncode == 0, p.stderr
+    # stdout is a pipe here, block-buffered: without the explicit flush before os._exit it would be lost
+    assert p.stdout == expected + "handler ran\n"
+
+
+def test_the_exit_status_is_mains():
+    p = _run("data", "no-such-set")
+    assert p.returncode == 2 and p.stderr.startswith("kinecal: error:") and p.stdout == "handler ran\n"
