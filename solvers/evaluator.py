@@ -336,7 +336,7 @@ class LeastSquaresEvaluator:
         """Residuals (N x nr), rows in data order (a copy; from the last or previous evaluation's pass when at its x)."""
         x = np.asarray(x, float).ravel()
         for kx, kr in ((self._last_x, getattr(self, "_last_r", None)), (self._prev_x, getattr(self, "_prev_r", None))):
-            if kr is not None and np.array_equal(x, kx):
+            if kr is not None and _same(x, kx):
                 return kr.copy()
         return np.vstack([r.copy() for r, _ in self._chunk_passes(x)])[: self._N]
 

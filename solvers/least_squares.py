@@ -462,7 +462,7 @@ def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
     z, lam = np.asarray(z0, float).copy(), 1e-6
     f, g, H = prob.fgh(z)
     for it in range(1, max_iter + 1):
-        D = np.diag(np.maximum(np.diag(H), 1e-12))
+        D = np.diag(np.maximum(H.diagonal(), 1e-12))  # (np.diag of a matrix is its diagonal(), with dispatch)
         while True:
             try:
                 step = -np.linalg.solve(H + lam * D, g)
