@@ -75,6 +75,12 @@ def kinecal_cmd(args, out):
     return [sys.executable, "-m", "kinecal.studies.cli", "calibrate", *args, "--out", out]
 
 
+def _cores() -> int:
+    from .parallel import available_cores
+
+    return available_cores()
+
+
 def _median(v):
     v = sorted(v)
     n = len(v)
@@ -139,6 +145,10 @@ def main(out_dir, quick=False, repeats=None):
     summary = {
         "quick": bool(quick), "repeats": R, "median_wall_s": med, "peak_rss_mb": peak,
         "figaroh": fig_py is not None,
+        # what the runs had: the cores kinecal's --jobs auto may use, and whether Python may cache bytecode (with
+        # PYTHONDONTWRITEBYTECODE set, as on this project's CI machines, every run recompiles kinecal's ~55 source
+        # files, ~0.25 s of CPU that an installed copy does not pay; FIGAROH's library is compiled at install)
+        "cores": _cores(), "bytecode_cache": not os.environ.get("PYTHONDONTWRITEBYTECODE"),
         "target1_kinecal_over_figaroh": None if f_ur10 is None else k_ur10 / f_ur10,
         "target2_tiago_warm_over_ur10": t_warm / k_ur10,
         "target2_tiago_cold_over_warm": None if t_cold is None else t_cold / t_warm,
