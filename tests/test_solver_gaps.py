@@ -335,3 +335,267 @@ def test_four_touch_root_objective_is_in_units_of_sigma_and_its_time_is_measured
     err = [(Ti @ sT_o @ np.r_[S[k], 1.0])[:3] - X for Ti, k in zip(T, range(4))]
     assert one.objective == pytest.approx(0.5 * np.sum(np.square(err)), rel=1e-9)
     assert 0.0 < one.solve_s <= wall
+
+
+# -- solvers/observability.py, the covered lines (second runner pass) ---------------------------------------------
+def test_criteria_against_the_eigenvalues_of_the_information_matrix():
+    # an independent route: the eigenvalues of M = J_s'J_s (not the SVD of J_s), det and inverse from numpy.linalg
+    from kinecal.solvers.observability import criteria
+
+    rng = np.random.default_rng(7)
+    J = rng.normal(size=(5, 3, 4)) * [1.0, 30.0, 0.01, 2.0]  # 5 poses x 3 rows x 4 parameters, disparate columns
+    Js = J.reshape(15, 4) / np.sqrt((J.reshape(15, 4) ** 2).mean(axis=0))
+    M = Js.T @ Js
+    lam = np.linalg.eigvalsh(M)  # ascending
+    c = criteria(J)
+    assert c.n_poses == 5 and c.n_params == 4  # n_poses: the first dimension of a 3-D J
+    assert c.log_det == pytest.approx(np.linalg.slogdet(M)[1], rel=1e-12)
+    assert c.trace_inverse == pytest.approx(np.trace(np.linalg.inv(M)), rel=1e-10)
+    assert c.min_singular == pytest.approx(np.sqrt(lam[0]), rel=1e-10) == c.O3
+    assert c.condition_number == pytest.approx(np.sqrt(lam[-1] / lam[0]), rel=1e-10)
+    assert c.O1 == pytest.approx(np.linalg.det(M) ** (1 / 8) / np.sqrt(5), rel=1e-10)
+    assert c.O2 == pytest.approx(np.sqrt(lam[0] / lam[-1]), rel=1e-10)
+    assert c.O4 == pytest.approx(lam[0] / np.sqrt(lam[-1]), rel=1e-10)
+    assert c.O5 == pytest.approx(1 / np.sum(lam ** -0.5), rel=1e-10)
+    assert c.singular_values == pytest.approx(np.sqrt(lam[::-1]), rel=1e-10)
+    # a 2-D J: n_poses defaults to its number of rows
+    assert criteria(J.reshape(15, 4)).n_poses == 15
+
+
+def test_criteria_of_known_singular_values_one_parameter_and_a_rank_deficient_design():
+    from kinecal.solvers.observability import criteria, criteria_from_singular_values
+
+    # s = 4, 2, 1 (any order), 4 poses: every criterion in closed form
+    c = criteria_from_singular_values([1.0, 4.0, 2.0], n_poses=4)
+    assert c.singular_values == (4.0, 2.0, 1.0)
+    assert c.log_det == pytest.approx(2 * np.log(8.0), rel=1e-15) and c.min_singular == 1.0 == c.O3
+    assert c.trace_inverse == pytest.approx(1 + 1 / 4 + 1 / 16, rel=1e-15) and c.condition_number == 4.0
+    assert c.O1 == pytest.approx(1.0, rel=1e-15) and c.O2 == 0.25 and c.O4 == 0.25
+    assert c.O5 == pytest.approx(4 / 7, rel=1e-15)
+    # one parameter, one pose: J = (3, 4)' scaled by its RMS has the single singular value sqrt(2)
+    c = criteria(np.array([[[3.0], [4.0]]]))
+    assert (c.n_poses, c.n_params) == (1, 1) and c.min_singular == pytest.approx(np.sqrt(2), rel=1e-15)
+    assert c.condition_number == pytest.approx(1.0, rel=1e-15) and c.O1 == pytest.approx(np.sqrt(2), rel=1e-15)
+    # a column that is zero (own scale): not divided by 0, the design is rank deficient, the criteria degenerate
+    J = np.array([[1.0, 0.0, 2.0], [0.0, 0.0, 1.0], [3.0, 0.0, -1.0]])
+    c = criteria(J)
+    assert c.min_singular == 0.0 and c.log_det == -np.inf and c.trace_inverse == np.inf
+    assert c.condition_number == np.inf and (c.O1, c.O2, c.O4, c.O5) == (0.0, 0.0, 0.0, 0.0)
+    assert c.singular_values[0] > 1
+
+
+def test_observability_refusals_of_a_malformed_design_in_full():
+    from kinecal.solvers.observability import ObservabilityError, criteria
+
+    cases = [
+        (np.ones(3), "J must be (rows x parameters) or (poses x rows x parameters) with at least one parameter, "
+                     "got shape (3,)"),
+        (np.zeros((4, 0)), "J must be (rows x parameters) or (poses x rows x parameters) with at least one "
+                           "parameter, got shape (4, 0)"),
+        (np.array([[1.0, 2.0, 3.0], [4.0, 5.0, np.inf]]), "J has a non-finite entry at row 1, column 2"),
+    ]
+    for J, message in cases:
+        with pytest.raises(ObservabilityError) as e:
+            criteria(J, n_poses=2)
+        assert str(e.value) == message
+    # test-pose Jacobians given as one 3 x m matrix, not poses x 3 x m
+    from kinecal.solvers.observability import position_crb
+
+    with pytest.raises(ObservabilityError) as e:
+        position_crb(np.ones((3, 3)), np.eye(3))
+    assert str(e.value) == "G_test must be (poses x 3 x 3), got (3, 3)"
+
+
+def test_cramer_rao_bound_against_the_inverse_and_the_singular_designs_rank():
+    from kinecal.solvers.observability import ObservabilityError, parameter_covariance
+
+    # a well-conditioned design of small scale (1e-7 m per unit): sigma^2 (J'J)^-1 by numpy's inverse
+    J = np.random.default_rng(3).normal(size=(6, 3)) * 1e-7
+    C = parameter_covariance(J, 2e-5)
+    assert np.allclose(C, 4e-10 * np.linalg.inv(J.T @ J), rtol=1e-9, atol=0)
+    # singular values 1e3, 1e-3, 1e-10: s_min / s_max = 1e-13 is below the relative 1e-12, rank 2 of 3
+    with pytest.raises(ObservabilityError) as e:
+        parameter_covariance(np.diag([1e3, 1e-3, 1e-10]), 1.0)
+    assert str(e.value) == "the information matrix is singular (rank 2 of 3): no Cramer-Rao bound"
+    # fewer rows than parameters
+    with pytest.raises(ObservabilityError) as e:
+        parameter_covariance(np.ones((1, 2)), 1.0)
+    assert str(e.value) == "the information matrix is singular (rank 1 of 2): no Cramer-Rao bound"
+
+
+def test_a_rotation_rms_is_refused_for_a_design_without_pose_data_in_full():
+    from types import SimpleNamespace
+
+    from kinecal.solvers.observability import ObservabilityError, design_predicted_rotation_rms
+
+    # the refusal comes before any Jacobian is asked for: a stand-in design of position data, or one that does not
+    # say (position data is the default)
+    for design in (SimpleNamespace(measure="position"), SimpleNamespace()):
+        with pytest.raises(ObservabilityError) as e:
+            design_predicted_rotation_rms(design, None, None, 1e-5)
+        assert str(e.value) == "a rotation RMS needs a design for pose data (measure='pose')"
+
+
+# -- solvers/solution.py: the notices' text ------------------------------------------------------------------------
+def test_parameter_notes_read_as_their_docstring_says():
+    from kinecal.solvers.solution import Notice, ParameterNote
+
+    assert str(ParameterNote("tool.rx", "unobserved")) == "tool.rx (not seen by the data)"
+    assert str(ParameterNote("j2.a@t", "its_parameter", ("j2.a",))) == "j2.a@t (its parameter j2.a is not identifiable)"
+    assert str(ParameterNote("j2.d", "confounded", ("j3.d", "tool.z"))) == "j2.d (with j3.d, tool.z)"
+    assert str(ParameterNote("j2.d", "confounded")) == "j2.d"
+    assert str(Notice("prior_only", "set by the prior alone: j2.d")) == "set by the prior alone: j2.d"
+
+
+def test_a_solution_is_immutable_and_a_least_squares_fit_has_no_constraint_violation():
+    import dataclasses
+
+    from kinecal.problems import example
+    from kinecal.solvers import GaussNewton
+    from kinecal.solvers.solution import Notice, ParameterNote
+
+    sol = solve(example("open_chain_ls"), GaussNewton(compile=False))
+    # no constraints: nothing violated (the least-squares back ends leave the field at its default)
+    assert sol.success and sol.constraint_violation == 0.0
+    # "the immutable outcome of one solve", its notices included
+    note = Notice("prior_only", "set by the prior alone: a")
+    assert note.parameters == ()
+    for obj, field_name in ((sol, "success"), (note, "message"), (ParameterNote("a", "unobserved"), "reason")):
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(obj, field_name, None)
+
+
+def test_a_general_nlp_solution_carries_no_least_squares_statistics():
+    # nlp.py leaves every least-squares field at its default: the defaults must say "not computed"
+    sol = solve(_quadratic("nlp_stats", 2), Ipopt())
+    assert sol.success and np.isnan(sol.sigma2) and np.isnan(sol.std("x1"))
+    assert sol.std_errors is None and sol.covariance is None and sol.row_weights is None
+    assert sol.rank == 0 and sol.identifiability is None
+    assert sol.unidentifiable == () and sol.fixed_by_diagnostic == () and sol.notices == () and sol.warnings == ()
+    assert dict(sol.residual_rms) == {} and dict(sol.multipliers) == {}
+    assert sol.n_rows == 0 and sol.free_names == ["x0", "x1"]
+    assert sol.estimates == pytest.approx({"x0": 1.0, "x1": 2.0}, abs=1e-9)
+
+
+def test_a_solution_built_from_mutable_inputs_holds_its_own_read_only_copies():
+    from kinecal.solvers.solution import Notice, Solution
+
+    x, free, names = np.array([1.0, 2.0]), np.array([True, False]), ["a", "b"]
+    notices = [Notice("prior_only", "set by the prior alone: a")]
+    sol = Solution(problem="p", method="m", names=names, units=("m", "m"), x=x, x0=np.zeros(2), free=free,
+                   success=True, status="ok", iterations=1, build_s=0.0, solve_s=0.0, objective=0.0,
+                   notices=notices, extra={"w": np.ones(2)})
+    x[0], free[1], names[0] = 9.0, True, "z"
+    notices.clear()
+    assert sol.value("a") == 1.0 and sol.free_names == ["a"] and sol.names == ("a", "b")
+    assert sol.warnings == ("set by the prior alone: a",)
+    assert sol.free.dtype == bool
+    for arr in (sol.x, sol.x0, sol.free, sol.extra["w"]):
+        with pytest.raises(ValueError):
+            arr[0] = arr[1]
+    with pytest.raises(TypeError):
+        sol.extra["new"] = 1
+
+
+def test_raise_on_failure_says_what_did_not_converge():
+    import dataclasses
+
+    from kinecal.solvers.solution import SolveError, Solution
+
+    ok = Solution(problem="p", method="gn", names=("a",), units=("m",), x=[1.0], x0=[0.0], free=[True],
+                  success=True, status="converged", iterations=3, build_s=0.0, solve_s=0.0, objective=0.125)
+    assert ok.raise_on_failure() is ok
+    bad = dataclasses.replace(ok, success=False, status="Maximum_Iterations_Exceeded", objective=1234567.0)
+    with pytest.raises(SolveError) as e:
+        bad.raise_on_failure()
+    assert str(e.value) == ("p: the gn solve did not converge (Maximum_Iterations_Exceeded, 3 iterations, "
+                            "objective 1.23457e+06)")
+
+
+# -- solvers/methods.py: the back-end cache is keyed by the options too -------------------------------------------
+def test_least_squares_backend_cache_reuses_a_build_only_for_the_same_options():
+    from kinecal.problems import example
+    from kinecal.solvers.methods import clear_caches, least_squares_backend
+
+    clear_caches()
+    p = example("open_chain_ls")
+    a = least_squares_backend(p, chunk=512, compile=False)
+    assert least_squares_backend(p, chunk=512, compile=False) is a  # same structure and options: reused
+    b = least_squares_backend(p, chunk=7, compile=False)
+    assert b is not a and b.evaluator.chunk == 7 and not b.evaluator.info["compiled"]
+    assert least_squares_backend(p, chunk=512, compile=False) is a  # the first is still cached
+    clear_caches()
+
+
+def test_a_replaced_residual_under_the_same_fingerprint_never_reuses_the_old_build():
+    import dataclasses
+
+    from kinecal.problems import example
+    from kinecal.solvers.methods import clear_caches, least_squares_backend
+
+    clear_caches()
+    p = example("open_chain_ls")
+    r = p.residual
+    a = least_squares_backend(p, compile=False)
+    # an equal Function (another object, the same serialised form): the build is reused
+    same = dataclasses.replace(p, residual=ca.Function.deserialize(r.serialize()))
+    assert same.fingerprint == p.fingerprint and least_squares_backend(same, compile=False) is a
+    # another residual carried over with the old fingerprint: built again, for it
+    ins = [ca.MX.sym(f"i{k}", r.size1_in(k)) for k in range(4)]
+    other = dataclasses.replace(p, residual=ca.Function("r2", ins, [2 * r(*ins)]))
+    assert other.fingerprint == p.fingerprint
+    b = least_squares_backend(other, compile=False)
+    assert b is not a and b.evaluator.residual is other.residual
+    clear_caches()
+
+
+def test_methods_are_frozen_dataclasses_of_their_options():
+    import dataclasses
+
+    from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM
+
+    # "Each is a frozen dataclass of its options": equal options, equal (and hashable) methods; no option changes
+    for cls, field_name in ((IpoptGaussNewton, "chunk"), (ScipyLM, "rank_tol"), (GaussNewton, "check"),
+                            (Ipopt, "hessian")):
+        m = cls()
+        assert m == cls() and hash(m) == hash(cls())
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(m, field_name, None)
+
+
+def test_ipopt_reuses_its_build_for_new_data_and_names_the_limited_memory_method():
+    import dataclasses
+
+    # "a solve of new data of the same shape reuses them": the same built solver (its build time, once), new data
+    first = solve(_quadratic("reuse", 3), Ipopt(hessian="limited-memory"))
+    moved = dataclasses.replace(_quadratic("reuse", 3), p=np.array([-1.0, 0.5, 4.0]))
+    second = solve(moved, Ipopt(hessian="limited-memory"))
+    assert second.build_s == first.build_s
+    assert np.allclose(second.x, [-1.0, 0.5, 4.0], atol=1e-6) and np.allclose(first.x, [1.0, 2.0, 3.0], atol=1e-6)
+    assert first.method == "ipopt-lbfgs" and solve(_quadratic("reuse", 3), Ipopt(hessian="exact")).method == "ipopt"
+
+
+def test_ipopt_on_a_least_squares_problem_agrees_with_gauss_newton_and_counts_its_rows():
+    from kinecal.problems import example
+    from kinecal.solvers import GaussNewton
+
+    p = example("open_chain_ls")
+    gn = solve(p, GaussNewton(compile=False, check=False))
+    nlp = solve(p, Ipopt())  # 0.5 sum |r|^2 + prior with the exact Hessian: the same minimum, another route
+    assert nlp.success and nlp.method == "ipopt" and nlp.n_rows == p.n_rows == gn.n_rows
+    # the example has unidentifiable directions (the minimisers differ along them): the minimum value is unique
+    assert nlp.objective == pytest.approx(gn.objective, rel=1e-6)
+
+
+def test_ipopt_on_a_least_squares_problem_with_a_prior_agrees_with_gauss_newton():
+    from kinecal.problems import example
+    from kinecal.solvers import GaussNewton
+
+    p = example("open_chain_ls")
+    # a prior on every parameter, its mean away from x0 (and from 0): the minimum is unique, both routes must find it
+    mean = np.asarray(p.x0, float) + np.linspace(-2e-3, 2e-3, len(p.x0)) + 1e-2
+    p = p.with_prior(mean, np.full(len(p.x0), 1e-3))
+    gn = solve(p, GaussNewton(compile=False, check=False))
+    nlp = solve(p, Ipopt())
+    assert gn.success and nlp.success
+    assert np.allclose(nlp.x, gn.x, rtol=0, atol=1e-8) and nlp.objective == pytest.approx(gn.objective, rel=1e-8)
