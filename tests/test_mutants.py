@@ -37,8 +37,8 @@ MUTANTS = {
         ["tests/test_calibration.py::test_reported_standard_errors_match_monte_carlo_spread"]),
     "failed_solve_exit_2": (
         "studies/cli.py",
-        "        error(e)\n        return 3\n    from .style import FigureError\n",
-        "        error(e)\n        return 2\n    from .style import FigureError\n",
+        "        error(e)\n        return 3\n    except WorkerDied as e:",
+        "        error(e)\n        return 2\n    except WorkerDied as e:",
         [REF + "test_a_solve_that_does_not_converge_exits_3_and_writes_no_result"]),
     "compensation_no_smoothness_no_warm_start": (
         [("problems/inverse_compensation.py", "smooth = 0.5 * w_s * ca.dot(d_prev, d_prev)",
