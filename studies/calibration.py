@@ -41,11 +41,10 @@ PRIOR_LADDER = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0,
 PRIOR_GRID = (0.01, 0.1, 1.0, 10.0, 100.0)  # the first, coarse scan: a decade apart
 MOVE_GAIN = 0.01  # the coordinate search moves from one width pair to the next only for a 1 % lower CV score
 # prior_score='linearised': the search re-linearised at its choice at most this many times (2.3-2.5 passes per
-# choice on average on the real files); LINEARISE_AT: the first linearisation point, the exact inner fits at the
-# search's first candidate ("first") or the folds' frames-only fits ("frames"; on 12 simulated default_method cases
-# measured with both: the same CV error in 9, within 0.4 % of each other in the other 3; 5 exact fits fewer a choice)
+# choice on average on the real files). Its first linearisation point is the folds' frames-only fits (the exact inner
+# fits at the search's first candidate instead, on 12 simulated default_method cases: the same CV error in 9, within
+# 0.4 % in the other 3, 5 exact fits more a choice; not kept)
 LINEARISED_PASSES = 4
-LINEARISE_AT = "frames"
 FRAMES_ONLY = "frames only"  # the candidate "no joint calibration": the frames-only model is the answer
 DEFAULT_OUT = os.path.join("kinecal-out", "calibrate")
 
@@ -827,13 +826,9 @@ class Calibrator:
         if mode == "exact":
             cur = _prior_search(score)
         else:  # linearised: one linear solve per candidate, re-linearised at the choice until it repeats
-            done = []  # the linearisation points, in order; each has its exact score
-            if LINEARISE_AT == "first":
-                done.append((PRIOR_LADDER.index(PRIOR_GRID[0]),) * 2)  # the search's first candidate
-                score(*done[0])  # exact inner fits there: the first linearisation point
-            else:  # the folds' frames-only fits (the joints at nominal)
-                for fd in folds:
-                    fd["x_fit"], fd["omega"] = None, None
+            done = []  # the linearisation points after the first, in order; each has its exact score
+            for fd in folds:  # the first: the folds' frames-only fits (the joints at nominal)
+                fd["x_fit"], fd["omega"] = None, None
             for _ in range(LINEARISED_PASSES):
                 models = [self.linear_fold(fd, sig) for fd in folds]
                 lin = {}

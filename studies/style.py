@@ -41,11 +41,6 @@ def render_residual_figure(columns, title, stem, pdf=False):
         raise FigureError(f"the residual figure {stem}.png could not be written: {type(e).__name__}: {e}") from e
 
 
-def residual_figure(df, stem, title):
-    """residual_plot written to stem.png and stem.pdf."""
-    return save(residual_plot(df, title), stem)
-
-
 DENSITY_ABOVE = 4000  # rows: above this the residual figure shows each series as a 2-D histogram, not markers
 DENSITY_BINS = (200, 100)  # (row bins, error bins)
 
