@@ -40,9 +40,33 @@ STUDIES = {
 }
 
 
-def _parser():
+class _VersionAction(argparse.Action):
+    """--version: the installed distribution's version, looked up only when asked (importlib.metadata costs ~30 ms
+    of every command's start otherwise)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0,
+                         help=help or "show the program's version number and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser._print_message(f"kinecal {_version()}\n", sys.stdout)  # (on stdout, as argparse's own action)
+        parser.exit()
+
+
+def _command_of(argv) -> str | None:
+    """The subcommand named by argv (its first word: the top-level options are --help and --version only), or None."""
+    return argv[0] if argv and not argv[0].startswith("-") else None
+
+
+def _parser(command: str | None = None):
+    """The CLI's parser. With `command` (the subcommand being run), only that subcommand gets its arguments; the
+    others are listed with their help (their arguments come from study modules whose imports a run of another
+    command need not pay); None builds every subcommand in full."""
+    def full(name):
+        return command is None or command == name
+
     p = argparse.ArgumentParser(prog="kinecal", description="Robot kinematic calibration on CasADi and Ipopt.")
-    p.add_argument("--version", action="version", version=f"kinecal {_version()}")
+    p.add_argument("--version", action=_VersionAction)
     sub = p.add_subparsers(dest="cmd")
     c = sub.add_parser("calibrate", help="calibrate a robot from simulated or measured data",
                        description="Calibrate a serial robot. With no arguments: UR5 (example-robot-data), 60 "
@@ -51,9 +75,10 @@ def _parser():
     c.add_argument("--config", metavar="FILE.toml",
                    help="read the options from a TOML file (top-level keys or a [calibrate] table, named as the "
                         "flags with - or _; relative file paths from the file's folder); flags given override it")
-    from .calibration import add_option_arguments
+    if full("calibrate"):
+        from .calibration import add_option_arguments
 
-    add_option_arguments(c)
+        add_option_arguments(c)
     i = sub.add_parser("identify", help="identifiability table of one chain: rank, N = 4R + 2P + 6, redundant "
                                         "parameters and what absorbs them")
     i.add_argument("--robot", default="ur5")
@@ -68,21 +93,23 @@ def _parser():
     cv = sub.add_parser("convert", help="convert a measurement table between CSV and Parquet (units to m, rad)")
     cv.add_argument("input", help="CSV or Parquet file")
     cv.add_argument("output", help="CSV or Parquet file (by extension)")
-    from . import check, compensation_maps, pose_design, report
+    import importlib
 
-    check.add_arguments(sub.add_parser(
-        "check", help="which joint sensor has moved? new rows against a reference calibration (exit 4: moved)",
-        description=check.__doc__.split("\n\n")[1]))
-
-    compensation_maps.add_arguments(sub.add_parser(
-        "compensate", help="joint commands that make the calibrated robot reach the nominal poses"))
-    pose_design.add_arguments(sub.add_parser(
-        "design", help="choose the poses to measure (NLP, greedy, exchange) and predict the accuracy"))
-    report.add_arguments(sub.add_parser("report", help="self-contained HTML report of a calibration result"))
-    from . import hand_eye_job
-
-    hand_eye_job.add_arguments(sub.add_parser(
-        "handeye", help="hand-eye calibration: camera and marker/board frames, eye-to-hand or eye-in-hand"))
+    for name, module, help in (  # subcommands whose arguments their study module declares
+            ("check", "check", "which joint sensor has moved? new rows against a reference calibration (exit 4: "
+                               "moved)"),
+            ("compensate", "compensation_maps", "joint commands that make the calibrated robot reach the nominal "
+                                                "poses"),
+            ("design", "pose_design", "choose the poses to measure (NLP, greedy, exchange) and predict the accuracy"),
+            ("report", "report", "self-contained HTML report of a calibration result"),
+            ("handeye", "hand_eye_job", "hand-eye calibration: camera and marker/board frames, eye-to-hand or "
+                                        "eye-in-hand")):
+        if not full(name):
+            sub.add_parser(name, help=help)
+            continue
+        mod = importlib.import_module(f"kinecal.studies.{module}")
+        extra = {"description": mod.__doc__.split("\n\n")[1]} if name == "check" else {}
+        mod.add_arguments(sub.add_parser(name, help=help, **extra))
     d = sub.add_parser("data", help="the measured data sets installed with kinecal, their paths and commands",
                        description="List the data sets installed with kinecal. Each is named kinecal-data:NAME "
                                    "wherever a robot or a data file is expected (--robot kinecal-data:ur10 is its "
@@ -117,9 +144,10 @@ def _parser():
     s.add_argument("--list", action="store_true", help="list the studies")
     s.add_argument("--quick", action="store_true", help="seconds-long version (used by the tests)")
     s.add_argument("--out", default=None, help="output directory [kinecal-out/NAME]")
-    from .executor import add_executor_argument
+    if full("study"):
+        from .executor import add_executor_argument
 
-    add_executor_argument(s)
+        add_executor_argument(s)
     p.commands = tuple(sub.choices)
     return p
 
@@ -206,7 +234,7 @@ def _figure_worker(argv):
 def _main(argv, worker) -> int:
     import os
 
-    p = _parser()
+    p = _parser(_command_of(sys.argv[1:] if argv is None else list(argv)))
     args = p.parse_args(argv)
     _one_line_warnings()
     if args.cmd is None:  # the commands on stdout, and a failed exit: a script that forgot the command must notice
