@@ -22,10 +22,24 @@ class LossError(ValueError):
     pass
 
 
+# _chi_quantile's values at the rows' usual component counts m = 1..6 and the default quantiles, as scipy 1.17
+# computes them (tests/test_loss.py checks the table against scipy.special.gammaincinv): importing scipy.special
+# costs ~0.08 s of a command's start for two numbers
+_CHI_QUANTILES = {
+    0.95: {1: 1.9599639845400538, 2: 2.447746830680816, 3: 2.7954834829151074, 4: 3.080215745168048,
+           5: 3.327235743604043, 6: 3.54846265920102},
+    0.99: {1: 2.575829303548901, 2: 3.0348542587702925, 3: 3.3682141752187276, 4: 3.6437211935036444,
+           5: 3.884105105347819, 6: 4.100230948345584},
+}
+
+
 @functools.lru_cache(maxsize=64)
 def _chi_quantile(m: float, q: float) -> float:
     """sqrt of the chi^2_m quantile q = 2 P^-1(m/2, q) (a robust loss's default constant, asked for at every
-    reweighting round)."""
+    reweighting round; the table above for m = 1..6 at the default quantiles)."""
+    known = _CHI_QUANTILES.get(q, {}).get(m)
+    if known is not None:
+        return known
     from scipy.special import gammaincinv  # lighter than scipy.stats
 
     return float(np.sqrt(2.0 * gammaincinv(m / 2.0, q)))

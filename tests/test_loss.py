@@ -20,6 +20,21 @@ def test_default_constants_are_the_chi_square_quantiles_of_the_row(kind, q):
     assert Loss(kind, 2.5).constant(np.array([3, 6])).tolist() == [2.5, 2.5]  # a given constant is in noise sd
 
 
+@pytest.mark.parametrize("kind,q", [("huber", 0.95), ("cauchy", 0.99)])
+def test_the_tabled_constants_are_scipys_and_other_row_sizes_still_computed(kind, q):
+    """The table that spares a command scipy.special's import holds scipy's own values (to the last bits a scipy
+    release may move), and a row of more than 6 components (not in the table) still gets its chi quantile."""
+    from scipy.special import gammaincinv
+
+    from kinecal.problems.loss import _CHI_QUANTILES
+
+    assert sorted(_CHI_QUANTILES[q]) == list(range(1, 7))
+    for m, c in _CHI_QUANTILES[q].items():
+        assert c == pytest.approx(np.sqrt(2.0 * gammaincinv(m / 2.0, q)), rel=1e-14, abs=0)
+    big = np.array([7, 12])
+    assert np.allclose(Loss(kind).constant(big), np.sqrt(chi2.ppf(q, big)), rtol=1e-12)
+
+
 def _rho(kind, s, C):
     """rho(s) as the module docstring states it."""
     if kind == "huber":
