@@ -15,10 +15,18 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -qq -e '.[test,dask,xacro,handeye]'
 	touch $(STAMP)
 
+# kinecal's modules compiled to bytecode, as pip does for what it installs from a wheel: an editable install leaves
+# the tree uncompiled, and where PYTHONDONTWRITEBYTECODE is set every kinecal process (a command; each of the CLI
+# tests' subprocesses) recompiles ~90 files, ~0.1-0.25 s of CPU. Only files changed since are recompiled; a stale
+# .pyc is never used (checked by the source's mtime and size).
+BYTECODE := $(BIN)/python -m compileall -q --invalidation-mode timestamp models problems solvers studies
+
 demo: $(STAMP)
+	@$(BYTECODE)
 	$(BIN)/kinecal calibrate --out kinecal-out/demo
 
 test: $(STAMP)
+	@$(BYTECODE)
 	$(BIN)/python -m pytest -q -n 2 --durations=15 tests
 
 clean:

@@ -81,6 +81,31 @@ def _cores() -> int:
     return available_cores()
 
 
+def _bytecode() -> dict:
+    """How many of kinecal's own modules have bytecode that the import system will use (a .pyc in __pycache__
+    whose recorded source mtime and size match the file): an installed wheel has all of them; an editable install
+    has them after `make` compiled the tree, and none where PYTHONDONTWRITEBYTECODE is set and nothing compiled it
+    (then every kinecal process recompiles ~60 files: ~0.1-0.25 s of CPU, part of the measured wall clock)."""
+    import importlib.util
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    fresh = total = 0
+    for sub in ("models", "problems", "solvers", "studies"):
+        for src in sorted((root / sub).glob("*.py")):
+            total += 1
+            try:
+                header = pathlib.Path(importlib.util.cache_from_source(str(src))).read_bytes()[:16]
+            except OSError:
+                continue
+            st = src.stat()
+            # header: magic, flags (0: validated by mtime and size), source mtime, source size (PEP 552)
+            fresh += (header[:4] == importlib.util.MAGIC_NUMBER and int.from_bytes(header[4:8], "little") == 0
+                      and int.from_bytes(header[8:12], "little") == int(st.st_mtime) & 0xFFFFFFFF
+                      and int.from_bytes(header[12:16], "little") == st.st_size & 0xFFFFFFFF)
+    return {"fresh": fresh, "modules": total}
+
+
 def _median(v):
     v = sorted(v)
     n = len(v)
@@ -145,10 +170,10 @@ def main(out_dir, quick=False, repeats=None):
     summary = {
         "quick": bool(quick), "repeats": R, "median_wall_s": med, "peak_rss_mb": peak,
         "figaroh": fig_py is not None,
-        # what the runs had: the cores kinecal's --jobs auto may use, and whether Python may cache bytecode (with
-        # PYTHONDONTWRITEBYTECODE set, as on this project's CI machines, every run recompiles kinecal's ~55 source
-        # files, ~0.25 s of CPU that an installed copy does not pay; FIGAROH's library is compiled at install)
+        # what the runs had: the cores kinecal's --jobs auto may use, whether Python may write bytecode, and how
+        # many of kinecal's modules had usable bytecode (_bytecode; FIGAROH's library is compiled at its install)
         "cores": _cores(), "bytecode_cache": not os.environ.get("PYTHONDONTWRITEBYTECODE"),
+        "kinecal_bytecode": _bytecode(),
         "target1_kinecal_over_figaroh": None if f_ur10 is None else k_ur10 / f_ur10,
         "target2_tiago_warm_over_ur10": t_warm / k_ur10,
         "target2_tiago_cold_over_warm": None if t_cold is None else t_cold / t_warm,
