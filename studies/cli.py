@@ -186,7 +186,13 @@ def _one_line_warnings():
 
 
 def main(argv=None) -> int:
-    rc = _main(argv, _figure_worker(sys.argv[1:] if argv is None else list(argv)))  # first: its imports overlap ours
+    try:
+        rc = _main(argv, _figure_worker(sys.argv[1:] if argv is None else list(argv)))  # first: its imports overlap
+    except KeyboardInterrupt:  # Ctrl-C: one line and the shell's status for SIGINT (128 + 2), not a traceback; the
+        # fold workers are stopped by their context, the figure worker at exit, and result.json (written last,
+        # atomically) is absent unless the job had finished
+        error("interrupted")
+        rc = 130
     if argv is None:  # the command itself (console script, python -m): a caller passing argv gets rc back
         _end_process(rc)
     return rc

@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from kinecal.studies.cli import main
 
 SCRIPT = """
@@ -33,3 +35,27 @@ def test_the_command_ends_with_its_output_and_atexit_handlers(capsys):
 def test_the_exit_status_is_mains():
     p = _run("data", "no-such-set")
     assert p.returncode == 2 and p.stderr.startswith("kinecal: error:") and p.stdout == "handler ran\n"
+
+
+def test_ctrl_c_is_one_line_status_130_and_no_result(tmp_path):
+    """SIGINT to `kinecal calibrate --cv` (its process group, as a terminal's Ctrl-C) once the job has printed its
+    first line: exit status 130, `kinecal: error: interrupted` and no traceback on stderr, no result.json, and no
+    process of the job's group left (fold workers, figure worker)."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "kinecal.studies.cli", "calibrate", "--poses", "3000", "--cv", "10",
+                          "--prior", "auto", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    first = p.stdout.readline()
+    assert first.startswith("kinecal calibrate:"), first
+    time.sleep(0.3)
+    os.killpg(p.pid, signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, (stdout, stderr)
+    assert "kinecal: error: interrupted" in stderr and "Traceback" not in stderr, stderr
+    assert not (out / "result.json").exists()
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(p.pid, 0)
