@@ -16,11 +16,23 @@ def plt():
 
 
 def save(fig, stem, pdf=True):
-    """Write stem.png and (pdf) stem.pdf; returns the paths written."""
+    """Write stem.png and (pdf) stem.pdf, each atomically (drawn to a temporary name beside it, then renamed: an
+    interrupted or failed write leaves the previous file or none, never a truncated one); returns the paths."""
+    import os
+
     fig.tight_layout()
     paths = [stem + ".png"] + ([stem + ".pdf"] if pdf else [])
     for path in paths:
-        fig.savefig(path)
+        tmp = f"{path}.partial"
+        try:
+            fig.savefig(tmp, format=path.rsplit(".", 1)[1])
+            try:
+                os.replace(tmp, path)
+            except OSError as e:  # (a folder of that name, say): the error names the file asked for
+                raise type(e)(e.errno, e.strerror, path) from None
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
     import matplotlib.pyplot as p
 
     p.close(fig)
