@@ -17,7 +17,8 @@ daemonic process, which may not have children; beside other Python threads, e.g.
 calibrate() from one of its threads) the folds run serially in this process. Threads before fork: the
 fork happens in calibrate()'s own thread, outside any kinecal BLAS scope; OpenBLAS stops its thread pool around a
 fork (pthread_atfork) and the child starts it again on demand, and threadpoolctl's limit is a value in the library
-that the child inherits. The workers print nothing themselves (a kinecal warning goes to the shared stderr).
+that the child inherits. The workers print nothing themselves: a fold's warnings travel with its result and are
+issued by the parent in fold order, through its filters (a warning shown once serially is shown once).
 
 Errors: an exception in a fold reaches the parent with its type and message (and a note with the worker's
 traceback), raised when the folds before it are done, as the serial loop would raise it: the first failing fold in
@@ -33,6 +34,7 @@ import signal
 import sys
 import threading
 import traceback
+import warnings
 
 from .calibration import OptionError, parse_jobs
 
@@ -108,6 +110,42 @@ def _rebuild(sent, desc):
     return exc
 
 
+def _portable_warnings(caught) -> list:
+    """A fold's warnings as (category, message text, filename, lineno): the parent shows them (_show_warnings)."""
+    out = []
+    for w in caught:
+        try:
+            pickle.dumps(w.category)
+            out.append((w.category, str(w.message), w.filename, w.lineno))
+        except Exception:  # a category defined where the parent cannot find it: shown as a UserWarning
+            out.append((UserWarning, f"{w.category.__name__}: {w.message}", w.filename, w.lineno))
+    return out
+
+
+def _show_warnings(sent):
+    """Issue a worker fold's warnings in this process, when that fold's result is taken (fold order), through
+    this process's filters and the registry of the module that warned: a warning shown once in a serial run (the
+    default filter: once per location) is shown once here too, not once per process."""
+    for category, text, filename, lineno in sent:
+        module = _module_of(filename)
+        registry = (_REGISTRIES.setdefault(filename, {}) if module is None  # (code not from a module file)
+                    else module.__dict__.setdefault("__warningregistry__", {}))
+        # (module omitted, not None, for code outside a module file: the C implementation takes an explicit None
+        # as the module's name, which no filter matches, and shows nothing)
+        named = {} if module is None else {"module": module.__name__}
+        warnings.warn_explicit(category(text), category, filename, lineno, registry=registry, **named)
+
+
+_REGISTRIES: dict = {}  # filename -> warnings registry, for warnings from code that is not in a module file
+
+
+def _module_of(filename):
+    for m in list(sys.modules.values()):
+        if getattr(m, "__file__", None) == filename:
+            return m
+    return None
+
+
 def _die_with_parent():
     """Linux: this process gets SIGKILL when its parent dies (prctl PR_SET_PDEATHSIG), so that a parent killed
     mid-fold leaves no worker finishing its fold (nor holding the figure worker's input open); elsewhere the
@@ -131,11 +169,13 @@ def _worker(conn, work, take, parent_pid, k):
             f = take()
             if f is None:
                 break
-            try:
-                msg = ("done", f, True, work(f))
-            except Exception as e:  # every failure travels to the parent, which raises it in fold order
-                msg = ("done", f, False, _portable(e, f, k))
-            conn.send(msg)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")  # every one recorded: the parent's filters and registries decide
+                try:
+                    msg = ("done", f, True, work(f))
+                except Exception as e:  # every failure travels to the parent, which raises it in fold order
+                    msg = ("done", f, False, _portable(e, f, k))
+            conn.send(msg + (_portable_warnings(caught),))
     except (BrokenPipeError, EOFError, OSError):  # the parent is gone or closed the pipe: nothing to report to
         pass
     finally:
@@ -203,15 +243,17 @@ class FoldUnits:
 
         take_here = self._taker(None)
         done = {}  # fold -> (ok, payload or exception)
+        shown = {}  # fold -> the warnings a worker recorded while computing it
         live = {p.sentinel: (p, conn, slot) for p, conn, slot in self.workers}
         readers = {conn: slot for _, conn, slot in self.workers}
 
         def receive(conn):
             try:
-                _, f, ok, payload = conn.recv()
+                _, f, ok, payload, sent_warnings = conn.recv()
             except (EOFError, OSError):  # the worker closed its end (finished, or died: its sentinel says which)
                 readers.pop(conn, None)
                 return
+            shown[f] = sent_warnings
             done[f] = (True, payload) if ok else (False, _rebuild(*payload))
             if not ok:
                 self._stop_taking()  # the serial loop would stop at the first failure: no new folds
@@ -241,6 +283,7 @@ class FoldUnits:
         while nxt < self.k:
             if nxt in done:
                 ok, value = done.pop(nxt)
+                _show_warnings(shown.pop(nxt, ()))
                 if not ok:
                     raise value
                 yield value

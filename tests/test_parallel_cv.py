@@ -297,3 +297,31 @@ def test_workers_die_with_a_killed_parent():
             break
         time.sleep(0.05)
     assert not alive
+
+
+def test_a_folds_warning_is_shown_as_often_as_in_the_serial_run(tmp_path):
+    """Every fold warns from one line of a module (shown once serially: the default filter, once per location) and
+    fold 3 warns something of its own: with workers, whichever process computed each fold, the first is shown once
+    and the second once, not once per process, and the folds' results are unchanged."""
+    (tmp_path / "foldwork.py").write_text(textwrap.dedent("""
+        import warnings
+        def work(f):
+            warnings.warn("every fold says this", UserWarning)
+            if f == 2:
+                warnings.warn("only fold 3 says this", RuntimeWarning)
+            return f
+    """))
+    code = _script("""
+        from foldwork import work
+        jobs = int(sys.argv[1])
+        with parallel.FoldUnits().start(work, 5, jobs) as u:
+            print(list(u.results()), u.parallel, flush=True)
+    """)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    for jobs, parallel_run in ((1, False), (3, True), (3, True), (3, True)):
+        r = subprocess.run([sys.executable, "-c", code, str(jobs)], capture_output=True, text=True, timeout=60,
+                           env=env)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.split() == ["[0,", "1,", "2,", "3,", "4]", str(parallel_run)]
+        assert r.stderr.count("UserWarning: every fold says this") == 1, (jobs, r.stderr)
+        assert r.stderr.count("RuntimeWarning: only fold 3 says this") == 1, (jobs, r.stderr)
