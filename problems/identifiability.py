@@ -26,7 +26,6 @@ import fnmatch
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 
 DEFAULT_PREFERENCE = ("base.*", "tool*.*")
 
@@ -134,7 +133,7 @@ def _base_set(Js, names, norms, s, tol, preference, prefer_stronger, skip) -> li
             continue
         if prefer_stronger:
             A = A * (1.0 + 1e-9 * norms[cand] / norms[cand].max())
-        _, R, piv = sla.qr(A, mode="economic", pivoting=True)
+        R, piv = pivoted_qr(A)
         d = np.abs(np.diag(R))
         k = int(np.sum(d > tol * max(1.0, s[0] if s.size else 1.0)))
         chosen = [cand[p] for p in piv[:k]]
@@ -142,6 +141,60 @@ def _base_set(Js, names, norms, s, tol, preference, prefer_stronger, skip) -> li
         if chosen:
             Q, _ = np.linalg.qr(Js[:, keep])
     return keep
+
+
+_GEQP3 = []  # [LAPACK dgeqp3 of scipy's _flapack, or None: scipy.linalg.qr], filled on first use
+
+
+def _geqp3():
+    """scipy's f2py wrapper of LAPACK dgeqp3, loaded from its extension file alone (the module scipy.linalg.qr calls),
+    or None when that file cannot be found or loaded (then scipy.linalg.qr itself). Importing the package
+    scipy.linalg costs ~0.2 s of CPU on every calibrate process (it imports scipy's array-API layer, which imports
+    all of numpy's submodules, f2py and numpy.ma among them); the extension alone needs only numpy."""
+    if not _GEQP3:
+        fn = None
+        try:
+            import importlib.machinery
+            import importlib.util
+            import os
+
+            spec = importlib.util.find_spec("scipy")  # (a top-level name: found, not imported)
+            folder = os.path.join(os.path.dirname(spec.origin), "linalg")
+            for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+                path = os.path.join(folder, "_flapack" + suffix)
+                if os.path.isfile(path):
+                    loader = importlib.machinery.ExtensionFileLoader("scipy.linalg._flapack", path)
+                    mod = importlib.util.module_from_spec(
+                        importlib.util.spec_from_file_location("scipy.linalg._flapack", path, loader=loader))
+                    loader.exec_module(mod)
+                    fn = mod.dgeqp3
+                    break
+        except Exception:  # noqa: BLE001  any layout or loading surprise: scipy.linalg.qr, the same numbers
+            fn = None
+        _GEQP3.append(fn)
+    return _GEQP3[0]
+
+
+def pivoted_qr(A):
+    """(R, piv) of the column-pivoted QR A[:, piv] = Q R (LAPACK dgeqp3; R upper triangular, min(M, N) x N, |R_kk|
+    non-increasing; piv 0-based), bit for bit what ``scipy.linalg.qr(A, mode="economic", pivoting=True)`` returns
+    but Q (the same routine of the same library with the same workspace query, as scipy.linalg's safecall makes it;
+    tests/test_identifiability_unit.py compares the bytes). Non-finite entries are a ValueError, as scipy's check;
+    an empty or non-float64 A goes to scipy.linalg.qr."""
+    a = np.asarray_chkfinite(A)
+    geqp3 = _geqp3() if a.ndim == 2 and a.dtype == np.float64 and a.size else None
+    if geqp3 is None:
+        import scipy.linalg as sla
+
+        _, R, piv = sla.qr(a, mode="economic", pivoting=True)
+        return R, piv
+    M, N = a.shape
+    lwork = geqp3(a, lwork=-1, overwrite_a=False)[-2][0].real.astype(np.int_)  # the workspace query
+    qr, piv, _, _, info = geqp3(a, lwork=lwork, overwrite_a=False)
+    if info < 0:
+        raise ValueError(f"illegal value in {-info}th argument of internal geqp3")
+    piv -= 1  # (1-based from LAPACK)
+    return (np.triu(qr) if M < N else np.triu(qr[:N, :])), piv
 
 
 def frozen_joints(Q, joint_names, min_range_rad: float = 1e-3) -> list[tuple[str, float]]:

@@ -172,3 +172,58 @@ def test_small_cases_one_row_one_direction_and_an_unseen_preferred_class():
     # the preferred class (base.*) unseen: the next classes still decide
     unseen = identifiability(np.column_stack([np.zeros(12), a, b]), ["base.x", "j.x", "j.y"])
     assert unseen.rank == 2 and unseen.unidentifiable == ("base.x",)
+
+
+# -- pivoted_qr: scipy.linalg.qr's LAPACK routine loaded alone, the same bytes ------------------------------------------
+def _scipy_qr(A):
+    import scipy.linalg as sla
+
+    _, R, piv = sla.qr(A, mode="economic", pivoting=True)
+    return R, piv
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (7, 3), (3, 7), (240, 48), (600, 30), (48, 48)])
+def test_pivoted_qr_is_scipy_linalg_qr_to_the_last_bit(shape):
+    from kinecal.problems import identifiability as idm
+
+    rng = np.random.default_rng(shape[0] * 1000 + shape[1])
+    A = rng.normal(size=shape) * np.geomspace(1e-3, 1e2, shape[1])
+    if shape[1] > 3:  # a redundant column and a duplicate: the ties a base set meets
+        A[:, -1] = 2 * A[:, 0] - 3 * A[:, 2]
+        A[:, -2] = A[:, 1]
+    for M in (A, np.asfortranarray(A), A[:, ::-1]):  # C order, Fortran order, a strided view
+        before = M.copy()
+        R, piv = idm.pivoted_qr(M)
+        R0, piv0 = _scipy_qr(M)
+        assert idm._geqp3() is not None  # the direct path ran, not the fallback
+        assert R.shape == R0.shape and R.dtype == R0.dtype and R.tobytes() == R0.tobytes()
+        assert piv.dtype == piv0.dtype and piv.tolist() == piv0.tolist()
+        assert np.array_equal(M, before)  # the input is not overwritten
+    # and what it is: A[:, piv] = Q R with R upper triangular, |R_kk| non-increasing (independent of scipy)
+    R, piv = idm.pivoted_qr(A)
+    d = np.abs(np.diag(R))
+    assert np.all(np.diff(d) <= 1e-12 * d[0]) and np.allclose(np.tril(R, -1), 0)
+    assert np.allclose(np.linalg.svd(R, compute_uv=False), np.linalg.svd(A, compute_uv=False), rtol=1e-10,
+                       atol=1e-12 * d[0])
+    assert sorted(piv.tolist()) == list(range(shape[1]))
+    assert np.allclose(R.T @ R, A[:, piv].T @ A[:, piv], rtol=1e-10, atol=1e-10 * d[0] ** 2)  # Q'Q = I
+
+
+def test_pivoted_qr_input_errors_and_fallback_match_scipy(monkeypatch):
+    from kinecal.problems import identifiability as idm
+
+    A = np.random.default_rng(0).normal(size=(9, 4))
+    bad = A.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match="infs or NaNs"):
+        idm.pivoted_qr(bad)
+    with pytest.raises(ValueError, match="infs or NaNs"):
+        _scipy_qr(bad)
+    R0, piv0 = _scipy_qr(A)
+    monkeypatch.setattr(idm, "_GEQP3", [None])  # the extension file not found: scipy.linalg.qr itself
+    R, piv = idm.pivoted_qr(A)
+    assert R.tobytes() == R0.tobytes() and piv.tolist() == piv0.tolist()
+    for odd in (np.zeros((0, 3)), A.astype(np.float32)):  # empty, single precision: scipy's own handling
+        R, piv = idm.pivoted_qr(odd)
+        R0, piv0 = _scipy_qr(odd)
+        assert R.shape == R0.shape and R.dtype == R0.dtype and np.array_equal(R, R0) and piv.tolist() == piv0.tolist()

@@ -98,9 +98,10 @@ def test_importing_the_cli_loads_neither_pandas_nor_matplotlib():
 def test_a_simulated_calibration_without_cv_with_its_files_never_imports_pandas(tmp_path):
     out = _fresh("import os, sys\nfrom kinecal.studies import calibrate\n"
                  f"cal = calibrate(poses=30, holdout=5)\ncal.save({str(tmp_path)!r})\n"
-                 f"print('pandas' in sys.modules, 'matplotlib' in sys.modules, "
+                 f"print('pandas' in sys.modules, 'matplotlib' in sys.modules, 'scipy.linalg' in sys.modules, "
                  f"sorted(os.listdir({str(tmp_path)!r})))")
-    assert out == ("False True ['covariance.csv', 'parameters.csv', 'residuals.csv', 'residuals.png', "
+    # nor scipy.linalg: the identifiability check's pivoted QR loads LAPACK's dgeqp3 alone (~0.2 s CPU less)
+    assert out == ("False True False ['covariance.csv', 'parameters.csv', 'residuals.csv', 'residuals.png', "
                    "'result.json']")
     # the README limits the claim to runs without --cv: the cross-validation's per-fold tables are DataFrames
     out = _fresh("import sys\nfrom kinecal.studies import calibrate\n"
