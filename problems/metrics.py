@@ -22,12 +22,14 @@ def pose_distance(T, T_ref):
     return (float(pos[0]), float(rot[0])) if single else (pos, rot)
 
 
-def row_errors(chain, x, rows):
+def row_errors(chain, x, rows, fk=None):
     """Per-row position error [m] and rotation angle [rad] (nan for position data) of parameters x on rows.
-    Partial rotation data: the norm of the measured components of the rotation vector."""
+    Partial rotation data: the norm of the measured components of the rotation vector. fk: the chain's kinematics
+    at x on these rows when the caller has them already (``chain.fk_many(rows.q, x)`` for pose data,
+    ``chain.points_many(rows.q, x)`` otherwise; the same numbers without a second evaluation)."""
     m = rows.mask != 0
     if rows.kind == "pose":
-        T = chain.fk_many(rows.q, x)
+        T = chain.fk_many(rows.q, x) if fk is None else fk
         pos = np.linalg.norm((T[:, :3, 3] - rows.y[:, :3]) * m[:, :3], axis=1)
         Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
         dR = np.matmul(Rm.transpose(0, 2, 1), T[:, :3, :3])  # R_meas' R_est per row
@@ -38,7 +40,7 @@ def row_errors(chain, x, rows):
         else:
             rot = np.full(len(T), np.nan)
         return pos, rot
-    P = chain.points_many(rows.q, x)
+    P = chain.points_many(rows.q, x) if fk is None else fk
     Pm = rows.y.reshape(len(rows), -1, 3)
     return np.linalg.norm((P - Pm) * m.reshape(len(rows), -1, 3), axis=2).ravel(), np.full(len(rows), np.nan)
 

@@ -384,6 +384,15 @@ def errors(chain, x, rows):
     return row_errors(chain, x, rows)
 
 
+def kinematics_and_errors(chain, x, rows) -> tuple:
+    """(pos, rot, fk): errors(chain, x, rows) and the kinematics they came from (chain.fk_many's poses for pose
+    data, chain.points_many's points otherwise), so that the residuals table reuses them (Calibration)."""
+    from kinecal.problems.metrics import row_errors
+
+    fk = chain.fk_many(rows.q, x) if rows.kind == "pose" else chain.points_many(rows.q, x)
+    return (*row_errors(chain, x, rows, fk=fk), fk)
+
+
 def rms_metrics(pos, rot):
     from kinecal.problems.metrics import rms_metrics as rms
 
@@ -1139,11 +1148,15 @@ def _calibrate(units, options, *, log, command, config, **kwargs):
         log(outliers_line(outliers, cal.loss, cfg.verbose))
     for n in res.notices:
         log(notice_line(n, cfg.verbose))
-    metrics = {"train": rms_metrics(*errors(chain, res.x, train)),
-               "train_frames_only": rms_metrics(*errors(chain, fr.x, train))}
+    # each set's errors and kinematics once: the metrics here, the residuals table of save() (row_kinematics)
+    kin = {(name, which): (np.array(x, float), *kinematics_and_errors(chain, x, rows))
+           for name, rows in (("train", train), ("holdout", hold)) if rows is not None
+           for which, x in (("calibrated", res.x), ("frames_only", fr.x))}
+    metrics = {"train": rms_metrics(*kin["train", "calibrated"][1:3]),
+               "train_frames_only": rms_metrics(*kin["train", "frames_only"][1:3])}
     if hold is not None:
-        metrics["nominal"] = rms_metrics(*errors(chain, fr.x, hold))
-        metrics["holdout"] = rms_metrics(*errors(chain, res.x, hold))
+        metrics["nominal"] = rms_metrics(*kin["holdout", "frames_only"][1:3])
+        metrics["holdout"] = rms_metrics(*kin["holdout", "calibrated"][1:3])
     else:
         metrics["nominal"], metrics["holdout"] = None, None
     cv = None
@@ -1195,7 +1208,7 @@ def _calibrate(units, options, *, log, command, config, **kwargs):
         summary["provenance"]["files"]["xacro"] = xacro_source
     calibration = Calibration(options=cfg, chain=chain, solution=res, frames_solution=fr, train=train, holdout=hold,
                               truth=truth, noise=sig, result=summary, cv_rows=None if cv is None else cv["rows"],
-                              cv_parameters=None if cv is None else cv["estimates"])
+                              cv_parameters=None if cv is None else cv["estimates"], row_kinematics=kin)
     if not summary["success"]:
         raise SolveFailed(f"the solve did not converge ({res.status}); nothing written as a result", summary,
                           calibration)
@@ -1441,10 +1454,13 @@ class Calibration:
     """
 
     def __init__(self, options, chain, solution, frames_solution, train, holdout, truth, noise, result, cv_rows,
-                 cv_parameters=None):
+                 cv_parameters=None, row_kinematics=None):
         self.options, self.chain, self.solution, self.frames_solution = options, chain, solution, frames_solution
         self.train, self.holdout, self.truth, self.noise, self.result = train, holdout, truth, noise, result
         self.cv_rows, self.cv_parameters = cv_rows, cv_parameters
+        # {(set, 'calibrated' | 'frames_only'): (x, pos, rot, fk)} from calibrate(): used while x is still the
+        # solution's (the residuals table then evaluates nothing twice)
+        self._kin = row_kinematics or {}
         self.saved_to = None
 
     # -- tables ------------------------------------------------------------------------------------------------
@@ -1475,16 +1491,23 @@ class Calibration:
         chain, res, fr = self.chain, self.solution, self.frames_solution
         sets = [("train", self.train)] + ([("holdout", self.holdout)] if self.holdout is not None else [])
         tabs = []
+
+        def kin(name, which, x, rows):  # (pos, rot, fk), from calibrate() when computed at this very x
+            hit = self._kin.get((name, which))
+            if hit is not None and np.array_equal(hit[0], np.asarray(x, float)):
+                return hit[1:]
+            return kinematics_and_errors(chain, x, rows)
+
         for name, rows in sets:
-            p0, r0 = errors(chain, fr.x, rows)
-            p1, r1 = errors(chain, res.x, rows)
+            p0, r0, _ = kin(name, "frames_only", fr.x, rows)
+            p1, r1, fk = kin(name, "calibrated", res.x, rows)
             K = len(p0) // len(rows)
             if rows.kind == "pose":
                 meas = rows.y[:, None, :3]
-                est = chain.fk_many(rows.q, res.x)[:, None, :3, 3]
+                est = fk[:, None, :3, 3]
             else:
                 meas = rows.y.reshape(len(rows), K, 3)
-                est = chain.points_many(rows.q, res.x)
+                est = fk
             d = (est - meas).reshape(-1, 3) * 1e3
             m = meas.reshape(-1, 3) * 1e3
             n = len(p0)
