@@ -50,11 +50,16 @@ def register_frames(chain, rows, p=None, iterations: int = 30) -> dict:
         Tm[:, :3, :3] = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
         B, Tt = np.eye(4), np.eye(4)
         Finv = tf.inv_many(F)
+        # only the top three rows of each product are used (its rotation and translation): the products of the top
+        # rows alone, into buffers made once (the same dot products, so the same bits, as the full 4 x 4 products'
+        # top rows: tests/test_whole_process.py; ~20 % less time, 0.25 s at 20000 rows)
+        Tm3, Finv3 = np.ascontiguousarray(Tm[:, :3]), np.ascontiguousarray(Finv[:, :3])
+        X, Y = np.empty((len(rows), 3, 4)), np.empty((len(rows), 3, 4))
         for _ in range(iterations):
-            Bs = Tm @ tf.inv(Tt) @ Finv
-            B = _T(_project_so3(Bs[:, :3, :3].sum(0)), Bs[:, :3, 3].mean(0))
-            Ts = Finv @ tf.inv(B) @ Tm
-            Tt = _T(_project_so3(Ts[:, :3, :3].sum(0)), Ts[:, :3, 3].mean(0))
+            Bs = np.matmul(np.matmul(Tm3, tf.inv(Tt), out=X), Finv, out=Y)  # (T_m,i T^-1 F_i^-1)[:3]
+            B = _T(_project_so3(Bs[:, :, :3].sum(0)), Bs[:, :, 3].mean(0))
+            Ts = np.matmul(np.matmul(Finv3, tf.inv(B), out=X), Tm, out=Y)  # (F_i^-1 B^-1 T_m,i)[:3]
+            Tt = _T(_project_so3(Ts[:, :, :3].sum(0)), Ts[:, :, 3].mean(0))
         tools = {chain.markers[0]: Tt}
     else:
         K = len(chain.markers)

@@ -287,3 +287,51 @@ def test_residuals_at_an_evaluated_point_come_from_its_pass_with_the_same_bits()
     kept[0][:] = 0.0  # a copy: the kept residuals are not the caller's
     ev.evaluate(xs[1])
     assert np.array_equal(ev.residuals(xs[1]), fresh[0])
+
+
+# -- the frames' closed-form start: the products' top rows alone, the bits of the full 4 x 4 products --------------
+def _register_frames_full_products(chain, rows, iterations=30):
+    """register_frames' pose alternation as it was written before: full 4 x 4 products, their top rows read."""
+    from kinecal.models import marker_block, transforms as tf
+    from kinecal.problems.frames import _T, _project_so3
+
+    p = chain.params.nominal.copy()
+    for blk in ["base", marker_block(chain.markers[0])]:
+        for c in ("x", "y", "z", "rx", "ry", "rz"):
+            p[chain.params.names.index(f"{blk}.{c}")] = 0.0
+    Finv = tf.inv_many(chain.fk_many(rows.q, p))
+    Tm = np.zeros((len(rows), 4, 4))
+    Tm[:, 3, 3] = 1
+    Tm[:, :3, 3] = rows.y[:, :3]
+    Tm[:, :3, :3] = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
+    B, Tt = np.eye(4), np.eye(4)
+    for _ in range(iterations):
+        Bs = Tm @ tf.inv(Tt) @ Finv
+        B = _T(_project_so3(Bs[:, :3, :3].sum(0)), Bs[:, :3, 3].mean(0))
+        Ts = Finv @ tf.inv(B) @ Tm
+        Tt = _T(_project_so3(Ts[:, :3, :3].sum(0)), Ts[:, :3, 3].mean(0))
+    return B, Tt
+
+
+def test_register_frames_top_row_products_equal_the_full_products_and_find_the_true_frames():
+    from kinecal.models import load_robot, transforms as tf
+    from kinecal.problems import register_frames
+    from kinecal.problems.simulate import measure, perturbed_parameters, random_configurations
+
+    chain = load_robot("ur5")
+    rng = np.random.default_rng(11)
+    names = [n for n in chain.params.names if n.startswith(("base.", "tool"))]
+    truth = perturbed_parameters(chain, 0.05, 0.2, rng, names=names)  # frames 5 cm / 0.2 rad off, joints nominal
+    rows = measure(chain, random_configurations(chain, 2500, rng), truth, "pose", 1e-4, 1e-4, rng)
+    got = register_frames(chain, rows)
+    B, Tt = _register_frames_full_products(chain, rows)
+    ref = dict(zip(("base.x", "base.y", "base.z", "base.rx", "base.ry", "base.rz"),
+                   [*B[:3, 3], *tf.rpy_from_matrix(B[:3, :3])]))
+    tool = [n for n in got if n.startswith("tool")]
+    ref.update(zip(tool, [*Tt[:3, 3], *tf.rpy_from_matrix(Tt[:3, :3])]))
+    assert got.keys() == ref.keys()
+    # the same dot products: equal to rounding (bit for bit with numpy's matmul loops, as measured on the 2-core box)
+    assert max(abs(got[k] - ref[k]) for k in got) < 1e-13
+    # and the closed form finds the frames the data were simulated with (noise 0.1 mm / 0.1 mrad on 2500 rows)
+    i = {n: k for k, n in enumerate(chain.params.names)}
+    assert max(abs(got[k] - truth[i[k]]) for k in got) < 2e-5
