@@ -64,7 +64,10 @@ def _column(v, n):
         if len(a) != n:
             raise ValueError(f"column of {len(a)} values in a table of {n} rows")
         if a.dtype == np.float64:  # Python's repr: the shortest round trip, as numpy's str (pandas' text), 2x faster
-            return ["" if t == "nan" else t for t in map(float.__repr__, a.tolist())]
+            if not len(a):
+                return []
+            t = repr(a.tolist())[1:-1].split(", ")  # the list's repr: each float's repr, in one C call
+            return ["" if v == "nan" else v for v in t] if np.isnan(a).any() else t
         t = a.astype(str)
         if a.dtype.kind == "f":
             t[np.isnan(a)] = ""
@@ -87,6 +90,22 @@ def write_csv(path: str, columns: dict, index=None, index_label: str = "") -> No
         names = [index_label] + names
         cols = [[_text(x) for x in (index.tolist() if isinstance(index, np.ndarray) else index)]] + cols
     with open(path, "w", newline="") as f:
+        if len(names) > 1 and not any(_needs_quotes(c) for c in [names, *cols]):
+            # no field to quote: the csv module's lines are the fields joined by commas (5x faster at 20000 rows)
+            f.write(",".join(names) + "\n")
+            if n:
+                f.write("\n".join(map(",".join, zip(*cols))) + "\n")
+            return
         w = csv.writer(f, lineterminator="\n", quoting=csv.QUOTE_MINIMAL)
         w.writerow(names)
         w.writerows(zip(*cols))
+
+
+def _needs_quotes(texts) -> bool:
+    """Whether csv's QUOTE_MINIMAL would quote a field of `texts`: one holding the delimiter, the quote character or
+    a line break (a row of one empty field is quoted too: write_csv's joined lines are only for two columns and up)."""
+    try:
+        s = "".join(texts)
+    except TypeError:  # (a field that is not text: the csv module's str() of it)
+        return True
+    return "," in s or '"' in s or "\n" in s or "\r" in s

@@ -65,6 +65,12 @@ def test_csv_writer_edge_values_match_pandas(tmp_path):
             "const": 4, "maybe": [None if k % 4 else float(k) for k in range(n)]}
     write_csv(str(tmp_path / "t.csv"), cols)
     assert _read(tmp_path / "t.csv") == _pandas_csv(pd.DataFrame(cols), index=False)
+    # without the quoted strings (the joined-lines path), one column of empty fields, no rows: pandas' bytes too
+    plain = {k: v for k, v in cols.items() if k != "s"} | {"t": np.array([f"r{k}" for k in range(n)], dtype=object)}
+    for k, c in enumerate([plain, {"maybe": cols["maybe"]}, {"a": np.zeros(0), "b": np.zeros(0, int)},
+                           {"x": [np.nan, 1.5], "y": ["", "z"]}]):
+        write_csv(str(tmp_path / f"p{k}.csv"), c)
+        assert _read(tmp_path / f"p{k}.csv") == _pandas_csv(pd.DataFrame(c), index=False), k
     idx = [f"p{k}" for k in range(3)]
     M = rng.normal(size=(3, 3))
     write_csv(str(tmp_path / "m.csv"), {c: M[:, k] for k, c in enumerate(idx)}, index=idx)
