@@ -1152,6 +1152,8 @@ def _calibrate(units, options, *, log, command, config, **kwargs):
     kin = {(name, which): (np.array(x, float), *kinematics_and_errors(chain, x, rows))
            for name, rows in (("train", train), ("holdout", hold)) if rows is not None
            for which, x in (("calibrated", res.x), ("frames_only", fr.x))}
+    for key in [k for k in kin if k[1] == "frames_only"]:  # (the table reads the calibrated kinematics only)
+        kin[key] = (*kin[key][:3], None)
     metrics = {"train": rms_metrics(*kin["train", "calibrated"][1:3]),
                "train_frames_only": rms_metrics(*kin["train", "frames_only"][1:3])}
     if hold is not None:
