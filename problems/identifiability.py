@@ -189,8 +189,12 @@ def pivoted_qr(A):
         _, R, piv = sla.qr(a, mode="economic", pivoting=True)
         return R, piv
     M, N = a.shape
-    lwork = geqp3(a, lwork=-1, overwrite_a=False)[-2][0].real.astype(np.int_)  # the workspace query
-    qr, piv, _, _, info = geqp3(a, lwork=lwork, overwrite_a=False)
+    try:
+        lwork = geqp3(a, lwork=-1, overwrite_a=False)[-2][0].real.astype(np.int_)  # the workspace query
+        qr, piv, _, _, info = geqp3(a, lwork=lwork, overwrite_a=False)
+    except (TypeError, IndexError, AttributeError):  # another scipy's wrapper signature: scipy.linalg.qr from now on
+        _GEQP3[0] = None
+        return pivoted_qr(a)
     if info < 0:
         raise ValueError(f"illegal value in {-info}th argument of internal geqp3")
     piv -= 1  # (1-based from LAPACK)

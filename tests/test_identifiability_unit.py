@@ -227,3 +227,20 @@ def test_pivoted_qr_input_errors_and_fallback_match_scipy(monkeypatch):
         R, piv = idm.pivoted_qr(odd)
         R0, piv0 = _scipy_qr(odd)
         assert R.shape == R0.shape and R.dtype == R0.dtype and np.array_equal(R, R0) and piv.tolist() == piv0.tolist()
+
+
+def test_pivoted_qr_falls_back_when_the_wrapper_call_does_not_fit(monkeypatch):
+    """A scipy whose dgeqp3 wrapper takes other arguments: the call's TypeError sends this and later calls to
+    scipy.linalg.qr (the same numbers), never to the user."""
+    from kinecal.problems import identifiability as idm
+
+    def other_signature(*a, **k):
+        raise TypeError("dgeqp3() got an unexpected keyword argument 'lwork'")
+
+    state = [other_signature]
+    monkeypatch.setattr(idm, "_GEQP3", state)
+    A = np.random.default_rng(1).normal(size=(7, 5))
+    R, piv = idm.pivoted_qr(A)
+    R0, piv0 = _scipy_qr(A)
+    assert R.tobytes() == R0.tobytes() and piv.tolist() == piv0.tolist()
+    assert state == [None]
