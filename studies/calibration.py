@@ -1018,20 +1018,24 @@ def _prior_mode(cfg):
     return cfg.prior
 
 
-def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None, config=None, **kwargs):
+def calibrate(options: CalibrateOptions | None = None, *, log=None, command=None, config=None, on_fitted=None,
+              **kwargs):
     """Calibrate a serial robot; returns a Calibration. ``kwargs`` are the options (CalibrateOptions field names,
     the CLI flags with underscores); ``options`` a CalibrateOptions to start from. ``log``: a callable for progress
     messages (None: silent). ``command`` / ``config``: the command line and config file, recorded as provenance.
+    ``on_fitted(columns, title)``: called once the main fit is done, before the cross-validation, with the
+    residuals table's columns and the residual figure's title (the Calibration's own; kinecal calibrate hands
+    them to its figure worker there, which draws while the folds run).
     Raises SolveFailed (with ``.calibration``) when the solve does not converge; input errors name the culprit.
     ``jobs`` (an option): the --cv folds run beside the main fit on forked processes (studies.parallel), with the
     numbers of the serial run."""
     from .parallel import FoldUnits
 
     with FoldUnits() as units:  # (its workers are stopped however this returns)
-        return _calibrate(units, options, log=log, command=command, config=config, **kwargs)
+        return _calibrate(units, options, log=log, command=command, config=config, on_fitted=on_fitted, **kwargs)
 
 
-def _calibrate(units, options, *, log, command, config, **kwargs):
+def _calibrate(units, options, *, log, command, config, on_fitted=None, **kwargs):
     if kwargs:
         try:
             options = CalibrateOptions.from_mapping(kwargs, where="calibrate()", base=options)
@@ -1161,6 +1165,9 @@ def _calibrate(units, options, *, log, command, config, **kwargs):
         metrics["holdout"] = rms_metrics(*kin["holdout", "calibrated"][1:3])
     else:
         metrics["nominal"], metrics["holdout"] = None, None
+    if on_fitted is not None:
+        on_fitted(residual_columns(chain, res.x, fr.x, train, hold, kin),
+                  residual_title(cfg.robot, cfg.model, cfg.measure, len(train)))
     cv = None
     if cfg.cv:
         cv = cross_validate(cal, train, cfg.cv, mode, sim_sig, prior_for, log, seed=cfg.cv_seed, units=units)
@@ -1438,6 +1445,50 @@ def _atomic(path, write):
     atomic_write(path, write, binary_path=True)
 
 
+def residual_title(robot, model, measure, n_train) -> str:
+    """The residual figure's title."""
+    return (f"{os.path.basename(robot)} ({model} model, {measure} data, {n_train} training rows): per-row error, "
+            f"frames only vs calibrated")
+
+
+def residual_columns(chain, x, x_frames, train, holdout, known=None) -> dict:
+    """The columns of the residuals table (residuals.csv, the residual figure) as numpy arrays, training rows then
+    held-out: per row and marker the position error [mm] and rotation error [deg] of the frames-only fit (x_frames)
+    and of the calibration (x), the measured point [mm] and the calibrated error vector [mm]. known: {(set, which):
+    (x, pos, rot, fk)} of kinematics_and_errors already computed (used when computed at that very x)."""
+    known = known or {}
+    sets = [("train", train)] + ([("holdout", holdout)] if holdout is not None else [])
+    tabs = []
+
+    def kin(name, which, x, rows):  # (pos, rot, fk), from calibrate() when computed at this very x
+        hit = known.get((name, which))
+        if hit is not None and np.array_equal(hit[0], np.asarray(x, float)):
+            return hit[1:]
+        return kinematics_and_errors(chain, x, rows)
+
+    for name, rows in sets:
+        p0, r0, _ = kin(name, "frames_only", x_frames, rows)
+        p1, r1, fk = kin(name, "calibrated", x, rows)
+        K = len(p0) // len(rows)
+        if rows.kind == "pose":
+            meas = rows.y[:, None, :3]
+            est = fk[:, None, :3, 3]
+        else:
+            meas = rows.y.reshape(len(rows), K, 3)
+            est = fk
+        d = (est - meas).reshape(-1, 3) * 1e3
+        m = meas.reshape(-1, 3) * 1e3
+        n = len(p0)
+        tabs.append({"set": np.full(n, name, dtype=object), "row": np.repeat(rows.index, K),
+                     "marker": np.tile(chain.markers, len(rows)) if K > 1 else np.full(n, chain.markers[0]),
+                     "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
+                     "rot_deg_frames_only": np.degrees(r0) if K == 1 else np.full(n, np.nan),
+                     "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.full(n, np.nan),
+                     "x_mm": m[:, 0], "y_mm": m[:, 1], "z_mm": m[:, 2],
+                     "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]})
+    return {c: np.concatenate([t[c] for t in tabs]) for c in tabs[0]}
+
+
 class Calibration:
     """One calibration: the chain, the options it ran with, the Solution of the calibrated model (and of the
     frames-only fit), the data, and its tables.
@@ -1490,37 +1541,8 @@ class Calibration:
 
     def _residual_columns(self) -> dict:
         """The columns of residuals_table as numpy arrays (training rows, then held-out), without pandas."""
-        chain, res, fr = self.chain, self.solution, self.frames_solution
-        sets = [("train", self.train)] + ([("holdout", self.holdout)] if self.holdout is not None else [])
-        tabs = []
-
-        def kin(name, which, x, rows):  # (pos, rot, fk), from calibrate() when computed at this very x
-            hit = self._kin.get((name, which))
-            if hit is not None and np.array_equal(hit[0], np.asarray(x, float)):
-                return hit[1:]
-            return kinematics_and_errors(chain, x, rows)
-
-        for name, rows in sets:
-            p0, r0, _ = kin(name, "frames_only", fr.x, rows)
-            p1, r1, fk = kin(name, "calibrated", res.x, rows)
-            K = len(p0) // len(rows)
-            if rows.kind == "pose":
-                meas = rows.y[:, None, :3]
-                est = fk[:, None, :3, 3]
-            else:
-                meas = rows.y.reshape(len(rows), K, 3)
-                est = fk
-            d = (est - meas).reshape(-1, 3) * 1e3
-            m = meas.reshape(-1, 3) * 1e3
-            n = len(p0)
-            tabs.append({"set": np.full(n, name, dtype=object), "row": np.repeat(rows.index, K),
-                         "marker": np.tile(chain.markers, len(rows)) if K > 1 else np.full(n, chain.markers[0]),
-                         "pos_mm_frames_only": p0 * 1e3, "pos_mm_calibrated": p1 * 1e3,
-                         "rot_deg_frames_only": np.degrees(r0) if K == 1 else np.full(n, np.nan),
-                         "rot_deg_calibrated": np.degrees(r1) if K == 1 else np.full(n, np.nan),
-                         "x_mm": m[:, 0], "y_mm": m[:, 1], "z_mm": m[:, 2],
-                         "dx_mm": d[:, 0], "dy_mm": d[:, 1], "dz_mm": d[:, 2]})
-        return {c: np.concatenate([t[c] for t in tabs]) for c in tabs[0]}
+        return residual_columns(self.chain, self.solution.x, self.frames_solution.x, self.train, self.holdout,
+                                self._kin)
 
     @property
     def rows(self):
@@ -1532,8 +1554,7 @@ class Calibration:
 
     # -- outputs -----------------------------------------------------------------------------------------------
     def _title(self):
-        return (f"{os.path.basename(self.result['robot'])} ({self.result['model']} model, {self.result['measure']} "
-                f"data, {len(self.train)} training rows): per-row error, frames only vs calibrated")
+        return residual_title(self.result["robot"], self.result["model"], self.result["measure"], len(self.train))
 
     def save(self, out_dir: str, pdf: bool | None = None, figure_worker=None) -> str:
         """Write result.json (last: its presence means success), parameters.csv, covariance.csv, residuals.csv,
@@ -1552,7 +1573,9 @@ class Calibration:
         df = self._residual_columns()
         pdf = self.options.pdf if pdf is None else pdf
         stem = os.path.join(out_dir, "residuals")
-        if figure_worker is not None:  # sent first: it draws while the tables below are written
+        if figure_worker is not None and not figure_worker.asked(stem, bool(pdf)):  # (asked already when the job
+            # passed on_fitted's columns to it, before the cross-validation) sent first: it draws while the tables
+            # below are written
             figure_worker.residual_figure(df, self._title(), stem, pdf=bool(pdf))
         params = self.result["parameters"]
         keys = list(dict.fromkeys(k for p in params for k in p))  # the columns DataFrame(records) would make

@@ -461,8 +461,13 @@ def _calibrate_command(args, argv, worker=None) -> int:
         cal.save(out)
         return 0
     remove_stale_results(out)
+
+    def draw_early(columns, title):  # the figure worker draws while the folds run; save() writes its bytes
+        worker.residual_figure(columns, title, os.path.join(out, "residuals"), pdf=bool(opts.pdf))
+
     try:
-        cal = calibrate(opts, log=print, command=["kinecal", *argv], config=args.config)
+        cal = calibrate(opts, log=print, command=["kinecal", *argv], config=args.config,
+                        on_fitted=None if worker is None else draw_early)
     except SolveFailed as e:
         error(e)
         return 3

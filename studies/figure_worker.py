@@ -4,13 +4,16 @@ another core while the calibrate job imports, fits and writes its tables.
     worker = FigureWorker.start()          # None when no process can be started: draw in-process then
     ...                                     # the job's imports and fits; the worker imports matplotlib meanwhile
     worker.residual_figure(columns, title, stem, pdf)   # returns at once: the request is sent by a thread
-    ...                                     # the tables are written
-    paths = worker.wait()                   # the worker's FigureError raised here, with the same text
+    ...                                     # the cross-validation, the tables (kinecal calibrate asks as soon
+                                            # as the main fit is done: calibrate(on_fitted=...))
+    paths = worker.wait()                   # the files written here; the worker's FigureError raised here
     worker.close()                          # (the CLI keeps one per process: shared_worker(), closed at exit)
 
 The worker (``python -m kinecal.studies.figure_worker``) draws with the same function as the in-process path,
-style.render_residual_figure, in the same interpreter and matplotlib, so the files are the same bytes (the PDF
-holds its creation date, to the second, as matplotlib writes it in-process too; SOURCE_DATE_EPOCH fixes it).
+style.residual_figure_bytes, in the same interpreter and matplotlib, and sends the files' bytes back; wait() writes
+them (atomically, style.write_residual_figure), so nothing is written before the job asks for its files and the
+files are the same bytes (the PDF holds its creation date, to the second, as matplotlib writes it in-process too;
+SOURCE_DATE_EPOCH fixes it).
 Requests and replies are pickled tuples on the worker's stdin and a private copy of its stdout (anything it prints
 goes to stderr). It exits at end of input: when the parent closes the pipe or dies, never lingering. A worker that
 stops without an answer (killed, crashed) costs a one-line note and the figure is drawn in-process.
@@ -24,7 +27,7 @@ import subprocess
 import sys
 import threading
 
-from .style import FigureError, render_residual_figure
+from .style import FigureError, render_residual_figure, residual_figure_bytes, write_residual_figure
 
 
 def command() -> list[str]:
@@ -54,11 +57,9 @@ class FigureWorker:
     def residual_figure(self, columns, title, stem, pdf=False):
         """Ask for style.render_residual_figure(columns, title, stem, pdf); returns at once (wait() for the paths).
         columns: the residuals table's columns (arrays); stem: the file path without extension."""
-        if self._job is not None:  # a request its caller never waited for (its save failed): done with first
-            try:
-                self.wait()
-            except FigureError:
-                pass
+        if self._job is not None:  # a request its caller never waited for (its save failed): its reply dropped
+            self._reply()
+            self._job = None
         self._job = (columns, title, os.path.abspath(stem), bool(pdf))
         request = pickle.dumps(("residual", self._job), protocol=pickle.HIGHEST_PROTOCOL)
 
@@ -72,26 +73,37 @@ class FigureWorker:
         self._sender = threading.Thread(target=send, name="kinecal-figure-request", daemon=True)
         self._sender.start()
 
-    def wait(self) -> list[str]:
-        """The paths the worker wrote; its rendering error as the FigureError the in-process drawing raises (same
-        text); a worker that stopped without answering: a one-line note and the figure drawn here."""
-        job = self._job
-        if job is None:
-            raise RuntimeError("FigureWorker: no figure was asked for")
+    def asked(self, stem, pdf=False) -> bool:
+        """Whether the request in flight is for these files (stem.png, and stem.pdf with pdf)."""
+        return self._job is not None and self._job[2:] == (os.path.abspath(stem), bool(pdf))
+
+    def _reply(self):
+        """The worker's reply to the request in flight, or None when it stopped without one. Interrupted (Ctrl-C)
+        with the reply unread or half read, the pipe's next bytes are no longer a reply to the next request: the
+        worker is retired (shared_worker starts a new one) rather than answering the next request with this one."""
         try:
             self._sender.join()
             try:
-                reply = pickle.load(self._proc.stdout)
+                return pickle.load(self._proc.stdout)
             except (EOFError, OSError, pickle.UnpicklingError):
-                reply = None
-        except BaseException:  # interrupted (Ctrl-C) with the reply unread or half read: the pipe's next bytes
-            self._job = None  # are no longer a reply to the next request, so this worker is retired (a new one
-            self._proc.kill()  # is started by shared_worker) rather than answering the next request with this one
+                return None
+        except BaseException:
+            self._job = None
+            self._proc.kill()
             self._proc.wait()
             raise
+
+    def wait(self) -> list[str]:
+        """Write the files of the request in flight and return their paths: the worker's bytes, or, when it stopped
+        without answering, a one-line note and the figure drawn here. Its drawing error, or a file that cannot be
+        written, is the FigureError the in-process drawing raises (same text)."""
+        job = self._job
+        if job is None:
+            raise RuntimeError("FigureWorker: no figure was asked for")
+        reply = self._reply()
         self._job = None
         if isinstance(reply, tuple) and reply[:1] == ("ok",):
-            return list(reply[1])
+            return write_residual_figure(job[2], reply[1])
         if isinstance(reply, tuple) and reply[:1] == ("error",):
             raise FigureError(reply[1])
         status = self._proc.poll()
@@ -103,20 +115,11 @@ class FigureWorker:
         return self._proc.poll() is None
 
     def close(self):
-        """End the worker: an idle one at once; one asked for a figure that was not waited for after it has
-        written its files and read the end of its input."""
+        """End the worker at once: it writes no file (its replies are bytes), so a figure asked for and never
+        waited for (a fit or a table that failed) is simply dropped."""
         proc = self._proc
-        if self._job is not None:  # asked but never waited for (a table failed to write): let it finish
-            self._sender.join()
-            try:
-                proc.stdin.close()
-            except OSError:
-                pass
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                pass
-        if proc.poll() is None:  # idle or still importing: nothing of it is wanted
+        self._job = None
+        if proc.poll() is None:
             proc.kill()
         proc.wait()
         for f in (proc.stdin, proc.stdout):
@@ -163,7 +166,7 @@ def main() -> int:
         except EOFError:
             return 0
         try:
-            answer = ("ok", render_residual_figure(*job)) if kind == "residual" else (
+            answer = ("ok", residual_figure_bytes(*job)) if kind == "residual" else (
                 "error", f"figure worker: unknown request {kind!r}")
         except FigureError as e:
             answer = ("error", str(e))

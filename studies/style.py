@@ -15,42 +15,82 @@ def plt():
     return p
 
 
-def save(fig, stem, pdf=True):
-    """Write stem.png and (pdf) stem.pdf, each atomically (drawn to a temporary name beside it, then renamed: an
-    interrupted or failed write leaves the previous file or none, never a truncated one); returns the paths."""
-    import os
+def figure_bytes(fig, formats=("png",)) -> list:
+    """[(extension, file bytes)] of the figure in each format ("png", "pdf"), laid out with tight_layout; the
+    figure is closed. (The bytes savefig writes to a file of that name: no file name enters them.)"""
+    import io
+
+    import matplotlib.pyplot as p
 
     fig.tight_layout()
-    paths = [stem + ".png"] + ([stem + ".pdf"] if pdf else [])
-    for path in paths:
-        tmp = f"{path}.partial"
+    blobs = []
+    for fmt in formats:
+        buf = io.BytesIO()
+        fig.savefig(buf, format=fmt)
+        blobs.append(("." + fmt, buf.getvalue()))
+    p.close(fig)
+    return blobs
+
+
+def write_figure_files(stem, blobs) -> list:
+    """Write each (extension, bytes) of figure_bytes to stem + extension atomically (a temporary name beside it,
+    then renamed: an interrupted or failed write leaves the previous file or none, never a truncated one); returns
+    the paths. An OSError names the file asked for."""
+    import os
+
+    paths = []
+    for ext, data in blobs:
+        path, tmp = stem + ext, stem + ext + ".partial"
         try:
-            fig.savefig(tmp, format=path.rsplit(".", 1)[1])
+            with open(tmp, "wb") as f:
+                f.write(data)
             try:
                 os.replace(tmp, path)
-            except OSError as e:  # (a folder of that name, say): the error names the file asked for
+            except OSError as e:  # (a folder of that name, say)
                 raise type(e)(e.errno, e.strerror, path) from None
         finally:
             if os.path.exists(tmp):
                 os.remove(tmp)
-    import matplotlib.pyplot as p
-
-    p.close(fig)
+        paths.append(path)
     return paths
+
+
+def save(fig, stem, pdf=True):
+    """Write stem.png and (pdf) stem.pdf, each atomically (write_figure_files); returns the paths written."""
+    return write_figure_files(stem, figure_bytes(fig, ("png", "pdf") if pdf else ("png",)))
 
 
 class FigureError(RuntimeError):
     """A figure could not be drawn or written; the message names the file and the underlying error."""
 
 
+def figure_error(stem, e) -> FigureError:
+    """The one message of a residual figure that could not be drawn or written, wherever that happened."""
+    return FigureError(f"the residual figure {stem}.png could not be written: {type(e).__name__}: {e}")
+
+
+def residual_figure_bytes(columns, title, stem, pdf=False) -> list:
+    """figure_bytes of residual_plot(columns, title): PNG (and PDF with pdf). A failure is figure_error(stem)."""
+    try:
+        return figure_bytes(residual_plot(columns, title), ("png", "pdf") if pdf else ("png",))
+    except Exception as e:
+        raise figure_error(stem, e) from e
+
+
+def write_residual_figure(stem, blobs) -> list:
+    """write_figure_files(stem, blobs), a failure as figure_error(stem)."""
+    try:
+        return write_figure_files(stem, blobs)
+    except Exception as e:
+        raise figure_error(stem, e) from e
+
+
 def render_residual_figure(columns, title, stem, pdf=False):
     """residual_plot(columns, title) written to stem.png (and stem.pdf with pdf); returns the paths written. Any
-    failure is a FigureError naming stem.png and the error's type and text: the same message whether this runs in
-    the calibrate job's process or in its figure worker (studies/figure_worker.py)."""
-    try:
-        return save(residual_plot(columns, title), stem, pdf=pdf)
-    except Exception as e:
-        raise FigureError(f"the residual figure {stem}.png could not be written: {type(e).__name__}: {e}") from e
+    failure is a FigureError naming stem.png and the error's type and text: the same message whether the figure is
+    drawn in the calibrate job's process or in its figure worker (studies/figure_worker.py: it draws the bytes, the
+    job writes them)."""
+    return write_residual_figure(stem, residual_figure_bytes(columns, title, stem, pdf))
 
 
 DENSITY_ABOVE = 4000  # rows: above this the residual figure shows each series as a 2-D histogram, not markers

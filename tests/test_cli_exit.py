@@ -56,6 +56,12 @@ def test_ctrl_c_is_one_line_status_130_and_no_result(tmp_path):
     assert p.returncode == 130, (stdout, stderr)
     assert "kinecal: error: interrupted" in stderr and "Traceback" not in stderr, stderr
     assert not (out / "result.json").exists()
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):
-        os.killpg(p.pid, 0)
+    for _ in range(100):  # (its fold workers are reaped before it exits; allow a loaded machine 10 s)
+        try:
+            os.killpg(p.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        left = subprocess.run(["ps", "-o", "pid,stat,args", "-g", str(p.pid)], capture_output=True, text=True).stdout
+        pytest.fail(f"processes of the job's group still running 10 s after it exited:\n{left}")

@@ -160,3 +160,37 @@ def test_a_rerun_removes_the_previous_runs_figure_first(tmp_path):
     (tmp_path / "residuals.png").mkdir()
     remove_stale_results(str(tmp_path))
     assert (tmp_path / "residuals.png").is_dir()
+
+
+def test_on_fitted_gets_the_saved_tables_columns_before_the_cross_validation():
+    """calibrate(on_fitted=...) is called once, after the main fit and before any cross-validation fold, with the
+    very columns and title that the Calibration's residuals table and figure use."""
+    from kinecal.studies.calibration import calibrate
+
+    events, got = [], []
+
+    def on_fitted(columns, title):
+        events.append("fitted")
+        got.append((columns, title))
+
+    cal = calibrate(poses=40, holdout=10, cv=3, jobs=1, seed=3, on_fitted=on_fitted,
+                    log=lambda m, *a, **k: events.append("cv" if "cv fold" in str(m) else "log"))
+    assert events.count("fitted") == 1 and "cv" in events and events.index("fitted") < events.index("cv")
+    (columns, title), = got
+    table = cal._residual_columns()
+    assert title == cal._title() and list(columns) == list(table)
+    for c in table:
+        assert np.array_equal(np.asarray(columns[c]), np.asarray(table[c])), c
+
+
+def test_a_figure_asked_for_and_never_waited_for_writes_nothing(tmp_path):
+    """The worker sends bytes and the parent writes them in wait(): a job that fails after asking (a fold's error,
+    Ctrl-C) leaves no figure behind when the worker is closed; asked() tells save() the request is in flight."""
+    worker = FigureWorker.start()
+    assert worker is not None
+    stem = str(tmp_path / "residuals")
+    worker.residual_figure(_columns(50, 10), "t", stem, pdf=True)
+    assert worker.asked(stem, True) and not worker.asked(stem, False) and not worker.asked(stem + "x", True)
+    time.sleep(2.0)  # (drawn by now, on an idle machine)
+    worker.close()
+    assert list(tmp_path.iterdir()) == []

@@ -17,14 +17,30 @@ def test_a_failed_write_keeps_the_previous_file_and_leaves_no_partial(tmp_path, 
     style.save(_figure(), stem, pdf=False)
     before = (tmp_path / "fig.png").read_bytes()
     assert before[:8] == b"\x89PNG\r\n\x1a\n"
-    from matplotlib.figure import Figure
+    import io
 
-    def half_written(self, fname, **kw):
-        with open(fname, "wb") as f:
-            f.write(b"\x89PNG truncated")
-        raise OSError(28, "No space left on device")
+    real_open = open
 
-    monkeypatch.setattr(Figure, "savefig", half_written)
+    class HalfWritten(io.BytesIO):
+        def __init__(self, f):
+            super().__init__()
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            self.f.close()
+
+        def write(self, data):
+            self.f.write(data[:10])
+            raise OSError(28, "No space left on device")
+
+    def opener(path, mode="r", *a, **k):
+        f = real_open(path, mode, *a, **k)
+        return HalfWritten(f) if "w" in mode and str(path).endswith(".partial") else f
+
+    monkeypatch.setattr("builtins.open", opener)
     with pytest.raises(OSError, match="No space left"):
         style.save(_figure(), stem, pdf=False)
     assert (tmp_path / "fig.png").read_bytes() == before
