@@ -26,12 +26,21 @@
 3. Results: `<work>/results.json`, written after every mutant; a rerun resumes (a file whose source changed is
    started again: its ids no longer mean the same mutants). Ctrl-C or SIGTERM stops the workers' pytest process
    groups and keeps what was finished.
+4. Sampling (`--sample FRACTION --sample-min K --seed S`): a stratified random sample of each file's mutant ids,
+   drawn by `random.Random(f"{S}:{file}")` from the file's ids that `--ids` names (all by default): ceil(FRACTION x
+   their number), at least K, at most all. It depends only on (seed, file, those ids, fraction, K), so a resumed run
+   draws the same ids; the results file records it (`sample`: fraction, min, seed, of_ids, ids) and `--summary`
+   estimates each file's mutation score from the sample's run mutants, (killed + timeout) / (killed + timeout +
+   survived + error), with a 95 % Wilson interval. Mutants reviewed as equivalent are counted as survivors: the
+   runner does not know the review (tests/MUTANTS.md does). An estimate, not a census.
 """
 import argparse
 import difflib
 import hashlib
 import json
+import math
 import os
+import random
 import shutil
 import signal
 import subprocess
@@ -354,6 +363,39 @@ def parse_ids(text, n):
     return sorted(i for i in out if 1 <= i <= n)
 
 
+def sample_ids(file, ids, fraction, k=1, seed=0):
+    """The stratified sample of `file`'s mutant ids `ids` (a file's own: all of them, or those --ids names):
+    ceil(fraction x len(ids)) of them, at least k (all when there are no more than k), drawn without replacement by
+    random.Random(f"{seed}:{file}") (a generator of its own a file: the other files change nothing here), sorted."""
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"--sample must be in (0, 1], got {fraction}")
+    if k < 0:
+        raise ValueError(f"--sample-min must be >= 0, got {k}")
+    ids = sorted(set(ids))
+    size = min(len(ids), max(k, math.ceil(fraction * len(ids) - 1e-9)))  # 1e-9: 0.05 x 100 is 5, not 6
+    return sorted(random.Random(f"{seed}:{file}").sample(ids, size))
+
+
+def chosen_ids(file, count, ids_text="", fraction=None, k=1, seed=0):
+    """The ids a run takes of `file` (ids 1..count): --ids (all by default), or the sample of those when asked."""
+    ids = parse_ids(ids_text, count)
+    return ids if fraction is None else sample_ids(file, ids, fraction, k, seed)
+
+
+Z95 = 1.959963984540054  # the normal quantile of 0.975
+
+
+def wilson(k, n, z=Z95):
+    """The Wilson score interval (lo, hi) of a proportion k / n (nan, nan when n = 0)."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
 STATUSES = ("killed", "survived", "not covered", "timeout", "invalid", "error")
 
 
@@ -374,6 +416,52 @@ def summary(res, files):
                     f"{i}" + ("*" if ms[str(i)].get("tests_run", 0) < ms[str(i)].get("tests_selected", 0) else "")
                     for i in ids))
     print("(* a survivor that ran only the fastest of its tests, within --budget)")
+    sampled = [f for f in files if res["files"].get(f, {}).get("sample")]
+    if sampled:
+        sample_summary(res, sampled)
+
+
+def sample_counts(e):
+    """Counts of the statuses over the ids of e's recorded sample (those run so far)."""
+    ids = [str(i) for i in e["sample"]["ids"]]
+    ms = e["mutants"]
+    counts = {s: sum(1 for i in ids if i in ms and ms[i]["status"] == s) for s in STATUSES}
+    counts["pending"] = sum(1 for i in ids if i not in ms)
+    return counts
+
+
+def sample_summary(res, files):
+    """Per file: sampled / total, the outcomes, and the estimated score (killed + timeout over the run mutants:
+    killed, timeout, survived, error) with its 95 % Wilson interval."""
+    print("\nsampled run: score = (killed + timeout) / run, run = killed + timeout + survived + error; "
+          "equivalent mutants count as survivors (the runner does not know the review)")
+    print(f"{'module':40s} {'sampled':>11s} {'killed':>6s} {'timeout':>7s} {'survived':>8s} {'not cov':>7s} "
+          f"{'invalid':>7s} {'error':>5s} {'pending':>7s}  score [95 % Wilson]")
+    tot = {s: 0 for s in STATUSES + ("pending",)}
+    for f in files:
+        e = res["files"][f]
+        smp = e["sample"]
+        c = sample_counts(e)
+        for s in tot:
+            tot[s] += c[s]
+        print(f"{f:40s} {len(smp['ids']):5d}/{e['count']:<5d} {c['killed']:6d} {c['timeout']:7d} "
+              f"{c['survived']:8d} {c['not covered']:7d} {c['invalid']:7d} {c['error']:5d} {c['pending']:7d}  "
+              + _score_text(c))
+    if len(files) > 1:
+        print(f"{'all (pooled)':40s} {'':11s} {tot['killed']:6d} {tot['timeout']:7d} {tot['survived']:8d} "
+              f"{tot['not covered']:7d} {tot['invalid']:7d} {tot['error']:5d} {tot['pending']:7d}  " + _score_text(tot))
+    seeds = sorted({(res["files"][f]["sample"]["fraction"], res["files"][f]["sample"]["min"],
+                     res["files"][f]["sample"]["seed"]) for f in files})
+    print("samples (fraction, min, seed): " + ", ".join(str(x) for x in seeds))
+
+
+def _score_text(c):
+    k = c["killed"] + c["timeout"]
+    n = k + c["survived"] + c["error"]
+    if n == 0:
+        return "-"
+    lo, hi = wilson(k, n)
+    return f"{k / n:5.1%} [{lo:5.1%}, {hi:5.1%}] of {n}"
 
 
 def main(argv=None):
@@ -397,8 +485,16 @@ def main(argv=None):
                     help="tests run after the selected ones for every mutant (new tests, not in the map yet)")
     ap.add_argument("--extra-only", action="store_true",
                     help="run only the --extra tests (to check that new tests kill given survivors)")
+    ap.add_argument("--sample", type=float, default=None, metavar="FRACTION",
+                    help="a stratified random sample of each file's ids (of those --ids names)")
+    ap.add_argument("--sample-min", type=int, default=1, metavar="K", help="at least K sampled ids a file")
+    ap.add_argument("--seed", type=int, default=0, help="the sample's seed (random.Random(f'{seed}:{file}'))")
     ap.add_argument("--retry", default="", help="statuses to run again, comma-separated (e.g. survived,error)")
     a = ap.parse_args(argv)
+    if a.sample is not None and not 0.0 < a.sample <= 1.0:
+        ap.error(f"--sample must be a fraction in (0, 1], got {a.sample}")
+    if a.sample_min < 0:
+        ap.error(f"--sample-min must be >= 0, got {a.sample_min}")
     tests = a.tests if a.tests else DEFAULT_TESTS
     a.work = os.path.abspath(a.work)  # the copies' paths are compared with the imported modules' (absolute)
     os.makedirs(a.work, exist_ok=True)
@@ -430,7 +526,16 @@ def main(argv=None):
         mids = mutants_of(src, f)
         e["count"] = len(mids)
         retry = set(a.retry.split(",")) - {""}
-        for i in parse_ids(a.ids, len(mids)):
+        if a.sample is not None:
+            smp = {"fraction": a.sample, "min": a.sample_min, "seed": a.seed, "of_ids": a.ids or "all",
+                   "ids": chosen_ids(f, len(mids), a.ids, a.sample, a.sample_min, a.seed)}
+            old = e.get("sample")
+            if old and old["ids"] != smp["ids"]:
+                print(f"{f}: the recorded sample (fraction {old['fraction']}, min {old['min']}, seed {old['seed']}, of "
+                      f"{old.get('of_ids', 'all')}) replaced by this run's (finished mutants kept; --summary "
+                      "estimates over the new one)")
+            e["sample"] = smp
+        for i in (e["sample"]["ids"] if a.sample is not None else parse_ids(a.ids, len(mids))):
             old = e["mutants"].get(str(i))
             if old and old["status"] not in retry:
                 continue
