@@ -1,0 +1,255 @@
+"""Gaps in problems/ (and the rest of solvers/) found by the sampled mutation run (issue 24, tests/MUTANTS.md):
+each test fails on a mutant that survived, or on one whose line no test executed, against an independent reference
+(the documented mask of a partial measurement, the exact error text naming the column, joint or parameter)."""
+import re
+
+import numpy as np
+import pytest
+
+from kinecal.problems import DataError
+from kinecal.problems import measurements as ms
+
+
+# ------------------------------------------------------------------------------------------------ measurements
+@pytest.mark.parametrize("measure, markers, mask", [
+    # the mask is the measured components of one row's residual: pose rows x y z rx ry rz, position 3 a marker
+    ("x,y,z,ry", (1,), [1, 1, 1, 0, 1, 0]),
+    ("rx", (1,), [0, 0, 0, 1, 0, 0]),
+    ("rz, x", (1,), [1, 0, 0, 0, 0, 1]),
+    ("x,z", (1, 2), [1, 0, 1, 1, 0, 1]),
+    ("z", (1,), [0, 0, 1]),
+])
+def test_partial_measurements_give_the_documented_mask(measure, markers, mask):
+    kind, m = ms.parse_measure(measure, markers)
+    assert kind == ("pose" if any(c.strip().startswith("r") for c in measure.split(",")) else "position")
+    assert m.dtype == bool and m.tolist() == [bool(v) for v in mask]
+
+
+def test_unknown_measured_components_are_named_in_full():
+    msg = "unknown measured component(s) {}: use pose, position or a list of x, y, z, rx, ry, rz"
+    with pytest.raises(DataError, match="^" + re.escape(msg.format("rq, w")) + "$"):
+        ms.parse_measure("x,rq,w")
+    with pytest.raises(DataError, match="^" + re.escape(msg.format("(none)")) + "$"):
+        ms.parse_measure(" , ")
+
+
+def test_an_unreadable_parquet_file_is_named(tmp_path, monkeypatch):
+    """pyarrow's own errors that are not ValueError/OSError (e.g. ArrowNotImplementedError for a codec it lacks)."""
+    import pandas as pd
+    import pyarrow
+
+    path = str(tmp_path / "d.parquet")
+    open(path, "wb").write(b"PAR1")
+
+    def refuse(*a, **k):
+        raise pyarrow.lib.ArrowNotImplementedError("codec")
+
+    monkeypatch.setattr(pd, "read_parquet", refuse)
+    with pytest.raises(DataError, match="^" + re.escape(f"{path}: not a readable Parquet file "
+                                                        "(ArrowNotImplementedError)") + "$"):
+        ms.read_table(path)
+
+
+# ----------------------------------------------------------------------------------------------------- problem
+def _quadratic_problem(prior_sd):
+    import casadi as ca
+
+    from kinecal.problems import LeastSquaresProblem
+
+    n = len(prior_sd)
+    x, q, y, w = (ca.SX.sym(s, k) for s, k in (("x", n), ("q", 1), ("y", 1), ("w", 1)))
+    r = ca.Function("r", [x, q, y, w], [w * (ca.sum1(x) * q - y)])
+    return LeastSquaresProblem(name="gap", x_names=tuple(f"p{i}" for i in range(n)), units=("m",) * n,
+                               x0=np.zeros(n), free=np.ones(n, bool), residual=r, q=np.ones((3, 1)),
+                               y=np.ones((3, 1)), w=np.ones((3, 1)), prior_sd=np.asarray(prior_sd, float))
+
+
+def test_a_prior_sd_that_is_not_positive_names_the_first_five():
+    from kinecal.problems.problem import ProblemError
+
+    p = _quadratic_problem([0.0, -1.0, np.nan, 1.0, 0.0, 0.0, 0.0, np.inf])
+    with pytest.raises(ProblemError, match="^" + re.escape("prior sd must be positive (inf for no prior): "
+                                                           "p0, p1, p2, p4, p5") + "$"):
+        p.prior_precision()
+    prec, mean = _quadratic_problem([2.0, np.inf]).prior_precision()
+    assert prec.tolist() == [0.25, 0.0] and mean.tolist() == [0.0, 0.0]
+
+
+# ------------------------------------------------------------------------------------------------ single point
+def test_touch_poses_of_the_wrong_shape_are_refused_with_the_shape():
+    from kinecal.problems import single_point as sp
+
+    S = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0.0]])
+    with pytest.raises(sp.FixtureError, match="^" + re.escape("wT_s must be an N x 4 x 4 array of sensor poses, "
+                                                              "got shape (4, 3, 4)") + "$"):
+        sp.validate_touches(np.zeros((4, 3, 4)), np.arange(4), S)
+
+
+@pytest.fixture(scope="module")
+def combined_case():
+    from kinecal.studies import single_point as study
+
+    return study.simulate_combined(seed=0, n_rows=10, touches_per_point=1)
+
+
+def test_combined_problem_refuses_touch_joints_and_a_non_rigid_start_by_name(combined_case):
+    from dataclasses import replace
+
+    from kinecal.problems import single_point as sp
+
+    chain, data = combined_case["chain"], combined_case["data"]
+    wide = replace(data, touch_q=np.hstack([data.touch_q, np.zeros((len(data.touch_q), 1))]))
+    with pytest.raises(sp.FixtureError, match="^" + re.escape(f"touch_q has {chain.n_joints + 1} columns; the chain "
+                                                              f"has {chain.n_joints} joints") + "$"):
+        sp.combined_fixture(chain, wide)
+    sT = np.array(combined_case["sT_o"], float)
+    sT[:3, :3] *= 1.01
+    with pytest.raises(sp.FixtureError, match=r"^initial guess sT_o0 is not a rigid transform: \|R'R - I\| = "):
+        sp.combined_fixture(chain, data, sp.CombinedOptions(X0=tuple(combined_case["X"]), sT_o0=sT))
+
+
+URDF_2R = """<?xml version="1.0"?>
+<robot name="two_r">
+  <link name="base_link"/><link name="l1"/><link name="l2"/>
+  <joint name="j1" type="continuous"><parent link="base_link"/><child link="l1"/>
+    <origin xyz="0 0 0.1"/><axis xyz="0 0 1"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0.4 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="1" velocity="1"/></joint>
+</robot>
+"""
+
+
+def test_a_joint_past_the_default_range_is_named_with_its_rows_and_excess(tmp_path):
+    """j1 is continuous (no limits known: +-2 pi is its range), j2 limited to [-2, 2]. Six of 13 rows of j1 past
+    2 pi (fewer than half: not a unit, a value past its range), the worst by 1.5 rad: the message names the column,
+    the range, the excess and the first five 1-based rows."""
+    from kinecal.models import load_robot
+
+    path = tmp_path / "two_r.urdf"
+    path.write_text(URDF_2R)
+    chain = load_robot(str(path), "base_link", "l2")
+    assert [j.limited for j in chain.skeleton.joints] == [False, True]
+    rng = np.random.default_rng(0)
+    Q = np.column_stack([rng.uniform(-3, 3, 13), rng.uniform(-1.5, 1.5, 13)])
+    past = [1, 2, 5, 7, 8, 11]
+    Q[past, 0] = 2 * np.pi + np.array([1.0, 0.9, 1.5, 1.2, 0.8, 1.1])
+    T = chain.fk_many(Q, chain.params.nominal)
+    rows = ms.rows_from_arrays(Q, T, "pose")
+    tp = 2 * np.pi
+    msg = (f"joint 'j1' is past its limits [{-tp:.4g}, {tp:.4g}] rad (no limits known) by 1.5 (more than 5% of its "
+           f"range) in row(s) 2, 3, 6, 8, 9 ...")
+    with pytest.raises(DataError) as e:
+        ms.check_plausibility(chain, rows)
+    assert msg in str(e.value)
+    assert "j2" not in str(e.value)
+
+
+def test_a_prismatic_joint_in_mm_names_the_length_header():
+    """The header-line hint for a prismatic joint in millimetres is `length=mm` (an angle's is `angle=deg`)."""
+    import pandas as pd
+
+    from conftest import REAL
+    from kinecal.models import load_robot
+
+    tiago = load_robot(f"{REAL}/tiago/tiago_48_schunk.urdf", "universe", "wrist_ft_tool_link")
+    t = ms.read_table(f"{REAL}/tiago/tiago_qualisys_34.csv")
+    t["torso_lift_joint"] = t["torso_lift_joint"] * 1e3
+    rows = ms.to_arrays(pd.DataFrame(t), tiago, "position", warn=lambda *a: None)
+    with pytest.raises(DataError) as e:
+        ms.check_plausibility(tiago, rows)
+    assert ("name them torso_lift_joint_mm or add the header line `# units: length=mm` (it applies to every length "
+            "column without a suffix)") in str(e.value)
+
+
+def test_every_marker_of_position_rows_from_arrays_is_checked(tmp_path):
+    """Rows from arrays (no table: generic names x1..z3) of three markers; only the third in millimetres."""
+    from kinecal.models import load_robot
+
+    path = tmp_path / "two_r.urdf"
+    path.write_text(URDF_2R)
+    chain = load_robot(str(path), "base_link", "l2")
+    rng = np.random.default_rng(1)
+    Q = np.column_stack([rng.uniform(-3, 3, 20), rng.uniform(-1.5, 1.5, 20)])
+    p = chain.fk_many(Q, chain.params.nominal)[:, :3, 3]
+    P = np.stack([p, p + [0.0, 0.05, 0.0], (p + [0.05, 0.0, 0.0]) * 1e3], axis=1)
+    rows = ms.rows_from_arrays(Q, P, "position")
+    with pytest.raises(DataError) as e:
+        ms.check_plausibility(chain, rows)
+    msg = str(e.value)
+    assert "columns x3, y3, z3 look like millimetres" in msg and "x1" not in msg and "x2" not in msg
+    assert ms.check_plausibility(chain, ms.rows_from_arrays(Q, P[:, :2], "position")) == []
+
+
+def test_a_still_robot_measured_in_cm_is_named_from_half_its_reach(tmp_path):
+    """All rows at one configuration: the tool does not move, so the reference spread is half the chain's reach
+    (0.4 m here: the constant transforms from the first joint on). Points spread by half the reach in centimetres
+    are named centimetres (inches would be nearest to a reference of 0.55 m); no prismatic joint: no hint for one."""
+    from kinecal.models import load_robot
+    from kinecal.problems.measurements import NO_PLAUSIBILITY
+
+    path = tmp_path / "two_r.urdf"
+    path.write_text(URDF_2R)
+    chain = load_robot(str(path), "base_link", "l2")
+    reach = ms.chain_reach(chain)
+    assert reach == pytest.approx(0.4, abs=1e-12)
+    s = 100 * reach / 2  # [cm]
+    P = np.vstack([np.eye(3), -np.eye(3)]) * s + [3.0, 4.0, 5.0]  # median (3, 4, 5), every point s from it
+    rows = ms.rows_from_arrays(np.tile([0.3, 0.2], (6, 1)), P[:, None, :], "position")
+    with pytest.raises(DataError) as e:
+        ms.check_plausibility(chain, rows)
+    assert str(e.value) == (
+        f"implausible measurement data: columns x1, y1, z1 look like centimetres: the measured points spread "
+        f"{s:.4g} m around their median, more than 10x the reach of the chain (0.4 m + 0.5 m for the tool); name "
+        f"them x1_cm, y1_cm, z1_cm or add the header line `# units: length=cm`; "
+        f"if the values are right, run with {NO_PLAUSIBILITY}")
+
+
+# ------------------------------------------------------------------------------------- sensor check, constraints
+def test_sensor_check_refusals_in_full():
+    from kinecal.models import load_robot
+    from kinecal.problems.sensor_check import SensorCheckOptions, check_chain, sensor_check
+
+    with pytest.raises(DataError, match="^" + re.escape("frames: 'tracker' is not one of refit, reference") + "$"):
+        sensor_check(None, None, SensorCheckOptions(frames="tracker"))
+    chain = load_robot("ur5", model="dh").with_joint_models({"elbow_joint": "linear"})
+    with pytest.raises(DataError, match="^" + re.escape("the reference chain already has joint models; the check "
+                                                        "adds its own on every joint") + "$"):
+        check_chain(chain)
+
+
+def test_collision_check_refuses_a_negative_clearance_in_mm():
+    pytest.importorskip("coal")
+    from kinecal.models import load_robot
+    from kinecal.problems.pose_constraints import CollisionCheck, PoseConstraintError
+
+    chain = load_robot("ur5")
+    assert chain.pin_model is not None
+    for c, text in ((-0.002, "-2.0"), (float("nan"), "nan")):
+        with pytest.raises(PoseConstraintError, match="^" + re.escape(f"clearance {text} mm: must be a non-negative "
+                                                                      "finite number") + "$"):
+            CollisionCheck(chain, None, clearance_m=c)
+
+
+def test_a_point_beyond_any_reach_of_the_others_is_a_warning(tmp_path):
+    """Two reaches (+ the tool margin) from the median point: no point of one arm can be that far from the others.
+    Reach 0.4 m here: 1.8 m. A point 2.0 m out is warned of by its row; 1.5 m out is not."""
+    from kinecal.models import load_robot
+
+    path = tmp_path / "two_r.urdf"
+    path.write_text(URDF_2R)
+    chain = load_robot(str(path), "base_link", "l2")
+    rng = np.random.default_rng(2)
+    Q = np.column_stack([rng.uniform(-3, 3, 21), rng.uniform(-1.5, 1.5, 21)])
+    P = chain.fk_many(Q, chain.params.nominal)[:, :3, 3]
+    for out, warned in ((2.0, True), (1.5, False)):
+        Pk = P.copy()
+        M = np.median(np.delete(P, 6, axis=0), axis=0)
+        Pk[6] = M + [out, 0.0, 0.0]
+        d = np.linalg.norm(Pk[6] - np.median(Pk, axis=0))
+        assert abs(d - out) < 0.1  # the outlier barely moves the coordinate-wise median
+        w = ms.check_plausibility(chain, ms.rows_from_arrays(Q, Pk[:, None, :], "position"))
+        if warned:
+            assert w == [f"row(s) 7: measured point (x1, y1, z1) up to {d:.4g} m from the others, beyond the reach of "
+                         f"the chain (0.4 m): a data error?"]
+        else:
+            assert w == []
