@@ -253,3 +253,71 @@ def test_a_point_beyond_any_reach_of_the_others_is_a_warning(tmp_path):
                          f"the chain (0.4 m): a data error?"]
         else:
             assert w == []
+
+
+# ------------------------------------------------------------------------------------------------- closed loop
+def test_penalty_without_a_weight_is_the_same_default_in_the_api_and_the_cli():
+    from kinecal.problems.closed_loop import Penalty, parse_enforce
+
+    assert parse_enforce("penalty") == Penalty() and Penalty().label == parse_enforce("penalty").label
+    assert parse_enforce("Penalty:1e2") == Penalty(100.0)
+
+
+def test_the_closure_reduction_warning_points_at_the_caller():
+    """stacklevel: the warning names the line that called closed_loop (here), not closed_loop's own module."""
+    import warnings
+
+    from kinecal.problems.closed_loop import ClosedLoopOptions, ClosureReductionWarning, Lagrange, closed_loop
+    from kinecal.studies import five_bar as fb
+
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        problem = closed_loop(fb.five_bar(planar=False), fb.table_data(), ClosedLoopOptions(enforce=Lagrange()))
+    w = [r for r in rec if issubclass(r.category, ClosureReductionWarning)]
+    assert len(w) == 1 and w[0].filename == __file__ and str(w[0].message) == problem.reduction
+
+
+def test_branch_seeds_measured_follows_the_table_and_continuation_leaves_it():
+    """The five-bar table (002, rounded to 1e-3): closed at the reading's parameters, the default strategy
+    ('measured') puts every row's predicted tip on the table's; continuation from the previous row ('previous')
+    jumps to the other assembly branch on rows 11, 14, 15 (tips metres away), as the study reports."""
+    from kinecal.problems.closed_loop import branch_seeds
+    from kinecal.studies import five_bar as fb
+
+    mech, d = fb.five_bar(), fb.table_data()
+    truth = mech.params.nominal
+    _, meas, _ = mech.functions()
+
+    def tip_error(A):
+        return np.array([np.abs(np.asarray(meas(a, q, truth)).ravel() - y).max() for a, q, y in zip(A, d["q"], d["y"])])
+
+    assert tip_error(branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2])).max() < 2e-3
+    e = tip_error(branch_seeds(mech, truth, d["q"], d["y"], [0, 1, 2], strategy="previous"))
+    assert [int(k) + 1 for k in np.flatnonzero(e > 1.0)] == [11, 14, 15] and np.delete(e, [10, 13, 14]).max() < 2e-3
+
+
+# -------------------------------------------------------------------------------------- inverse compensation
+def test_compensating_joints_as_text_and_all_of_them_named():
+    """The joints as a comma list (the CLI's form) are the same mask as the tuple; naming every joint is the default
+    for the square series inversion (eq 4.9: dq = -dp for joint offset errors, to second order)."""
+    from kinecal.models import load_robot
+    from kinecal.problems.inverse_compensation import (CompensationData, CompensationError, CompensationOptions,
+                                                        compensating_mask, series_correction)
+    from kinecal.studies.perturbation_orders import good_configurations
+
+    chain = load_robot("ur5", model="dh")
+    names = chain.joint_names
+    assert compensating_mask(chain, " elbow_joint, wrist_1_joint,").tolist() == [n in ("elbow_joint", "wrist_1_joint")
+                                                                               for n in names]
+    rng = np.random.default_rng(4)
+    p = chain.params.nominal.copy()
+    dp = rng.normal(size=6) * 1e-4
+    for k, j in enumerate(names):
+        p[chain.params.index(f"{j}.theta")] += dp[k]
+    data = CompensationData(p, good_configurations(chain, 3, rng))
+    dq = series_correction(chain, data, CompensationOptions(order="series2"))
+    assert np.abs(dq + dp).max() < 1e-9  # O(dp^3)
+    every = series_correction(chain, data, CompensationOptions(order="series2", joints=",".join(names)))
+    assert np.array_equal(every, dq)
+    with pytest.raises(CompensationError, match="^" + re.escape("series_correction: every joint must compensate")):
+        series_correction(chain, data, CompensationOptions(order="series2", joints=names[:-1]))
