@@ -321,3 +321,78 @@ def test_compensating_joints_as_text_and_all_of_them_named():
     assert np.array_equal(every, dq)
     with pytest.raises(CompensationError, match="^" + re.escape("series_correction: every joint must compensate")):
         series_correction(chain, data, CompensationOptions(order="series2", joints=names[:-1]))
+
+
+def test_a_fixture_problem_started_from_a_given_guess_says_so():
+    """info['initial_guess'] records where the start came from (the module docstring): 'given' after
+    with_initial_guess, whose x0 is (X, t, 0) in the chart re-centred on the guess's rotation."""
+    from kinecal.problems import single_point as sp
+    from kinecal.studies import single_point as study
+
+    p = sp.single_point_fixture(None, sp.FixtureData(study.report_touches(10.0), np.arange(4),
+                                                     study.fixture_points(10.0)))
+    assert p.info["initial_guess"] != "given"
+    X, sT = np.array([1.0, 2.0, 3.0]), sp.homogeneous(sp.exp_so3([0.1, 0.2, 0.3]), [4.0, 5.0, 6.0])
+    g = p.with_initial_guess(X, sT)
+    assert g.info["initial_guess"] == "given"
+    assert g.x0.tolist() == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.0, 0.0, 0.0]
+
+
+def test_combined_problem_refuses_other_data_and_names_by_name(combined_case):
+    from dataclasses import replace
+
+    from kinecal.problems import single_point as sp
+
+    chain, data = combined_case["chain"], combined_case["data"]
+    r = data.rows
+    two = ms.Rows(r.q, np.hstack([r.y, r.y]), "position", np.hstack([r.mask, r.mask]), r.index)
+    for rows in (two, ms.Rows(r.q, np.zeros((len(r.q), 12)), "pose", np.ones((len(r.q), 6)), r.index)):
+        with pytest.raises(sp.FixtureError, match="^" + re.escape("the combined problem takes position data of one "
+                                                                  "sensor point (Rows of kind 'position', one "
+                                                                  "marker)") + "$"):
+            sp.combined_fixture(chain, replace(data, rows=rows))
+    k = np.asarray(data.point_index)
+    on_a_line = replace(data, point_index=np.where(k % 2 == 0, 0, 1))  # only S0 and S1: two points, no plane
+    with pytest.raises(sp.FixtureError, match="^" + re.escape("the touched fixture points S0, S1 are collinear")):
+        sp.combined_fixture(chain, on_a_line)
+    with pytest.raises(sp.FixtureError, match="^" + re.escape("unknown chain parameter(s) nope, tool.q") + "$"):
+        sp.combined_fixture(chain, data, sp.CombinedOptions(free=("tool.x", "nope", "tool.q")))
+
+
+def test_an_environment_file_in_mm_and_degrees_is_read_in_metres(tmp_path):
+    from kinecal.problems.pose_constraints import PoseConstraintError, read_environment
+
+    path = tmp_path / "cell.toml"
+    path.write_text('clearance_mm = 10\n[table]\nheight_mm = -2\n[[boxes]]\ncenter_mm = [600, 0, 150]\n'
+                    'size_mm = [200, 300, 300]\nrpy_deg = [0, 0, 90]\n[[spheres]]\ncenter_mm = [0, -600, 400]\n'
+                    'radius_mm = 100\n')
+    env = read_environment(str(path))
+    table, box, sphere = env.obstacles
+    assert env.clearance_m == pytest.approx(0.01, rel=1e-15)
+    assert (table.kind, table.center) == ("table", (0.0, 0.0, -0.002))
+    assert np.array_equal(np.array(table.rotation), np.eye(3))  # a half-space: world axes
+    assert box.center == pytest.approx((0.6, 0.0, 0.15), rel=1e-15) and box.size == pytest.approx((0.2, 0.3, 0.3))
+    assert np.allclose(np.array(box.rotation), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)  # Rz(90 deg)
+    assert (sphere.name, sphere.radius) == ("sphere0", pytest.approx(0.1, rel=1e-15))
+    assert sphere.center == pytest.approx((0.0, -0.6, 0.4), rel=1e-15)
+    missing = str(tmp_path / "none.toml")
+    with pytest.raises(PoseConstraintError, match="^" + re.escape(f"environment file not found: {missing}") + "$"):
+        read_environment(missing)
+    with pytest.raises(PoseConstraintError, match="^" + re.escape(f"environment file {tmp_path} is a folder; give "
+                                                                  "the TOML file") + "$"):
+        read_environment(str(tmp_path))
+
+
+def test_missing_meshes_that_are_plain_files_get_no_package_hint(tmp_path):
+    from kinecal.models import load_robot
+    from kinecal.problems.pose_constraints import PoseConstraintError, robot_collision_model
+
+    urdf = URDF_2R.replace('<link name="l1"/>', '<link name="l1"><collision><geometry><mesh filename="meshes/l1.stl"/>'
+                                                '</geometry></collision></link>')
+    path = tmp_path / "two_r.urdf"
+    path.write_text(urdf)
+    chain = load_robot(str(path), "base_link", "l2")
+    with pytest.raises(PoseConstraintError) as e:
+        robot_collision_model(str(path), chain.pin_model)
+    msg = str(e.value)
+    assert msg.startswith(f"{path}: 1 collision mesh(es) cannot be found: ") and msg.endswith("l1.stl")
