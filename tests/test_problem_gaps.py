@@ -396,3 +396,88 @@ def test_missing_meshes_that_are_plain_files_get_no_package_hint(tmp_path):
         robot_collision_model(str(path), chain.pin_model)
     msg = str(e.value)
     assert msg.startswith(f"{path}: 1 collision mesh(es) cannot be found: ") and msg.endswith("l1.stl")
+
+
+# ------------------------------------------------------------------------------------------------- pose design
+def test_parameters_asked_for_that_no_pose_identifies_are_named_in_full():
+    """base.* and the first joint's offset of a UR5 measured in position: the base rotation about z and the offset
+    are one direction (the refusal names the parameters it cannot identify, and how it knows)."""
+    from kinecal.problems.pose_design import PoseDesign, PoseDesignOptions, RankDeficientDesignError
+    from kinecal.studies import pose_design as study
+
+    chain = study.chain_for("ur5", "dh")
+    with pytest.raises(RankDeficientDesignError) as e:
+        PoseDesign(chain, PoseDesignOptions(free=("base.*", "shoulder_pan_joint.theta"), n_reference=50))
+    u = list(e.value.unidentifiable)
+    assert u and set(u) <= {"base.rz", "shoulder_pan_joint.theta"}
+    assert str(e.value) == (f"{chain.name}: {len(u)} of the parameters asked for cannot be identified from position "
+                            f"measurements at any of 50 random poses: {', '.join(u)}")
+
+
+# ---------------------------------------------------------------------------------------------------- hand-eye
+def test_a_motion_of_robust_weight_zero_is_the_problem_without_it():
+    """motion_covariance's row_weights (a robust fit's omega, applied as sqrt(omega)): weight 0 on motion 5 gives the
+    covariance and noise levels of the problem formed without that motion (another formulation: fewer pairs)."""
+    from kinecal.problems.hand_eye import _example_setup, hand_eye_motion, motion_covariance
+    from kinecal.solvers import solve
+
+    _, _, F, C, _ = _example_setup("eye_in_hand", n=20, seed=4)
+    full = hand_eye_motion(F, C)
+    x = np.asarray(solve(full).x, float)
+    keep = [(i, i + 1) for i in range(len(F) - 1) if i != 5]
+    sub = hand_eye_motion(F, C, pairs=keep)
+    omega = np.ones(len(F) - 1)
+    omega[5] = 0.0
+    cov_w, lev_w = motion_covariance(full, x, row_weights=omega)
+    cov_s, lev_s = motion_covariance(sub, x)
+    assert np.allclose(lev_w, lev_s, rtol=1e-9, atol=0)
+    assert np.allclose(cov_w, cov_s, rtol=1e-8, atol=1e-12 * np.abs(cov_s).max())
+    cov_1, _ = motion_covariance(full, x, row_weights=np.ones(len(F) - 1))
+    assert np.allclose(cov_1, motion_covariance(full, x)[0], rtol=1e-12, atol=0)
+
+
+def test_the_motion_form_weights_are_one_over_the_sds():
+    """w = 1/sd per residual component (problem.py's statement), the rotation sd per axis as given."""
+    from kinecal.problems.hand_eye import HandEyeOptions, _example_setup, hand_eye_motion
+
+    _, _, F, C, _ = _example_setup("eye_in_hand", n=8, seed=1)
+    p = hand_eye_motion(F, C, HandEyeOptions(setup="eye_in_hand", sigma_pos_m=(1e-3, 2e-3, 4e-3),
+                                             sigma_rot_rad=(0.5, 0.25, 0.125)))
+    assert p.w.shape == (7, 6) and np.array_equal(p.w, np.tile([1e3, 500.0, 250.0, 2.0, 4.0, 8.0], (7, 1)))
+
+
+# ---------------------------------------------------------------------------------------------------- cell NLP
+def test_the_enclosing_capsule_holds_every_point():
+    """The docstring's promise, point-to-segment distances computed here: every point within r of a-b, for 2000
+    random clouds of 3 to 8 points (anisotropic; a few of them reach the branch where the points fit in one sphere
+    about a point of the axis)."""
+    from kinecal.problems.cell_nlp import enclosing_capsule
+
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        V = rng.normal(size=(rng.integers(3, 9), 3)) * rng.uniform(0.1, 1, 3)
+        a, b, r = enclosing_capsule(V)
+        ab = b - a
+        s = np.clip((V - a) @ ab / max(ab @ ab, 1e-300), 0.0, 1.0)
+        dist = np.linalg.norm(V - (a + s[:, None] * ab), axis=1)
+        assert np.isfinite(r) and dist.max() <= r
+
+
+def test_a_rod_is_covered_by_small_spheres_along_its_length():
+    """A 1 m rod of 1 cm square section along a tilted axis: slabs of <= 5 cm across its length (its first principal
+    axis) give 20 spheres of a few cm (the half-diagonal of a 5 x 1 x 1 cm slab is 2.6 cm; each sphere is centred on
+    its slab's world bounding box, a little off the slab's centre), not one of half a metre; each point is in one."""
+    from kinecal.problems.cell_nlp import sphere_cover
+
+    rng = np.random.default_rng(3)
+    d = np.array([1.0, 2.0, 2.0]) / 3.0
+    e1 = np.cross(d, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    s = rng.uniform(0, 1, 4000)
+    P = s[:, None] * d + rng.uniform(-5e-3, 5e-3, (4000, 2)) @ np.vstack([e1, e2]) + [0.1, -0.2, 0.3]
+    centres, radii = sphere_cover(P, 2e-3)
+    assert len(centres) == 20
+    assert radii.max() < 0.035
+    inside = np.linalg.norm(P[:, None, :] - centres[None], axis=2) <= radii[None] - 2e-3 + 1e-12
+    assert inside.any(axis=1).all()
