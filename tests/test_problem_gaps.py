@@ -481,3 +481,38 @@ def test_a_rod_is_covered_by_small_spheres_along_its_length():
     assert radii.max() < 0.035
     inside = np.linalg.norm(P[:, None, :] - centres[None], axis=2) <= radii[None] - 2e-3 + 1e-12
     assert inside.any(axis=1).all()
+
+
+def test_surface_points_of_a_triangle_far_from_the_origin():
+    """A 9.9 cm triangle 1 m from the origin at 5 mm spacing: m = 20 steps an edge, (m+1)(m+2)/2 grid points plus
+    the three vertices, and every point of the triangle within spacing / sqrt(3) of one (random points checked)."""
+    from kinecal.problems.cell_nlp import surface_points
+
+    V = np.array([[1.0, 0.0, 0.0], [1.099, 0.0, 0.0], [1.0495, 0.0857, 0.0]])  # edges 9.9, 9.9, 9.9 cm
+    P = surface_points(V, np.array([[0, 1, 2]]), 0.005)
+    assert len(P) == 3 + 21 * 22 // 2
+    rng = np.random.default_rng(0)
+    u = rng.dirichlet(np.ones(3), 2000) @ V
+    assert np.linalg.norm(u[:, None] - P[None], axis=2).min(axis=1).max() <= 0.005 / np.sqrt(3)
+
+
+def test_the_box_row_is_a_lower_bound_of_the_distance():
+    """The module docstring: g = |s(u)| - sqrt(3) eps / 2 - R - c >= 0 implies the sphere is c away from the box, i.e.
+    the row's distance never exceeds the exact distance from the sphere to a box (a closed form here)."""
+    import casadi as ca
+
+    from kinecal.problems.cell_nlp import _obstacle_row
+    from kinecal.problems.pose_constraints import Obstacle, _rotation
+
+    R = _rotation(np.radians([10.0, -20.0, 30.0]))
+    box = Obstacle("b", "box", (0.3, -0.1, 0.2), tuple(map(tuple, R)), size=(0.2, 0.1, 0.4))
+    rng = np.random.default_rng(1)
+    half = np.array(box.size) / 2
+    for _ in range(300):
+        local = rng.uniform(-0.4, 0.4, 3)
+        x = R @ local + box.center
+        exact = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0)) - 0.01  # a sphere of radius 1 cm
+        g, d = (float(v) for v in _obstacle_row(box, ca.DM(x), 0.01, 0.002))
+        assert d <= exact + 1e-12 and g == pytest.approx(d - 0.002, abs=1e-15)
+        if exact > 0:
+            assert d >= exact - 4e-3  # a smoothing of 1 mm: at most a few mm below
