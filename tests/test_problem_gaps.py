@@ -516,3 +516,79 @@ def test_the_box_row_is_a_lower_bound_of_the_distance():
         assert d <= exact + 1e-12 and g == pytest.approx(d - 0.002, abs=1e-15)
         if exact > 0:
             assert d >= exact - 4e-3  # a smoothing of 1 mm: at most a few mm below
+
+
+# ------------------------------------------------------------------------------------------ solvers/evaluator.py
+@pytest.fixture(scope="module")
+def chunked():
+    """An evaluator of 300 UR5 pose rows in chunks of 64 (not compiled)."""
+    from kinecal.models import load_robot
+    from kinecal.solvers.evaluator import LeastSquaresEvaluator
+    from kinecal.studies.bench_open_chain import _problem
+
+    problem, _, _ = _problem(load_robot("ur5", model="placement"), 300, seed=2)
+    ev = LeastSquaresEvaluator(problem.residual, chunk=64, compile=False)
+    ev.set_data(problem.q, problem.y, problem.w)
+    return problem, ev
+
+
+def test_rows_per_chunk_follow_the_documented_rule(chunked):
+    """All rows up to `chunk`, else ceil(N / chunk) chunks sharing N evenly, rounded up to a multiple of 8."""
+    _, ev = chunked
+    assert [ev.chunk_rows(n) for n in (1, 10, 64, 65, 129, 300)] == [8, 16, 64, 40, 48, 64]
+    assert len(ev._chunks) == 5  # 300 rows: 5 chunks of 64 (60 each, padded)
+
+
+def test_f_at_the_last_evaluated_point_comes_from_the_cache_and_priming_counts_one_pass(chunked):
+    problem, ev = chunked
+    x = np.asarray(problem.x0, float)
+    f = ev.evaluate(x)[0]
+    n, nf = ev.n_evals, ev.n_f_evals
+    assert ev.evaluate_f(x) == f and (ev.n_evals, ev.n_f_evals) == (n, nf)  # the same bits, no pass
+    x2 = x + 1e-6
+    ev.jacobian_r(x2, prime=True)  # one pass: R and the primed (f, J'r, J'J) of x2
+    assert ev.n_evals == n + 1
+    assert ev.evaluate(x2)[0] == ev.evaluate_f(x2) and ev.n_evals == n + 1
+
+
+def test_choosing_one_pose_is_allowed_and_none_is_not():
+    from kinecal.problems.pose_design import PoseDesign, PoseDesignError, PoseDesignOptions
+    from kinecal.studies import pose_design as study
+
+    d = PoseDesign(study.chain_for("ur5", "dh"), PoseDesignOptions(n_reference=50))
+    C = d.random(4, np.random.default_rng(0))
+    J = d.candidate_jacobians(C, 1)
+    assert J.shape[0] == 4 and np.array_equal(J, d.candidate_jacobians(C, 4))
+    for N in (0, 5):
+        with pytest.raises(PoseDesignError, match="^" + re.escape(f"cannot choose {N} poses from 4 candidates") + "$"):
+            d.candidate_jacobians(C, N)
+
+
+def test_sensor_check_levels_must_lie_strictly_between_0_and_1():
+    from kinecal.problems.sensor_check import SensorCheckOptions, sensor_check
+
+    for alpha, level in ((1.0, 0.95), (1.5, 0.95), (0.0, 0.95), (0.01, 1.0)):
+        with pytest.raises(DataError, match="^" + re.escape(f"alpha ({alpha}) and level ({level}) must lie strictly "
+                                                            "between 0 and 1") + "$"):
+            sensor_check(None, None, SensorCheckOptions(alpha=alpha, level=level))
+
+
+def test_pose_constraints_key_by_content_and_reasons_in_words():
+    """The key (the design context's cache key, in repr) comes from the content, so equal constraints share it; the
+    reasons name each cause with its count, most frequent first (the visibility test replaced by a stub: only its
+    answers are read)."""
+    from types import SimpleNamespace
+
+    from kinecal.problems.pose_constraints import PoseConstraints
+
+    a, b = PoseConstraints(), PoseConstraints()
+    assert len(a.key) == 16 and a.key == b.key and repr(a) == f"PoseConstraints({a.key})"
+    vis = SimpleNamespace(visible=lambda Q: np.array([False, True, False]), sensor=("cone", 30.0))
+    v = PoseConstraints(visibility=vis)
+    assert len(v.key) == 16 and v.key != a.key
+    assert v.reasons(np.zeros((3, 6))) == "not visible (2 of 3)"
+    col = SimpleNamespace(pairs=(("a", "b"),), clearance_m=0.0, tool_radius_m=0.01, tool_length_m=0.1,
+                          environment=None, colliding=lambda q: [("a", "b")] if q[0] > 0 else [])
+    Q = np.zeros((3, 6))
+    Q[2, 0] = 1.0
+    assert PoseConstraints(collision=col, visibility=vis).reasons(Q) == "not visible (2 of 3), a / b (1 of 3)"
