@@ -332,6 +332,7 @@ def test_a_fixture_problem_started_from_a_given_guess_says_so():
     p = sp.single_point_fixture(None, sp.FixtureData(study.report_touches(10.0), np.arange(4),
                                                      study.fixture_points(10.0)))
     assert p.info["initial_guess"] != "given"
+    assert p.units == (p.info["length_unit"],) * 6 + ("rad",) * 3  # X and sT_o's translation; its rotation vector
     X, sT = np.array([1.0, 2.0, 3.0]), sp.homogeneous(sp.exp_so3([0.1, 0.2, 0.3]), [4.0, 5.0, 6.0])
     g = p.with_initial_guess(X, sT)
     assert g.info["initial_guess"] == "given"
@@ -592,3 +593,20 @@ def test_pose_constraints_key_by_content_and_reasons_in_words():
     Q = np.zeros((3, 6))
     Q[2, 0] = 1.0
     assert PoseConstraints(collision=col, visibility=vis).reasons(Q) == "not visible (2 of 3), a / b (1 of 3)"
+
+
+# ----------------------------------------------------------------------------------- studies/calibration.py
+def test_joint_noise_by_name_is_parsed_and_checked_when_kept_as_text():
+    from kinecal.studies.calibration import OptionError, _joint_noise, parse_joint_noise
+
+    assert parse_joint_noise(" elbow_joint=0.02, wrist_1_joint = 0.5 ") == {"elbow_joint": 0.02,
+                                                                              "wrist_1_joint": 0.5}
+    assert parse_joint_noise("0.1") == 0.1
+    msg = "--joint-noise: '{}' is not NAME=DEG (or give one value for every joint)"
+    for bad in ("=0.1", " =0.1", "elbow_joint"):
+        with pytest.raises(OptionError, match="^" + re.escape(msg.format(bad.strip())) + "$"):
+            parse_joint_noise(f"a=1,{bad}")
+    assert _joint_noise({"a": 0.5, "b": 1}) == "a=0.5,b=1"
+    with pytest.raises(OptionError, match="^" + re.escape("--joint-noise: the sd of b must be >= 0 and finite, "
+                                                          "got -1") + "$"):
+        _joint_noise("a=0.5, b=-1")
