@@ -610,3 +610,30 @@ def test_joint_noise_by_name_is_parsed_and_checked_when_kept_as_text():
     with pytest.raises(OptionError, match="^" + re.escape("--joint-noise: the sd of b must be >= 0 and finite, "
                                                           "got -1") + "$"):
         _joint_noise("a=0.5, b=-1")
+
+
+@pytest.mark.parametrize("rotation_noise", ["single", "per-axis"])
+def test_rotation_noise_level_from_pose_residuals_leaves_out_the_joint_share(rotation_noise):
+    """The pose twin of test_errors_in_variables' position test: sensor 0.02 mm and 1e-4 rad, joints 0.003 deg (a
+    rotation share of about 1e-4 rad a component), 400 rows: with --joint-noise the rotation level is the sensor's
+    within 20 % (the estimate's sd is about 6 %), without it above by the share (1.24e-4 here)."""
+    from dataclasses import replace
+
+    from kinecal.models import load_robot
+    from kinecal.problems import simulate
+    from kinecal.solvers import GaussNewton, solve
+    from kinecal.studies.calibration import CalibrateOptions, Calibrator
+
+    ur5 = load_robot("ur5", model="placement")
+    rng = np.random.default_rng(12)
+    Q = simulate.random_configurations(ur5, 400, rng)
+    truth = simulate.perturbed_parameters(ur5, 1e-3, np.radians(0.1), rng)
+    rows = simulate.measure(ur5, Q, truth, "pose", 2e-5, 1e-4, rng)
+    rows = replace(rows, q=rows.q + rng.normal(size=rows.q.shape) * np.radians(0.003))
+    est = {}
+    for jn in (None, "0.003"):
+        cal = Calibrator(ur5, "pose", CalibrateOptions(measure="pose", joint_noise=jn, loss="l2",
+                                                       rotation_noise=rotation_noise), log=None)
+        res = solve(cal.spec(rows, sigma_pos_m=2e-5, sigma_rot_rad=1e-4), GaussNewton(compile=False))
+        est[jn] = np.atleast_1d(cal.noise_levels(res, rows)[1])
+    assert np.all(np.abs(est["0.003"] - 1e-4) < 0.2 * 1e-4) and np.all(est[None] > 1.12e-4)
