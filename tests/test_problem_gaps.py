@@ -637,3 +637,12 @@ def test_rotation_noise_level_from_pose_residuals_leaves_out_the_joint_share(rot
         res = solve(cal.spec(rows, sigma_pos_m=2e-5, sigma_rot_rad=1e-4), GaussNewton(compile=False))
         est[jn] = np.atleast_1d(cal.noise_levels(res, rows)[1])
     assert np.all(np.abs(est["0.003"] - 1e-4) < 0.2 * 1e-4) and np.all(est[None] > 1.12e-4)
+
+
+def test_an_option_of_the_wrong_type_is_named_as_on_the_command_line():
+    from kinecal.studies.calibration import CalibrateOptions, OptionError
+
+    with pytest.raises(OptionError, match="^" + re.escape("--noise-mm: expected float, got 'much'") + "$"):
+        CalibrateOptions(noise_mm="much")
+    with pytest.raises(OptionError, match="^" + re.escape("--poses: expected int, got 2.5") + "$"):
+        CalibrateOptions(poses=2.5)
