@@ -646,3 +646,14 @@ def test_an_option_of_the_wrong_type_is_named_as_on_the_command_line():
         CalibrateOptions(noise_mm="much")
     with pytest.raises(OptionError, match="^" + re.escape("--poses: expected int, got 2.5") + "$"):
         CalibrateOptions(poses=2.5)
+
+
+def test_the_record_without_cv_and_with_a_given_joint_noise():
+    """The record (result.json): metrics.cv is null (JSON) without --cv, joint_noise.mode says how the level was set
+    (given, auto) with the degrees per joint."""
+    from kinecal.studies.calibration import calibrate
+
+    cal = calibrate(measure="position", poses=30, holdout=0, noise_mm=0.01, joint_noise="0.01", backend="gn")
+    assert cal.result["metrics"]["cv"] is None
+    jn = cal.result["joint_noise"]
+    assert jn["mode"] == "given" and jn["deg"] == {j: 0.01 for j in cal.chain.joint_names}
