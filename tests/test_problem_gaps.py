@@ -657,3 +657,14 @@ def test_the_record_without_cv_and_with_a_given_joint_noise():
     assert cal.result["metrics"]["cv"] is None
     jn = cal.result["joint_noise"]
     assert jn["mode"] == "given" and jn["deg"] == {j: 0.01 for j in cal.chain.joint_names}
+    # no cv, no held-out rows: repr reports the training fit's accuracy
+    assert cal.metrics["holdout"] is None
+    assert repr(cal).endswith(f"{len(cal.train)} rows, rank {cal.result['rank']}, pos "
+                              f"{cal.metrics['train']['pos_rms_mm']:.4g} mm)")
+
+
+def test_prior_text_in_mm_and_mrad():
+    from kinecal.studies.calibration import FRAMES_ONLY, prior_text
+
+    assert prior_text((0.002, 0.0035)) == "2 mm, 3.5 mrad" and prior_text(0.5) == "0.5 mm, 0.5 mrad"
+    assert prior_text(None) == "none" and prior_text(FRAMES_ONLY) == FRAMES_ONLY
