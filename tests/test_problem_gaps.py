@@ -668,3 +668,20 @@ def test_prior_text_in_mm_and_mrad():
 
     assert prior_text((0.002, 0.0035)) == "2 mm, 3.5 mrad" and prior_text(0.5) == "0.5 mm, 0.5 mrad"
     assert prior_text(None) == "none" and prior_text(FRAMES_ONLY) == FRAMES_ONLY
+
+
+def test_the_residual_table_of_a_pose_calibration_against_the_fk():
+    """residuals_table: dx, dy, dz [mm] are the calibrated position errors (their norm the pos_mm column), and
+    rot_deg_frames_only the angle between the measured rotation and the frames-only fit's FK, computed here."""
+    from kinecal.models import transforms as tf
+    from kinecal.studies.calibration import calibrate
+
+    cal = calibrate(measure="pose", poses=30, holdout=0, backend="gn")
+    t = cal.residuals_table()
+    d = t[["dx_mm", "dy_mm", "dz_mm"]].to_numpy()
+    assert np.allclose(np.linalg.norm(d, axis=1), t["pos_mm_calibrated"], rtol=1e-9, atol=1e-12)
+    rows = cal.train
+    Rm = rows.y[:, 3:12].reshape(-1, 3, 3).transpose(0, 2, 1)
+    R0 = cal.chain.fk_many(rows.q, cal.frames_solution.x)[:, :3, :3]
+    ang = np.degrees(np.linalg.norm(tf.rotation_logs(np.matmul(Rm.transpose(0, 2, 1), R0)), axis=1))
+    assert np.allclose(t["rot_deg_frames_only"], ang, rtol=1e-7, atol=1e-12)
