@@ -29,9 +29,9 @@
 4. Sampling (`--sample FRACTION --sample-min K --seed S`): a stratified random sample of each file's mutant ids,
    drawn by `random.Random(f"{S}:{file}")` from the file's ids that `--ids` names (all by default): ceil(FRACTION x
    their number), at least K, at most all. It depends only on (seed, file, those ids, fraction, K), so a resumed run
-   draws the same ids; the results file records it (`sample`: fraction, min, seed, of_ids, ids) and `--summary`
-   estimates each file's mutation score from the sample's run mutants, (killed + timeout) / (killed + timeout +
-   survived + error), with a 95 % Wilson interval. Mutants reviewed as equivalent are counted as survivors: the
+   draws the same ids; the results file records it (`sample`: fraction, min, seed, of_ids, population, ids) and
+   `--summary` estimates each file's mutation score from the sample's run mutants, (killed + timeout) / (killed +
+   timeout + survived + error), with a 95 % Wilson interval. Mutants reviewed as equivalent are counted as survivors: the
    runner does not know the review (tests/MUTANTS.md does). An estimate, not a census.
 """
 import argparse
@@ -431,8 +431,8 @@ def sample_counts(e):
 
 
 def sample_summary(res, files):
-    """Per file: sampled / total, the outcomes, and the estimated score (killed + timeout over the run mutants:
-    killed, timeout, survived, error) with its 95 % Wilson interval."""
+    """Per file: sampled / the ids drawn from (all, or those --ids named), the outcomes, and the estimated score
+    (killed + timeout over the run mutants: killed, timeout, survived, error) with its 95 % Wilson interval."""
     print("\nsampled run: score = (killed + timeout) / run, run = killed + timeout + survived + error; "
           "equivalent mutants count as survivors (the runner does not know the review)")
     print(f"{'module':40s} {'sampled':>11s} {'killed':>6s} {'timeout':>7s} {'survived':>8s} {'not cov':>7s} "
@@ -444,7 +444,8 @@ def sample_summary(res, files):
         c = sample_counts(e)
         for s in tot:
             tot[s] += c[s]
-        print(f"{f:40s} {len(smp['ids']):5d}/{e['count']:<5d} {c['killed']:6d} {c['timeout']:7d} "
+        drawn_from = smp.get("population", e["count"])
+        print(f"{f:40s} {len(smp['ids']):5d}/{drawn_from:<5d} {c['killed']:6d} {c['timeout']:7d} "
               f"{c['survived']:8d} {c['not covered']:7d} {c['invalid']:7d} {c['error']:5d} {c['pending']:7d}  "
               + _score_text(c))
     if len(files) > 1:
@@ -528,6 +529,7 @@ def main(argv=None):
         retry = set(a.retry.split(",")) - {""}
         if a.sample is not None:
             smp = {"fraction": a.sample, "min": a.sample_min, "seed": a.seed, "of_ids": a.ids or "all",
+                   "population": len(parse_ids(a.ids, len(mids))),  # the ids the sample was drawn from
                    "ids": chosen_ids(f, len(mids), a.ids, a.sample, a.sample_min, a.seed)}
             old = e.get("sample")
             if old and old["ids"] != smp["ids"]:

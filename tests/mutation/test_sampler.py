@@ -102,7 +102,8 @@ def test_resumed_run_records_and_reuses_the_sample(tmp_path, capsys):
     e = res["files"][f]
     smp = e["sample"]
     assert smp["ids"] == run.sample_ids(f, range(1, e["count"] + 1), 0.05, 3, 11)
-    assert (smp["fraction"], smp["min"], smp["seed"], smp["of_ids"]) == (0.05, 3, 11, "all")
+    assert (smp["fraction"], smp["min"], smp["seed"], smp["of_ids"], smp["population"]) == (0.05, 3, 11, "all",
+                                                                                             e["count"])
     assert sorted(map(int, e["mutants"])) == smp["ids"]
     assert {v["status"] for v in e["mutants"].values()} <= {"not covered", "invalid"}
     before = (tmp_path / "results.json").read_text()
@@ -113,6 +114,11 @@ def test_resumed_run_records_and_reuses_the_sample(tmp_path, capsys):
     out = capsys.readouterr().out
     n = len(smp["ids"])
     assert f"{n:5d}/{e['count']:<5d}" in out and "(0.05, 3, 11)" in out
+    # a sample of the ids --ids names: drawn from those, and said so
+    assert run.main(argv + ["--ids", "2-9"]) == 0
+    smp = json.loads((tmp_path / "results.json").read_text())["files"][f]["sample"]
+    assert smp["of_ids"] == "2-9" and smp["population"] == 8 and len(smp["ids"]) == 3 and set(smp["ids"]) <= set(
+        range(2, 10))
 
 
 def test_summary_estimate(capsys):
