@@ -31,8 +31,8 @@
    their number), at least K, at most all. It depends only on (seed, file, those ids, fraction, K), so a resumed run
    draws the same ids; the results file records it (`sample`: fraction, min, seed, of_ids, population, ids) and
    `--summary` estimates each file's mutation score from the sample's run mutants, (killed + timeout) / (killed +
-   timeout + survived + error), with a 95 % Wilson interval. Mutants reviewed as equivalent are counted as survivors: the
-   runner does not know the review (tests/MUTANTS.md does). An estimate, not a census.
+   timeout + survived + error), with a 95 % Wilson interval. Mutants reviewed as equivalent are counted as
+   survivors: the runner does not know the review (tests/MUTANTS.md does). An estimate, not a census.
 """
 import argparse
 import difflib
