@@ -685,3 +685,33 @@ def test_the_residual_table_of_a_pose_calibration_against_the_fk():
     R0 = cal.chain.fk_many(rows.q, cal.frames_solution.x)[:, :3, :3]
     ang = np.degrees(np.linalg.norm(tf.rotation_logs(np.matmul(Rm.transpose(0, 2, 1), R0)), axis=1))
     assert np.allclose(t["rot_deg_frames_only"], ang, rtol=1e-7, atol=1e-12)
+
+
+# ------------------------------------------------------ measurements: survivors of the second sample (seed 1)
+def _ur5_pose_table(n=6):
+    from kinecal.models import load_robot
+    from kinecal.problems import simulate
+
+    chain = load_robot("ur5", model="dh")
+    rng = np.random.default_rng(5)
+    rows = simulate.measure(chain, simulate.random_configurations(chain, n, rng), chain.params.nominal, "pose")
+    return chain, ms.frame_from_rows(rows, chain.joint_names)
+
+
+def test_to_arrays_refusals_and_ignored_columns_in_full(tmp_path):
+    chain, df = _ur5_pose_table()
+    with pytest.raises(DataError, match="^measurements must be a pandas DataFrame, got list$"):
+        ms.to_arrays([1, 2], chain, "pose")
+    q = df.drop(columns=["roll", "pitch", "yaw"]).assign(qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    q.loc[2, "qw"] = 2.0
+    with pytest.raises(DataError, match="^" + re.escape("row 3: quaternion (qw, qx, qy, qz) has norm 2, not a rotation "
+                                                        "(norm 1)") + "$"):
+        ms.to_arrays(q, chain, "pose")
+    extra = df.assign(gripper_joint=0.0, x2=0.1, y2=0.2, z2=0.3, temperature=20.0)
+    notes = []
+    ms.to_arrays(extra, chain, "pose", warn=notes.append)
+    assert notes == ["ignored columns (joints off the path, other markers): gripper_joint, x2, y2, z2",
+                     "warning: unrecognised column(s) ignored: temperature"]
+    one = tmp_path / "one.csv"
+    one.write_text("x\n1\n2\n")
+    assert list(ms.read_table(str(one)).columns) == ["x"]  # one column is a table (to_arrays says what it lacks)
