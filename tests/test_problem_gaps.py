@@ -120,28 +120,30 @@ URDF_2R = """<?xml version="1.0"?>
 
 
 def test_a_joint_past_the_default_range_is_named_with_its_rows_and_excess(tmp_path):
-    """j1 is continuous (no limits known: +-2 pi is its range), j2 limited to [-2, 2]. Six of 13 rows of j1 past
-    2 pi (fewer than half: not a unit, a value past its range), the worst by 1.5 rad: the message names the column,
-    the range, the excess and the first five 1-based rows."""
+    """j1 is continuous (no limits known: +-2 pi is its range), j2 limited to [-1, 2.5] here. Six of 13 rows of j1
+    past 2 pi (fewer than half: not a unit, a value past its range), the worst by 1.5 rad: the message names the
+    column, the range, the excess and the first five 1-based rows; j2 past its upper limit by 0.9 in rows 1, 5 (an
+    asymmetric range: the excess is v - upper, not v + lower)."""
     from kinecal.models import load_robot
 
     path = tmp_path / "two_r.urdf"
-    path.write_text(URDF_2R)
+    path.write_text(URDF_2R.replace('lower="-2" upper="2"', 'lower="-1" upper="2.5"'))
     chain = load_robot(str(path), "base_link", "l2")
     assert [j.limited for j in chain.skeleton.joints] == [False, True]
     rng = np.random.default_rng(0)
-    Q = np.column_stack([rng.uniform(-3, 3, 13), rng.uniform(-1.5, 1.5, 13)])
+    Q = np.column_stack([rng.uniform(-3, 3, 13), rng.uniform(-0.9, 2.4, 13)])
     past = [1, 2, 5, 7, 8, 11]
     Q[past, 0] = 2 * np.pi + np.array([1.0, 0.9, 1.5, 1.2, 0.8, 1.1])
+    Q[[0, 4], 1] = 2.5 + np.array([0.7, 0.9])
     T = chain.fk_many(Q, chain.params.nominal)
     rows = ms.rows_from_arrays(Q, T, "pose")
     tp = 2 * np.pi
-    msg = (f"joint 'j1' is past its limits [{-tp:.4g}, {tp:.4g}] rad (no limits known) by 1.5 (more than 5% of its "
-           f"range) in row(s) 2, 3, 6, 8, 9 ...")
+    msg1 = (f"joint 'j1' is past its limits [{-tp:.4g}, {tp:.4g}] rad (no limits known) by 1.5 (more than 5% of its "
+            f"range) in row(s) 2, 3, 6, 8, 9 ...")
+    msg2 = "joint 'j2' is past its limits [-1, 2.5] rad by 0.9 (more than 5% of its range) in row(s) 1, 5"
     with pytest.raises(DataError) as e:
         ms.check_plausibility(chain, rows)
-    assert msg in str(e.value)
-    assert "j2" not in str(e.value)
+    assert msg1 in str(e.value) and msg2 in str(e.value)
 
 
 def test_a_prismatic_joint_in_mm_names_the_length_header():
