@@ -717,3 +717,18 @@ def test_to_arrays_refusals_and_ignored_columns_in_full(tmp_path):
     one = tmp_path / "one.csv"
     one.write_text("x\n1\n2\n")
     assert list(ms.read_table(str(one)).columns) == ["x"]  # one column is a table (to_arrays says what it lacks)
+
+
+def test_a_joint_declared_in_degrees_but_still_past_its_limits_says_declared(tmp_path):
+    """A unit suffix is a declaration: values still past the limits once converted are not guessed to be another
+    unit; the message names the column as written and its declared unit."""
+    chain, df = _ur5_pose_table(8)
+    df = df.assign(elbow_joint=np.degrees(df["elbow_joint"]) * 10 + 400)
+    df = df.rename(columns={"elbow_joint": "elbow_joint_deg"})
+    path = tmp_path / "d.csv"
+    df.to_csv(path, index=False)
+    rows = ms.to_arrays(ms.read_table(str(path)), chain, "pose", warn=lambda *a: None)
+    with pytest.raises(DataError) as e:
+        ms.check_plausibility(chain, rows)
+    assert "joint 'elbow_joint_deg' (declared deg) is past its limits [-3.142, 3.142] rad by " in str(e.value)
+    assert "look like" not in str(e.value)
