@@ -732,3 +732,21 @@ def test_a_joint_declared_in_degrees_but_still_past_its_limits_says_declared(tmp
         ms.check_plausibility(chain, rows)
     assert "joint 'elbow_joint_deg' (declared deg) is past its limits [-3.142, 3.142] rad by " in str(e.value)
     assert "look like" not in str(e.value)
+
+
+def test_closed_loop_data_and_enforce_errors_in_full():
+    from kinecal.problems.closed_loop import data_arrays, parse_enforce
+    from kinecal.studies import five_bar as fb
+
+    with pytest.raises(DataError, match="^" + re.escape("--enforce 'penalty:heavy': the penalty weight 'heavy' is not "
+                                                        "a number") + "$"):
+        parse_enforce("penalty:heavy")
+    mech, d = fb.five_bar(), fb.table_data()
+    q = np.array(d["q"], float)
+    q[3, 1] = np.nan
+    with pytest.raises(DataError, match="^" + re.escape("data 'q': non-finite value at row 3, column 1") + "$"):
+        data_arrays(mech, {"q": q, "y": d["y"]})
+    y = np.array(d["y"], float)
+    y[0, 2] = np.inf
+    with pytest.raises(DataError, match="^" + re.escape("data 'y': non-finite value at row 0, column 2") + "$"):
+        data_arrays(mech, {"q": d["q"], "y": y})
