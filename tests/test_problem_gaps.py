@@ -750,3 +750,16 @@ def test_closed_loop_data_and_enforce_errors_in_full():
     y[0, 2] = np.inf
     with pytest.raises(DataError, match="^" + re.escape("data 'y': non-finite value at row 0, column 2") + "$"):
         data_arrays(mech, {"q": d["q"], "y": y})
+
+
+def test_exp_so3_of_an_mx_symbol_is_the_numeric_rotation():
+    """The MX form (the combined problem builds its chart with MX) against the numeric Rodrigues formula, large and
+    tiny angles (the series branch)."""
+    import casadi as ca
+
+    from kinecal.problems import single_point as sp
+
+    w = ca.MX.sym("w", 3)
+    f = ca.Function("e", [w], [sp.exp_so3(w)])
+    for v in ([0.3, -0.4, 1.0], [1e-7, 2e-7, -1e-7], [2.0, 0.5, -1.5]):
+        assert np.allclose(np.asarray(f(v)), sp.exp_so3(np.array(v)), rtol=0, atol=1e-13)
