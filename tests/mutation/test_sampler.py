@@ -90,7 +90,9 @@ def test_wilson_interval():
 
 def test_resumed_run_records_and_reuses_the_sample(tmp_path, capsys):
     """main() with a line map covering no line: every sampled mutant is 'not covered' (none runs), the sample is
-    recorded, only its ids have results, and a second run (resumed) draws the same ids and adds nothing."""
+    recorded, only its ids have results, and a second run (resumed) draws the same ids and adds nothing. Needs
+    mutmut (the mutation extra, which `make mutation` installs and `make test` does not) to number the mutants."""
+    pytest.importorskip("mutmut", reason="mutmut numbers the mutants: pip install -e '.[mutation]'")
     f = "problems/metrics.py"
     key = run.tree_key(run.DEFAULT_TESTS)
     m = {"key": key, "tests": [], "seconds": {}, "not_passed": [], "lines": {}, "import_lines": {}}
