@@ -78,15 +78,34 @@ def _at_minimum(f, g, H, rel=1e-10) -> bool:
 
 
 class _Current:
-    """The problem a cached Ipopt instance's callbacks evaluate (set before each solve)."""
+    """The problem a cached Ipopt instance's callbacks evaluate (set before each solve). A Ctrl-C that lands in a
+    callback (most of a solve's time) is caught by CasADi as a failed evaluation and would end the solve as failed:
+    it is noted here and raised again as KeyboardInterrupt once Ipopt returns."""
 
     prob: "_Problem | None" = None
+    interrupted: bool = False
 
     def fgh(self, z):
         return self.prob.fgh(z)
 
     def f(self, z):
         return self.prob.f(z)
+
+
+def _noting_interrupts(eval_):
+    """A Callback's eval that notes a KeyboardInterrupt on the current problem (_Current) before CasADi turns it
+    into a failed evaluation."""
+    import functools
+
+    @functools.wraps(eval_)
+    def run(self, arg):
+        try:
+            return eval_(self, arg)
+        except KeyboardInterrupt:
+            self.current.interrupted = True
+            raise
+
+    return run
 
 
 def _callbacks(prob, n: int):
@@ -111,6 +130,9 @@ def _callbacks(prob, n: int):
             return [ca.Sparsity.dense(n, n), ca.Sparsity(n, 0), ca.Sparsity(n, 1), ca.Sparsity(0, n),
                     ca.Sparsity(0, 0), ca.Sparsity(0, 1)][i]
 
+        current = prob
+
+        @_noting_interrupts
         def eval(self, arg):
             H = prob.fgh(arg[0])[2]
             return [H, ca.DM(n, 0), ca.DM(n, 1), ca.DM(0, n), ca.DM(0, 0), ca.DM(0, 1)]
@@ -132,6 +154,9 @@ def _callbacks(prob, n: int):
         def get_sparsity_out(self, i):
             return [ca.Sparsity.dense(1, n), ca.Sparsity(1, 0)][i]
 
+        current = prob
+
+        @_noting_interrupts
         def eval(self, arg):
             return [prob.fgh(arg[0])[1].reshape(1, -1), ca.DM(1, 0)]
 
@@ -159,6 +184,9 @@ def _callbacks(prob, n: int):
         def get_sparsity_out(self, i):
             return ca.Sparsity.dense(1, 1)
 
+        current = prob
+
+        @_noting_interrupts
         def eval(self, arg):  # f alone: a line search's trial point needs no Jacobian (most are rejected)
             return [prob.f(arg[0])]
 
@@ -374,13 +402,16 @@ class LeastSquaresBackend:
                 nlp = ca.Function("nlp", [x, p], [f(x, p), ca.MX(0, 1)], ["x", "p"], ["f", "g"])
                 built = self._ipopt.put(key, (ca.nlpsol("kc_ls", "ipopt", nlp, opts), current, f))
             S, current, _ = built
-            current.prob = prob
+            current.prob, current.interrupted = prob, False
             build = time.perf_counter() - tb
             t0 = time.perf_counter()
             try:
                 sol = S(x0=z0)
             finally:
                 current.prob = None  # the instance holds no problem between solves
+                if current.interrupted:  # Ctrl-C inside a callback: the user's interrupt, not a failed solve
+                    current.interrupted = False
+                    raise KeyboardInterrupt
             st = S.stats()
             z, status, iters = np.asarray(sol["x"]).ravel(), st["return_status"], st["iter_count"]
             ok = status in IPOPT_OK

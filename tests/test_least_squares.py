@@ -596,3 +596,34 @@ def test_gauss_newton_gives_up_when_no_damping_descends():
     z, status, it, ok = _gauss_newton(prob, z0)
     assert (status, it, ok) == ("no descent", 1, False) and np.array_equal(z, z0)
     assert prob.calls == 1 + 20
+
+
+@pytest.mark.parametrize("method", [IpoptGaussNewton, GaussNewton, ScipyLM])
+def test_a_ctrl_c_inside_an_evaluation_is_an_interrupt_not_a_failed_solve(case, monkeypatch, method):
+    """A KeyboardInterrupt raised in the third evaluation of (f, J'r, J'J) (where a Ctrl-C lands during a solve):
+    the solve raises KeyboardInterrupt, on every back end (CasADi turns an exception in an Ipopt callback into a
+    failed evaluation; the back end raises the interrupt again), and the next solve of the same structure is
+    undisturbed."""
+    from kinecal.solvers import evaluator, least_squares
+
+    chain, Q, rows, free = case
+    problem = open_chain_ls(chain, rows, OpenChainOptions(free=free, sigma_pos_m=SIG, x0={"base.x": 1e-3}))
+    before = solve(problem, method(check=False))
+    # scipy's LM reads residuals and Jacobians, the others (f, J'r, J'J)
+    owner, name = ((evaluator.LeastSquaresEvaluator, "residuals_and_jacobian") if method is ScipyLM
+                   else (least_squares._Problem, "fgh"))
+    calls, real = [0], getattr(owner, name)
+
+    def interrupted(self, z):
+        calls[0] += 1
+        if calls[0] == 3:
+            raise KeyboardInterrupt
+        return real(self, z)
+
+    monkeypatch.setattr(owner, name, interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        solve(problem, method(check=False))
+    assert calls[0] == 3
+    monkeypatch.setattr(owner, name, real)
+    after = solve(problem, method(check=False))
+    assert after.success and np.array_equal(after.x, before.x)
