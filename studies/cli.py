@@ -466,8 +466,13 @@ def _calibrate_command(args, argv, worker=None) -> int:
         worker.residual_figure(columns, title, os.path.join(out, "residuals"), pdf=bool(opts.pdf))
 
     try:
-        cal = calibrate(opts, log=print, command=["kinecal", *argv], config=args.config,
-                        on_fitted=None if worker is None else draw_early)
+        try:
+            cal = calibrate(opts, log=print, command=["kinecal", *argv], config=args.config,
+                            on_fitted=None if worker is None else draw_early)
+        except BaseException:  # a figure asked for before the failure is dropped, its request's thread ended (a
+            if worker is not None:  # thread alive would keep later calibrate() calls in this process from forking)
+                worker.cancel()
+            raise
     except SolveFailed as e:
         error(e)
         return 3

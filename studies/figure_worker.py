@@ -111,6 +111,17 @@ class FigureWorker:
                   f"{'unknown' if status is None else status}); drawing it in this process")
         return render_residual_figure(*job)
 
+    def cancel(self):
+        """Drop the request in flight, if any (the job failed after asking): the worker is retired (killed, so the
+        request's thread ends even mid-send; shared_worker starts a new one) and nothing is written."""
+        if self._job is None:
+            return
+        self._job = None
+        if self._proc.poll() is None:
+            self._proc.kill()
+        self._proc.wait()
+        self._sender.join()
+
     def alive(self) -> bool:
         return self._proc.poll() is None
 

@@ -194,3 +194,34 @@ def test_a_figure_asked_for_and_never_waited_for_writes_nothing(tmp_path):
     time.sleep(2.0)  # (drawn by now, on an idle machine)
     worker.close()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_job_that_fails_after_asking_for_its_figure_drops_it_and_leaves_no_thread(tmp_path, monkeypatch, capsys):
+    """kinecal calibrate asks for the figure before the cross-validation; a failure there (an input error raised in
+    the folds) is exit status 2 with nothing written, the request's thread ended (a live thread keeps later
+    calibrate() calls of this process from forking their folds) and the next run's figure still drawn by a worker."""
+    import threading
+
+    from kinecal.studies import calibration
+    from kinecal.studies.cli import main
+    from kinecal.problems import DataError
+
+    def failing(*a, **k):
+        raise DataError("column 'elbow_joint': a failure inside the cross-validation")
+
+    monkeypatch.setattr(calibration, "cross_validate", failing)
+    pyplot = sys.modules.pop("matplotlib.pyplot", None)  # as in a fresh `kinecal` process: it would start one
+    try:
+        out = tmp_path / "out"
+        assert main(["calibrate", "--poses", "30", "--holdout", "5", "--cv", "2", "--out", str(out)]) == 2
+        assert "a failure inside the cross-validation" in capsys.readouterr().err
+        assert not out.exists() or list(out.iterdir()) == []
+        assert not [t for t in threading.enumerate() if t.name == "kinecal-figure-request" and t.is_alive()]
+        shared = figure_worker._SHARED
+        assert shared is not None and shared._job is None and not shared.alive()  # retired, its request dropped
+        monkeypatch.undo()
+        assert main(["calibrate", "--poses", "30", "--holdout", "5", "--out", str(out)]) == 0
+        assert (out / "residuals.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    finally:
+        if pyplot is not None and "matplotlib.pyplot" not in sys.modules:
+            sys.modules["matplotlib.pyplot"] = pyplot
