@@ -4,11 +4,15 @@ The identical-numbers tests run the real Monte Carlo task of studies/mc_open_cha
 Ipopt) in different processes, and check that the draws of one process reuse the solver built by its first draw
 (and never evaluate another draw's data); the resume / retry tests use cheap tasks below that log every call to a file, so
 the test can count which tasks ran how often. The dask tests start a LocalCluster of 2 worker processes on
-127.0.0.1 (module fixture) and close it."""
+127.0.0.1 (module fixture) and close it, in a child pytest of their own (test_the_dask_tests_in_their_own_process):
+a closed cluster leaves threads of distributed alive in its process, and a process with other threads never forks
+its folds (studies/parallel.py), so the fork tests that an xdist worker ran after them would fail."""
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -21,6 +25,9 @@ from kinecal.studies import executor as exe
 from kinecal.studies import mc_open_chain as mc
 
 TINY = mc.Design(n_poses=20, n_holdout=5)
+DASK_HERE = os.environ.get("KINECAL_DASK_TESTS") == "this-process"  # set by the child pytest that runs them
+DASK_TESTS = ("test_dask_identical_to_serial", "test_dask_killed_worker_chunk_is_retried",
+              "test_study_tasks_identical_on_dask")
 
 
 # ---------------------------------------------------------------------------------------------- task functions
@@ -67,6 +74,8 @@ def pid_task(payload, rng):
 def dask_client():
     distributed = pytest.importorskip(
         "distributed", reason="dask.distributed is not installed: pip install -e '.[dask]' to run the dask tests")
+    if not DASK_HERE:
+        pytest.skip("the dask tests run in a child pytest of their own: test_the_dask_tests_in_their_own_process")
     cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1",
                                        dashboard_address=None)
     client = distributed.Client(cluster)
@@ -276,6 +285,19 @@ def test_dask_killed_worker_chunk_is_retried(tmp_path, dask_client):
     assert calls[5] == 2 and calls[4] == 2  # the dead worker's chunk ran again on a live worker
     ref = exe.SerialExecutor().map_chunks(dying_task, tasks, 2, seed=5)
     pd.testing.assert_frame_equal(ref, df, check_exact=True)
+
+
+def test_the_dask_tests_in_their_own_process():
+    """The dask tests (DASK_TESTS) pass in a child pytest: a LocalCluster, once closed, leaves threads of distributed
+    running (its event loop, the offload pool), and this xdist worker's later fork tests must find none."""
+    pytest.importorskip("distributed", reason="dask.distributed is not installed: pip install -e '.[dask]'")
+    if DASK_HERE:
+        pytest.skip("this is the child pytest")
+    ids = [f"{__file__}::{name}" for name in DASK_TESTS]
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist", *ids],
+                         env={**os.environ, "KINECAL_DASK_TESTS": "this-process"}, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0 and f"{len(DASK_TESTS)} passed" in run.stdout, run.stdout[-3000:] + run.stderr[-2000:]
 
 
 # ---------------------------------------------------------------------------------------------- specs
