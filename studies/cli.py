@@ -186,21 +186,23 @@ def _one_line_warnings():
 
 
 def main(argv=None) -> int:
+    interrupted = False
     try:
         rc = _main(argv, _figure_worker(sys.argv[1:] if argv is None else list(argv)))  # first: its imports overlap
-    except KeyboardInterrupt:  # Ctrl-C: one line and the shell's status for SIGINT (128 + 2), not a traceback; the
-        # fold workers are stopped by their context, the figure worker at exit, and result.json (written last,
-        # atomically) is absent unless the job had finished
+    except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback; the fold workers are stopped by their context,
+        # the figure worker at exit, and result.json (written last, atomically) is absent unless the job had finished
         error("interrupted")
-        rc = 130
+        rc, interrupted = 130, True  # (128 + SIGINT: what a caller passing argv gets back)
     if argv is None:  # the command itself (console script, python -m): a caller passing argv gets rc back
-        _end_process(rc)
+        _end_process(rc, by_signal=interrupted)
     return rc
 
 
-def _end_process(rc):
+def _end_process(rc, by_signal=False):
     """End the command's process now: the atexit handlers (the figure worker's close, multiprocessing's, logging's
-    flush), stdout and stderr flushed, then os._exit(rc), skipping the interpreter's teardown of its modules
+    flush), stdout and stderr flushed, then os._exit(rc), or, after a Ctrl-C (by_signal), death by SIGINT as Python
+    itself ends on an unhandled KeyboardInterrupt, so that a shell running kinecal in a loop or a script sees the
+    interrupt and stops too (a status of 130 alone does not tell bash); skipping the interpreter's teardown of its modules
     (numpy, CasADi, pandas, pinocchio: ~0.2 s CPU after the last output, for nothing). Safe because every output
     file is written and closed (atomically) before _main returns and the fold workers are reaped there; a
     non-daemon thread still running, or a stream that cannot be flushed (a closed pipe), returns to the normal exit,
@@ -220,6 +222,11 @@ def _end_process(rc):
         sys.stderr.flush()
     except (OSError, ValueError):
         return
+    if by_signal:
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGINT)
     os._exit(rc if isinstance(rc, int) else 0)
 
 

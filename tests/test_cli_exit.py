@@ -37,23 +37,26 @@ def test_the_exit_status_is_mains():
     assert p.returncode == 2 and p.stderr.startswith("kinecal: error:") and p.stdout == "handler ran\n"
 
 
-def test_ctrl_c_is_one_line_status_130_and_no_result(tmp_path):
+def test_ctrl_c_is_one_line_death_by_sigint_and_no_result(tmp_path):
     """SIGINT to `kinecal calibrate --cv` (its process group, as a terminal's Ctrl-C) once the job has printed its
-    first line: exit status 130, `kinecal: error: interrupted` and no traceback on stderr, no result.json, and no
-    process of the job's group left (fold workers, figure worker)."""
+    first line: `kinecal: error: interrupted` and no traceback on stderr, then the process dies by SIGINT (as Python
+    does on an unhandled KeyboardInterrupt: a shell's loop then stops too), no result.json, and no process of the
+    job's group left (fold workers, figure worker). The child gets SIGINT's default disposition whatever this
+    process's is (a test runner's worker may ignore it, and an ignored SIGINT is inherited)."""
     import signal
     import time
 
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "kinecal.studies.cli", "calibrate", "--poses", "3000", "--cv", "10",
                           "--prior", "auto", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
+                         text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first = p.stdout.readline()
     assert first.startswith("kinecal calibrate:"), first
     time.sleep(0.3)
     os.killpg(p.pid, signal.SIGINT)
     stdout, stderr = p.communicate(timeout=60)
-    assert p.returncode == 130, (stdout, stderr)
+    assert p.returncode == -signal.SIGINT, (p.returncode, stdout, stderr)
     assert "kinecal: error: interrupted" in stderr and "Traceback" not in stderr, stderr
     assert not (out / "result.json").exists()
     for _ in range(100):  # (its fold workers are reaped before it exits; allow a loaded machine 10 s)
@@ -65,3 +68,15 @@ def test_ctrl_c_is_one_line_status_130_and_no_result(tmp_path):
     else:
         left = subprocess.run(["ps", "-o", "pid,stat,args", "-g", str(p.pid)], capture_output=True, text=True).stdout
         pytest.fail(f"processes of the job's group still running 10 s after it exited:\n{left}")
+
+
+def test_ctrl_c_in_process_returns_130(monkeypatch, capsys):
+    """A caller passing argv gets 130 (128 + SIGINT) back and the one line, and its process lives on."""
+    from kinecal.studies import cli
+
+    def interrupted(argv, worker):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_main", interrupted)
+    assert main(["data"]) == 130
+    assert capsys.readouterr().err == "kinecal: error: interrupted\n"
