@@ -111,29 +111,47 @@ def _rebuild(sent, desc):
 
 
 def _portable_warnings(caught) -> list:
-    """A fold's warnings as (category, message text, filename, lineno): the parent shows them (_show_warnings)."""
+    """A fold's warnings as (category, message, filename, lineno), the message the Warning itself where it survives
+    pickling (its own arguments and attributes), its text otherwise: the parent shows them (_show_warnings)."""
     out = []
     for w in caught:
         try:
             pickle.dumps(w.category)
-            out.append((w.category, str(w.message), w.filename, w.lineno))
         except Exception:  # a category defined where the parent cannot find it: shown as a UserWarning
             out.append((UserWarning, f"{w.category.__name__}: {w.message}", w.filename, w.lineno))
+            continue
+        message = w.message
+        try:
+            if type(pickle.loads(pickle.dumps(message))) is not type(message):
+                raise TypeError
+        except Exception:
+            message = str(message)
+        out.append((w.category, message, w.filename, w.lineno))
     return out
 
 
+def _recorded(caught) -> list:
+    """This process's own fold's warnings, in _portable_warnings's form (nothing to pickle)."""
+    return [(w.category, w.message, w.filename, w.lineno) for w in caught]
+
+
 def _show_warnings(sent):
-    """Issue a worker fold's warnings in this process, when that fold's result is taken (fold order), through
-    this process's filters and the registry of the module that warned: a warning shown once in a serial run (the
-    default filter: once per location) is shown once here too, not once per process."""
-    for category, text, filename, lineno in sent:
+    """Issue a fold's warnings in this process, when that fold's result is taken (fold order, whichever process
+    computed it), through this process's filters and the registry of the module that warned: a warning shown once
+    in a serial run (the default filter: once per location) is shown once here too, not once per process."""
+    for category, message, filename, lineno in sent:
+        if not isinstance(message, Warning):
+            try:
+                message = category(message)
+            except Exception:  # a category whose constructor wants more than the text: the text as a UserWarning
+                message, category = UserWarning(f"{category.__name__}: {message}"), UserWarning
         module = _module_of(filename)
         registry = (_REGISTRIES.setdefault(filename, {}) if module is None  # (code not from a module file)
                     else module.__dict__.setdefault("__warningregistry__", {}))
         # (module omitted, not None, for code outside a module file: the C implementation takes an explicit None
         # as the module's name, which no filter matches, and shows nothing)
         named = {} if module is None else {"module": module.__name__}
-        warnings.warn_explicit(category(text), category, filename, lineno, registry=registry, **named)
+        warnings.warn_explicit(message, category, filename, lineno, registry=registry, **named)
 
 
 _REGISTRIES: dict = {}  # filename -> warnings registry, for warnings from code that is not in a module file
@@ -295,11 +313,14 @@ class FoldUnits:
             f = take_here()
             if f is not None:  # this process takes a fold too (it has finished its main fit)
                 self.here.append(f)
-                try:
-                    done[f] = (True, self.work(f))
-                except Exception as e:
-                    done[f] = (False, e)
-                    self._stop_taking()
+                with warnings.catch_warnings(record=True) as caught:  # held, shown in fold order as the workers'
+                    warnings.simplefilter("always")
+                    try:
+                        done[f] = (True, self.work(f))
+                    except Exception as e:
+                        done[f] = (False, e)
+                        self._stop_taking()
+                shown[f] = _recorded(caught)
                 continue
             if not live and not readers:  # every fold taken, no one left to finish nxt
                 raise WorkerDied(f"cross-validation fold {nxt + 1}/{self.k}: no worker process returned it")

@@ -325,3 +325,53 @@ def test_a_folds_warning_is_shown_as_often_as_in_the_serial_run(tmp_path):
         assert r.stdout.split() == ["[0,", "1,", "2,", "3,", "4]", str(parallel_run)]
         assert r.stderr.count("UserWarning: every fold says this") == 1, (jobs, r.stderr)
         assert r.stderr.count("RuntimeWarning: only fold 3 says this") == 1, (jobs, r.stderr)
+
+
+def test_fold_warnings_arrive_whole_and_in_fold_order(tmp_path):
+    """A warning that carries data (an attribute beside its text) reaches the parent as itself, every fold's
+    warnings come in fold order whichever process computed the fold (the parent's own folds too), and a warning
+    whose class cannot be rebuilt from its text (a constructor that formats a number) arrives as a UserWarning
+    naming its class, never an error in the parent."""
+    (tmp_path / "foldwarn.py").write_text(textwrap.dedent("""
+        import time, warnings
+        class Costly(UserWarning):
+            def __init__(self, what, mm):
+                super().__init__(what, mm)
+                self.mm = mm
+            def __str__(self):
+                return f"{self.args[0]} ({self.mm} mm)"
+        class Odd(UserWarning):
+            def __init__(self, mm):
+                super().__init__(f"off by {mm:.1f} mm")
+        def work(f):
+            time.sleep(0.05 * (4 - f))  # later folds finish first
+            warnings.warn(Costly(f"fold {f}", 1.5 * f))
+            warnings.warn(Odd(f))
+            return f
+    """))
+    code = _script("""
+        import warnings
+        from foldwarn import work
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with parallel.FoldUnits().start(work, 5, int(sys.argv[1])) as u:
+                results, ran_parallel = list(u.results()), u.parallel
+        print(results, ran_parallel)
+        for w in caught:
+            print(w.category.__name__, "|", w.message, "|", getattr(w.message, "mm", None))
+    """)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    outs = {}
+    for jobs in (1, 3):
+        r = subprocess.run([sys.executable, "-c", code, str(jobs)], capture_output=True, text=True, timeout=60,
+                           env=env)
+        assert r.returncode == 0, r.stderr
+        head, *lines = r.stdout.splitlines()
+        assert head == f"[0, 1, 2, 3, 4] {jobs > 1}"
+        outs[jobs] = lines
+    costly = [f"Costly | fold {f} ({1.5 * f} mm) | {1.5 * f}" for f in range(5)]
+    assert outs[1] == [line for f in range(5) for line in (costly[f], f"Odd | off by {f:.1f} mm | None")]
+    assert outs[3][0::2] == costly
+    rebuilt = [f"UserWarning | Odd: off by {f:.1f} mm | None" for f in range(5)]
+    assert all(line in (outs[1][2 * f + 1], rebuilt[f]) for f, line in enumerate(outs[3][1::2]))
+    assert any(line == rebuilt[f] for f, line in enumerate(outs[3][1::2]))  # (a worker computed one fold at least)
