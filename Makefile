@@ -17,8 +17,8 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 # kinecal's modules compiled to bytecode, as pip does for what it installs from a wheel: an editable install leaves
 # the tree uncompiled, and where PYTHONDONTWRITEBYTECODE is set every kinecal process (a command; each of the CLI
-# tests' subprocesses) recompiles ~90 files, ~0.1-0.25 s of CPU. Only files changed since are recompiled; a stale
-# .pyc is never used (checked by the source's mtime and size).
+# tests' subprocesses) recompiles what it imports (~60 of the ~90 files for a calibration), ~0.1-0.25 s of CPU.
+# Only files changed since are recompiled; a stale .pyc is never used (checked by the source's mtime and size).
 BYTECODE := $(BIN)/python -m compileall -q --invalidation-mode timestamp models problems solvers studies
 
 demo: $(STAMP)

@@ -1573,7 +1573,7 @@ class Calibration:
         df = self._residual_columns()
         pdf = self.options.pdf if pdf is None else pdf
         stem = os.path.join(out_dir, "residuals")
-        if figure_worker is not None and not figure_worker.asked(stem, bool(pdf)):  # (asked already when the job
+        if figure_worker is not None and not figure_worker.asked(df, self._title(), stem, bool(pdf)):  # (asked already when the job
             # passed on_fitted's columns to it, before the cross-validation) sent first: it draws while the tables
             # below are written
             figure_worker.residual_figure(df, self._title(), stem, pdf=bool(pdf))

@@ -35,6 +35,23 @@ def command() -> list[str]:
     return [sys.executable, "-m", "kinecal.studies.figure_worker"]
 
 
+def _same_columns(a, b) -> bool:
+    """Two residuals tables (name -> column) with the same names in the same order and equal values (NaN equal)."""
+    import numpy as np
+
+    if list(a) != list(b):
+        return False
+    for name in a:
+        x, y = np.asarray(a[name]), np.asarray(b[name])
+        try:
+            if not np.array_equal(x, y, equal_nan=True):
+                return False
+        except TypeError:  # (text columns: no NaN to compare)
+            if not np.array_equal(x, y):
+                return False
+    return True
+
+
 class FigureWorker:
     """The parent's handle on one worker process; one request at a time."""
 
@@ -55,8 +72,9 @@ class FigureWorker:
         return cls(proc, log)
 
     def residual_figure(self, columns, title, stem, pdf=False):
-        """Ask for style.render_residual_figure(columns, title, stem, pdf); returns at once (wait() for the paths).
-        columns: the residuals table's columns (arrays); stem: the file path without extension."""
+        """Ask the worker to draw style.render_residual_figure(columns, title, stem, pdf); returns at once. The worker
+        replies with the files' bytes and wait() writes them (atomically) and returns the paths; nothing is written
+        before wait(). columns: the residuals table's columns (arrays); stem: the file path without extension."""
         if self._job is not None:  # a request its caller never waited for (its save failed): its reply dropped
             self._reply()
             self._job = None
@@ -73,9 +91,14 @@ class FigureWorker:
         self._sender = threading.Thread(target=send, name="kinecal-figure-request", daemon=True)
         self._sender.start()
 
-    def asked(self, stem, pdf=False) -> bool:
-        """Whether the request in flight is for these files (stem.png, and stem.pdf with pdf)."""
-        return self._job is not None and self._job[2:] == (os.path.abspath(stem), bool(pdf))
+    def asked(self, columns, title, stem, pdf=False) -> bool:
+        """Whether the request in flight is this figure: the same columns (names, order and values), title and files
+        (stem.png, and stem.pdf with pdf), so that a caller never writes a figure drawn from other residuals."""
+        if self._job is None:
+            return False
+        have, have_title, have_stem, have_pdf = self._job
+        return ((have_title, have_stem, have_pdf) == (title, os.path.abspath(stem), bool(pdf))
+                and _same_columns(have, columns))
 
     def _reply(self):
         """The worker's reply to the request in flight, or None when it stopped without one. Interrupted (Ctrl-C)

@@ -185,12 +185,25 @@ def test_on_fitted_gets_the_saved_tables_columns_before_the_cross_validation():
 
 def test_a_figure_asked_for_and_never_waited_for_writes_nothing(tmp_path):
     """The worker sends bytes and the parent writes them in wait(): a job that fails after asking (a fold's error,
-    Ctrl-C) leaves no figure behind when the worker is closed; asked() tells save() the request is in flight."""
+    Ctrl-C) leaves no figure behind when the worker is closed; asked() tells save() the request in flight is this
+    very figure: its files, title and every value of its columns (NaN equal to NaN)."""
     worker = FigureWorker.start()
     assert worker is not None
     stem = str(tmp_path / "residuals")
-    worker.residual_figure(_columns(50, 10), "t", stem, pdf=True)
-    assert worker.asked(stem, True) and not worker.asked(stem, False) and not worker.asked(stem + "x", True)
+    columns = _columns(50, 10)
+    columns["pos_mm_calibrated"][3] = np.nan
+    worker.residual_figure(columns, "t", stem, pdf=True)
+    same = {k: np.array(v, copy=True) for k, v in columns.items()}
+    assert worker.asked(same, "t", stem, True)
+    assert not worker.asked(same, "t", stem, False) and not worker.asked(same, "t", stem + "x", True)
+    assert not worker.asked(same, "t2", stem, True)
+    moved = {k: np.array(v, copy=True) for k, v in columns.items()}
+    moved["rot_deg_calibrated"][7] *= 1 + 1e-12
+    assert not worker.asked(moved, "t", stem, True)
+    relabelled = {k: np.array(v, copy=True) for k, v in columns.items()}
+    relabelled["set"][0] = "holdout"
+    assert not worker.asked(relabelled, "t", stem, True)
+    assert not worker.asked({k: same[k] for k in reversed(list(same))}, "t", stem, True)
     time.sleep(2.0)  # (drawn by now, on an idle machine)
     worker.close()
     assert list(tmp_path.iterdir()) == []
