@@ -23,6 +23,7 @@ recomputed without the coefficients left out until none is left to leave out.
 from __future__ import annotations
 
 import fnmatch
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -163,10 +164,16 @@ def _geqp3():
             for suffix in importlib.machinery.EXTENSION_SUFFIXES:
                 path = os.path.join(folder, "_flapack" + suffix)
                 if os.path.isfile(path):
-                    loader = importlib.machinery.ExtensionFileLoader("scipy.linalg._flapack", path)
-                    mod = importlib.util.module_from_spec(
-                        importlib.util.spec_from_file_location("scipy.linalg._flapack", path, loader=loader))
-                    loader.exec_module(mod)
+                    name = "scipy.linalg._flapack"
+                    there = name in sys.modules
+                    loader = importlib.machinery.ExtensionFileLoader(name, path)
+                    try:
+                        mod = importlib.util.module_from_spec(
+                            importlib.util.spec_from_file_location(name, path, loader=loader))
+                        loader.exec_module(mod)
+                    finally:  # (CPython files a single-phase extension in sys.modules as it loads: a submodule
+                        if not there:  # without its package there, which a later import of scipy.linalg would
+                            sys.modules.pop(name, None)  # find half set up; it loads its own copy instead)
                     fn = mod.dgeqp3
                     break
         except Exception:  # noqa: BLE001  any layout or loading surprise: scipy.linalg.qr, the same numbers

@@ -244,3 +244,23 @@ def test_pivoted_qr_falls_back_when_the_wrapper_call_does_not_fit(monkeypatch):
     R0, piv0 = _scipy_qr(A)
     assert R.tobytes() == R0.tobytes() and piv.tolist() == piv0.tolist()
     assert state == [None]
+
+
+def test_pivoted_qr_leaves_no_scipy_submodule_without_its_package():
+    """In a fresh process: pivoted_qr loads scipy's LAPACK extension alone, and sys.modules holds no scipy module
+    afterwards (a submodule filed without its package), and scipy.linalg imported later works and agrees."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np\n"
+            "from kinecal.problems import identifiability as idm\n"
+            "A = np.random.default_rng(1).normal(size=(20, 6))\n"
+            "R, piv = idm.pivoted_qr(A)\n"
+            "assert idm._geqp3() is not None\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))\n"
+            "import scipy.linalg\n"
+            "R0, piv0 = scipy.linalg.qr(A, mode='r', pivoting=True)\n"
+            "print(R.tobytes() == R0[:6].tobytes() and piv.tolist() == piv0.tolist())\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[:2] == ["[]", "True"], r.stdout
