@@ -36,3 +36,16 @@ def test_the_command_is_the_first_word_and_options_name_none():
 def test_version_is_printed_on_stdout_when_asked():
     r = subprocess.run([sys.executable, "-m", "kinecal.studies.cli", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.startswith("kinecal ") and r.stderr == ""
+
+
+def test_version_help_line_is_argparses():
+    """The lazy --version action's help reads as argparse's own version action's."""
+    import argparse
+
+    from kinecal.studies.cli import _parser
+
+    reference = argparse.ArgumentParser()
+    reference.add_argument("--version", action="version", version="x")
+    ours = {a.dest: a for a in _parser(None)._actions}
+    assert ours["help"].help == reference._actions[0].help
+    assert [a.help for a in _parser(None)._actions if "--version" in a.option_strings] == [reference._actions[1].help]
