@@ -18,7 +18,7 @@ Target 5: ``kinecal calibrate --poses 20000`` (simulated UR5, the default job at
 its own solve time (``solve_s`` of result.json; target <= 3x) and its peak memory (max RSS; target <= 300 MB).
 
 Every run is a fresh ``python -m kinecal.studies.cli calibrate ...`` process; times are wall clock [s]; the peak
-memory of each process is its max RSS [MB] (getrusage of the children). ``quick=True`` (tests): kinecal alone, one
+memory of each process is its max RSS [MB] (wait4's usage of that process and the children it waited for). ``quick=True`` (tests): kinecal alone, one
 run each without warm-up, a 30-row TIAGo set with --cv 2, 500 UR5 poses and no cold run.
 
     python -m kinecal.studies.bench_end_to_end      # kinecal-out/bench_end_to_end/{summary.json,runs.csv}
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -54,21 +53,24 @@ def figaroh_python() -> str | None:
     return py if os.path.exists(py) else None
 
 
-def _child_maxrss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # Linux: kB
-
-
 def timed(cmd, env=None, cwd=None) -> dict:
-    """Wall clock [s] of one process; its peak RSS [MB] when it raised the children's maximum (else None: the
-    maximum over all children so far is all getrusage tells)."""
-    before = _child_maxrss_mb()
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    """Wall clock [s] of one process and its peak RSS [MB]: the largest of the process and of its children it
+    waited for (the fold workers), from wait4's resource usage of that one process (getrusage's RUSAGE_CHILDREN is
+    the maximum over every child so far: a smaller run after FIGAROH's would show nothing). An upper bound: Linux
+    carries the spawning process's high-water mark through the fork and exec, so it is at least this process's RSS
+    at the spawn (~100 MB here; the targets' 300 MB is well above)."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=err, text=True)
+        _, status, usage = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)  # (reaped here: Popen must not wait for it again)
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read(), err.read()
     if p.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({p.returncode}): {p.stderr.strip()[-2000:]}")
-    after = _child_maxrss_mb()
-    return {"wall_s": wall, "maxrss_mb": after if after > before else None, "stdout": p.stdout}
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({p.returncode}): {stderr.strip()[-2000:]}")
+    return {"wall_s": wall, "maxrss_mb": usage.ru_maxrss / 1024, "stdout": stdout}  # (Linux: kB)
 
 
 def kinecal_cmd(args, out):
