@@ -119,6 +119,20 @@ URDF_2R = """<?xml version="1.0"?>
 """
 
 
+def _two_r(tmp_path, seed=None, n=0):
+    """The 2R arm of URDF_2R (base_link -> l2) and, with a seed, n random configurations of it."""
+    from kinecal.models import load_robot
+
+    path = tmp_path / "two_r.urdf"
+    path.write_text(URDF_2R)
+    chain = load_robot(str(path), "base_link", "l2")
+    if seed is None:
+        return chain
+    rng = np.random.default_rng(seed)
+    return chain, np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-1.5, 1.5, n)])
+
+
+
 def test_a_joint_past_the_default_range_is_named_with_its_rows_and_excess(tmp_path):
     """j1 is continuous (no limits known: +-2 pi is its range), j2 limited to [-1, 2.5] here. Six of 13 rows of j1
     past 2 pi (fewer than half: not a unit, a value past its range), the worst by 1.5 rad: the message names the
@@ -165,13 +179,7 @@ def test_a_prismatic_joint_in_mm_names_the_length_header():
 
 def test_every_marker_of_position_rows_from_arrays_is_checked(tmp_path):
     """Rows from arrays (no table: generic names x1..z3) of three markers; only the third in millimetres."""
-    from kinecal.models import load_robot
-
-    path = tmp_path / "two_r.urdf"
-    path.write_text(URDF_2R)
-    chain = load_robot(str(path), "base_link", "l2")
-    rng = np.random.default_rng(1)
-    Q = np.column_stack([rng.uniform(-3, 3, 20), rng.uniform(-1.5, 1.5, 20)])
+    chain, Q = _two_r(tmp_path, seed=1, n=20)
     p = chain.fk_many(Q, chain.params.nominal)[:, :3, 3]
     P = np.stack([p, p + [0.0, 0.05, 0.0], (p + [0.05, 0.0, 0.0]) * 1e3], axis=1)
     rows = ms.rows_from_arrays(Q, P, "position")
@@ -186,12 +194,9 @@ def test_a_still_robot_measured_in_cm_is_named_from_half_its_reach(tmp_path):
     """All rows at one configuration: the tool does not move, so the reference spread is half the chain's reach
     (0.4 m here: the constant transforms from the first joint on). Points spread by half the reach in centimetres
     are named centimetres (inches would be nearest to a reference of 0.55 m); no prismatic joint: no hint for one."""
-    from kinecal.models import load_robot
     from kinecal.problems.measurements import NO_PLAUSIBILITY
 
-    path = tmp_path / "two_r.urdf"
-    path.write_text(URDF_2R)
-    chain = load_robot(str(path), "base_link", "l2")
+    chain = _two_r(tmp_path)
     reach = ms.chain_reach(chain)
     assert reach == pytest.approx(0.4, abs=1e-12)
     s = 100 * reach / 2  # [cm]
@@ -235,13 +240,7 @@ def test_collision_check_refuses_a_negative_clearance_in_mm():
 def test_a_point_beyond_any_reach_of_the_others_is_a_warning(tmp_path):
     """Two reaches (+ the tool margin) from the median point: no point of one arm can be that far from the others.
     Reach 0.4 m here: 1.8 m. A point 2.0 m out is warned of by its row; 1.5 m out is not."""
-    from kinecal.models import load_robot
-
-    path = tmp_path / "two_r.urdf"
-    path.write_text(URDF_2R)
-    chain = load_robot(str(path), "base_link", "l2")
-    rng = np.random.default_rng(2)
-    Q = np.column_stack([rng.uniform(-3, 3, 21), rng.uniform(-1.5, 1.5, 21)])
+    chain, Q = _two_r(tmp_path, seed=2, n=21)
     P = chain.fk_many(Q, chain.params.nominal)[:, :3, 3]
     for out, warned in ((2.0, True), (1.5, False)):
         Pk = P.copy()
