@@ -92,23 +92,26 @@ class _Current:
         return self.prob.f(z)
 
 
-def _noting_interrupts(eval_):
-    """A Callback's eval that notes a KeyboardInterrupt on the current problem (_Current) before CasADi turns it
-    into a failed evaluation."""
+def _noting_interrupts(current: _Current):
+    """Decorator of a Callback's eval: a KeyboardInterrupt is noted on `current` before CasADi turns it into a
+    failed evaluation."""
     import functools
 
-    @functools.wraps(eval_)
-    def run(self, arg):
-        try:
-            return eval_(self, arg)
-        except KeyboardInterrupt:
-            self.current.interrupted = True
-            raise
+    def decorate(eval_):
+        @functools.wraps(eval_)
+        def run(self, arg):
+            try:
+                return eval_(self, arg)
+            except KeyboardInterrupt:
+                current.interrupted = True
+                raise
 
-    return run
+        return run
+
+    return decorate
 
 
-def _callbacks(prob, n: int):
+def _callbacks(prob: _Current, n: int):
     """CasADi Callbacks: f(x) whose Jacobian callback gives the gradient and whose Hessian callback gives J'J."""
 
     class Hess(ca.Callback):
@@ -130,9 +133,7 @@ def _callbacks(prob, n: int):
             return [ca.Sparsity.dense(n, n), ca.Sparsity(n, 0), ca.Sparsity(n, 1), ca.Sparsity(0, n),
                     ca.Sparsity(0, 0), ca.Sparsity(0, 1)][i]
 
-        current = prob
-
-        @_noting_interrupts
+        @_noting_interrupts(prob)
         def eval(self, arg):
             H = prob.fgh(arg[0])[2]
             return [H, ca.DM(n, 0), ca.DM(n, 1), ca.DM(0, n), ca.DM(0, 0), ca.DM(0, 1)]
@@ -154,9 +155,7 @@ def _callbacks(prob, n: int):
         def get_sparsity_out(self, i):
             return [ca.Sparsity.dense(1, n), ca.Sparsity(1, 0)][i]
 
-        current = prob
-
-        @_noting_interrupts
+        @_noting_interrupts(prob)
         def eval(self, arg):
             return [prob.fgh(arg[0])[1].reshape(1, -1), ca.DM(1, 0)]
 
@@ -184,9 +183,7 @@ def _callbacks(prob, n: int):
         def get_sparsity_out(self, i):
             return ca.Sparsity.dense(1, 1)
 
-        current = prob
-
-        @_noting_interrupts
+        @_noting_interrupts(prob)
         def eval(self, arg):  # f alone: a line search's trial point needs no Jacobian (most are rejected)
             return [prob.f(arg[0])]
 
