@@ -135,6 +135,17 @@ def _recorded(caught) -> list:
     return [(w.category, w.message, w.filename, w.lineno) for w in caught]
 
 
+def _run_recording(work, f):
+    """(ok, work(f) or the exception it raised, the warnings it issued): every warning recorded, none shown, so that
+    the parent's filters and registries decide when it shows them, in fold order (_show_warnings)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            return True, work(f), caught
+        except Exception as e:  # every failure is raised by the parent, in fold order
+            return False, e, caught
+
+
 def _show_warnings(sent):
     """Issue a fold's warnings in this process, when that fold's result is taken (fold order, whichever process
     computed it), through this process's filters and the registry of the module that warned: a warning shown once
@@ -187,13 +198,8 @@ def _worker(conn, work, take, parent_pid, k):
             f = take()
             if f is None:
                 break
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")  # every one recorded: the parent's filters and registries decide
-                try:
-                    msg = ("done", f, True, work(f))
-                except Exception as e:  # every failure travels to the parent, which raises it in fold order
-                    msg = ("done", f, False, _portable(e, f, k))
-            conn.send(msg + (_portable_warnings(caught),))
+            ok, value, caught = _run_recording(work, f)
+            conn.send(("done", f, ok, value if ok else _portable(value, f, k), _portable_warnings(caught)))
     except (BrokenPipeError, EOFError, OSError):  # the parent is gone or closed the pipe: nothing to report to
         pass
     finally:
@@ -261,7 +267,7 @@ class FoldUnits:
 
         take_here = self._taker(None)
         done = {}  # fold -> (ok, payload or exception)
-        shown = {}  # fold -> the warnings a worker recorded while computing it
+        shown = {}  # fold -> the warnings recorded while computing it (by a worker or here)
         live = {p.sentinel: (p, conn, slot) for p, conn, slot in self.workers}
         readers = {conn: slot for _, conn, slot in self.workers}
 
@@ -313,14 +319,10 @@ class FoldUnits:
             f = take_here()
             if f is not None:  # this process takes a fold too (it has finished its main fit)
                 self.here.append(f)
-                with warnings.catch_warnings(record=True) as caught:  # held, shown in fold order as the workers'
-                    warnings.simplefilter("always")
-                    try:
-                        done[f] = (True, self.work(f))
-                    except Exception as e:
-                        done[f] = (False, e)
-                        self._stop_taking()
-                shown[f] = _recorded(caught)
+                ok, value, caught = _run_recording(self.work, f)
+                done[f], shown[f] = (ok, value), _recorded(caught)
+                if not ok:
+                    self._stop_taking()
                 continue
             if not live and not readers:  # every fold taken, no one left to finish nxt
                 raise WorkerDied(f"cross-validation fold {nxt + 1}/{self.k}: no worker process returned it")
