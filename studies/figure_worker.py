@@ -112,9 +112,14 @@ class FigureWorker:
                 return None
         except BaseException:
             self._job = None
-            self._proc.kill()
-            self._proc.wait()
+            self._kill()
             raise
+
+    def _kill(self):
+        """Retire the worker process now (shared_worker starts a new one when asked)."""
+        if self._proc.poll() is None:
+            self._proc.kill()
+        self._proc.wait()
 
     def wait(self) -> list[str]:
         """Write the files of the request in flight and return their paths: the worker's bytes, or, when it stopped
@@ -140,9 +145,7 @@ class FigureWorker:
         if self._job is None:
             return
         self._job = None
-        if self._proc.poll() is None:
-            self._proc.kill()
-        self._proc.wait()
+        self._kill()
         self._sender.join()
 
     def alive(self) -> bool:
@@ -151,12 +154,9 @@ class FigureWorker:
     def close(self):
         """End the worker at once: it writes no file (its replies are bytes), so a figure asked for and never
         waited for (a fit or a table that failed) is simply dropped."""
-        proc = self._proc
         self._job = None
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        for f in (proc.stdin, proc.stdout):
+        self._kill()
+        for f in (self._proc.stdin, self._proc.stdout):
             try:
                 f.close()
             except OSError:
