@@ -188,7 +188,8 @@ def _one_line_warnings():
 def main(argv=None) -> int:
     interrupted = False
     try:
-        rc = _main(argv, _figure_worker(sys.argv[1:] if argv is None else list(argv)))  # first: its imports overlap
+        words = sys.argv[1:] if argv is None else list(argv)
+        rc = _main(words, _figure_worker(words))  # the worker first: its imports overlap the job's
     except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback; the fold workers are stopped by their context,
         # the figure worker at exit, and result.json (written last, atomically) is absent unless the job had finished
         error("interrupted")
@@ -244,10 +245,10 @@ def _figure_worker(argv):
     return figure_worker.shared_worker(log=print)
 
 
-def _main(argv, worker) -> int:
+def _main(argv: list, worker) -> int:
     import os
 
-    p = _parser(_command_of(sys.argv[1:] if argv is None else list(argv)))
+    p = _parser(_command_of(argv))
     args = p.parse_args(argv)
     _one_line_warnings()
     if args.cmd is None:  # the commands on stdout, and a failed exit: a script that forgot the command must notice
@@ -278,7 +279,7 @@ def _main(argv, worker) -> int:
                    "check": "check", "handeye": "hand_eye_job"}[args.cmd]
             return importlib.import_module(f"kinecal.studies.{mod}").run(args)
         if args.cmd == "calibrate":
-            return _calibrate_command(args, sys.argv[1:] if argv is None else list(argv), worker)
+            return _calibrate_command(args, argv, worker)
         if args.cmd == "identify":
             from .plugins import load_plugin
             from .model_study import identify_report
