@@ -18,8 +18,9 @@ Target 5: ``kinecal calibrate --poses 20000`` (simulated UR5, the default job at
 its own solve time (``solve_s`` of result.json; target <= 3x) and its peak memory (max RSS; target <= 300 MB).
 
 Every run is a fresh ``python -m kinecal.studies.cli calibrate ...`` process; times are wall clock [s]; the peak
-memory of each process is its max RSS [MB] (wait4's usage of that process and the children it waited for). ``quick=True`` (tests): kinecal alone, one
-run each without warm-up, a 30-row TIAGo set with --cv 2, 500 UR5 poses and no cold run.
+memory of each process is its max RSS [MB] (wait4's usage of that process and the children it waited for).
+``quick=True`` (tests): kinecal alone, one run each without warm-up, a 30-row TIAGo set with --cv 2, 500 UR5 poses
+and no cold run.
 
     python -m kinecal.studies.bench_end_to_end      # kinecal-out/bench_end_to_end/{summary.json,runs.csv}
 """

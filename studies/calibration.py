@@ -1572,11 +1572,11 @@ class Calibration:
         remove_stale_results(out_dir)  # nothing of a previous run may sit beside these results
         df = self._residual_columns()
         pdf = self.options.pdf if pdf is None else pdf
-        stem = os.path.join(out_dir, "residuals")
-        if figure_worker is not None and not figure_worker.asked(df, self._title(), stem, bool(pdf)):  # (asked already when the job
-            # passed on_fitted's columns to it, before the cross-validation) sent first: it draws while the tables
-            # below are written
-            figure_worker.residual_figure(df, self._title(), stem, pdf=bool(pdf))
+        stem, title = os.path.join(out_dir, "residuals"), self._title()
+        # the figure worker asked first (unless the job asked already, with these columns, through on_fitted before
+        # the cross-validation): it draws while the tables below are written
+        if figure_worker is not None and not figure_worker.asked(df, title, stem, bool(pdf)):
+            figure_worker.residual_figure(df, title, stem, pdf=bool(pdf))
         params = self.result["parameters"]
         keys = list(dict.fromkeys(k for p in params for k in p))  # the columns DataFrame(records) would make
         _atomic(os.path.join(out_dir, "parameters.csv"),
@@ -1590,7 +1590,7 @@ class Calibration:
         if self.cv_rows is not None:
             _atomic(os.path.join(out_dir, "residuals_cv.csv"), lambda t: self.cv_rows.to_csv(t, index=False))
         if figure_worker is None:
-            render_residual_figure(df, self._title(), stem, pdf=bool(pdf))
+            render_residual_figure(df, title, stem, pdf=bool(pdf))
         else:
             figure_worker.wait()
 

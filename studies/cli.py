@@ -203,8 +203,8 @@ def _end_process(rc, by_signal=False):
     """End the command's process now: the atexit handlers (the figure worker's close, multiprocessing's, logging's
     flush), stdout and stderr flushed, then os._exit(rc), or, after a Ctrl-C (by_signal), death by SIGINT as Python
     itself ends on an unhandled KeyboardInterrupt, so that a shell running kinecal in a loop or a script sees the
-    interrupt and stops too (a status of 130 alone does not tell bash); skipping the interpreter's teardown of its modules
-    (numpy, CasADi, pandas, pinocchio: ~0.2 s CPU after the last output, for nothing). Safe because every output
+    interrupt and stops too (a status of 130 alone does not tell bash); skipping the interpreter's teardown of its
+    modules (numpy, CasADi, pandas, pinocchio: ~0.2 s CPU after the last output, for nothing). Safe because every output
     file is written and closed (atomically) before _main returns and the fold workers are reaped there; a
     non-daemon thread still running, or a stream that cannot be flushed (a closed pipe), returns to the normal exit,
     which joins that thread or reports that stream; so does a process under a profiler or tracer (python -m cProfile

@@ -5,11 +5,11 @@ the K folds, each of which makes every choice from its own training rows (studie
 ``FoldUnits.start(work, k, jobs)`` forks ``jobs - 1`` workers right after the main frames-only fit (its built
 solvers, which every fold uses too, are then inherited rather than built again in each worker; measured: the
 workers' first fold costs ~0.1-0.25 s CPU more than a serial fold) and before the main joint-noise, prior choice and
-fit, while the process still holds the state every fold starts from; the workers and then the parent (once its main fit is done) take the folds in
-order from one shared counter, so the long folds are spread however they fall. ``FoldUnits.results()`` yields
-each fold's plain data (arrays, dicts) in fold order, as soon as that fold and every fold before it are done:
-progress lines keep their order and the numbers are those of the serial loop, fold by fold (a fold reads no
-state another unit leaves behind: see cross_validate).
+fit, while the process still holds the state every fold starts from; the workers and then the parent (once its
+main fit is done) take the folds in order from one shared counter, so the long folds are spread however they fall.
+``FoldUnits.results()`` yields each fold's plain data (arrays, dicts) in fold order, as soon as that fold and every
+fold before it are done: progress lines keep their order and the numbers are those of the serial loop, fold by
+fold (a fold reads no state another unit leaves behind: see cross_validate).
 
 Why fork: a spawned interpreter re-imports numpy, CasADi, pinocchio and pandas (~1 s), about what the folds take.
 Where fork is not available or not safe (Windows; macOS, whose system libraries are not fork-safe; inside a
