@@ -59,7 +59,7 @@ def timed(cmd, env=None, cwd=None) -> dict:
     waited for (the fold workers), from wait4's resource usage of that one process (getrusage's RUSAGE_CHILDREN is
     the maximum over every child so far: a smaller run after FIGAROH's would show nothing). An upper bound: Linux
     carries the spawning process's high-water mark through the fork and exec, so it is at least this process's RSS
-    at the spawn (~100 MB here; the targets' 300 MB is well above)."""
+    at the spawn (30-100 MB here; the targets' 300 MB is well above)."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         t0 = time.perf_counter()
         p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=err, text=True)
