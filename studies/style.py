@@ -33,24 +33,18 @@ def figure_bytes(fig, formats=("png",)) -> list:
 
 
 def write_figure_files(stem, blobs) -> list:
-    """Write each (extension, bytes) of figure_bytes to stem + extension atomically (a temporary name beside it,
-    then renamed: an interrupted or failed write leaves the previous file or none, never a truncated one); returns
-    the paths. An OSError names the file asked for."""
-    import os
+    """Write each (extension, bytes) of figure_bytes to stem + extension atomically (models.common.atomic_write: a
+    temporary file beside it, then renamed; an interrupted or failed write leaves the previous file or none, never a
+    truncated one); returns the paths. An OSError names the file asked for, not the temporary one."""
+    from kinecal.models.common import atomic_write
 
     paths = []
     for ext, data in blobs:
-        path, tmp = stem + ext, stem + ext + ".partial"
+        path = stem + ext
         try:
-            with open(tmp, "wb") as f:
-                f.write(data)
-            try:
-                os.replace(tmp, path)
-            except OSError as e:  # (a folder of that name, say)
-                raise type(e)(e.errno, e.strerror, path) from None
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+            atomic_write(path, lambda f, data=data: f.write(data), mode="wb")
+        except OSError as e:  # (a folder of that name, a full disk)
+            raise type(e)(e.errno, e.strerror, path) from None
         paths.append(path)
     return paths
 

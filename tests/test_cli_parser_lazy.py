@@ -42,8 +42,6 @@ def test_version_help_line_is_argparses():
     """The lazy --version action's help reads as argparse's own version action's."""
     import argparse
 
-    from kinecal.studies.cli import _parser
-
     reference = argparse.ArgumentParser()
     reference.add_argument("--version", action="version", version="x")
     ours = {a.dest: a for a in _parser(None)._actions}

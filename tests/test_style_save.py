@@ -18,8 +18,9 @@ def test_a_failed_write_keeps_the_previous_file_and_leaves_no_partial(tmp_path, 
     before = (tmp_path / "fig.png").read_bytes()
     assert before[:8] == b"\x89PNG\r\n\x1a\n"
     import io
+    import os
 
-    real_open = open
+    real_fdopen = os.fdopen
 
     class HalfWritten(io.BytesIO):
         def __init__(self, f):
@@ -36,11 +37,11 @@ def test_a_failed_write_keeps_the_previous_file_and_leaves_no_partial(tmp_path, 
             self.f.write(data[:10])
             raise OSError(28, "No space left on device")
 
-    def opener(path, mode="r", *a, **k):
-        f = real_open(path, mode, *a, **k)
-        return HalfWritten(f) if "w" in mode and str(path).endswith(".partial") else f
+    def opener(fd, mode="r", *a, **k):  # the temporary file atomic_write fills
+        f = real_fdopen(fd, mode, *a, **k)
+        return HalfWritten(f) if "w" in mode else f
 
-    monkeypatch.setattr("builtins.open", opener)
+    monkeypatch.setattr(os, "fdopen", opener)
     with pytest.raises(OSError, match="No space left"):
         style.save(_figure(), stem, pdf=False)
     assert (tmp_path / "fig.png").read_bytes() == before
