@@ -84,21 +84,80 @@ _ANGLE_COLS = re.compile(r"^(roll|pitch|yaw|phi[xyz]\d*|rv[xyz]\d*)$")
 _LENGTH_COLS = re.compile(r"^[xyz]\d*$")
 
 
-def read_table(path: str, warn=None) -> pd.DataFrame:
+class NumberTable:
+    """A measurement table of plain numbers, read without pandas (read_table's ``plain``): what to_arrays,
+    normalise_units and header_unit_columns read of a DataFrame. columns: the names in file order; ``table[name]``:
+    that column as float64 [the file's units until normalise_units]; index: the row labels 0..N-1; attrs: as a
+    DataFrame's. Importing pandas (with pyarrow) costs ~0.2 s of a calibrate process that needs no DataFrame."""
+
+    def __init__(self, columns: dict):
+        self._data = {str(k): np.asarray(v, float) for k, v in columns.items()}
+        self.columns = list(self._data)
+        n = len(next(iter(self._data.values()))) if self._data else 0
+        self.index = np.arange(n)
+        self.attrs = {}
+
+    def __getitem__(self, name):
+        return self._data[name]
+
+    def __len__(self):
+        return len(self.index)
+
+    @property
+    def shape(self):
+        return len(self), len(self.columns)
+
+
+# a field of a plain-number CSV: decimal digits with an optional sign, point and exponent (no spaces, quotes, NaN
+# words or digit separators: such files are pandas' to read, with its rules and messages)
+_PLAIN_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+def _plain_numbers(path: str, names: list):
+    """The columns of a CSV file whose every data field is a plain number (_PLAIN_NUMBER) and whose every line has
+    the header's field count, as float64 arrays (Python's correctly rounded float parsing: the values pandas' reader
+    gives, compared bit for bit in tests/test_measurements_plain.py); None for any other file (comment text after
+    the header, blank lines, quotes, carriage returns, a byte-order mark, empty or named values, ...), which
+    read_table gives to pandas."""
+    with open(path, encoding="utf-8", newline="") as f:
+        text = f.read()
+    if "\r" in text or '"' in text or text.startswith("\ufeff") or "" in names or any("#" in n for n in names):
+        return None
+    lines = text.split("\n")
+    k = 0
+    while k < len(lines) and lines[k].startswith("#"):
+        k += 1
+    body = lines[k + 1:]
+    if body and body[-1] == "":
+        body.pop()
+    if not body:
+        return None
+    row = re.compile(rf"{_PLAIN_NUMBER}(?:,{_PLAIN_NUMBER}){{{len(names) - 1}}}")
+    if not all(row.fullmatch(ln) for ln in body):
+        return None
+    values = np.array(",".join(body).split(","), dtype=float).reshape(len(body), len(names))
+    return {n: values[:, j] for j, n in enumerate(names)}
+
+
+def read_table(path: str, warn=None, plain: bool = False):
     """A measurement table from CSV or Parquet, with units converted to metres and radians.
 
     Errors (DataError) name the file and what is wrong with it: unreadable or empty, duplicated columns, an unknown
     unit. Joint columns with an angle suffix are converted; a header unit comment applies to measured columns.
     Column names padded with spaces (`` shoulder_pan_joint``, ``x `` as FIGAROH writes them) are stripped, with a
-    one-line note: to `warn` if given, else kept in ``df.attrs["notes"]`` for ``to_arrays`` to pass to its own."""
-    import pandas as pd
-
+    one-line note: to `warn` if given, else kept in ``df.attrs["notes"]`` for ``to_arrays`` to pass to its own.
+    Returns a pandas DataFrame; with `plain`, a CSV file of plain numbers (every field a decimal number, every line
+    complete) as a NumberTable instead, the same values read without importing pandas (what a calibrate job needs
+    of it: to_arrays takes either)."""
     if not os.path.exists(path):
         raise DataError(f"data file not found: {path}")
     header_units = {}
     try:
+        df = None
         if path.endswith(".parquet"):
             require_parquet(path)
+            import pandas as pd
+
             df = pd.read_parquet(path)
         else:
             with open(path, "rb") as f:
@@ -118,16 +177,23 @@ def read_table(path: str, warn=None) -> pd.DataFrame:
                         header_units[k.strip().lower()] = v.strip().lower()
             with open(path, encoding="utf-8") as f:
                 first = next((ln for ln in f if not ln.startswith("#")), "")
-            cols = [c.strip() for c in first.rstrip("\n").split(",")]
+            names = first.rstrip("\n").split(",")
+            cols = [c.strip() for c in names]
             dup = sorted({c for c in cols if cols.count(c) > 1 and c})
             if dup:
                 raise DataError(f"{path}: duplicated column(s) {', '.join(dup)}")
-            df = pd.read_csv(path, comment="#")
+            columns = _plain_numbers(path, names) if plain else None
+            if columns is not None:
+                df = NumberTable(columns)
+            else:
+                import pandas as pd
+
+                df = pd.read_csv(path, comment="#")
     except DataError:
         raise
     except UnicodeDecodeError:
         raise DataError(f"{path}: not a UTF-8 text CSV file") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError, OSError) as e:
+    except (ValueError, OSError) as e:  # (pandas' ParserError and EmptyDataError are ValueErrors)
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise DataError(f"{path}: cannot be read as a measurement table ({msg})") from None
     except Exception as e:  # pyarrow raises its own error types for corrupt files
@@ -144,7 +210,10 @@ def read_table(path: str, warn=None) -> pd.DataFrame:
         if dup:  # (a CSV's are caught above, on the header line; a Parquet file's here)
             raise DataError(f"{path}: duplicated column(s) {', '.join(dup)}")
         padded = [repr(c) for c, t in zip(names, stripped) if c != t]
-        df.columns = stripped
+        if isinstance(df, NumberTable):
+            df = NumberTable({t: df[c] for c, t in zip(names, stripped)})
+        else:
+            df.columns = stripped
         notes.append(f"{path}: {len(padded)} column name(s) padded with spaces, read without them: "
                      + ", ".join(padded[:4]) + (" ..." if len(padded) > 4 else ""))
     df = normalise_units(df, header_units, path)
@@ -157,10 +226,9 @@ def read_table(path: str, warn=None) -> pd.DataFrame:
     return df
 
 
-def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.DataFrame:
-    """Column suffixes (_mm, _deg, ...) and header units converted away: metres and radians, plain names."""
-    import pandas as pd
-
+def normalise_units(df, header_units=None, source="table"):
+    """Column suffixes (_mm, _deg, ...) and header units converted away: metres and radians, plain names. A
+    DataFrame gives a DataFrame, a NumberTable a NumberTable."""
     header_units = header_units or {}
     lu = header_units.get("length", "m")
     au = header_units.get("angle", "rad")
@@ -182,7 +250,11 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
         if name in out:
             raise DataError(f"{source}: column '{c}' duplicates '{name}' after unit conversion")
         col = df[c]
-        if factor not in (None, 1.0):
+        if factor not in (None, 1.0) and isinstance(df, NumberTable):
+            col = col * factor
+        elif factor not in (None, 1.0):
+            import pandas as pd
+
             col = pd.to_numeric(col, errors="coerce").where(col.notna()) * factor
             bad = col.isna() & df[c].notna()
             if bad.any():
@@ -190,7 +262,12 @@ def normalise_units(df: pd.DataFrame, header_units=None, source="table") -> pd.D
                 raise DataError(f"column '{c}' is not numeric (row {i + 1}: {df[c].iloc[i]!r})")
         out[name] = col
         original[name] = str(c)
-    res = pd.DataFrame(out, index=df.index)
+    if isinstance(df, NumberTable):
+        res = NumberTable(out)
+    else:
+        import pandas as pd
+
+        res = pd.DataFrame(out, index=df.index)
     res.attrs["columns"] = original  # plain name -> the column's name in the file
     res.attrs["units"] = declared  # plain name -> the unit of its suffix
     res.attrs["header_units"] = dict(header_units)
@@ -278,14 +355,17 @@ PLAUSIBLE = 1e4  # |value| above this (metres, radians) is a unit or data error,
 
 
 def _numeric(df, col):
-    import pandas as pd
+    if isinstance(df, NumberTable):  # numbers already
+        v = df[col]
+    else:
+        import pandas as pd
 
-    s = pd.to_numeric(df[col], errors="coerce")
-    bad = s.isna() & df[col].notna()
-    if bad.any():
-        i = int(np.flatnonzero(bad.to_numpy())[0])
-        raise DataError(f"column '{col}' is not numeric (row {i + 1}: {df[col].iloc[i]!r})")
-    v = s.to_numpy(float)
+        s = pd.to_numeric(df[col], errors="coerce")
+        bad = s.isna() & df[col].notna()
+        if bad.any():
+            i = int(np.flatnonzero(bad.to_numpy())[0])
+            raise DataError(f"column '{col}' is not numeric (row {i + 1}: {df[col].iloc[i]!r})")
+        v = s.to_numpy(float)
     nonfinite = ~np.isfinite(v)
     if nonfinite.any():
         rows = np.flatnonzero(nonfinite)[:5] + 1
@@ -299,20 +379,23 @@ def _numeric(df, col):
     return v
 
 
-def covariate_values(df: pd.DataFrame, column: str) -> np.ndarray:
+def covariate_values(df, column: str) -> np.ndarray:
     """A covariate column of a table (temperature_C, time_s, load_kg, ...: models.drift) as floats, in its own unit.
     Missing column, non-numeric, NaN or infinite values: a DataError naming the column and the rows."""
-    import pandas as pd
-
     if column not in df.columns:
         raise DataError(f"--drift: no column '{column}' in the table and no joint of that name (columns: "
                         f"{_names_text([str(c) for c in df.columns])})")
-    s = pd.to_numeric(df[column], errors="coerce")
-    bad = s.isna() & df[column].notna()
-    if bad.any():
-        i = int(np.flatnonzero(bad.to_numpy())[0])
-        raise DataError(f"covariate column '{column}' is not numeric (row {i + 1}: {df[column].iloc[i]!r})")
-    v = s.to_numpy(float)
+    if isinstance(df, NumberTable):
+        v = df[column]
+    else:
+        import pandas as pd
+
+        s = pd.to_numeric(df[column], errors="coerce")
+        bad = s.isna() & df[column].notna()
+        if bad.any():
+            i = int(np.flatnonzero(bad.to_numpy())[0])
+            raise DataError(f"covariate column '{column}' is not numeric (row {i + 1}: {df[column].iloc[i]!r})")
+        v = s.to_numpy(float)
     nonfinite = ~np.isfinite(v)
     if nonfinite.any():
         raise DataError(f"covariate column '{column}' has NaN, missing or infinite values (row(s) "
@@ -321,18 +404,20 @@ def covariate_values(df: pd.DataFrame, column: str) -> np.ndarray:
     return v
 
 
-def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn=print, covariates=None) -> Rows:
-    """Validate a measurement table against a chain and return its Rows.
+def to_arrays(df, chain, measure: str = "pose", markers=None, warn=print, covariates=None) -> Rows:
+    """Validate a measurement table (a pandas DataFrame, or read_table's NumberTable) against a chain and return its
+    Rows.
 
     covariates: table columns read after the joints (Rows.q = joints, then these columns in their own units), for
     a drift model (models.drift); default: the chain's own ``covariate_columns`` (none for a constant chain)."""
-    import pandas as pd
-
     covariates = tuple(getattr(chain, "covariate_columns", ()) if covariates is None else covariates)
     markers = tuple(markers or chain.markers)
     kind, comp_mask = parse_measure(measure, markers)
-    if not isinstance(df, pd.DataFrame):
-        raise DataError(f"measurements must be a pandas DataFrame, got {type(df).__name__}")
+    if not isinstance(df, NumberTable):
+        import pandas as pd
+
+        if not isinstance(df, pd.DataFrame):
+            raise DataError(f"measurements must be a pandas DataFrame, got {type(df).__name__}")
     if len(df) == 0:
         raise DataError("the measurement table has no rows")
     for note in df.attrs.get("notes", ()):  # read_table's notes (names stripped of spaces) when it had no warn
@@ -403,7 +488,7 @@ def to_arrays(df: pd.DataFrame, chain, measure: str = "pose", markers=None, warn
             "length_units": {c: units.get(c, hu.get("length")) for pc in position_columns for c in pc},
             "angles_max": angles_max, "covariates": list(covariates),
             "angle_units": {c: units.get(c, hu.get("angle")) for c in angles_max}}
-    return Rows(q, y, kind, mask, df.index.to_numpy(), info)
+    return Rows(q, y, kind, mask, np.asarray(df.index), info)
 
 
 # ---------------------------------------------------------------------------------------------------------------

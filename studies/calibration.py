@@ -980,7 +980,7 @@ def load_data(cfg: CalibrateOptions, chain, log=print, covariates=()):
     if cfg.data:
         from kinecal.problems.measurements import read_table
 
-        rows = to_arrays(read_table(cfg.data), chain, cfg.measure, cfg.markers, warn=log, covariates=covariates)
+        rows = to_arrays(read_table(cfg.data, plain=True), chain, cfg.measure, cfg.markers, warn=log, covariates=covariates)
         return rows, None, None
     if covariates:
         raise OptionError(f"--drift {', '.join(covariates)}: simulated data have joint columns only; give --data with "
@@ -1253,10 +1253,13 @@ def check_frames_residual(chain, frames_solution, rows):
                         f"'# units: length=mm angle=deg' header); --no-plausibility skips this check")
 
 
-def _records(df) -> list:
-    """A DataFrame as JSON records, NaN as null (result.json stays strict JSON)."""
-    return [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()}
-            for r in df.to_dict(orient="records")]
+def _records(columns: dict) -> list:
+    """Columns (name -> numpy array) as JSON records, NaN as null (result.json stays strict JSON); numpy values as
+    Python's int and float (DataFrame.to_dict(orient="records") gives the same)."""
+    lists = {k: np.asarray(v).tolist() for k, v in columns.items()}
+    n = len(next(iter(lists.values()))) if lists else 0
+    return [{k: (None if isinstance(v[i], float) and not np.isfinite(v[i]) else v[i]) for k, v in lists.items()}
+            for i in range(n)]
 
 
 def kinecal_version() -> str:
@@ -1397,8 +1400,6 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None, units
         from kinecal.problems import DataError
 
         raise DataError(f"--cv {k}: need 2 <= K <= {n} (the number of rows)")
-    import pandas as pd
-
     fold = fold_of_rows(n, k, seed)
     if units is None or units.work is None:
         from .parallel import FoldUnits
@@ -1414,11 +1415,13 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None, units
         (p1, r1), (p2, r2) = out["frames_only"], out["calibrated"]
         pos_f.append(p1), rot_f.append(r1), pos_c.append(p2), rot_c.append(r2)
         K = len(p1) // len(va)  # position data: one error per marker
-        per_row.append(pd.DataFrame({
-            "row": np.repeat(va.index, K).astype(int), "marker": np.tile(chain.markers, len(va)) if K > 1
-            else chain.markers[0], "fold": f, "pos_mm_frames_only": p1 * 1e3, "pos_mm_calibrated": p2 * 1e3,
-            "rot_deg_frames_only": np.degrees(r1) if K == 1 else np.nan,
-            "rot_deg_calibrated": np.degrees(r2) if K == 1 else np.nan}))
+        m = len(p1)
+        per_row.append({
+            "row": np.repeat(va.index, K).astype(int), "marker": np.tile(np.asarray(chain.markers, np.int64), len(va))
+            if K > 1 else np.full(m, chain.markers[0], np.int64), "fold": np.full(m, f, np.int64),
+            "pos_mm_frames_only": p1 * 1e3, "pos_mm_calibrated": p2 * 1e3,
+            "rot_deg_frames_only": np.degrees(r1) if K == 1 else np.full(m, np.nan),
+            "rot_deg_calibrated": np.degrees(r2) if K == 1 else np.full(m, np.nan)})
         jn = out["joint_noise_rad"]
         folds.append({"fold": f, "rows": [int(i) for i in rows.index[fold == f]], "prior": _prior_json(s),
                       "frames_only": rms_metrics(p1, r1), "calibrated": rms_metrics(p2, r2),
@@ -1431,11 +1434,11 @@ def cross_validate(cal, rows, k, mode, sim_sig, prior_for, log, seed=None, units
         log(f"  cv fold {f + 1}/{k}: frames only {folds[-1]['frames_only']['pos_rms_mm']:.3f} mm, "
             f"calibrated {folds[-1]['calibrated']['pos_rms_mm']:.3f} mm (prior {prior_text(s)})")
     cat = np.concatenate
+    columns = {c: cat([t[c] for t in per_row]) for c in per_row[0]}
+    order = np.lexsort((columns["marker"], columns["row"]))  # by row, then marker (each pair once: no ties)
     return {"frames_only": rms_metrics(cat(pos_f), cat(rot_f)), "calibrated": rms_metrics(cat(pos_c), cat(rot_c)),
-            "folds": folds, "estimates": pd.DataFrame(estimates, columns=list(chain.params.names))
-            .rename_axis("fold"), "per_row_pos_mm": (cat(pos_c) * 1e3).tolist(),
-            "rows": pd.concat(per_row, ignore_index=True).sort_values(["row", "marker"], kind="stable")
-            .reset_index(drop=True)}
+            "folds": folds, "estimates": np.array(estimates, float), "per_row_pos_mm": (cat(pos_c) * 1e3).tolist(),
+            "rows": {c: v[order] for c, v in columns.items()}}
 
 
 def _atomic(path, write):
@@ -1504,19 +1507,47 @@ class Calibration:
                  on the same folds is a merge on 'row'
     cv_parameters: DataFrame (None without cross-validation), one row per fold: the parameter estimates that
                  predicted that fold's held-out rows (fitted on the other folds only)
+    The two cv tables are built when first read (the job itself writes them without pandas).
     """
 
     def __init__(self, options, chain, solution, frames_solution, train, holdout, truth, noise, result, cv_rows,
                  cv_parameters=None, row_kinematics=None):
+        """cv_rows: the per-row held-out columns (name -> array, cross_validate's "rows") or a DataFrame;
+        cv_parameters: the folds' estimates (folds x parameters, in chain.params order) or a DataFrame."""
         self.options, self.chain, self.solution, self.frames_solution = options, chain, solution, frames_solution
         self.train, self.holdout, self.truth, self.noise, self.result = train, holdout, truth, noise, result
-        self.cv_rows, self.cv_parameters = cv_rows, cv_parameters
+        if hasattr(cv_rows, "columns"):  # a DataFrame: its columns
+            cv_rows = {str(c): cv_rows[c].to_numpy() for c in cv_rows.columns}
+        self._cv_columns, self._cv_parameters = cv_rows, cv_parameters
+        self._cv_rows = None  # the DataFrame, once read
         # {(set, 'calibrated' | 'frames_only'): (x, pos, rot, fk)} from calibrate(): used while x is still the
         # solution's (the residuals table then evaluates nothing twice)
         self._kin = row_kinematics or {}
         self.saved_to = None
 
     # -- tables ------------------------------------------------------------------------------------------------
+    @property
+    def has_cv(self) -> bool:
+        """Whether the job cross-validated (cv_rows and cv_parameters are tables, not None)."""
+        return self._cv_columns is not None
+
+    @property
+    def cv_rows(self):
+        if self._cv_rows is None and self._cv_columns is not None:
+            import pandas as pd
+
+            self._cv_rows = pd.DataFrame(self._cv_columns)
+        return self._cv_rows
+
+    @property
+    def cv_parameters(self):
+        if self._cv_parameters is not None and not hasattr(self._cv_parameters, "to_csv"):
+            import pandas as pd
+
+            self._cv_parameters = pd.DataFrame(self._cv_parameters, columns=list(self.chain.params.names)
+                                               ).rename_axis("fold")
+        return self._cv_parameters
+
     @property
     def metrics(self) -> dict:
         return self.result["metrics"]
@@ -1587,8 +1618,8 @@ class Calibration:
             _atomic(os.path.join(out_dir, "covariance.csv"),
                     lambda t: write_csv(t, {n: cov[:, k] for k, n in enumerate(names)}, index=names))
         _atomic(os.path.join(out_dir, "residuals.csv"), lambda t: write_csv(t, df))
-        if self.cv_rows is not None:
-            _atomic(os.path.join(out_dir, "residuals_cv.csv"), lambda t: self.cv_rows.to_csv(t, index=False))
+        if self.has_cv:
+            _atomic(os.path.join(out_dir, "residuals_cv.csv"), lambda t: write_csv(t, self._cv_columns))
         if figure_worker is None:
             render_residual_figure(df, title, stem, pdf=bool(pdf))
         else:
@@ -1643,7 +1674,7 @@ class Calibration:
         from .style import plt, residual_plot
 
         figs = {"residuals": residual_plot(self.residuals_table(), self._title())}
-        if self.cv_rows is not None:
+        if self.has_cv:
             p = plt()
             d = self.cv_rows
             has_rot = d["rot_deg_calibrated"].notna().any()

@@ -496,7 +496,7 @@ def _calibrate_command(args, argv, worker=None) -> int:
         return 1
     print_table(cal.result)
     print(f"results in {out}/ (result.json, parameters.csv, residuals.csv, residuals.png"
-          + (", residuals.pdf" if opts.pdf else "") + (", residuals_cv.csv" if cal.cv_rows is not None else "") + ")")
+          + (", residuals.pdf" if opts.pdf else "") + (", residuals_cv.csv" if cal.has_cv else "") + ")")
     return 0
 
 

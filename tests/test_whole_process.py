@@ -109,11 +109,26 @@ def test_a_simulated_calibration_without_cv_with_its_files_never_imports_pandas(
     # nor scipy.linalg: the identifiability check's pivoted QR loads LAPACK's dgeqp3 alone (~0.2 s CPU less)
     assert out == ("False True False ['covariance.csv', 'parameters.csv', 'residuals.csv', 'residuals.png', "
                    "'result.json']")
-    # the README limits the claim to runs without --cv: the cross-validation's per-fold tables are DataFrames
-    out = _fresh("import sys\nfrom kinecal.studies import calibrate\n"
-                 f"cal = calibrate(robot='ur5', poses=30, cv=3)\ncal.save({str(tmp_path / 'cv')!r})\n"
-                 "print('pandas' in sys.modules)")
-    assert out == "True"
+    # with --cv too: the per-row held-out table is written from its columns; cal.cv_rows is a DataFrame when read,
+    # with the bytes of residuals_cv.csv
+    cv_dir = str(tmp_path / "cv")
+    out = _fresh("import io, sys\nfrom kinecal.studies import calibrate\n"
+                 f"cal = calibrate(robot='ur5', poses=30, cv=3)\ncal.save({cv_dir!r})\n"
+                 "before = 'pandas' in sys.modules\nbuf = io.StringIO()\ncal.cv_rows.to_csv(buf, index=False)\n"
+                 f"same = buf.getvalue() == open({cv_dir!r} + '/residuals_cv.csv', newline='').read()\n"
+                 "print(before, type(cal.cv_rows).__name__, same, cal.cv_parameters.shape[0], cal.cv_parameters.index.name)")
+    assert out == "False DataFrame True 3 fold"
+
+
+def test_a_calibration_from_a_plain_csv_file_never_imports_pandas(tmp_path):
+    from conftest import REAL
+
+    out = _fresh("import os, sys\nfrom kinecal.studies.cli import main\n"
+                 f"code = main(['calibrate', '--robot', {REAL + '/ur10/ur10_robot.urdf'!r}, '--data', "
+                 f"{REAL + '/ur10/ur10_handeye_23.csv'!r}, '--base-frame', 'universe', '--tool-frame', 'wrist_3_link', "
+                 f"'--cv', '3', '--jobs', '1', '--out', {str(tmp_path)!r}])\n"
+                 "print(code, 'pandas' in sys.modules)")
+    assert out == "0 False"
 
 
 # -- the residual figure of many rows: a 2-D histogram that holds every row ---------------------------------------
