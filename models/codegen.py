@@ -116,3 +116,205 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
     _COMPILED.put(key, ext)
     info["compile_s"] = time.perf_counter() - t0
     return ext, info
+
+
+# -- row-vectorised kernels ------------------------------------------------------------------------------------------
+# A per-row SX Function f(x, q, y, w) -> dense outputs evaluated over n rows (x shared) by C code generated here from
+# f's instructions: the instructions of x alone once, then the rows a few at a time, each work value a GCC vector of
+# one value per row (element-wise + - * / are the IEEE operations of the scalar code; the other operations are the
+# scalar expressions CasADi's C writes, lane by lane, the same libm calls), compiled without floating-point
+# contraction: the same bits as CasADi's compiled map (x86-64 only: there CasADi's -O1 build has no FMA to contract
+# to; elsewhere, e.g. aarch64, it may contract and the CasADi map stays). Measured (tiago, 66 parameters, 256 rows):
+# 0.22 ms with AVX (4 rows a vector), 0.48 ms with SSE2 (2 rows), against 1.1 ms for CasADi's map.
+_ROW_VERSION = "rows-3"
+_ROW_KERNELS = BoundedCache(64)
+
+
+def _row_target():
+    """(lanes, compiler flags) for this machine, or None (not x86-64)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    avx = False
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    avx = "avx" in line.split()
+                    break
+    except OSError:
+        pass
+    # fmin and fmax called in libm, as CasADi's -O1 build calls them: gcc's -O2 inline code returns the other of
+    # +0.0 and -0.0 when both are zeros (tests/test_row_kernel.py found it)
+    base = ("-O2", "-ffp-contract=off", "-fno-builtin-fmin", "-fno-builtin-fmax", "-Wno-psabi")
+    return (4, base + ("-mavx",)) if avx else (2, base)
+
+
+_BIN = {ca.OP_ADD: "({a}+{b})", ca.OP_SUB: "({a}-{b})", ca.OP_MUL: "({a}*{b})", ca.OP_DIV: "({a}/{b})"}
+_LANE1 = {ca.OP_SIN: "sin({a})", ca.OP_COS: "cos({a})", ca.OP_TAN: "tan({a})", ca.OP_ASIN: "asin({a})",
+          ca.OP_ACOS: "acos({a})", ca.OP_ATAN: "atan({a})", ca.OP_EXP: "exp({a})", ca.OP_LOG: "log({a})",
+          ca.OP_SQRT: "sqrt({a})", ca.OP_FABS: "fabs({a})", ca.OP_SQ: "(({a})*({a}))", ca.OP_TWICE: "(2.*{a})",
+          ca.OP_INV: "(1./{a})", ca.OP_NOT: "(!{a})", ca.OP_FLOOR: "floor({a})", ca.OP_CEIL: "ceil({a})",
+          ca.OP_SINH: "sinh({a})", ca.OP_COSH: "cosh({a})", ca.OP_TANH: "tanh({a})", ca.OP_NEG: "(-{a})"}
+_LANE2 = {ca.OP_FMIN: "fmin({a},{b})", ca.OP_FMAX: "fmax({a},{b})", ca.OP_LT: "({a}<{b})", ca.OP_LE: "({a}<={b})",
+          ca.OP_EQ: "({a}=={b})", ca.OP_NE: "({a}!={b})", ca.OP_AND: "({a}&&{b})", ca.OP_OR: "({a}||{b})",
+          ca.OP_IF_ELSE_ZERO: "({a}?{b}:0)", ca.OP_ATAN2: "atan2({a},{b})", ca.OP_POW: "pow({a},{b})",
+          ca.OP_COPYSIGN: "copysign({a},{b})", ca.OP_FMOD: "fmod({a},{b})"}
+
+
+class _Unsupported(Exception):
+    pass
+
+
+def row_kernel_source(fun: ca.Function, name: str, lanes: int) -> str:
+    """C of ``void name(int n, x, q, y, ..., out0, out1, ...)``: fun's instructions for rows i = 0 .. n-1 (n a
+    multiple of lanes), lanes rows at a time; input 0 shared, input k of row i at a_k + i nnz_in(k), output k of row
+    i at r_k + i nnz_out(k) (a chunk's column-major arrays). The instructions that read only input 0 and constants
+    run once, before the rows (scalars, the same expressions). _Unsupported for a sparse or non-column input, a
+    sparse output, an operation not in the tables above."""
+    if not fun.is_a("SXFunction"):
+        raise _Unsupported("not an SX Function")
+    n_in, n_out = fun.n_in(), fun.n_out()
+    if any(not fun.sparsity_in(k).is_dense() or fun.size2_in(k) != 1 for k in range(n_in)):
+        raise _Unsupported("inputs must be dense columns")
+    if any(not fun.sparsity_out(k).is_dense() for k in range(n_out)):
+        raise _Unsupported("outputs must be dense")
+    sz_in = [fun.nnz_in(k) for k in range(n_in)]
+    sz_out = [fun.nnz_out(k) for k in range(n_out)]
+    pre, body, used, written = [], [], set(), [set() for _ in range(n_out)]
+    shared = {}  # work slot -> the instruction whose shared (row-independent) value it holds now
+    vec = {}  # instruction -> its shared value broadcast (made before the rows, once, when a row operation reads it)
+
+    def row(slot):  # the vector operand of work slot `slot`
+        k = shared.get(slot)
+        if k is None:
+            return f"w{slot}"
+        if k not in vec:
+            vec[k] = f"v{k}"
+            pre.append(f"const vd v{k} = bc(s{k});")
+        return vec[k]
+
+    def const(k):
+        c = float(fun.instruction_constant(k))
+        return repr(c) if c == c and abs(c) != float("inf") else ("NAN" if c != c else "INFINITY" if c > 0 else
+                                                                  "(-INFINITY)")
+
+    for k in range(fun.n_instructions()):
+        op, o, i = fun.instruction_id(k), fun.instruction_output(k), fun.instruction_input(k)
+        if op == ca.OP_OUTPUT:
+            written[o[0]].add(o[1])
+            body.append(f"st(o{o[0]} + {o[1]}, {sz_out[o[0]]}, {row(i[0])});")
+            continue
+        args = [] if op in (ca.OP_INPUT, ca.OP_CONST) else [j for j in i if j >= 0][: 2 if op in _BIN or op in _LANE2
+                                                                                      else 1]
+        if op == ca.OP_CONST or (op == ca.OP_INPUT and i[0] == 0) or (args and all(j in shared for j in args)):
+            sa = [f"s{shared[j]}" for j in args]
+            if op == ca.OP_CONST:
+                e = const(k)
+            elif op == ca.OP_INPUT:
+                e = f"a0[{i[1]}]"
+            elif op in _BIN:
+                e = _BIN[op].format(a=sa[0], b=sa[1])
+            elif op in _LANE1:
+                e = _LANE1[op].format(a=sa[0])
+            elif op in _LANE2:
+                e = _LANE2[op].format(a=sa[0], b=sa[1])
+            else:
+                raise _Unsupported(f"operation {op}")
+            pre.append(f"const double s{k} = {e};")
+            shared[o[0]] = k
+            continue
+        ra = [row(j) for j in args]
+        shared.pop(o[0], None)
+        used.add(o[0])
+        if op == ca.OP_INPUT:
+            body.append(f"w{o[0]} = ld(b{i[0]} + {i[1]}, {sz_in[i[0]]});")
+        elif op in _BIN:
+            body.append(f"w{o[0]} = " + _BIN[op].format(a=ra[0], b=ra[1]) + ";")
+        elif op in _LANE1:
+            body.append(f"{{ vd t; for (int l = 0; l < L; l++) t[l] = {_LANE1[op].format(a=ra[0] + '[l]')}; "
+                        f"w{o[0]} = t; }}")
+        elif op in _LANE2:
+            body.append(f"{{ vd t; for (int l = 0; l < L; l++) t[l] = "
+                        f"{_LANE2[op].format(a=ra[0] + '[l]', b=ra[1] + '[l]')}; w{o[0]} = t; }}")
+        else:
+            raise _Unsupported(f"operation {op}")
+    if any(len(w) != n for w, n in zip(written, sz_out)):
+        raise _Unsupported("an output entry is never written")
+    args = ", ".join(f"const double* restrict a{k}" for k in range(n_in))
+    outs = ", ".join(f"double* restrict r{k}" for k in range(n_out))
+    rows_in = "\n".join(f"    const double* b{k} = a{k} + (long)i * {sz_in[k]};" for k in range(1, n_in))
+    rows_out = "\n".join(f"    double* o{k} = r{k} + (long)i * {sz_out[k]};" for k in range(n_out))
+    decl = ("    vd " + ", ".join(f"w{j}" for j in sorted(used)) + ";") if used else ""
+    return f"""#include <math.h>
+#define L {lanes}
+typedef double vd __attribute__((vector_size({8 * lanes})));
+#define INL static inline __attribute__((always_inline))
+INL vd bc(double s) {{ vd r; for (int l = 0; l < L; l++) r[l] = s; return r; }}
+INL vd ld(const double* p, int s) {{ vd r; for (int l = 0; l < L; l++) r[l] = p[l * s]; return r; }}
+INL void st(double* p, int s, vd v) {{ for (int l = 0; l < L; l++) p[l * s] = v[l]; }}
+void {name}(int n, {args}, {outs}) {{
+{chr(10).join("  " + x for x in pre)}
+  for (int i = 0; i < n; i += L) {{
+{rows_in}
+{rows_out}
+{decl}
+{chr(10).join("    " + x for x in body)}
+  }}
+}}
+"""
+
+
+def compiled_rows(fun: ca.Function):
+    """(kernel, lanes) of `fun` (row_kernel_source), compiled and cached on disk and in memory like compiled();
+    kernel(n, *pointers) a ctypes function (n a multiple of lanes). None when fun has what the generator does not
+    write, off x86-64, or when the compiler fails (the caller evaluates CasADi's map: the same numbers)."""
+    import ctypes
+
+    target = _row_target()
+    if target is None or os.environ.get("KINECAL_ROW_KERNEL", "1") == "0":  # (0: CasADi's map, to compare)
+        return None
+    lanes, flags = target
+    cc = os.environ.get("CC", "gcc")
+    env = f"{sys.platform}|{platform.machine()}|casadi {ca.__version__}|{cc}|{' '.join(flags)}|{_ROW_VERSION}|{lanes}"
+    key = hashlib.sha256((env + "\n" + fun.serialize()).encode()).hexdigest()[:24]
+    hit = _ROW_KERNELS.get(key)
+    if hit is not None:
+        return hit or None
+    name = f"kr_{key}"
+    so = os.path.join(cache_dir(), name + ".so")
+
+    def load():
+        try:
+            f = getattr(ctypes.CDLL(so), name)
+        except (OSError, AttributeError):
+            return None
+        f.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * (fun.n_in() + fun.n_out())
+        f.restype = None
+        return f
+
+    kernel = load() if os.path.exists(so) else None
+    if kernel is None:
+        try:
+            src = row_kernel_source(fun, name, lanes)
+            with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
+                with open(os.path.join(tmp, name + ".c"), "w") as fh:
+                    fh.write(src)
+                tmp_so = os.path.join(tmp, name + ".so")
+                subprocess.run([cc, *flags, "-fPIC", "-shared", os.path.join(tmp, name + ".c"), "-o", tmp_so, "-lm"],
+                               check=True, capture_output=True, timeout=600)
+                os.replace(tmp_so, so)  # atomic: parallel processes never load a half-written library
+        except _Unsupported:  # an operation the generator does not write: CasADi's map, silently (no failure)
+            _ROW_KERNELS.put(key, ())
+            return None
+        except (OSError, subprocess.SubprocessError) as e:
+            why = _failure_text(e, cc)
+            if why not in _WARNED:  # one line per distinct failure
+                _WARNED.add(why)
+                warnings.warn(f"compiling the row kernel of {fun.name()} failed ({why}); evaluating CasADi's "
+                              f"compiled map instead (slower, same numbers)", CompileWarning, stacklevel=2)
+            _ROW_KERNELS.put(key, ())
+            return None
+        kernel = load()
+    out = () if kernel is None else (kernel, lanes)
+    _ROW_KERNELS.put(key, out)
+    return out or None

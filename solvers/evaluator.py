@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 # the compiled-code cache lives with the models (the chain's kinematics use it too); its names stay importable here
-from kinecal.models.codegen import CompileWarning, cache_dir, compiled  # noqa: F401
+from kinecal.models.codegen import CompileWarning, cache_dir, compiled, compiled_rows  # noqa: F401
 
 _BLAS = None  # threadpoolctl's controller, made on first use (False: not installed)
 _THREADED_FLOPS = 1 << 18  # OpenBLAS runs a product of fewer multiply-adds (m n k) on one thread anyway
@@ -79,9 +79,13 @@ class LeastSquaresEvaluator:
         # nx x (C nr), is the C-ordered stacked Jacobian (C nr) x nx
         rj = ca.Function("kc_rjt_row", [x, q, y, w], [ca.densify(r), ca.densify(J.T)])
         self.rj_fun, info = compiled(rj, compile)
+        # the chunks' passes by the row-vectorised kernel (models.codegen.compiled_rows: the same bits) when it builds
+        self._rows = compiled_rows(rj) if info["compiled"] else None
+        self._kargs = None  # per chunk, the kernel's arguments (set_data)
         self.chunk = int(chunk)
         self._maps: dict = {}
         self.info = {"compiled": info["compiled"], "compile_s": info["compile_s"], "cache": info.get("cache"),
+                     "row_kernel_lanes": None if self._rows is None else self._rows[1],
                      "build_s": time.perf_counter() - t0}
         self._r_fun = None  # residuals alone (built on first use: evaluate_f)
         self._r_bufs = None
@@ -142,6 +146,15 @@ class LeastSquaresEvaluator:
             self._chunks.append(args)
         # zero-copy evaluation: CasADi reads a chunk's arrays and writes its r and J' into ONE pair of output arrays
         # (memory bounded by the chunk size whatever the number of rows)
+        if self._rows is not None and C % self._rows[1] == 0:  # the kernel reads and writes the same arrays
+            self._xbuf = np.zeros(self.nx)
+            self._outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
+            ptr = lambda a: a.ctypes.data  # noqa: E731
+            self._kargs = [(C, ptr(self._xbuf), *(ptr(a) for a in args), *(ptr(o) for o in self._outs))
+                           for args in self._chunks]
+            self._bufs = (None, self._rows[0])
+            return
+        self._kargs = None
         F = self._map(C)
         assert all(F.sparsity_out(i).is_dense() for i in range(2)) and all(
             F.sparsity_in(i).is_dense() for i in range(4)), "buffer evaluation needs dense inputs and outputs"
@@ -163,10 +176,13 @@ class LeastSquaresEvaluator:
             return
         self._xbuf[:] = x
         self._x_at = None
-        for args in self._chunks:
-            for i, a in enumerate(args):
-                buf.set_arg(i + 1, memoryview(a))
-            ev()
+        for k, args in enumerate(self._chunks):
+            if self._kargs is not None:
+                ev(*self._kargs[k])
+            else:
+                for i, a in enumerate(args):
+                    buf.set_arg(i + 1, memoryview(a))
+                ev()
             yield self._outs
         if len(self._chunks) == 1:
             self._x_at = x.copy()
@@ -179,6 +195,10 @@ class LeastSquaresEvaluator:
         buf, ev = self._bufs
         self._x_at = None
         self._xbuf[:] = x
+        if self._kargs is not None:
+            ev(*self._kargs[0])
+            self._x_at = x.copy()
+            return self._outs
         if self._bound is not buf:
             for i, a in enumerate(self._chunks[0]):
                 buf.set_arg(i + 1, memoryview(a))
@@ -259,6 +279,23 @@ class LeastSquaresEvaluator:
                 return self._keep(x, (f, g, H), r_all)
         self.n_evals += 1
         return self._keep(x, (f, g, H))
+
+    def trial_f(self, x) -> float:
+        """f at x, the same bits as ``evaluate(x)[0]``, for the Gauss-Newton loop's trial points: one chunk, a pass
+        without the products J'r and J'J (a rejected or final trial never needs them); the pass stays in the buffer,
+        so that evaluate(x) after it (an accepted point) only adds the products. Several chunks: evaluate (a full pass,
+        kept for the accepted point's gradient)."""
+        x = np.asarray(x, float).ravel()
+        if len(self._chunks) != 1:
+            return self.evaluate(x)[0]
+        if _same(x, self._last_x):
+            return self._last[0]
+        if _same(x, self._prev_x):
+            return self._prev[0]
+        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+            r, _ = self._single_pass(x)
+            rv = r.reshape(-1)
+            return 0.0 + 0.5 * float(rv @ rv)
 
     def evaluate_f(self, x) -> float:
         """f = 0.5 sum |r|^2 at x, the same bits as ``evaluate(x)[0]``, for a solver that asks for f first and for

@@ -55,6 +55,12 @@ class _Problem:
         x = self.full(z)
         return self.ev.evaluate_f(x) + self._prior_f(x)[0]
 
+    def trial_f(self, z):
+        """f (fgh's bits) at a Gauss-Newton trial point: no J'r, J'J when one chunk holds the rows
+        (LeastSquaresEvaluator.trial_f)."""
+        x = self.full(z)
+        return self.ev.trial_f(x) + self._prior_f(x)[0]
+
     def fgh(self, z):
         x = self.full(z)
         f, g, H = self.ev.evaluate(x)
@@ -354,7 +360,7 @@ class LeastSquaresBackend:
             else:
                 z, _, _, ok = _gauss_newton(prob, z0)
             x = prob.full(z)
-            f = prob.fgh(z)[0]
+            f = prob.trial_f(z)  # (fgh's f: the last trial's pass, or its cache)
         if not np.all(np.isfinite(x)) or not np.isfinite(f):  # as _result (GN never returns an Ipopt status)
             ok = False
         return x, bool(ok)
@@ -488,6 +494,9 @@ def _notes(J, names, ident, limit=3) -> tuple:
 def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
     """Levenberg-Marquardt-damped Gauss-Newton on (f, g, H): the plain reference loop."""
     z, lam = np.asarray(z0, float).copy(), 1e-6
+    # trial points by f alone where the problem offers it (_Problem.trial_f: the gradient and Hessian only at an
+    # accepted point that is not the last, the same bits); else by fgh
+    trial_f = getattr(prob, "trial_f", None)
     f, g, H = prob.fgh(z)
     for it in range(1, max_iter + 1):
         D = np.diag(np.maximum(H.diagonal(), 1e-12))  # (np.diag of a matrix is its diagonal(), with dispatch)
@@ -497,7 +506,10 @@ def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            fn, gn, Hn = prob.fgh(z + step)
+            if trial_f is None:
+                fn, gn, Hn = prob.fgh(z + step)
+            else:
+                fn, gn = trial_f(z + step), None
             if fn <= f or lam > 1e12:
                 break
             if lam <= 1e-6 and -(g @ step + 0.5 * step @ H @ step) <= tol * max(f, 1e-300):
@@ -511,9 +523,9 @@ def _gauss_newton(prob, z0, max_iter=100, tol=1e-10):
         # converged when the decrease is at rounding level (relative 1e-10; a noise-free fit keeps iterating
         # quadratically until its step is at machine precision)
         conv = abs(f - fn) <= tol * max(f, 1e-300) or np.linalg.norm(step) <= 1e-12 * (1 + np.linalg.norm(z))
-        f, g, H = fn, gn, Hn
         if conv:
             return z, "converged", it, True
+        f, g, H = (fn, gn, Hn) if gn is not None else (fn, *prob.fgh(z)[1:])
     return z, "max_iter", max_iter, False
 
 

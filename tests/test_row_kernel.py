@@ -1,0 +1,127 @@
+"""The row-vectorised kernel (models.codegen.compiled_rows, issue 17 target 2): C generated from a per-row
+Function's instructions, several rows per vector. It replaces CasADi's compiled map in the least-squares evaluator
+only because it gives the same bits: these tests compare it with CasADi's own compiled code, operation by
+operation and on the calibration residuals, and check that what it cannot do falls back to the map."""
+from __future__ import annotations
+
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from kinecal.models import codegen
+
+pytestmark = pytest.mark.skipif(codegen._row_target() is None, reason="the row kernel is built on x86-64 only")
+
+
+def _bits(a):
+    return np.ascontiguousarray(a, float).view(np.int64)
+
+
+def _kernel_rows(fun, X, *row_inputs):
+    """Outputs of compiled_rows(fun) over the rows of row_inputs (x shared), as (rows x nnz_out) arrays."""
+    kernel, lanes = codegen.compiled_rows(fun)
+    n = len(row_inputs[0])
+    assert n % lanes == 0
+    ins = [np.ascontiguousarray(X, float)] + [np.ascontiguousarray(a, float) for a in row_inputs]
+    outs = [np.zeros((n, fun.nnz_out(k))) for k in range(fun.n_out())]
+    kernel(n, *(a.ctypes.data for a in ins), *(o.ctypes.data for o in outs))
+    return outs
+
+
+def _casadi_rows(fun, X, *row_inputs):
+    """The same outputs from CasADi's compiled function, row by row."""
+    ext, info = codegen.compiled(fun)
+    assert info["compiled"]
+    out = [[] for _ in range(fun.n_out())]
+    for row in zip(*row_inputs):
+        res = ext(X, *row)
+        res = res if isinstance(res, (list, tuple)) else [res]
+        for k, r in enumerate(res):
+            out[k].append(np.asarray(r, float).ravel(order="F"))
+    return [np.array(o) for o in out]
+
+
+def test_every_operation_of_the_tables_gives_casadis_bits():
+    x, q = ca.SX.sym("x", 2), ca.SX.sym("q", 3)
+    a, b, c = q[0], q[1], q[2]
+    s = x[0] * 0.7 + ca.sin(x[1])  # a value of the parameters alone: computed once, before the rows
+    exprs = [ca.sin(a), ca.cos(a), ca.tan(a), ca.asin(b), ca.acos(b), ca.atan(a), ca.exp(a), ca.log(c), ca.sqrt(c),
+             ca.fabs(a), a ** 2, a + a, 1 / c, ca.logic_not(a > 0), ca.floor(a), ca.ceil(a), ca.sinh(a), ca.cosh(a),
+             ca.tanh(a), -a, ca.fmin(a, b), ca.fmax(a, b), a < b, a <= b, a == b, a != b,
+             ca.logic_and(a > 0, b > 0), ca.logic_or(a > 0, b > 0), ca.if_else(a > b, c * s, 0),
+             ca.atan2(a, b), c ** b, ca.copysign(a, b), ca.fmod(a, c + 0.5), a * s - b / s, s * s + 0.1,
+             a * 1e-300 * 1e-300, a + np.inf * 0 + b]
+    fun = ca.Function("ops", [x, q], [ca.vertcat(*exprs)])
+    rng = np.random.default_rng(3)
+    n = 64
+    Q = np.column_stack([rng.normal(size=n) * 3, rng.uniform(-1.2, 1.2, n), rng.uniform(-0.5, 4, n)])
+    Q[:4] = [[0.0, -0.0, 0.0], [-0.0, 0.0, -1.0], [1.0, 1.0, 1.0], [np.nan, 2.0, np.inf]]  # signed zeros, NaN, inf
+    X = np.array([0.3, -1.1])
+    with np.errstate(all="ignore"):
+        (got,), (ref,) = _kernel_rows(fun, X, Q), _casadi_rows(fun, X, Q)
+    assert got.shape == ref.shape == (n, len(exprs))
+    assert (_bits(got) == _bits(ref)).all(), np.argwhere(_bits(got) != _bits(ref))[:5]
+
+
+@pytest.mark.parametrize("robot,model,measure", [("ur5", "placement", "pose"), ("tiago", "complete", "pose"),
+                                                 ("puma7", "dh", "position")])
+def test_the_calibration_residuals_and_sums_are_casadis_bits(robot, model, measure, monkeypatch):
+    """(r, J') of each row and (f, J'r, J'J) of the evaluator: kernel and CasADi's map, bit for bit, one chunk and
+    several."""
+    from kinecal.models import load_robot
+    from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
+    from kinecal.solvers.evaluator import LeastSquaresEvaluator
+
+    kw = {"base_frame": "xtion_rgb_optical_frame", "tool_frame": "wrist_ft_tool_link"} if robot == "tiago" else {}
+    chain = load_robot(robot, model=model, **kw)
+    rng = np.random.default_rng(5)
+    Q = simulate.random_configurations(chain, 203, rng)
+    truth = simulate.perturbed_parameters(chain, 5e-3, 0.005, rng)
+    rows = simulate.measure(chain, Q, truth, measure, 1e-4, 1e-4, rng)
+    spec = open_chain_ls(chain, rows, OpenChainOptions())
+    fun = spec.residual
+    ev = {}
+    for on in ("1", "0"):
+        monkeypatch.setenv("KINECAL_ROW_KERNEL", on)
+        ev[on] = LeastSquaresEvaluator(fun, chunk=64)
+    assert ev["1"].info["row_kernel_lanes"] and ev["0"].info["row_kernel_lanes"] is None
+    for e in ev.values():
+        e.set_data(spec.q, spec.y, spec.w)
+    x = spec.x0 + rng.normal(size=len(spec.x0)) * 1e-3
+    a, b = ev["1"].evaluate(x), ev["0"].evaluate(x)
+    for u, v in zip(a, b):
+        assert (_bits(u) == _bits(v)).all()
+    one = {}
+    for on, e in ev.items():  # one chunk (the cross-validation's folds)
+        e2 = LeastSquaresEvaluator(fun, chunk=512) if on == "1" else None
+        if e2 is None:
+            monkeypatch.setenv("KINECAL_ROW_KERNEL", "0")
+            e2 = LeastSquaresEvaluator(fun, chunk=512)
+            monkeypatch.setenv("KINECAL_ROW_KERNEL", "1")
+        e2.set_data(spec.q[:40], spec.y[:40], spec.w[:40])
+        one[on] = e2.evaluate(x)
+    for u, v in zip(one["1"], one["0"]):
+        assert (_bits(u) == _bits(v)).all()
+
+
+def test_what_the_generator_does_not_write_stays_on_casadis_map():
+    x, q = ca.SX.sym("x", 1), ca.SX.sym("q", 1)
+    fun = ca.Function("signed", [x, q], [ca.sign(q - x)])  # OP_SIGN: not in the tables
+    with pytest.raises(codegen._Unsupported):
+        codegen.row_kernel_source(fun, "k", 4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # not a failure: no warning
+        assert codegen.compiled_rows(fun) is None
+
+
+def test_a_failed_kernel_compile_is_one_warning_and_the_map_gives_the_numbers(monkeypatch):
+    lanes, flags = codegen._row_target()
+    monkeypatch.setattr(codegen, "_row_target", lambda: (lanes, flags + ("-fno-such-option-here",)))
+    monkeypatch.setattr(codegen, "_WARNED", set())
+    x, q = ca.SX.sym("x", 2), ca.SX.sym("q", 2)
+    fun = ca.Function("failing_rows", [x, q], [ca.sin(x[0] * q[0]) + x[1] * q[1]])
+    with pytest.warns(codegen.CompileWarning, match=r"row kernel of failing_rows failed \(gcc: .*no-such-option"):
+        assert codegen.compiled_rows(fun) is None
+    assert codegen.compiled_rows(fun) is None  # remembered: no second compile, no second line
