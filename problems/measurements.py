@@ -354,18 +354,23 @@ def _rotations(df, cols):
 PLAUSIBLE = 1e4  # |value| above this (metres, radians) is a unit or data error, not a measurement
 
 
-def _numeric(df, col):
-    if isinstance(df, NumberTable):  # numbers already
-        v = df[col]
-    else:
-        import pandas as pd
+def _floats(df, col, label="column") -> np.ndarray:
+    """A table's column as float64: a NumberTable's as it is (numbers already), a DataFrame's by pd.to_numeric, a
+    DataError naming the column (`label` 'column') and the first row that is not a number."""
+    if isinstance(df, NumberTable):
+        return df[col]
+    import pandas as pd
 
-        s = pd.to_numeric(df[col], errors="coerce")
-        bad = s.isna() & df[col].notna()
-        if bad.any():
-            i = int(np.flatnonzero(bad.to_numpy())[0])
-            raise DataError(f"column '{col}' is not numeric (row {i + 1}: {df[col].iloc[i]!r})")
-        v = s.to_numpy(float)
+    s = pd.to_numeric(df[col], errors="coerce")
+    bad = s.isna() & df[col].notna()
+    if bad.any():
+        i = int(np.flatnonzero(bad.to_numpy())[0])
+        raise DataError(f"{label} '{col}' is not numeric (row {i + 1}: {df[col].iloc[i]!r})")
+    return s.to_numpy(float)
+
+
+def _numeric(df, col):
+    v = _floats(df, col)
     nonfinite = ~np.isfinite(v)
     if nonfinite.any():
         rows = np.flatnonzero(nonfinite)[:5] + 1
@@ -385,17 +390,7 @@ def covariate_values(df, column: str) -> np.ndarray:
     if column not in df.columns:
         raise DataError(f"--drift: no column '{column}' in the table and no joint of that name (columns: "
                         f"{_names_text([str(c) for c in df.columns])})")
-    if isinstance(df, NumberTable):
-        v = df[column]
-    else:
-        import pandas as pd
-
-        s = pd.to_numeric(df[column], errors="coerce")
-        bad = s.isna() & df[column].notna()
-        if bad.any():
-            i = int(np.flatnonzero(bad.to_numpy())[0])
-            raise DataError(f"covariate column '{column}' is not numeric (row {i + 1}: {df[column].iloc[i]!r})")
-        v = s.to_numpy(float)
+    v = _floats(df, column, "covariate column")
     nonfinite = ~np.isfinite(v)
     if nonfinite.any():
         raise DataError(f"covariate column '{column}' has NaN, missing or infinite values (row(s) "
