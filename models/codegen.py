@@ -48,13 +48,35 @@ def cache_dir() -> str:
     return os.path.join(d, "jit")
 
 
-def _build_key(fun: ca.Function, cc: str) -> str:
+def _build_key(fun: ca.Function, cc: str, build: str = "-O1") -> str:
     """The cache key: the Function's serialised form and what the library's binary depends on besides it (the
-    platform, the machine architecture, CasADi's version: its generated C and calling convention, the compiler), so
-    that a cache folder shared by different machines (a network drive of cluster workers) never hands one a library
-    built for another."""
-    env = f"{sys.platform}|{platform.machine()}|casadi {ca.__version__}|{cc}|-O1"
+    platform, the machine architecture, CasADi's version: its generated C and calling convention, the compiler and
+    `build`, how it is built: flags, generator version), so that a cache folder shared by different machines (a
+    network drive of cluster workers) never hands one a library built for another."""
+    env = f"{sys.platform}|{platform.machine()}|casadi {ca.__version__}|{cc}|{build}"
     return hashlib.sha256((env + "\n" + fun.serialize()).encode()).hexdigest()[:24]
+
+
+def _build_library(name: str, write_source, cc: str, flags) -> str:
+    """Compile the C file that write_source(folder) writes into `folder` (returning its path) to the shared library
+    name.so of the cache folder: built in a temporary folder inside the cache folder and renamed into place (one
+    filesystem: the rename is atomic whatever filesystem the system's temporary folder is on, and parallel processes
+    never load a half-written library). Raises OSError or SubprocessError when the compiler fails."""
+    so = os.path.join(cache_dir(), name + ".so")
+    with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
+        src = write_source(tmp)
+        tmp_so = os.path.join(tmp, name + ".so")
+        subprocess.run([cc, *flags, "-fPIC", "-shared", src, "-o", tmp_so, "-lm"], check=True, capture_output=True,
+                       timeout=600)
+        os.replace(tmp_so, so)
+    return so
+
+
+def _warn_once(what: str, why: str, instead: str):
+    """A CompileWarning, one line per distinct failure in this process (not one per function)."""
+    if why not in _WARNED:
+        _WARNED.add(why)
+        warnings.warn(f"compiling {what} failed ({why}); {instead}", CompileWarning, stacklevel=3)
 
 
 def _load(fun: ca.Function, so: str):
@@ -86,32 +108,25 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
         info["replaced_unloadable"] = True
     if ext is None:
         info["cache"] = "miss"
-        # built next to the cache (one filesystem: the final rename is atomic and cannot fail across devices)
-        with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
-            name = f"kc_{key}"
+        name = f"kc_{key}"
+
+        def source(tmp):
             cg = ca.CodeGenerator(name + ".c", {"with_header": False})
             cg.add(fun)
             cg.generate(tmp + os.sep)
-            tmp_so = os.path.join(tmp, name + ".so")
-            try:
-                subprocess.run([cc, "-O1", "-fPIC", "-shared", os.path.join(tmp, name + ".c"), "-o", tmp_so, "-lm"],
-                               check=True, capture_output=True, timeout=600)
-                os.replace(tmp_so, so)  # atomic: parallel processes never load a half-written library
-            except (OSError, subprocess.SubprocessError) as e:
-                why = _failure_text(e, cc)
-                if why not in _WARNED:  # one line per distinct failure, not one per function
-                    _WARNED.add(why)
-                    warnings.warn(f"compiling {fun.name()} failed ({why}); evaluating it uncompiled (slower, same "
-                                  f"numbers)", CompileWarning, stacklevel=2)
-                return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "failed",
-                             "error": why}
+            return os.path.join(tmp, name + ".c")
+
+        uncompiled = "evaluating it uncompiled (slower, same numbers)"
+        try:
+            _build_library(name, source, cc, ("-O1",))
+        except (OSError, subprocess.SubprocessError) as e:
+            why = _failure_text(e, cc)
+            _warn_once(fun.name(), why, uncompiled)
+            return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "failed", "error": why}
         ext = _load(fun, so)
         if ext is None:  # built but not loadable (a broken toolchain): say so once and evaluate uncompiled
             why = f"{cc}: the library it built cannot be loaded"
-            if why not in _WARNED:
-                _WARNED.add(why)
-                warnings.warn(f"compiling {fun.name()} failed ({why}); evaluating it uncompiled (slower, same "
-                              f"numbers)", CompileWarning, stacklevel=2)
+            _warn_once(fun.name(), why, uncompiled)
             return fun, {"compiled": False, "compile_s": time.perf_counter() - t0, "cache": "failed", "error": why}
     _COMPILED.put(key, ext)
     info["compile_s"] = time.perf_counter() - t0
@@ -275,8 +290,7 @@ def compiled_rows(fun: ca.Function):
         return None
     lanes, flags = target
     cc = os.environ.get("CC", "gcc")
-    env = f"{sys.platform}|{platform.machine()}|casadi {ca.__version__}|{cc}|{' '.join(flags)}|{_ROW_VERSION}|{lanes}"
-    key = hashlib.sha256((env + "\n" + fun.serialize()).encode()).hexdigest()[:24]
+    key = _build_key(fun, cc, f"{' '.join(flags)}|{_ROW_VERSION}|{lanes}")  # (the same keys as before this helper)
     hit = _ROW_KERNELS.get(key)
     if hit is not None:
         return hit or None
@@ -296,22 +310,21 @@ def compiled_rows(fun: ca.Function):
     if kernel is None:
         try:
             src = row_kernel_source(fun, name, lanes)
-            with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
-                with open(os.path.join(tmp, name + ".c"), "w") as fh:
-                    fh.write(src)
-                tmp_so = os.path.join(tmp, name + ".so")
-                subprocess.run([cc, *flags, "-fPIC", "-shared", os.path.join(tmp, name + ".c"), "-o", tmp_so, "-lm"],
-                               check=True, capture_output=True, timeout=600)
-                os.replace(tmp_so, so)  # atomic: parallel processes never load a half-written library
         except _Unsupported:  # an operation the generator does not write: CasADi's map, silently (no failure)
             _ROW_KERNELS.put(key, ())
             return None
+
+        def source(tmp):
+            path = os.path.join(tmp, name + ".c")
+            with open(path, "w") as fh:
+                fh.write(src)
+            return path
+
+        try:
+            _build_library(name, source, cc, flags)
         except (OSError, subprocess.SubprocessError) as e:
-            why = _failure_text(e, cc)
-            if why not in _WARNED:  # one line per distinct failure
-                _WARNED.add(why)
-                warnings.warn(f"compiling the row kernel of {fun.name()} failed ({why}); evaluating CasADi's "
-                              f"compiled map instead (slower, same numbers)", CompileWarning, stacklevel=2)
+            _warn_once(f"the row kernel of {fun.name()}", _failure_text(e, cc),
+                       "evaluating CasADi's compiled map instead (slower, same numbers)")
             _ROW_KERNELS.put(key, ())
             return None
         kernel = load()
