@@ -144,11 +144,11 @@ class LeastSquaresEvaluator:
             if hi - lo < C:  # padding: the last row's joints and measurement (a valid pose), weight zero
                 args[0][hi - lo:], args[1][hi - lo:] = q[hi - 1], y[hi - 1]
             self._chunks.append(args)
-        # zero-copy evaluation: CasADi reads a chunk's arrays and writes its r and J' into ONE pair of output arrays
-        # (memory bounded by the chunk size whatever the number of rows)
-        if self._rows is not None and C % self._rows[1] == 0:  # the kernel reads and writes the same arrays
-            self._xbuf = np.zeros(self.nx)
-            self._outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
+        # zero-copy evaluation: CasADi (or the row kernel) reads a chunk's arrays and writes its r and J' into ONE pair
+        # of output arrays (memory bounded by the chunk size whatever the number of rows)
+        self._xbuf = np.zeros(self.nx)
+        self._outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
+        if self._rows is not None and C % self._rows[1] == 0:  # the kernel: each chunk's pointers, made once here
             ptr = lambda a: a.ctypes.data  # noqa: E731
             self._kargs = [(C, ptr(self._xbuf), *(ptr(a) for a in args), *(ptr(o) for o in self._outs))
                            for args in self._chunks]
@@ -158,8 +158,6 @@ class LeastSquaresEvaluator:
         F = self._map(C)
         assert all(F.sparsity_out(i).is_dense() for i in range(2)) and all(
             F.sparsity_in(i).is_dense() for i in range(4)), "buffer evaluation needs dense inputs and outputs"
-        self._xbuf = np.zeros(self.nx)
-        self._outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
         buf, ev = F.buffer()
         buf.set_arg(0, memoryview(self._xbuf))
         for i, o in enumerate(self._outs):
