@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -279,55 +280,186 @@ void {name}(int n, {args}, {outs}) {{
 """
 
 
-def compiled_rows(fun: ca.Function):
-    """(kernel, lanes) of `fun` (row_kernel_source), compiled and cached on disk and in memory like compiled();
-    kernel(n, *pointers) a ctypes function (n a multiple of lanes). None when fun has what the generator does not
-    write, off x86-64, or when the compiler fails (the caller evaluates CasADi's map: the same numbers)."""
-    import ctypes
+# the background build: a child Python compiles, renames the library into the cache folder and removes its folder
+# and marker, whether or not the process that started it is still alive (it lives in its own session: a Ctrl-C of the
+# job does not stop it; the next run finds the library). argv: tmp_so so tmp_dir marker compiler-command...
+_BUILD_CHILD = """
+import os, shutil, subprocess, sys
+tmp_so, so, tmp, marker, cmd = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5:]
+code = 1
+try:
+    p = subprocess.run(cmd, capture_output=True, timeout=600)
+    code = p.returncode
+    if code == 0:
+        os.replace(tmp_so, so)
+    else:
+        sys.stderr.buffer.write((p.stderr + p.stdout)[-8000:])
+except (OSError, subprocess.SubprocessError) as e:
+    sys.stderr.write(type(e).__name__ + ': ' + str(e))
+finally:
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        os.remove(marker)
+    except OSError:
+        pass
+sys.exit(code)
+"""
+BUILD_MARKER_AGE_S = 900  # a marker older than this is a build that died (the child's own timeout is 600 s)
 
-    target = _row_target()
-    if target is None or os.environ.get("KINECAL_ROW_KERNEL", "1") == "0":  # (0: CasADi's map, to compare)
-        return None
-    lanes, flags = target
-    cc = os.environ.get("CC", "gcc")
-    key = _build_key(fun, cc, f"{' '.join(flags)}|{_ROW_VERSION}|{lanes}")  # (the same keys as before this helper)
-    hit = _ROW_KERNELS.get(key)
-    if hit is not None:
-        return hit or None
-    name = f"kr_{key}"
-    so = os.path.join(cache_dir(), name + ".so")
 
-    def load():
+class RowKernel:
+    """The row kernel of one Function (row_kernel_source), compiled by a background process while the caller
+    evaluates CasADi's map (the same numbers), so that a first run does not wait for gcc (~6 s for a 66-parameter
+    chain: 14500 instructions a row). ready(): (kernel, lanes) once the library is in the cache folder (kernel(n,
+    *pointers) a ctypes function, n a multiple of lanes), None while it builds or when there is none (off
+    x86-64, KINECAL_ROW_KERNEL=0, an operation the generator does not write, a failed compile: one CompileWarning
+    from the process that started it). KINECAL_ROW_KERNEL=wait (or wait=True): wait for the build.
+    Fork-safe: any process loads the library once it is there; only the starter reaps the build and warns. One
+    build per library across processes (a marker file beside it)."""
+
+    def __init__(self, fun: ca.Function, wait: bool = False):
+        import ctypes
+
+        self.result = None  # (kernel, lanes) or () for none, once settled
+        self.proc, self.owner = None, os.getpid()
+        target = _row_target()
+        mode = os.environ.get("KINECAL_ROW_KERNEL", "1")
+        if target is None or mode == "0":  # (0: CasADi's map, to compare)
+            self.result = ()
+            return
+        wait = wait or mode == "wait"
+        self.lanes, flags = target
+        cc = os.environ.get("CC", "gcc")
+        key = _build_key(fun, cc, f"{' '.join(flags)}|{_ROW_VERSION}|{self.lanes}")
+        self.key, self.name, self.what, self.cc = key, f"kr_{key}", f"the row kernel of {fun.name()}", cc
+        self.so = os.path.join(cache_dir(), self.name + ".so")
+        self.marker = self.so + ".building"
+        self._n_args = fun.n_in() + fun.n_out()
+        self._ctypes = ctypes
+        hit = _ROW_KERNELS.get(key)
+        if isinstance(hit, tuple):
+            self.result = hit
+            return
+        if self._settle_from_disk():
+            return
         try:
-            f = getattr(ctypes.CDLL(so), name)
-        except (OSError, AttributeError):
-            return None
-        f.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * (fun.n_in() + fun.n_out())
-        f.restype = None
-        return f
-
-    kernel = load() if os.path.exists(so) else None
-    if kernel is None:
-        try:
-            src = row_kernel_source(fun, name, lanes)
+            self._src = row_kernel_source(fun, self.name, self.lanes)
         except _Unsupported:  # an operation the generator does not write: CasADi's map, silently (no failure)
-            _ROW_KERNELS.put(key, ())
-            return None
+            self._settle(())
+            return
+        self._flags, self._waiting = flags, True  # (waiting: for this process's other build to end, to start)
+        if wait:
+            for other in list(_BUILDS):  # one build at a time: the one in flight first
+                other.proc.wait()
+                other.ready()
+        self._start()
+        if wait:
+            if self.proc is not None:
+                self.proc.wait()
+                self.ready()
+            else:
+                self._wait_for_other()
 
-        def source(tmp):
-            path = os.path.join(tmp, name + ".c")
-            with open(path, "w") as fh:
-                fh.write(src)
-            return path
-
+    def _start(self):
+        """Start the build unless this process has one in flight (then ready() starts it later: one background
+        compile per process, not one per structure at once) or another process builds this library."""
+        if any(b.proc.poll() is None for b in _BUILDS if b is not self):
+            return
+        self._waiting = False
+        tmp = None
         try:
-            _build_library(name, source, cc, flags)
-        except (OSError, subprocess.SubprocessError) as e:
-            _warn_once(f"the row kernel of {fun.name()}", _failure_text(e, cc),
-                       "evaluating CasADi's compiled map instead (slower, same numbers)")
-            _ROW_KERNELS.put(key, ())
+            if not self._claim():  # another process is building it: its library will appear in the cache folder
+                return
+            tmp = tempfile.mkdtemp(dir=cache_dir())
+            c_file, tmp_so = os.path.join(tmp, self.name + ".c"), os.path.join(tmp, self.name + ".so")
+            with open(c_file, "w") as fh:
+                fh.write(self._src)
+            self._cmd = [self.cc, *self._flags, "-fPIC", "-shared", c_file, "-o", tmp_so, "-lm"]
+            self.proc = subprocess.Popen([sys.executable, "-c", _BUILD_CHILD, tmp_so, self.so, tmp, self.marker,
+                                          *self._cmd], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                         stderr=subprocess.PIPE, start_new_session=True)
+        except OSError as e:  # a cache folder that cannot be written, no room, no interpreter to start
+            self._remove_marker()
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+            _warn_once(self.what, _failure_text(e, sys.executable), _INSTEAD)
+            self._settle(())
+            return
+        _BUILDS.append(self)
+
+    def ready(self):
+        """(kernel, lanes) when the library is loaded, else None (see the class)."""
+        if self.result is not None:
+            return self.result or None
+        if self._settle_from_disk():
+            return self.result or None
+        if self._waiting:
+            if os.getpid() == self.owner:
+                self._start()
             return None
-        kernel = load()
-    out = () if kernel is None else (kernel, lanes)
-    _ROW_KERNELS.put(key, out)
-    return out or None
+        if self.proc is not None and os.getpid() == self.owner:
+            rc = self.proc.poll()
+            if rc is not None and not self._settle_from_disk():
+                err = self.proc.stderr.read() if self.proc.stderr else b""
+                _warn_once(self.what, _failure_text(subprocess.CalledProcessError(rc, self._cmd, stderr=err), self.cc),
+                           _INSTEAD)
+                self._settle(())
+        elif self.proc is None and not os.path.exists(self.marker):  # another process's build ended without one
+            self._settle_from_disk() or self._settle(())
+        return self.result or None
+
+    # -- helpers -----------------------------------------------------------------------------------------------
+    def _settle(self, out):
+        self.result = out
+        _ROW_KERNELS.put(self.key, out)
+        if self in _BUILDS:
+            _BUILDS.remove(self)
+
+    def _settle_from_disk(self) -> bool:
+        """Load the library if it is in the cache folder (True once settled)."""
+        if not os.path.exists(self.so):
+            return False
+        try:
+            f = getattr(self._ctypes.CDLL(self.so), self.name)
+        except (OSError, AttributeError):  # unloadable (another machine's, truncated): CasADi's map
+            self._settle(())
+            return True
+        f.argtypes = [self._ctypes.c_int] + [self._ctypes.c_void_p] * self._n_args
+        f.restype = None
+        self._settle((f, self.lanes))
+        return True
+
+    def _claim(self) -> bool:
+        """Create the marker (True: this process builds); a stale marker (a build that died) is taken over."""
+        for _ in range(2):
+            try:
+                os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                return True
+            except FileExistsError:
+                try:
+                    if time.time() - os.path.getmtime(self.marker) < BUILD_MARKER_AGE_S:
+                        return False
+                    os.remove(self.marker)
+                except OSError:
+                    pass
+        return False
+
+    def _remove_marker(self):
+        try:
+            os.remove(self.marker)
+        except OSError:
+            pass
+
+    def _wait_for_other(self):
+        deadline = time.monotonic() + BUILD_MARKER_AGE_S
+        while self.ready() is None and self.result is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+
+_INSTEAD = "evaluating CasADi's compiled map instead (slower, same numbers)"
+_BUILDS: list = []  # this process's RowKernels whose build was started and is not settled
+
+
+def compiled_rows(fun: ca.Function):
+    """(kernel, lanes) of `fun`, waiting for its build (RowKernel), or None when there is none."""
+    return RowKernel(fun, wait=True).ready()

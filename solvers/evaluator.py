@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 # the compiled-code cache lives with the models (the chain's kinematics use it too); its names stay importable here
-from kinecal.models.codegen import CompileWarning, cache_dir, compiled, compiled_rows  # noqa: F401
+from kinecal.models.codegen import CompileWarning, RowKernel, cache_dir, compiled  # noqa: F401
 
 _BLAS = None  # threadpoolctl's controller, made on first use (False: not installed)
 _THREADED_FLOPS = 1 << 18  # OpenBLAS runs a product of fewer multiply-adds (m n k) on one thread anyway
@@ -79,8 +79,10 @@ class LeastSquaresEvaluator:
         # nx x (C nr), is the C-ordered stacked Jacobian (C nr) x nx
         rj = ca.Function("kc_rjt_row", [x, q, y, w], [ca.densify(r), ca.densify(J.T)])
         self.rj_fun, info = compiled(rj, compile)
-        # the chunks' passes by the row-vectorised kernel (models.codegen.compiled_rows: the same bits) when it builds
-        self._rows = compiled_rows(rj) if info["compiled"] else None
+        # the chunks' passes by the row-vectorised kernel (models.codegen.RowKernel: the same bits) once it is built;
+        # CasADi's map until then (a first run does not wait for its compile)
+        self._row_kernel = RowKernel(rj) if info["compiled"] else None
+        self._rows = None if self._row_kernel is None else self._row_kernel.ready()
         self._kargs = None  # per chunk, the kernel's arguments (set_data)
         self.chunk = int(chunk)
         self._maps: dict = {}
@@ -117,6 +119,12 @@ class LeastSquaresEvaluator:
         residual and Jacobian are zero). New weights for the same q and y (a robust reweighting) are written into
         the existing chunk arrays."""
         q, y, w = (np.array(a, dtype=float, copy=True) for a in (q, y, w))  # never alias the caller's arrays
+        if self._rows is None and self._row_kernel is not None:  # the kernel's background build done yet?
+            self._rows = self._row_kernel.ready()
+            if self._rows is not None:
+                self.info["row_kernel_lanes"] = self._rows[1]
+                if self._bufs is not None:
+                    self._bind()  # the chunks as they are (the same data below return early)
         if (self._bufs is not None and q.shape == self._q.shape and y.shape == self._y.shape
                 and w.shape == self._w.shape and np.array_equal(q, self._q) and np.array_equal(y, self._y)):
             if not np.array_equal(w, self._w):
@@ -148,6 +156,12 @@ class LeastSquaresEvaluator:
         # of output arrays (memory bounded by the chunk size whatever the number of rows)
         self._xbuf = np.zeros(self.nx)
         self._outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
+        self._bind()
+
+    def _bind(self):
+        """The evaluation of the chunks: the row kernel's calls with each chunk's pointers, or CasADi's map buffer."""
+        C = self._C
+        self._x_at = None  # (a single chunk's buffer is evaluated again by what is bound now)
         if self._rows is not None and C % self._rows[1] == 0:  # the kernel: each chunk's pointers, made once here
             ptr = lambda a: a.ctypes.data  # noqa: E731
             self._kargs = [(C, ptr(self._xbuf), *(ptr(a) for a in args), *(ptr(o) for o in self._outs))

@@ -4,6 +4,7 @@ only because it gives the same bits: these tests compare it with CasADi's own co
 operation and on the calibration residuals, and check that what it cannot do falls back to the map."""
 from __future__ import annotations
 
+import os
 import warnings
 
 import casadi as ca
@@ -83,27 +84,82 @@ def test_the_calibration_residuals_and_sums_are_casadis_bits(robot, model, measu
     spec = open_chain_ls(chain, rows, OpenChainOptions())
     fun = spec.residual
     ev = {}
-    for on in ("1", "0"):
+    for on in ("wait", "0"):
         monkeypatch.setenv("KINECAL_ROW_KERNEL", on)
         ev[on] = LeastSquaresEvaluator(fun, chunk=64)
-    assert ev["1"].info["row_kernel_lanes"] and ev["0"].info["row_kernel_lanes"] is None
+    assert ev["wait"].info["row_kernel_lanes"] and ev["0"].info["row_kernel_lanes"] is None
     for e in ev.values():
         e.set_data(spec.q, spec.y, spec.w)
+    assert ev["wait"]._kargs is not None and ev["0"]._kargs is None
     x = spec.x0 + rng.normal(size=len(spec.x0)) * 1e-3
-    a, b = ev["1"].evaluate(x), ev["0"].evaluate(x)
+    a, b = ev["wait"].evaluate(x), ev["0"].evaluate(x)
     for u, v in zip(a, b):
         assert (_bits(u) == _bits(v)).all()
     one = {}
-    for on, e in ev.items():  # one chunk (the cross-validation's folds)
-        e2 = LeastSquaresEvaluator(fun, chunk=512) if on == "1" else None
-        if e2 is None:
-            monkeypatch.setenv("KINECAL_ROW_KERNEL", "0")
-            e2 = LeastSquaresEvaluator(fun, chunk=512)
-            monkeypatch.setenv("KINECAL_ROW_KERNEL", "1")
-        e2.set_data(spec.q[:40], spec.y[:40], spec.w[:40])
-        one[on] = e2.evaluate(x)
-    for u, v in zip(one["1"], one["0"]):
+    for on in ("wait", "0"):  # one chunk (the cross-validation's folds)
+        monkeypatch.setenv("KINECAL_ROW_KERNEL", on)
+        e = LeastSquaresEvaluator(fun, chunk=512)
+        e.set_data(spec.q[:40], spec.y[:40], spec.w[:40])
+        one[on] = e.evaluate(x)
+    for u, v in zip(one["wait"], one["0"]):
         assert (_bits(u) == _bits(v)).all()
+
+
+def _chain_residual(n_joints=5, name="bg_rows"):
+    """A small per-row (r, J') Function of its own structure (a cache miss in a fresh cache folder)."""
+    x, q = ca.SX.sym("x", n_joints), ca.SX.sym("q", n_joints)
+    y, w = ca.SX.sym("y", 2), ca.SX.sym("w", 2)
+    a = ca.cumsum(q + x)
+    r = ca.vertcat(ca.sum1(ca.cos(a)) - y[0], ca.sum1(ca.sin(a)) - y[1]) * w
+    return ca.Function(name, [x, q, y, w], [r])
+
+
+def test_a_first_run_evaluates_on_casadis_map_while_the_kernel_builds_then_takes_it(tmp_path, monkeypatch):
+    """The default: the evaluator does not wait for gcc; set_data takes the kernel once the background build has put
+    it in the cache folder; the numbers are the same bits before and after; a second evaluator of the structure
+    finds the library (no second build)."""
+    import time
+
+    from kinecal.solvers.evaluator import LeastSquaresEvaluator
+
+    monkeypatch.setenv("KINECAL_CACHE", str(tmp_path))
+    monkeypatch.delenv("KINECAL_ROW_KERNEL", raising=False)
+    fun = _chain_residual()
+    ev = LeastSquaresEvaluator(fun, chunk=64)
+    rng = np.random.default_rng(2)
+    q, y, w = rng.normal(size=(30, 5)), rng.normal(size=(30, 2)), np.ones((30, 2))
+    ev.set_data(q, y, w)
+    kernel = ev._row_kernel
+    assert ev._kargs is None and kernel.proc is not None  # not waited for: CasADi's map evaluates
+    x = rng.normal(size=5) * 0.1
+    before = [np.copy(a) for a in ev.evaluate(x)]
+    deadline = time.monotonic() + 120
+    while kernel.ready() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert kernel.ready() is not None and not os.path.exists(kernel.marker)
+    ev.set_data(q, y, w)  # the same data: takes the kernel for the chunks it has
+    assert ev._kargs is not None and ev.info["row_kernel_lanes"]
+    ev.clear_cache()
+    after = ev.evaluate(x)
+    for u, v in zip(before, after):
+        assert (_bits(u) == _bits(v)).all()
+    monkeypatch.setattr(codegen, "_ROW_KERNELS", codegen.BoundedCache(64))  # a later run: the library on disk
+    again = LeastSquaresEvaluator(fun, chunk=64)._row_kernel
+    assert again.ready() is not None and again.proc is None
+    assert sorted(p.name for p in (tmp_path / "jit").iterdir() if p.name.startswith("kr_")) == [
+        os.path.basename(kernel.so)]  # one library, no folders or markers left
+
+
+def test_a_build_already_running_elsewhere_is_not_started_again(tmp_path, monkeypatch):
+    monkeypatch.setenv("KINECAL_CACHE", str(tmp_path))
+    monkeypatch.delenv("KINECAL_ROW_KERNEL", raising=False)
+    fun = _chain_residual(4, "bg_rows_other")
+    first = codegen.RowKernel(fun)
+    monkeypatch.setattr(codegen, "_ROW_KERNELS", codegen.BoundedCache(64))
+    second = codegen.RowKernel(fun)  # as another process would: the marker says a build runs
+    assert first.proc is not None and second.proc is None
+    first.proc.wait()
+    assert second.ready() is not None and first.ready() is not None
 
 
 def test_what_the_generator_does_not_write_stays_on_casadis_map():
