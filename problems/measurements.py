@@ -110,13 +110,15 @@ class NumberTable:
 
 # a field of a plain-number CSV: decimal digits with an optional sign, point and exponent (no spaces, quotes, NaN
 # words or digit separators: such files are pandas' to read, with its rules and messages)
-_PLAIN_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_PLAIN_NUMBER = r"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?"  # (ASCII digits: float() takes others)
+_PLAIN_INTEGER = re.compile(r"[-+]?[0-9]+")
 
 
 def _plain_numbers(path: str, names: list):
     """The columns of a CSV file whose every data field is a plain number (_PLAIN_NUMBER) and whose every line has
     the header's field count, as float64 arrays (Python's correctly rounded float parsing: the values pandas' reader
-    gives, compared bit for bit in tests/test_measurements_plain.py); None for any other file (comment text after
+    gives from pandas 3.1 on, compared bit for bit in tests/test_measurements_plain.py; older pandas can differ in
+    the last bit of a 17-digit text; an integer column's -0 is +0.0, as pandas' int64); None for any other file (comment text after
     the header, blank lines, quotes, carriage returns, a byte-order mark, empty or named values, ...), which
     read_table gives to pandas."""
     with open(path, encoding="utf-8", newline="") as f:
@@ -135,7 +137,12 @@ def _plain_numbers(path: str, names: list):
     row = re.compile(rf"{_PLAIN_NUMBER}(?:,{_PLAIN_NUMBER}){{{len(names) - 1}}}")
     if not all(row.fullmatch(ln) for ln in body):
         return None
-    values = np.array(",".join(body).split(","), dtype=float).reshape(len(body), len(names))
+    fields = ",".join(body).split(",")
+    values = np.array(fields, dtype=float).reshape(len(body), len(names))
+    # a column of integers is int64 to pandas: its "-0" is 0, +0.0 once a float (only a negative zero can differ)
+    for j in np.flatnonzero(((values == 0) & np.signbit(values)).any(axis=0)):
+        if all(_PLAIN_INTEGER.fullmatch(t) for t in fields[j::len(names)]):
+            values[:, j] += 0.0
     return {n: values[:, j] for j, n in enumerate(names)}
 
 

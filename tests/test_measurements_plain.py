@@ -48,6 +48,9 @@ def test_the_ur10_rows_are_the_same_bits_from_either_table():
     assert a.info == b.info and notes_a == notes_b
 
 
+@pytest.mark.skipif(tuple(int(v) for v in pd.__version__.split(".")[:2]) < (3, 1),
+                    reason="pandas before 3.1 parses with precise_xstrtod, not correctly rounded on long mantissas "
+                           "(this reader is Python's float: correctly rounded)")
 def test_number_texts_parse_to_pandas_bits(tmp_path):
     rng = np.random.default_rng(7)
     v = np.concatenate([rng.normal(size=3000) * 10.0 ** rng.integers(-12, 8, 3000), [0.0, -0.0, 1e-320, 1e300]])
@@ -67,6 +70,7 @@ def test_number_texts_parse_to_pandas_bits(tmp_path):
 @pytest.mark.parametrize("body", [
     "1,2\n3,\n",  # a missing value: pandas' NaN, then to_arrays' error naming column and row
     "1,2\nnan,4\n", "1,2\ninf,4\n", "1,2\n1_0,4\n", "1,2\n 1,4\n", "1,2\n1 ,4\n", "1,2\nabc,4\n",
+    "1,2\n\u0663,4\n", "1,2\n\uff11.5,4\n",  # digits other than ASCII's, which float() reads
     "1,2\n\"3\",4\n", "1,2\n\n3,4\n", "1,2\n3,4 # a note\n", "1,2\r\n3,4\r\n", "1,2\n3,4,5\n", "1,2\n3\n",
     "1,2\n# a comment between rows\n3,4\n", "1,2\n0x10,4\n", "1,2\n1e,4\n", "1,2\n.,4\n", "1,2\n3,4\n\n\n",
 ], ids=lambda b: repr(b)[:24])
@@ -92,6 +96,15 @@ def test_headers_pandas_reads_its_own_way_go_to_pandas(tmp_path, head):
     p = tmp_path / "t.csv"
     p.write_text(head + "1,2\n3,4\n", encoding="utf-8")
     assert isinstance(read_table(str(p), plain=True), pd.DataFrame)
+
+
+def test_negative_zeros_read_as_pandas_types_their_columns(tmp_path):
+    p = tmp_path / "t.csv"  # a: integers (pandas: int64, its -0 a 0); b: floats (-0 stays -0.0); c: -0 among floats
+    p.write_text("a,b,c\n1,0.5,-0\n-0,-0.0,2.5\n+0,-0,-3\n")
+    plain = read_table(str(p), plain=True)
+    assert isinstance(plain, NumberTable)
+    _same_table(plain, read_table(str(p)))
+    assert np.signbit(plain["b"][1]) and not np.signbit(plain["a"][1]) and np.signbit(plain["c"][0])
 
 
 def test_units_suffixes_and_padded_names_read_alike(tmp_path):
