@@ -270,12 +270,16 @@ class LeastSquaresEvaluator:
                 each(J)
         return (f, g, H, r_all) if full else f
 
+    def _blas_scope(self):
+        """One BLAS thread for a chunk's products big enough to be threaded (below that, OpenBLAS uses one anyway)."""
+        return one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext()
+
     def _evaluate(self, x):
         if _same(x, self._last_x):
             return self._last
         if _same(x, self._prev_x):
             return self._prev
-        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+        with self._blas_scope():
             if len(self._chunks) == 1:  # small data (cross-validation folds): no accumulators, no generator
                 r, J = self._single_pass(x)
                 rv = r.reshape(-1)
@@ -304,7 +308,7 @@ class LeastSquaresEvaluator:
             return self._last[0]
         if _same(x, self._prev_x):
             return self._prev[0]
-        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+        with self._blas_scope():
             r, _ = self._single_pass(x)
             rv = r.reshape(-1)
             return 0.0 + 0.5 * float(rv @ rv)
@@ -351,7 +355,7 @@ class LeastSquaresEvaluator:
                 yield out, None
 
         # evaluate's multi-chunk sum, in its order and BLAS-thread setting: the same bits
-        with one_blas_thread() if self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS else contextlib.nullcontext():
+        with self._blas_scope():
             f = self._sum_passes(passes(), full=False)
         self.n_f_evals += 1
         self._f_x, self._f_last = x.copy(), f
