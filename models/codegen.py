@@ -6,6 +6,7 @@ Used by the least-squares evaluator (solvers.evaluator) and by the chain's forwa
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import platform
@@ -146,8 +147,9 @@ _ROW_VERSION = "rows-3"
 _ROW_KERNELS = BoundedCache(64)
 
 
+@functools.lru_cache(maxsize=1)
 def _row_target():
-    """(lanes, compiler flags) for this machine, or None (not x86-64)."""
+    """(lanes, compiler flags) for this machine, or None (not x86-64); read once per process."""
     if platform.machine().lower() not in ("x86_64", "amd64"):
         return None
     avx = False
@@ -421,7 +423,8 @@ class RowKernel:
             return False
         try:
             f = getattr(self._ctypes.CDLL(self.so), self.name)
-        except (OSError, AttributeError):  # unloadable (another machine's, truncated): CasADi's map
+        except (OSError, AttributeError):  # unloadable (a broken toolchain, a truncated file): CasADi's map
+            _warn_once(self.what, f"{self.cc}: the library it built cannot be loaded", _INSTEAD)
             self._settle(())
             return True
         f.argtypes = [self._ctypes.c_int] + [self._ctypes.c_void_p] * self._n_args

@@ -181,3 +181,22 @@ def test_a_failed_kernel_compile_is_one_warning_and_the_map_gives_the_numbers(mo
     with pytest.warns(codegen.CompileWarning, match=r"row kernel of failing_rows failed \(gcc: .*no-such-option"):
         assert codegen.compiled_rows(fun) is None
     assert codegen.compiled_rows(fun) is None  # remembered: no second compile, no second line
+
+
+def test_a_library_that_cannot_be_loaded_is_one_warning_and_the_map(tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    monkeypatch.setenv("KINECAL_CACHE", str(tmp_path))
+    monkeypatch.setattr(codegen, "_WARNED", set())
+    fun = _chain_residual(3, "unloadable_rows")
+    fun.save(str(tmp_path / "f.casadi"))
+    # built by another process (this one never maps the file, which it then replaces by a broken one)
+    subprocess.run([sys.executable, "-c", "import casadi as ca, sys\nfrom kinecal.models import codegen\n"
+                    "k = codegen.RowKernel(ca.Function.load(sys.argv[1]), wait=True)\nprint(k.so)",
+                    str(tmp_path / "f.casadi")], check=True, capture_output=True, text=True, timeout=300)
+    (so,) = [p for p in (tmp_path / "jit").iterdir() if p.name.startswith("kr_") and p.suffix == ".so"]
+    (tmp_path / "broken").write_bytes(b"\x7fELF truncated")
+    os.replace(tmp_path / "broken", so)
+    with pytest.warns(codegen.CompileWarning, match="row kernel of unloadable_rows failed .*cannot be loaded"):
+        assert codegen.RowKernel(fun).ready() is None
