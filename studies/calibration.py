@@ -27,7 +27,7 @@ import json
 import os
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
-from functools import partial
+from functools import cached_property, partial
 from typing import NamedTuple
 
 import numpy as np
@@ -1512,14 +1512,11 @@ class Calibration:
 
     def __init__(self, options, chain, solution, frames_solution, train, holdout, truth, noise, result, cv_rows,
                  cv_parameters=None, row_kinematics=None):
-        """cv_rows: the per-row held-out columns (name -> array, cross_validate's "rows") or a DataFrame;
-        cv_parameters: the folds' estimates (folds x parameters, in chain.params order) or a DataFrame."""
+        """cv_rows: the per-row held-out columns (name -> array, cross_validate's "rows"); cv_parameters: the folds'
+        estimates (folds x parameters, in chain.params order); both None without cross-validation."""
         self.options, self.chain, self.solution, self.frames_solution = options, chain, solution, frames_solution
         self.train, self.holdout, self.truth, self.noise, self.result = train, holdout, truth, noise, result
-        if hasattr(cv_rows, "columns"):  # a DataFrame: its columns
-            cv_rows = {str(c): cv_rows[c].to_numpy() for c in cv_rows.columns}
-        self._cv_columns, self._cv_parameters = cv_rows, cv_parameters
-        self._cv_rows = None  # the DataFrame, once read
+        self._cv_columns, self._cv_estimates = cv_rows, cv_parameters
         # {(set, 'calibrated' | 'frames_only'): (x, pos, rot, fk)} from calibrate(): used while x is still the
         # solution's (the residuals table then evaluates nothing twice)
         self._kin = row_kinematics or {}
@@ -1531,22 +1528,21 @@ class Calibration:
         """Whether the job cross-validated (cv_rows and cv_parameters are tables, not None)."""
         return self._cv_columns is not None
 
-    @property
+    @cached_property
     def cv_rows(self):
-        if self._cv_rows is None and self._cv_columns is not None:
-            import pandas as pd
+        if self._cv_columns is None:
+            return None
+        import pandas as pd
 
-            self._cv_rows = pd.DataFrame(self._cv_columns)
-        return self._cv_rows
+        return pd.DataFrame(self._cv_columns)
 
-    @property
+    @cached_property
     def cv_parameters(self):
-        if self._cv_parameters is not None and not hasattr(self._cv_parameters, "to_csv"):
-            import pandas as pd
+        if self._cv_estimates is None:
+            return None
+        import pandas as pd
 
-            self._cv_parameters = pd.DataFrame(self._cv_parameters, columns=list(self.chain.params.names)
-                                               ).rename_axis("fold")
-        return self._cv_parameters
+        return pd.DataFrame(self._cv_estimates, columns=list(self.chain.params.names)).rename_axis("fold")
 
     @property
     def metrics(self) -> dict:
