@@ -100,7 +100,7 @@ class LeastSquaresEvaluator:
         self._last_x = None
         self._prev_x = self._prev = None  # the full evaluation before the last (a solver's accepted point)
         self._x_at = None  # x of the residuals and Jacobians now in the buffers
-        self.n_evals = 0
+        self.n_evals = 0  # passes that computed r and J (several chunks: a sweep over them; one: a buffer evaluation)
 
     def _map(self, C):
         if C not in self._maps:
@@ -207,6 +207,7 @@ class LeastSquaresEvaluator:
         buf, ev = self._bufs
         self._x_at = None
         self._xbuf[:] = x
+        self.n_evals += 1  # a pass over the rows (counted here: evaluate and trial_f share the buffer)
         if self._kargs is not None:
             ev(*self._kargs[0])
             self._x_at = x.copy()
@@ -293,7 +294,6 @@ class LeastSquaresEvaluator:
                 f, g, H, r_all = self._sum_passes(self._chunk_passes(x))
                 self.n_evals += 1
                 return self._keep(x, (f, g, H), r_all)
-        self.n_evals += 1
         return self._keep(x, (f, g, H))
 
     def trial_f(self, x) -> float:
