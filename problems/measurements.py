@@ -118,9 +118,9 @@ def _plain_numbers(path: str, names: list):
     """The columns of a CSV file whose every data field is a plain number (_PLAIN_NUMBER) and whose every line has
     the header's field count, as float64 arrays (Python's correctly rounded float parsing: the values pandas' reader
     gives from pandas 3.1 on, compared bit for bit in tests/test_measurements_plain.py; older pandas can differ in
-    the last bit of a 17-digit text; an integer column's -0 is +0.0, as pandas' int64); None for any other file (comment text after
-    the header, blank lines, quotes, carriage returns, a byte-order mark, empty or named values, ...), which
-    read_table gives to pandas."""
+    the last bit of a 17-digit text; an integer column's -0 is +0.0, as pandas' int64); None for any other file
+    (comment text after the header, blank lines, quotes, carriage returns, a byte-order mark, empty or named values,
+    ...), which read_table gives to pandas."""
     with open(path, encoding="utf-8", newline="") as f:
         text = f.read()
     if "\r" in text or '"' in text or text.startswith("\ufeff") or "" in names or any("#" in n for n in names):

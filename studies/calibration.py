@@ -980,7 +980,8 @@ def load_data(cfg: CalibrateOptions, chain, log=print, covariates=()):
     if cfg.data:
         from kinecal.problems.measurements import read_table
 
-        rows = to_arrays(read_table(cfg.data, plain=True), chain, cfg.measure, cfg.markers, warn=log, covariates=covariates)
+        table = read_table(cfg.data, plain=True)  # (a plain-number CSV without pandas)
+        rows = to_arrays(table, chain, cfg.measure, cfg.markers, warn=log, covariates=covariates)
         return rows, None, None
     if covariates:
         raise OptionError(f"--drift {', '.join(covariates)}: simulated data have joint columns only; give --data with "
