@@ -6,6 +6,7 @@ Used by the least-squares evaluator (solvers.evaluator) and by the chain's forwa
 """
 from __future__ import annotations
 
+import atexit
 import functools
 import hashlib
 import os
@@ -316,40 +317,43 @@ class RowKernel:
     *pointers) a ctypes function, n a multiple of lanes), None while it builds or when there is none (off
     x86-64, KINECAL_ROW_KERNEL=0, an operation the generator does not write, a failed compile: one CompileWarning
     from the process that started it). KINECAL_ROW_KERNEL=wait (or wait=True): wait for the build.
-    Fork-safe: any process loads the library once it is there; only the starter reaps the build and warns. One
-    build per library across processes (a marker file beside it)."""
+    One build at a time per process (others wait for it, at the latest for the process's exit); one per library
+    across processes (a marker file beside it, taken over when older than BUILD_MARKER_AGE_S). Fork-safe: a forked
+    process loads the library once it is there; only the process that started a build reaps it and warns."""
 
     def __init__(self, fun: ca.Function, wait: bool = False):
         import ctypes
 
         self.result = None  # (kernel, lanes) or () for none, once settled
-        self.proc, self.owner = None, os.getpid()
+        self.proc, self.owner, self._tmp, self._src, self._waiting = None, os.getpid(), None, None, False
         target = _row_target()
-        mode = os.environ.get("KINECAL_ROW_KERNEL", "1")
-        if target is None or mode == "0":  # (0: CasADi's map, to compare)
+        mode = os.environ.get("KINECAL_ROW_KERNEL", "1").strip().lower()
+        if target is None or mode in ("0", "off", "false", "no"):  # (CasADi's map, to compare)
             self.result = ()
             return
         wait = wait or mode == "wait"
-        self.lanes, flags = target
+        self.lanes, self._flags = target
         cc = os.environ.get("CC", "gcc")
-        key = _build_key(fun, cc, f"{' '.join(flags)}|{_ROW_VERSION}|{self.lanes}")
+        # the C library the kernel links (a cache shared by machines with another glibc never hands it over)
+        libc = "-".join(platform.libc_ver())
+        key = _build_key(fun, cc, f"{' '.join(self._flags)}|{_ROW_VERSION}|{self.lanes}|{libc}")
         self.key, self.name, self.what, self.cc = key, f"kr_{key}", f"the row kernel of {fun.name()}", cc
         self.so = os.path.join(cache_dir(), self.name + ".so")
         self.marker = self.so + ".building"
         self._n_args = fun.n_in() + fun.n_out()
         self._ctypes = ctypes
-        hit = _ROW_KERNELS.get(key)
-        if isinstance(hit, tuple):
-            self.result = hit
+        if self._known():
             return
-        if self._settle_from_disk():
+        if os.path.exists(self.so) and not self._settle_from_disk(warn=False):
+            _remove(self.so)  # unloadable (truncated, another toolchain's): built again, as compiled() does
+        if self.result is not None:
             return
         try:
             self._src = row_kernel_source(fun, self.name, self.lanes)
         except _Unsupported:  # an operation the generator does not write: CasADi's map, silently (no failure)
             self._settle(())
             return
-        self._flags, self._waiting = flags, True  # (waiting: for this process's other build to end, to start)
+        self._waiting = True
         if wait:
             for other in list(_BUILDS):  # one build at a time: the one in flight first
                 other.proc.wait()
@@ -362,68 +366,105 @@ class RowKernel:
             else:
                 self._wait_for_other()
 
-    def _start(self):
-        """Start the build unless this process has one in flight (then ready() starts it later: one background
-        compile per process, not one per structure at once) or another process builds this library."""
-        if any(b.proc.poll() is None for b in _BUILDS if b is not self):
+    def ready(self):
+        """(kernel, lanes) when the library is loaded, else None (see the class)."""
+        if self.result is not None:
+            return self.result or None
+        mine = os.getpid() == self.owner
+        if self.proc is not None and mine:
+            if self.proc.poll() is None:
+                return None
+            if not self._settle_from_disk():
+                err = self.proc.stderr.read() if self.proc.stderr else b""
+                why = _failure_text(subprocess.CalledProcessError(self.proc.returncode, self._cmd, stderr=err), self.cc)
+                _remove(self.marker)  # (a child killed before its own clean-up)
+                shutil.rmtree(self._tmp, ignore_errors=True)
+                _warn_once(self.what, why, _INSTEAD)
+                self._settle(())
+            return self.result or None
+        if self._settle_from_disk():
+            return self.result or None
+        if self._waiting and mine:
+            self._start()
+        elif not self._waiting and not os.path.exists(self.marker):  # another process's build ended without one
+            self._settle_from_disk() or self._settle(())
+        return self.result or None
+
+    # -- helpers -----------------------------------------------------------------------------------------------
+    def _known(self) -> bool:
+        """Settled from this process's memory (a library loaded, or known to be none)."""
+        hit = _ROW_KERNELS.get(self.key)
+        if isinstance(hit, tuple):
+            self.result = hit
+            self._waiting = False
+            return True
+        return False
+
+    def _start(self, now: bool = False):
+        """Start the build unless this process has one in flight (then ready() starts it later, or the process's
+        exit: one background compile per process at a time) or another process builds this library. now: start it
+        whatever is in flight (at exit)."""
+        if self._known() or self._settle_from_disk():
             return
+        if not now and any(b.proc.poll() is None for b in _BUILDS if b is not self):
+            if not _DEFERRED:
+                atexit.register(_start_deferred)
+            if self not in _DEFERRED:
+                _DEFERRED.append(self)
+            return
+        if self in _DEFERRED:
+            _DEFERRED.remove(self)
         self._waiting = False
-        tmp = None
+        if not sys.executable:  # an embedded interpreter: no Python to run the build
+            self._settle(())
+            return
         try:
             if not self._claim():  # another process is building it: its library will appear in the cache folder
                 return
-            tmp = tempfile.mkdtemp(dir=cache_dir())
-            c_file, tmp_so = os.path.join(tmp, self.name + ".c"), os.path.join(tmp, self.name + ".so")
+            if self._settle_from_disk():  # built between the look above and the marker: no second build
+                _remove(self.marker)
+                return
+            self._tmp = tempfile.mkdtemp(dir=cache_dir())
+            c_file, tmp_so = os.path.join(self._tmp, self.name + ".c"), os.path.join(self._tmp, self.name + ".so")
             with open(c_file, "w") as fh:
                 fh.write(self._src)
+            self._src = None
             self._cmd = [self.cc, *self._flags, "-fPIC", "-shared", c_file, "-o", tmp_so, "-lm"]
-            self.proc = subprocess.Popen([sys.executable, "-c", _BUILD_CHILD, tmp_so, self.so, tmp, self.marker,
-                                          *self._cmd], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                         stderr=subprocess.PIPE, start_new_session=True)
+            # -I: the child imports nothing of the working directory or the environment's paths
+            self.proc = subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, tmp_so, self.so, self._tmp,
+                                          self.marker, *self._cmd], stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
         except OSError as e:  # a cache folder that cannot be written, no room, no interpreter to start
-            self._remove_marker()
-            if tmp is not None:
-                shutil.rmtree(tmp, ignore_errors=True)
+            _remove(self.marker)
+            if self._tmp is not None:
+                shutil.rmtree(self._tmp, ignore_errors=True)
             _warn_once(self.what, _failure_text(e, sys.executable), _INSTEAD)
             self._settle(())
             return
         _BUILDS.append(self)
 
-    def ready(self):
-        """(kernel, lanes) when the library is loaded, else None (see the class)."""
-        if self.result is not None:
-            return self.result or None
-        if self._settle_from_disk():
-            return self.result or None
-        if self._waiting:
-            if os.getpid() == self.owner:
-                self._start()
-            return None
-        if self.proc is not None and os.getpid() == self.owner:
-            rc = self.proc.poll()
-            if rc is not None and not self._settle_from_disk():
-                err = self.proc.stderr.read() if self.proc.stderr else b""
-                _warn_once(self.what, _failure_text(subprocess.CalledProcessError(rc, self._cmd, stderr=err), self.cc),
-                           _INSTEAD)
-                self._settle(())
-        elif self.proc is None and not os.path.exists(self.marker):  # another process's build ended without one
-            self._settle_from_disk() or self._settle(())
-        return self.result or None
-
-    # -- helpers -----------------------------------------------------------------------------------------------
     def _settle(self, out):
-        self.result = out
+        self.result, self._src, self._waiting = out, None, False
         _ROW_KERNELS.put(self.key, out)
         if self in _BUILDS:
             _BUILDS.remove(self)
+        if self in _DEFERRED:
+            _DEFERRED.remove(self)
+        if self.proc is not None and os.getpid() == self.owner:  # reaped (the child has its clean-up left at most)
+            self.proc.wait()
+            if self.proc.stderr is not None:
+                self.proc.stderr.close()
 
-    def _settle_from_disk(self) -> bool:
-        """Load the library if it is in the cache folder (True once settled)."""
+    def _settle_from_disk(self, warn: bool = True) -> bool:
+        """Load the library if it is in the cache folder (True once settled). An unloadable one: a CompileWarning
+        and CasADi's map (`warn`: else False, for the caller to build it again)."""
         if not os.path.exists(self.so):
             return False
         try:
             f = getattr(self._ctypes.CDLL(self.so), self.name)
-        except (OSError, AttributeError):  # unloadable (a broken toolchain, a truncated file): CasADi's map
+        except (OSError, AttributeError):  # a broken toolchain, a truncated file
+            if not warn:
+                return False
             _warn_once(self.what, f"{self.cc}: the library it built cannot be loaded", _INSTEAD)
             self._settle(())
             return True
@@ -439,28 +480,62 @@ class RowKernel:
                 os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
                 return True
             except FileExistsError:
-                try:
-                    if time.time() - os.path.getmtime(self.marker) < BUILD_MARKER_AGE_S:
-                        return False
-                    os.remove(self.marker)
-                except OSError:
-                    pass
+                if _age(self.marker) < BUILD_MARKER_AGE_S:
+                    return False
+                _remove(self.marker)
         return False
 
-    def _remove_marker(self):
-        try:
-            os.remove(self.marker)
-        except OSError:
-            pass
-
     def _wait_for_other(self):
-        deadline = time.monotonic() + BUILD_MARKER_AGE_S
-        while self.ready() is None and self.result is None and time.monotonic() < deadline:
+        """Wait for another process's build of this library (until its marker goes or turns stale, then build it
+        here)."""
+        while self.ready() is None and self.result is None:
+            if _age(self.marker) >= BUILD_MARKER_AGE_S:
+                self._waiting = True
+                self._start(now=True)
+                if self.proc is not None:
+                    self.proc.wait()
+                    self.ready()
+                elif self.result is None:
+                    self._settle(())
+                return
             time.sleep(0.05)
+
+
+def _age(path) -> float:
+    """Seconds since path was last modified (0 for a missing file: nothing stale to take over)."""
+    try:
+        return time.time() - os.path.getmtime(path)
+    except OSError:
+        return 0.0
+
+
+def _remove(path):
+    try:
+        os.remove(path)
+    except OSError:
+        pass
 
 
 _INSTEAD = "evaluating CasADi's compiled map instead (slower, same numbers)"
 _BUILDS: list = []  # this process's RowKernels whose build was started and is not settled
+_DEFERRED: list = []  # its RowKernels waiting for the build in flight to end
+
+
+def _start_deferred():
+    """At exit: the builds still waiting start (in their own sessions: the next run finds their libraries)."""
+    for k in list(_DEFERRED):
+        if k._waiting and os.getpid() == k.owner:
+            k._start(now=True)
+
+
+def _forget_builds_in_child():
+    """A forked process does not own its parent's builds (their Popen would report them ended: ECHILD)."""
+    _BUILDS.clear()
+    _DEFERRED.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_builds_in_child)
 
 
 def compiled_rows(fun: ca.Function):

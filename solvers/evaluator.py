@@ -119,12 +119,12 @@ class LeastSquaresEvaluator:
         residual and Jacobian are zero). New weights for the same q and y (a robust reweighting) are written into
         the existing chunk arrays."""
         q, y, w = (np.array(a, dtype=float, copy=True) for a in (q, y, w))  # never alias the caller's arrays
+        switched = False
         if self._rows is None and self._row_kernel is not None:  # the kernel's background build done yet?
             self._rows = self._row_kernel.ready()
             if self._rows is not None:
                 self.info["row_kernel_lanes"] = self._rows[1]
-                if self._bufs is not None:
-                    self._bind()  # the chunks as they are (the same data below return early)
+                switched = self._bufs is not None
         if (self._bufs is not None and q.shape == self._q.shape and y.shape == self._y.shape
                 and w.shape == self._w.shape and np.array_equal(q, self._q) and np.array_equal(y, self._y)):
             if not np.array_equal(w, self._w):
@@ -134,6 +134,8 @@ class LeastSquaresEvaluator:
                     part = w[k * C:(k + 1) * C]
                     args[2][: len(part)] = part  # padded rows keep weight zero
                 self.clear_cache()
+            if switched:
+                self._bind()  # the kernel for the chunks as they are (new data are bound below)
             return
         N = len(q)
         C = self.chunk_rows(N)
@@ -160,8 +162,7 @@ class LeastSquaresEvaluator:
 
     def _bind(self):
         """The evaluation of the chunks: the row kernel's calls with each chunk's pointers, or CasADi's map buffer."""
-        C = self._C
-        self._x_at = None  # (a single chunk's buffer is evaluated again by what is bound now)
+        C = self._C  # (the output arrays stay: what they hold at _x_at stays valid)
         if self._rows is not None and C % self._rows[1] == 0:  # the kernel: each chunk's pointers, made once here
             ptr = lambda a: a.ctypes.data  # noqa: E731
             self._kargs = [(C, ptr(self._xbuf), *(ptr(a) for a in args), *(ptr(o) for o in self._outs))

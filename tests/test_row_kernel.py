@@ -124,6 +124,8 @@ def test_a_first_run_evaluates_on_casadis_map_while_the_kernel_builds_then_takes
 
     monkeypatch.setenv("KINECAL_CACHE", str(tmp_path))
     monkeypatch.delenv("KINECAL_ROW_KERNEL", raising=False)
+    monkeypatch.setattr(codegen, "_BUILDS", [])  # (no build of an earlier test in flight: this one starts now)
+    monkeypatch.setattr(codegen, "_DEFERRED", [])
     fun = _chain_residual()
     ev = LeastSquaresEvaluator(fun, chunk=64)
     rng = np.random.default_rng(2)
@@ -136,7 +138,9 @@ def test_a_first_run_evaluates_on_casadis_map_while_the_kernel_builds_then_takes
     deadline = time.monotonic() + 120
     while kernel.ready() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert kernel.ready() is not None and not os.path.exists(kernel.marker)
+    assert kernel.ready() is not None
+    kernel.proc.wait()  # (the child removes its marker and folder after the library is in place)
+    assert not os.path.exists(kernel.marker)
     ev.set_data(q, y, w)  # the same data: takes the kernel for the chunks it has
     assert ev._kargs is not None and ev.info["row_kernel_lanes"]
     ev.clear_cache()
@@ -153,13 +157,34 @@ def test_a_first_run_evaluates_on_casadis_map_while_the_kernel_builds_then_takes
 def test_a_build_already_running_elsewhere_is_not_started_again(tmp_path, monkeypatch):
     monkeypatch.setenv("KINECAL_CACHE", str(tmp_path))
     monkeypatch.delenv("KINECAL_ROW_KERNEL", raising=False)
+    monkeypatch.setattr(codegen, "_BUILDS", [])
+    monkeypatch.setattr(codegen, "_DEFERRED", [])
     fun = _chain_residual(4, "bg_rows_other")
     first = codegen.RowKernel(fun)
+    assert first.proc is not None
+    # as another process would see it: nothing in memory, no build of its own in flight, the marker on disk
     monkeypatch.setattr(codegen, "_ROW_KERNELS", codegen.BoundedCache(64))
-    second = codegen.RowKernel(fun)  # as another process would: the marker says a build runs
-    assert first.proc is not None and second.proc is None
+    monkeypatch.setattr(codegen, "_BUILDS", [])
+    second = codegen.RowKernel(fun)
+    assert second.proc is None and os.path.exists(second.marker)
     first.proc.wait()
     assert second.ready() is not None and first.ready() is not None
+
+
+def test_a_stale_marker_of_a_build_that_died_is_taken_over(tmp_path, monkeypatch):
+    monkeypatch.setenv("KINECAL_CACHE", str(tmp_path))
+    monkeypatch.setenv("KINECAL_ROW_KERNEL", "wait")
+    monkeypatch.setattr(codegen, "_BUILDS", [])
+    monkeypatch.setattr(codegen, "_DEFERRED", [])
+    fun = _chain_residual(3, "bg_rows_stale")
+    built = codegen.RowKernel(fun)  # (to learn its file names)
+    assert built.ready() is not None
+    os.remove(built.so)  # then a build that was killed: its marker left, old, and no library
+    open(built.marker, "w").close()
+    os.utime(built.marker, (1, 1))
+    monkeypatch.setattr(codegen, "_ROW_KERNELS", codegen.BoundedCache(64))
+    again = codegen.RowKernel(fun)
+    assert again.proc is not None and again.ready() is not None and not os.path.exists(again.marker)
 
 
 def test_what_the_generator_does_not_write_stays_on_casadis_map():
@@ -183,12 +208,12 @@ def test_a_failed_kernel_compile_is_one_warning_and_the_map_gives_the_numbers(mo
     assert codegen.compiled_rows(fun) is None  # remembered: no second compile, no second line
 
 
-def test_a_library_that_cannot_be_loaded_is_one_warning_and_the_map(tmp_path, monkeypatch):
+def test_a_library_that_cannot_be_loaded_is_built_again(tmp_path, monkeypatch):
     import subprocess
     import sys
 
     monkeypatch.setenv("KINECAL_CACHE", str(tmp_path))
-    monkeypatch.setattr(codegen, "_WARNED", set())
+    monkeypatch.setenv("KINECAL_ROW_KERNEL", "wait")
     fun = _chain_residual(3, "unloadable_rows")
     fun.save(str(tmp_path / "f.casadi"))
     # built by another process (this one never maps the file, which it then replaces by a broken one)
@@ -198,5 +223,29 @@ def test_a_library_that_cannot_be_loaded_is_one_warning_and_the_map(tmp_path, mo
     (so,) = [p for p in (tmp_path / "jit").iterdir() if p.name.startswith("kr_") and p.suffix == ".so"]
     (tmp_path / "broken").write_bytes(b"\x7fELF truncated")
     os.replace(tmp_path / "broken", so)
-    with pytest.warns(codegen.CompileWarning, match="row kernel of unloadable_rows failed .*cannot be loaded"):
-        assert codegen.RowKernel(fun).ready() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # replaced without a warning, as compiled() replaces its libraries
+        k = codegen.RowKernel(fun)
+    assert k.proc is not None and k.ready() is not None and so.read_bytes()[:4] == b"\x7fELF"
+
+
+def test_builds_wait_for_the_one_in_flight_and_start_at_exit_at_the_latest(tmp_path):
+    """One background compile at a time per process; one still waiting when the process ends starts then (its
+    library is there for the next run)."""
+    import subprocess
+    import sys
+    import time
+
+    code = ("import casadi as ca, sys\nfrom kinecal.models import codegen\n"
+            "x, q = ca.SX.sym('x', 2), ca.SX.sym('q', 2)\n"
+            "ks = [codegen.RowKernel(ca.Function(f'f{k}', [x, q], [ca.sin(x * q + k)])) for k in range(2)]\n"
+            "print(ks[0].proc is not None, ks[1].proc is None, ks[1] in codegen._DEFERRED, flush=True)\n")
+    env = dict(os.environ, KINECAL_CACHE=str(tmp_path), KINECAL_ROW_KERNEL="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["True", "True", "True"]
+    deadline = time.monotonic() + 120
+    libs = lambda: [p for p in (tmp_path / "jit").iterdir() if p.name.startswith("kr_")]  # noqa: E731
+    while (len(libs()) < 2 or any(p.suffix != ".so" for p in libs())) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(libs()) == 2 and all(p.suffix == ".so" for p in libs())  # both built, no marker or folder left
