@@ -284,13 +284,19 @@ void {name}(int n, {args}, {outs}) {{
 
 
 # the background build: a child Python compiles, renames the library into the cache folder and removes its folder
-# and marker, whether or not the process that started it is still alive (it lives in its own session: a Ctrl-C of the
-# job does not stop it; the next run finds the library). argv: tmp_so so tmp_dir marker compiler-command...
+# and marker, whether or not the process that started it is still alive (in its own process group, a Ctrl-C of the
+# job does not stop it: the next run finds the library). It runs at the lowest priority (nice 19) unless the caller
+# waits for it: where the job uses every core (the folds), it takes what they leave, and ends after the job if need
+# be, while the job evaluates on the row interpreter (models.rowvm). Not in a session of its own: Linux shares the
+# CPU between sessions (autogroups) before it reads nice values, so there it would take a core's half anyway.
+# argv: tmp_so so tmp_dir marker nice compiler-command...
 _BUILD_CHILD = """
 import os, shutil, subprocess, sys
-tmp_so, so, tmp, marker, cmd = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5:]
+tmp_so, so, tmp, marker, nice, cmd = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5], sys.argv[6:]
 code = 1
 try:
+    if nice == "1":
+        os.nice(19)
     p = subprocess.run(cmd, capture_output=True, timeout=600)
     code = p.returncode
     if code == 0:
@@ -311,12 +317,13 @@ BUILD_MARKER_AGE_S = 900  # a marker older than this is a build that died (the c
 
 
 class RowKernel:
-    """The row kernel of one Function (row_kernel_source), compiled by a background process while the caller
-    evaluates CasADi's map (the same numbers), so that a first run does not wait for gcc (~6 s for a 66-parameter
-    chain: 14500 instructions a row). ready(): (kernel, lanes) once the library is in the cache folder (kernel(n,
-    *pointers) a ctypes function, n a multiple of lanes), None while it builds or when there is none (off
-    x86-64, KINECAL_ROW_KERNEL=0, an operation the generator does not write, a failed compile: one CompileWarning
-    from the process that started it). KINECAL_ROW_KERNEL=wait (or wait=True): wait for the build.
+    """The row kernel of one Function (row_kernel_source), compiled by a background process (at the lowest
+    priority) while the caller evaluates on the row interpreter (models.rowvm; CasADi's map where it does not run:
+    the same numbers), so that a first run does not wait for gcc (~6 s for a 66-parameter chain: 14500
+    instructions a row). ready(): (kernel, lanes) once the library is in the cache folder (kernel(n, *pointers) a
+    ctypes function, n a multiple of lanes), None while it builds or when there is none (off x86-64,
+    KINECAL_ROW_KERNEL=0 or =interpreter, an operation the generator does not write, a failed compile: one
+    CompileWarning from the process that started it). KINECAL_ROW_KERNEL=wait (or wait=True): wait for the build.
     One build at a time per process (others wait for it, at the latest for the process's exit); one per library
     across processes (a marker file beside it, taken over when older than BUILD_MARKER_AGE_S). Fork-safe: a forked
     process loads the library once it is there; only the process that started a build reaps it and warns."""
@@ -328,10 +335,12 @@ class RowKernel:
         self.proc, self.owner, self._tmp, self._src, self._waiting = None, os.getpid(), None, None, False
         target = _row_target()
         mode = os.environ.get("KINECAL_ROW_KERNEL", "1").strip().lower()
-        if target is None or mode in ("0", "off", "false", "no"):  # (CasADi's map, to compare)
+        # 0: CasADi's map (to compare); interpreter: models.rowvm alone (no kernel: the first run's path, to compare)
+        if target is None or mode in ("0", "off", "false", "no", "interpreter"):
             self.result = ()
             return
         wait = wait or mode == "wait"
+        self._wait = wait
         self.lanes, self._flags = target
         cc = os.environ.get("CC", "gcc")
         # the C library the kernel links (a cache shared by machines with another glibc never hands it over)
@@ -431,9 +440,10 @@ class RowKernel:
             self._src = None
             self._cmd = [self.cc, *self._flags, "-fPIC", "-shared", c_file, "-o", tmp_so, "-lm"]
             # -I: the child imports nothing of the working directory or the environment's paths
+            nice = "0" if self._wait else "1"
             self.proc = subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, tmp_so, self.so, self._tmp,
-                                          self.marker, *self._cmd], stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+                                          self.marker, nice, *self._cmd], stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, process_group=0)
         except OSError as e:  # a cache folder that cannot be written, no room, no interpreter to start
             _remove(self.marker)
             if self._tmp is not None:
@@ -522,7 +532,7 @@ _DEFERRED: list = []  # its RowKernels waiting for the build in flight to end
 
 
 def _start_deferred():
-    """At exit: the builds still waiting start (in their own sessions: the next run finds their libraries)."""
+    """At exit: the builds still waiting start (in their own process groups: the next run finds their libraries)."""
     for k in list(_DEFERRED):
         if k._waiting and os.getpid() == k.owner:
             k._start(now=True)

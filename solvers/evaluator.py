@@ -1,8 +1,10 @@
 """Least-squares evaluation in fixed-size chunks: (f, J'r, J'J) of a per-row residual, summed over the rows.
 
 The per-row Function (x, q, y, w) -> (r, J') (J = dr/dx over ALL parameters, so a change of the free set needs no
-rebuild) is generated once, optionally compiled to C and cached on disk keyed by its structure, and mapped over
-chunks of C rows. Each chunk's evaluation writes its residuals r_c (C nr) and stacked Jacobian J_c (C nr x nx) into
+rebuild) is generated once and evaluated over chunks of C rows: by its row-vectorised kernel (C generated for the
+structure, compiled in the background and cached on disk keyed by the structure), until that is built by the row
+interpreter (one compiled library for every structure), and where neither runs by CasADi's compiled map; the same
+bits on each path. Each chunk's evaluation writes its residuals r_c (C nr) and stacked Jacobian J_c (C nr x nx) into
 numpy buffers in place; f = 0.5 sum_c r_c'r_c, J'r = sum_c J_c'r_c and J'J = sum_c J_c'J_c are then BLAS products.
 (The per-row J'J in generated code cost 2-4x more to evaluate and most of the compile time: nx^2 scalar sums per
 row against one matrix product per chunk.) The expression graph never grows with the number of rows; the data are
@@ -18,6 +20,7 @@ import numpy as np
 
 # the compiled-code cache lives with the models (the chain's kinematics use it too); its names stay importable here
 from kinecal.models.codegen import CompileWarning, RowKernel, cache_dir, compiled  # noqa: F401
+from kinecal.models.rowvm import row_program
 
 _BLAS = None  # threadpoolctl's controller, made on first use (False: not installed)
 _THREADED_FLOPS = 1 << 18  # OpenBLAS runs a product of fewer multiply-adds (m n k) on one thread anyway
@@ -78,17 +81,23 @@ class LeastSquaresEvaluator:
         # dense outputs (the zero-copy buffers below write nonzeros only); J' so that a chunk's output, column-major
         # nx x (C nr), is the C-ordered stacked Jacobian (C nr) x nx
         rj = ca.Function("kc_rjt_row", [x, q, y, w], [ca.densify(r), ca.densify(J.T)])
-        self.rj_fun, info = compiled(rj, compile)
-        # the chunks' passes by the row-vectorised kernel (models.codegen.RowKernel: the same bits) once it is built;
-        # CasADi's map until then (a first run does not wait for its compile)
-        self._row_kernel = RowKernel(rj) if info["compiled"] else None
+        self._rj, self._compile = rj, compile
+        # the chunks' passes: the row-vectorised kernel (models.codegen.RowKernel) once it is built; until then the
+        # row interpreter (models.rowvm: no compile of its own); CasADi's compiled map where neither runs. The same
+        # bits on every path, so a first run neither waits for gcc nor gives other numbers.
+        self._row_kernel = RowKernel(rj) if compile else None
         self._rows = None if self._row_kernel is None else self._row_kernel.ready()
-        self._kargs = None  # per chunk, the kernel's arguments (set_data)
+        self._vm = row_program(rj) if compile and self._rows is None else None
+        self._rj_fun = None
+        info = {"compiled": compile, "compile_s": 0.0, "cache": "row kernel" if self._rows else "row interpreter"}
+        if self._rows is None and self._vm is None:
+            self._rj_fun, info = compiled(rj, compile)
+        self._kargs = None  # per chunk, the kernel's (or interpreter's) arguments (set_data)
         self.chunk = int(chunk)
         self._maps: dict = {}
         self.info = {"compiled": info["compiled"], "compile_s": info["compile_s"], "cache": info.get("cache"),
                      "row_kernel_lanes": None if self._rows is None else self._rows[1],
-                     "build_s": time.perf_counter() - t0}
+                     "row_interpreter": self._vm is not None, "build_s": time.perf_counter() - t0}
         self._r_fun = None  # residuals alone (built on first use: evaluate_f)
         self._r_bufs = None
         self._f_x = self._f_last = None  # x and f of the last residual-only pass
@@ -101,6 +110,14 @@ class LeastSquaresEvaluator:
         self._prev_x = self._prev = None  # the full evaluation before the last (a solver's accepted point)
         self._x_at = None  # x of the residuals and Jacobians now in the buffers
         self.n_evals = 0  # passes that computed r and J (several chunks: a sweep over them; one: a buffer evaluation)
+
+    @property
+    def rj_fun(self) -> ca.Function:
+        """The per-row (r, J') Function, compiled (CasADi's C, cached) on first use: the map's evaluations."""
+        if self._rj_fun is None:
+            self._rj_fun, info = compiled(self._rj, self._compile)
+            self.info["compile_s"] += info["compile_s"]
+        return self._rj_fun
 
     def _map(self, C):
         if C not in self._maps:
@@ -168,6 +185,10 @@ class LeastSquaresEvaluator:
             self._kargs = [(C, ptr(self._xbuf), *(ptr(a) for a in args), *(ptr(o) for o in self._outs))
                            for args in self._chunks]
             self._bufs = (None, self._rows[0])
+            return
+        if self._vm is not None:
+            self._kargs = [self._vm.args(C, [self._xbuf, *args], self._outs) for args in self._chunks]
+            self._bufs = (None, self._vm)
             return
         self._kargs = None
         F = self._map(C)
@@ -336,23 +357,30 @@ class LeastSquaresEvaluator:
                 nx = self.nx
                 xs = ca.SX.sym("x", nx)
                 qs, ys, ws = (ca.SX.sym(n, k) for n, k in (("q", self.nq), ("y", self.ny), ("w", self.nr)))
-                r = ca.Function("kc_r_row", [xs, qs, ys, ws], [ca.densify(self.residual(xs, qs, ys, ws))])
-                self._r_fun = compiled(r, self.info["compiled"])[0]
-            F = self._r_fun.map(f"r_{self._C}", "serial", self._C, [0], [])
-            out = np.zeros((self._C, self.nr))
-            xbuf = np.zeros(self.nx)
-            buf, ev = F.buffer()
-            buf.set_arg(0, memoryview(xbuf))
-            buf.set_res(0, memoryview(out))
-            self._r_bufs = (buf, ev, xbuf, out)
-        buf, ev, xbuf, out = self._r_bufs
+                self._r_fun = ca.Function("kc_r_row", [xs, qs, ys, ws], [ca.densify(self.residual(xs, qs, ys, ws))])
+            out, xbuf = np.zeros((self._C, self.nr)), np.zeros(self.nx)
+            prog = row_program(self._r_fun) if self.info["compiled"] else None
+            if prog is not None:  # the row interpreter (no compile of its own; the same bits)
+                calls = [prog.args(self._C, [xbuf, *args], [out]) for args in self._chunks]
+                self._r_bufs = (lambda k: prog(*calls[k]), xbuf, out)
+            else:  # CasADi's compiled map
+                F = compiled(self._r_fun, self.info["compiled"])[0].map(f"r_{self._C}", "serial", self._C, [0], [])
+                buf, ev = F.buffer()
+                buf.set_arg(0, memoryview(xbuf))
+                buf.set_res(0, memoryview(out))
+
+                def run(k, buf=buf, ev=ev):
+                    for i, a in enumerate(self._chunks[k]):
+                        buf.set_arg(i + 1, memoryview(a))
+                    ev()
+
+                self._r_bufs = (run, xbuf, out)
+        run, xbuf, out = self._r_bufs
         xbuf[:] = x
 
         def passes():
-            for args in self._chunks:
-                for i, a in enumerate(args):
-                    buf.set_arg(i + 1, memoryview(a))
-                ev()
+            for k in range(len(self._chunks)):
+                run(k)
                 yield out, None
 
         # evaluate's multi-chunk sum, in its order and BLAS-thread setting: the same bits

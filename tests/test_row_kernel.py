@@ -1,7 +1,8 @@
 """The row-vectorised kernel (models.codegen.compiled_rows, issue 17 target 2): C generated from a per-row
-Function's instructions, several rows per vector. It replaces CasADi's compiled map in the least-squares evaluator
-only because it gives the same bits: these tests compare it with CasADi's own compiled code, operation by
-operation and on the calibration residuals, and check that what it cannot do falls back to the map."""
+Function's instructions, several rows per vector; and the row interpreter (models.rowvm) that evaluates while the
+kernel builds. They replace CasADi's compiled map in the least-squares evaluator only because they give the same
+bits: these tests compare both with CasADi's own compiled code, operation by operation and on the calibration
+residuals, and check that what they cannot do falls back to the map."""
 from __future__ import annotations
 
 import os
@@ -11,7 +12,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kinecal.models import codegen
+from kinecal.models import codegen, rowvm
 
 pytestmark = pytest.mark.skipif(codegen._row_target() is None, reason="the row kernel is built on x86-64 only")
 
@@ -31,6 +32,16 @@ def _kernel_rows(fun, X, *row_inputs):
     return outs
 
 
+def _interpreter_rows(fun, X, *row_inputs):
+    """The same outputs from the row interpreter's program of fun."""
+    prog = rowvm.row_program(fun)
+    n = len(row_inputs[0])
+    ins = [np.ascontiguousarray(X, float)] + [np.ascontiguousarray(a, float) for a in row_inputs]
+    outs = [np.zeros((n, fun.nnz_out(k))) for k in range(fun.n_out())]
+    prog(*prog.args(n, ins, outs))
+    return outs
+
+
 def _casadi_rows(fun, X, *row_inputs):
     """The same outputs from CasADi's compiled function, row by row."""
     ext, info = codegen.compiled(fun)
@@ -44,7 +55,11 @@ def _casadi_rows(fun, X, *row_inputs):
     return [np.array(o) for o in out]
 
 
-def test_every_operation_of_the_tables_gives_casadis_bits():
+@pytest.mark.parametrize("backend,n", [("kernel", 64), ("interpreter", 64), ("interpreter", 5),
+                                       ("interpreter", 136), ("interpreter", 200)])
+def test_every_operation_of_the_tables_gives_casadis_bits(backend, n):
+    """n rows: the interpreter's blocks are 64 rows (5: one through its zero-filled copy; 136 and 200: whole
+    blocks, the last ending at row n)."""
     x, q = ca.SX.sym("x", 2), ca.SX.sym("q", 3)
     a, b, c = q[0], q[1], q[2]
     s = x[0] * 0.7 + ca.sin(x[1])  # a value of the parameters alone: computed once, before the rows
@@ -56,12 +71,12 @@ def test_every_operation_of_the_tables_gives_casadis_bits():
              a * 1e-300 * 1e-300, a + np.inf * 0 + b]
     fun = ca.Function("ops", [x, q], [ca.vertcat(*exprs)])
     rng = np.random.default_rng(3)
-    n = 64
     Q = np.column_stack([rng.normal(size=n) * 3, rng.uniform(-1.2, 1.2, n), rng.uniform(-0.5, 4, n)])
     Q[:4] = [[0.0, -0.0, 0.0], [-0.0, 0.0, -1.0], [1.0, 1.0, 1.0], [np.nan, 2.0, np.inf]]  # signed zeros, NaN, inf
     X = np.array([0.3, -1.1])
+    rows = _kernel_rows if backend == "kernel" else _interpreter_rows
     with np.errstate(all="ignore"):
-        (got,), (ref,) = _kernel_rows(fun, X, Q), _casadi_rows(fun, X, Q)
+        (got,), (ref,) = rows(fun, X, Q), _casadi_rows(fun, X, Q)
     assert got.shape == ref.shape == (n, len(exprs))
     assert (_bits(got) == _bits(ref)).all(), np.argwhere(_bits(got) != _bits(ref))[:5]
 
@@ -69,8 +84,8 @@ def test_every_operation_of_the_tables_gives_casadis_bits():
 @pytest.mark.parametrize("robot,model,measure", [("ur5", "placement", "pose"), ("tiago", "complete", "pose"),
                                                  ("puma7", "dh", "position")])
 def test_the_calibration_residuals_and_sums_are_casadis_bits(robot, model, measure, monkeypatch):
-    """(r, J') of each row and (f, J'r, J'J) of the evaluator: kernel and CasADi's map, bit for bit, one chunk and
-    several."""
+    """(r, J') of each row and (f, J'r, J'J) of the evaluator: kernel, interpreter and CasADi's map, bit for bit,
+    one chunk and several."""
     from kinecal.models import load_robot
     from kinecal.problems import OpenChainOptions, open_chain_ls, simulate
     from kinecal.solvers.evaluator import LeastSquaresEvaluator
@@ -84,25 +99,35 @@ def test_the_calibration_residuals_and_sums_are_casadis_bits(robot, model, measu
     spec = open_chain_ls(chain, rows, OpenChainOptions())
     fun = spec.residual
     ev = {}
-    for on in ("wait", "0"):
+    modes = ("wait", "interpreter", "0")
+    for on in modes:
         monkeypatch.setenv("KINECAL_ROW_KERNEL", on)
         ev[on] = LeastSquaresEvaluator(fun, chunk=64)
     assert ev["wait"].info["row_kernel_lanes"] and ev["0"].info["row_kernel_lanes"] is None
+    assert ev["interpreter"]._vm is not None and ev["interpreter"].info["row_kernel_lanes"] is None
+    assert ev["wait"]._vm is None and ev["0"]._vm is None
     for e in ev.values():
         e.set_data(spec.q, spec.y, spec.w)
-    assert ev["wait"]._kargs is not None and ev["0"]._kargs is None
+    assert ev["wait"]._kargs is not None and ev["interpreter"]._kargs is not None and ev["0"]._kargs is None
     x = spec.x0 + rng.normal(size=len(spec.x0)) * 1e-3
-    a, b = ev["wait"].evaluate(x), ev["0"].evaluate(x)
-    for u, v in zip(a, b):
-        assert (_bits(u) == _bits(v)).all()
+    ref = ev["0"].evaluate(x)
+    for on in modes[:2]:
+        for u, v in zip(ev[on].evaluate(x), ref):
+            assert (_bits(u) == _bits(v)).all(), on
+    # the residual-only passes (Ipopt's f after a rejected trial): the interpreter's program of r alone
+    e = ev["interpreter"]
+    e._f_pending = True
+    x2 = x + 1e-4
+    assert e.evaluate_f(x2) == ev["0"].evaluate(x2)[0] and e.n_f_evals == 1
     one = {}
-    for on in ("wait", "0"):  # one chunk (the cross-validation's folds)
+    for on in modes:  # one chunk (the cross-validation's folds)
         monkeypatch.setenv("KINECAL_ROW_KERNEL", on)
         e = LeastSquaresEvaluator(fun, chunk=512)
         e.set_data(spec.q[:40], spec.y[:40], spec.w[:40])
         one[on] = e.evaluate(x)
-    for u, v in zip(one["wait"], one["0"]):
-        assert (_bits(u) == _bits(v)).all()
+    for on in modes[:2]:
+        for u, v in zip(one[on], one["0"]):
+            assert (_bits(u) == _bits(v)).all(), on
 
 
 def _chain_residual(n_joints=5, name="bg_rows"):
@@ -114,7 +139,7 @@ def _chain_residual(n_joints=5, name="bg_rows"):
     return ca.Function(name, [x, q, y, w], [r])
 
 
-def test_a_first_run_evaluates_on_casadis_map_while_the_kernel_builds_then_takes_it(tmp_path, monkeypatch):
+def test_a_first_run_evaluates_on_the_interpreter_while_the_kernel_builds_then_takes_it(tmp_path, monkeypatch):
     """The default: the evaluator does not wait for gcc; set_data takes the kernel once the background build has put
     it in the cache folder; the numbers are the same bits before and after; a second evaluator of the structure
     finds the library (no second build)."""
@@ -132,7 +157,7 @@ def test_a_first_run_evaluates_on_casadis_map_while_the_kernel_builds_then_takes
     q, y, w = rng.normal(size=(30, 5)), rng.normal(size=(30, 2)), np.ones((30, 2))
     ev.set_data(q, y, w)
     kernel = ev._row_kernel
-    assert ev._kargs is None and kernel.proc is not None  # not waited for: CasADi's map evaluates
+    assert kernel.proc is not None and ev._bufs[1] is ev._vm is not None  # not waited for: the interpreter evaluates
     x = rng.normal(size=5) * 0.1
     before = [np.copy(a) for a in ev.evaluate(x)]
     deadline = time.monotonic() + 120
