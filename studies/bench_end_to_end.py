@@ -12,7 +12,9 @@ camera frame (xtion_rgb_optical_frame) up through the head joints and down the a
 centimetre (sd 10 mm / 0.5 deg) and millimetre noise (1 mm / 0.05 deg), calibrated with the measured-data method
 (``--prior auto --loss cauchy``) and ``--cv 5``. Printed: its warm whole process against the UR10 run's (target
 <= 2.5x) and its first run with an empty compiled-code cache ($KINECAL_CACHE a new folder) against its warm run
-(target <= 1.5x).
+(target <= 1.5x). The first run evaluates on the row interpreter while the model's row kernel builds at the lowest
+priority; the build goes on after the run, and the benchmark waits for it (untimed: runs.csv's
+kernel_build_after_s) before the next run.
 
 Target 5: ``kinecal calibrate --poses 20000`` (simulated UR5, the default job at scale): the whole process against
 its own solve time (``solve_s`` of result.json; target <= 3x) and its peak memory (max RSS; target <= 300 MB).
@@ -72,6 +74,16 @@ def timed(cmd, env=None, cwd=None) -> dict:
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({p.returncode}): {stderr.strip()[-2000:]}")
     return {"wall_s": wall, "maxrss_mb": usage.ru_maxrss / 1024, "stdout": stdout}  # (Linux: kB)
+
+
+def _wait_for_builds(folder, timeout=600.0) -> float:
+    """Seconds until no background build's marker (*.building) is left in the cache folder `folder`."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < timeout:
+        if not any(n.endswith(".building") for n in (os.listdir(folder) if os.path.isdir(folder) else ())):
+            break
+        time.sleep(0.1)
+    return time.perf_counter() - t0
 
 
 def kinecal_cmd(args, out):
@@ -151,6 +163,9 @@ def main(out_dir, quick=False, repeats=None):
             for k in range(R):
                 cold = dict(env, KINECAL_CACHE=os.path.join(work, f"cold-cache-{k}"))  # empty: codegen + gcc
                 run("kinecal_tiago_head_cold", kinecal_cmd(tiago, os.path.join(work, "tiago-cold")), env=cold)
+                # the row kernel's build goes on after the run (at the lowest priority): waited for, untimed, so that
+                # it takes no core from the next runs; how long it went on is recorded
+                runs[-1]["kernel_build_after_s"] = _wait_for_builds(os.path.join(cold["KINECAL_CACHE"], "jit"))
         big = ["--poses", "500" if quick else "20000"]
         for _ in range(R):
             run("kinecal_ur5_20000" if not quick else "kinecal_ur5_500", kinecal_cmd(big, os.path.join(work, "big")))
@@ -180,6 +195,8 @@ def main(out_dir, quick=False, repeats=None):
         "target1_kinecal_over_figaroh": None if f_ur10 is None else k_ur10 / f_ur10,
         "target2_tiago_warm_over_ur10": t_warm / k_ur10,
         "target2_tiago_cold_over_warm": None if t_cold is None else t_cold / t_warm,
+        "target2_kernel_build_after_cold_s": (None if "kernel_build_after_s" not in df else
+                                              _median(list(df["kernel_build_after_s"].dropna()))),
         "target5_whole_over_solve": t_big / big_solve_s, "target5_solve_s": big_solve_s,
         "targets": {"t1_le_one_third": None if f_ur10 is None else bool(k_ur10 <= f_ur10 / 3),
                     "t2_warm_le_2.5x_ur10": bool(t_warm <= 2.5 * k_ur10),
