@@ -289,28 +289,39 @@ void {name}(int n, {args}, {outs}) {{
 # waits for it: where the job uses every core (the folds), it takes what they leave, and ends after the job if need
 # be, while the job evaluates on the row interpreter (models.rowvm). Not in a session of its own: Linux shares the
 # CPU between sessions (autogroups) before it reads nice values, so there it would take a core's half anyway.
-# argv: tmp_so so tmp_dir marker nice compiler-command...
+# argv: tmp_so so tmp_dir marker nice compiler-command..., for each library (several: separated by --then, built one
+# after the other, as the builds a process leaves at its exit).
 _BUILD_CHILD = """
 import os, shutil, subprocess, sys
-tmp_so, so, tmp, marker, nice, cmd = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5], sys.argv[6:]
-code = 1
-try:
-    if nice == "1":
-        os.nice(19)
-    p = subprocess.run(cmd, capture_output=True, timeout=600)
-    code = p.returncode
-    if code == 0:
-        os.replace(tmp_so, so)
-    else:
-        sys.stderr.buffer.write((p.stderr + p.stdout)[-8000:])
-except (OSError, subprocess.SubprocessError) as e:
-    sys.stderr.write(type(e).__name__ + ': ' + str(e))
-finally:
-    shutil.rmtree(tmp, ignore_errors=True)
+jobs = [[]]
+for a in sys.argv[1:]:
+    jobs.append([]) if a == "--then" else jobs[-1].append(a)
+code, niced = 0, False
+for j, (tmp_so, so, tmp, marker, nice, *cmd) in enumerate(jobs):
+    for later in jobs[j:]:  # (queued builds keep their markers fresh: nobody takes them over as dead)
+        try:
+            os.utime(later[3])
+        except OSError:
+            pass
     try:
-        os.remove(marker)
-    except OSError:
-        pass
+        if nice == "1" and not niced:
+            os.nice(19)
+            niced = True
+        p = subprocess.run(cmd, capture_output=True, timeout=600)
+        if p.returncode == 0:
+            os.replace(tmp_so, so)
+        else:
+            code = p.returncode
+            sys.stderr.buffer.write((p.stderr + p.stdout)[-8000:])
+    except (OSError, subprocess.SubprocessError) as e:
+        code = 1
+        sys.stderr.write(type(e).__name__ + ': ' + str(e))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            os.remove(marker)
+        except OSError:
+            pass
 sys.exit(code)
 """
 BUILD_MARKER_AGE_S = 900  # a marker older than this is a build that died (the child's own timeout is 600 s)
@@ -409,10 +420,11 @@ class RowKernel:
             return True
         return False
 
-    def _start(self, now: bool = False):
+    def _start(self, now: bool = False, batch: list | None = None):
         """Start the build unless this process has one in flight (then ready() starts it later, or the process's
         exit: one background compile per process at a time) or another process builds this library. now: start it
-        whatever is in flight (at exit)."""
+        whatever is in flight (at exit). batch: append the build's arguments to it instead (one child builds them
+        all, one after the other)."""
         if self._known() or self._settle_from_disk():
             return
         if not now and any(b.proc.poll() is None for b in _BUILDS if b is not self):
@@ -439,10 +451,12 @@ class RowKernel:
                 fh.write(self._src)
             self._src = None
             self._cmd = [self.cc, *self._flags, "-fPIC", "-shared", c_file, "-o", tmp_so, "-lm"]
+            job = [tmp_so, self.so, self._tmp, self.marker, "0" if self._wait else "1", *self._cmd]
+            if batch is not None:
+                batch.append(job)
+                return
             # -I: the child imports nothing of the working directory or the environment's paths
-            nice = "0" if self._wait else "1"
-            self.proc = subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, tmp_so, self.so, self._tmp,
-                                          self.marker, nice, *self._cmd], stdin=subprocess.DEVNULL,
+            self.proc = subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, *job], stdin=subprocess.DEVNULL,
                                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, process_group=0)
         except OSError as e:  # a cache folder that cannot be written, no room, no interpreter to start
             _remove(self.marker)
@@ -532,10 +546,22 @@ _DEFERRED: list = []  # its RowKernels waiting for the build in flight to end
 
 
 def _start_deferred():
-    """At exit: the builds still waiting start (in their own process groups: the next run finds their libraries)."""
+    """At exit: the builds still waiting start, in one child that builds them one after the other (in its own process
+    group: the next run finds their libraries; not one compiler per structure at once, ~150 MB each)."""
+    batch = []
     for k in list(_DEFERRED):
         if k._waiting and os.getpid() == k.owner:
-            k._start(now=True)
+            k._start(now=True, batch=batch)
+    if not batch:
+        return
+    args = [a for job in batch for a in ("--then", *job)][1:]
+    try:
+        subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, *args], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, process_group=0)
+    except OSError:  # (at exit: nobody to tell; the next run builds them)
+        for job in batch:
+            _remove(job[3])
+            shutil.rmtree(job[2], ignore_errors=True)
 
 
 def _forget_builds_in_child():

@@ -255,22 +255,23 @@ def test_a_library_that_cannot_be_loaded_is_built_again(tmp_path, monkeypatch):
 
 
 def test_builds_wait_for_the_one_in_flight_and_start_at_exit_at_the_latest(tmp_path):
-    """One background compile at a time per process; one still waiting when the process ends starts then (its
-    library is there for the next run)."""
+    """One background compile at a time per process; those still waiting when the process ends start then, built
+    one after the other by one child (their libraries are there for the next run)."""
     import subprocess
     import sys
     import time
 
     code = ("import casadi as ca, sys\nfrom kinecal.models import codegen\n"
             "x, q = ca.SX.sym('x', 2), ca.SX.sym('q', 2)\n"
-            "ks = [codegen.RowKernel(ca.Function(f'f{k}', [x, q], [ca.sin(x * q + k)])) for k in range(2)]\n"
-            "print(ks[0].proc is not None, ks[1].proc is None, ks[1] in codegen._DEFERRED, flush=True)\n")
+            "ks = [codegen.RowKernel(ca.Function(f'f{k}', [x, q], [ca.sin(x * q + k)])) for k in range(3)]\n"
+            "print(ks[0].proc is not None, all(k.proc is None and k in codegen._DEFERRED for k in ks[1:]), flush=True)\n")
     env = dict(os.environ, KINECAL_CACHE=str(tmp_path), KINECAL_ROW_KERNEL="1")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["True", "True", "True"]
+    assert out.stdout.split() == ["True", "True"]
     deadline = time.monotonic() + 120
     libs = lambda: [p for p in (tmp_path / "jit").iterdir() if p.name.startswith("kr_")]  # noqa: E731
-    while (len(libs()) < 2 or any(p.suffix != ".so" for p in libs())) and time.monotonic() < deadline:
+    while (len(libs()) < 3 or any(p.suffix != ".so" for p in libs())) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert len(libs()) == 2 and all(p.suffix == ".so" for p in libs())  # both built, no marker or folder left
+    assert len(libs()) == 3 and all(p.suffix == ".so" for p in libs())  # all built, no marker or folder left
+    assert [p.name for p in (tmp_path / "jit").iterdir() if not p.name.startswith("kr_")] == []
