@@ -184,6 +184,20 @@ class _Unsupported(Exception):
     pass
 
 
+_LAST_WALK: list = [None, None]  # (Function, its instructions): the last one read
+
+
+def instructions(fun: ca.Function) -> list:
+    """fun's instructions as (op, outputs, inputs, constant or None) (the row kernel's generator and the row
+    interpreter read the same Function one after the other: one walk, ~0.05 s for 14500 instructions)."""
+    if _LAST_WALK[0] is not fun:
+        walk = [(op, fun.instruction_output(k), fun.instruction_input(k),
+                 float(fun.instruction_constant(k)) if op == ca.OP_CONST else None)
+                for k, op in ((k, fun.instruction_id(k)) for k in range(fun.n_instructions()))]
+        _LAST_WALK[:] = [fun, walk]
+    return _LAST_WALK[1]
+
+
 def row_kernel_source(fun: ca.Function, name: str, lanes: int) -> str:
     """C of ``void name(int n, x, q, y, ..., out0, out1, ...)``: fun's instructions for rows i = 0 .. n-1 (n a
     multiple of lanes), lanes rows at a time; input 0 shared, input k of row i at a_k + i nnz_in(k), output k of row
@@ -212,13 +226,11 @@ def row_kernel_source(fun: ca.Function, name: str, lanes: int) -> str:
             pre.append(f"const vd v{k} = bc(s{k});")
         return vec[k]
 
-    def const(k):
-        c = float(fun.instruction_constant(k))
+    def const(c):
         return repr(c) if c == c and abs(c) != float("inf") else ("NAN" if c != c else "INFINITY" if c > 0 else
                                                                   "(-INFINITY)")
 
-    for k in range(fun.n_instructions()):
-        op, o, i = fun.instruction_id(k), fun.instruction_output(k), fun.instruction_input(k)
+    for k, (op, o, i, c) in enumerate(instructions(fun)):
         if op == ca.OP_OUTPUT:
             written[o[0]].add(o[1])
             body.append(f"st(o{o[0]} + {o[1]}, {sz_out[o[0]]}, {row(i[0])});")
@@ -228,7 +240,7 @@ def row_kernel_source(fun: ca.Function, name: str, lanes: int) -> str:
         if op == ca.OP_CONST or (op == ca.OP_INPUT and i[0] == 0) or (args and all(j in shared for j in args)):
             sa = [f"s{shared[j]}" for j in args]
             if op == ca.OP_CONST:
-                e = const(k)
+                e = const(c)
             elif op == ca.OP_INPUT:
                 e = f"a0[{i[1]}]"
             elif op in _BIN:

@@ -52,6 +52,7 @@ _FUSED_EXPR = {MA_L: "(m+{c})", MA_R: "({c}+m)", MS_L: "(m-{c})", MS_R: "({c}-m)
 _SCALAR_A = {code: MS_R + 1 + k for k, code in enumerate([*(_CODE[op] for op in _BIN), *_FUSED_EXPR])}
 _SCALAR_B = {_CODE[op]: MS_R + 1 + len(_SCALAR_A) + k for k, op in enumerate(_BIN)}
 _N_ARGS = {op: (2 if op in _BIN or op in _LANE2 else 1) for op in _OPS}
+_VECTOR = [*_BIN, ca.OP_NEG, ca.OP_SQ, ca.OP_TWICE, ca.OP_INV, ca.OP_FABS]  # the steps vectorised in the block loop
 
 
 def _expression(op, a, b):
@@ -67,7 +68,11 @@ def vm_source(block: int = _BLOCK) -> str:
     """The interpreter's C: kv_run(ctx, n, inputs, outputs) (see RowProgram)."""
     scalar = "\n".join(f"      case {_CODE[op]}: S[p->o] = {_expression(op, 'S[p->a]', 'S[p->b]')}; break;"
                        for op in _OPS)
-    rows = [f"    case {_CODE[op]}: LOOP(o[r] = {_expression(op, 'a[r]', 'b[r]')}) break;" for op in _OPS]
+    rows = [f"    case {_CODE[op]}: LOOP(o[r] = {_expression(op, 'a[r]', 'b[r]')}) break;" for op in _VECTOR]
+    # the other operations (libm calls, comparisons, logic: few steps) in a function of their own, not vectorised
+    # (gcc's vectorised comparisons were half the library's compile time; the libm calls run lane by lane anyway)
+    lanes = "\n".join(f"    case {_CODE[op]}: LOOP(o[r] = {_expression(op, 'a[r]', 'b[r]')}) break;"
+                      for op in _OPS if op not in _VECTOR)
     for code, e in _FUSED_EXPR.items():
         for step, fa, pre, post in ((code, "a[r]", "", ""),
                                     (_SCALAR_A[code], "sa", "{ const double sa = S[p->a]; ", " }")):
@@ -96,6 +101,14 @@ typedef struct {{
 /* (ivdep: the operands are whole slots, the same slot or disjoint ones) */
 #define LOOP(E) _Pragma("GCC ivdep") for (int r = 0; r < B; r++) {{ E; }}
 
+static __attribute__((noinline, optimize("no-tree-vectorize")))
+void lanes(int op, double* o, const double* a, const double* b) {{
+  switch (op) {{
+{lanes}
+    default: break;
+  }}
+}}
+
 /* rows i .. i + B - 1 */
 static void block(const ctx_t* ctx, int i, const double* const* ins, double* const* outs) {{
   const double* S = ctx->S;
@@ -110,7 +123,7 @@ static void block(const ctx_t* ctx, int i, const double* const* ins, double* con
     case {ST}: {{ const size_t s = (size_t)ctx->sz_out[p->o]; double* dst = outs[p->o] + (size_t)i * s + p->b;
                LOOP(dst[r * s] = a[r]) break; }}
 {rows}
-    default: break;
+    default: lanes(p->op, o, a, b); break;
     }}
   }}
 }}
@@ -296,14 +309,13 @@ class RowProgram:
                 bcast[s] = sz_w + len(bcast)
             return bcast[s]
 
-        for k in range(fun.n_instructions()):
-            op, o, i = fun.instruction_id(k), fun.instruction_output(k), fun.instruction_input(k)
+        for op, o, i, const in codegen.instructions(fun):
             if op == ca.OP_OUTPUT:
                 written[o[0]].add(o[1])
                 prog.append([ST, o[0], row(i[0]), o[1], 0, -1])
                 continue
             if op == ca.OP_CONST:
-                consts.append(float(fun.instruction_constant(k)))
+                consts.append(const)
                 shared[o[0]] = len(sprog)
                 sprog.append([CONST, len(sprog), len(consts) - 1, 0, 0, -1])
                 continue
