@@ -141,7 +141,9 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
 # f's instructions: the instructions of x alone once, then the rows a few at a time, each work value a GCC vector of
 # one value per row (element-wise + - * / are the IEEE operations of the scalar code; the other operations are the
 # scalar expressions CasADi's C writes, lane by lane, the same libm calls), compiled without floating-point
-# contraction: the same bits as CasADi's compiled map (x86-64 only: there CasADi's -O1 build has no FMA to contract
+# contraction: the same bits as CasADi's compiled map but for the sign and payload of a NaN made from two NaNs (x86
+# returns the first operand's, and gcc orders the operands of + and * as it likes, in CasADi's code too; a copysign
+# of such a NaN then differs) (x86-64 only: there CasADi's -O1 build has no FMA to contract
 # to; elsewhere, e.g. aarch64, it may contract and the CasADi map stays). Measured (tiago, 66 parameters, 256 rows):
 # 0.22 ms with AVX (4 rows a vector), 0.48 ms with SSE2 (2 rows), against 1.1 ms for CasADi's map.
 _ROW_VERSION = "rows-3"
@@ -304,27 +306,44 @@ void {name}(int n, {args}, {outs}) {{
 # argv: tmp_so so tmp_dir marker nice compiler-command..., for each library (several: separated by --then, built one
 # after the other, as the builds a process leaves at its exit).
 _BUILD_CHILD = """
-import os, shutil, subprocess, sys
+import os, shutil, signal, subprocess, sys, time
 jobs = [[]]
 for a in sys.argv[1:]:
     jobs.append([]) if a == "--then" else jobs[-1].append(a)
-code, niced = 0, False
-for j, (tmp_so, so, tmp, marker, nice, *cmd) in enumerate(jobs):
-    for later in jobs[j:]:  # (queued builds keep their markers fresh: nobody takes them over as dead)
+
+
+def touch(j):  # this build's marker and those queued after it stay fresh: nobody takes them over as dead
+    for later in jobs[j:]:
         try:
             os.utime(later[3])
         except OSError:
             pass
+
+
+code, niced = 0, False
+for j, (tmp_so, so, tmp, marker, nice, *cmd) in enumerate(jobs):
+    touch(j)
     try:
         if nice == "1" and not niced:
             os.nice(19)
             niced = True
-        p = subprocess.run(cmd, capture_output=True, timeout=600)
+        # a compile at the lowest priority on busy cores may take long in wall-clock time: a generous limit
+        limit, t0, out = (3600 if niced else 600), time.monotonic(), None
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, process_group=0)
+        while out is None:
+            try:
+                out = p.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                touch(j)
+                if time.monotonic() - t0 > limit:
+                    os.killpg(p.pid, signal.SIGKILL)  # the driver and its cc1
+                    p.communicate()
+                    raise
         if p.returncode == 0:
             os.replace(tmp_so, so)
         else:
             code = p.returncode
-            sys.stderr.buffer.write((p.stderr + p.stdout)[-8000:])
+            sys.stderr.buffer.write((out[1] + out[0])[-8000:])
     except (OSError, subprocess.SubprocessError) as e:
         code = 1
         sys.stderr.write(type(e).__name__ + ': ' + str(e))
@@ -336,7 +355,7 @@ for j, (tmp_so, so, tmp, marker, nice, *cmd) in enumerate(jobs):
             pass
 sys.exit(code)
 """
-BUILD_MARKER_AGE_S = 900  # a marker older than this is a build that died (the child's own timeout is 600 s)
+BUILD_MARKER_AGE_S = 900  # a marker older than this is a build that died (a live one touches its own every 30 s)
 
 
 class RowKernel:
@@ -349,9 +368,11 @@ class RowKernel:
     CompileWarning from the process that started it). KINECAL_ROW_KERNEL=wait (or wait=True): wait for the build.
     One build at a time per process (others wait for it, at the latest for the process's exit); one per library
     across processes (a marker file beside it, taken over when older than BUILD_MARKER_AGE_S). Fork-safe: a forked
-    process loads the library once it is there; only the process that started a build reaps it and warns."""
+    process loads the library once it is there; only the process that started a build reaps it and warns.
+    build: False (or a callable that returns False, asked only when a build would start): the library if it is in
+    the cache folder, no build (the caller knows that the compiler fails)."""
 
-    def __init__(self, fun: ca.Function, wait: bool = False):
+    def __init__(self, fun: ca.Function, wait: bool = False, build=True):
         import ctypes
 
         self.result = None  # (kernel, lanes) or () for none, once settled
@@ -379,6 +400,9 @@ class RowKernel:
         if os.path.exists(self.so) and not self._settle_from_disk(warn=False):
             _remove(self.so)  # unloadable (truncated, another toolchain's): built again, as compiled() does
         if self.result is not None:
+            return
+        if not (build() if callable(build) else build):
+            self.result = ()  # (not remembered: a later RowKernel of the structure may build it)
             return
         try:
             self._src = row_kernel_source(fun, self.name, self.lanes)
@@ -552,7 +576,7 @@ def _remove(path):
         pass
 
 
-_INSTEAD = "evaluating CasADi's compiled map instead (slower, same numbers)"
+_INSTEAD = "evaluating without it (slower, same numbers)"
 _BUILDS: list = []  # this process's RowKernels whose build was started and is not settled
 _DEFERRED: list = []  # its RowKernels waiting for the build in flight to end
 

@@ -9,7 +9,8 @@ doubles), reading a value of the parameters alone from its scalar (products and 
 A multiply followed by the addition or subtraction that reads it is one step. Each value is computed by the
 expression CasADi's generated C writes for its operation (the tables of codegen), in the same order, compiled
 without floating-point contraction and with fmin/fmax called in libm: the same bits as CasADi's compiled map and
-the row kernel (tests/test_row_kernel.py, tests/test_row_vm.py). Measured (the 66-parameter head-camera chain, 256
+the row kernel (tests/test_row_kernel.py, tests/test_row_vm.py), but for the sign and payload of a NaN made from two
+NaNs (see codegen: gcc orders the operands of + and * as it likes, in CasADi's code too). Measured (the 66-parameter head-camera chain, 256
 rows, one pass): 0.35 ms, against 1.1 ms for CasADi's compiled map and 0.22 ms for the kernel.
 
 x86-64 only, as the row kernel (_row_target): elsewhere CasADi's -O1 build may contract to FMA and the numbers
@@ -236,21 +237,25 @@ def _wait_for_build(so):
         pending[1].wait()
         return
     marker = so + ".building"
-    while os.path.exists(marker) and not os.path.exists(so) and codegen._age(marker) < 120:
+    while os.path.exists(marker) and not os.path.exists(so) and codegen._age(marker) < _STALE_S:
         time.sleep(0.02)
+
+
+_STALE_S = 60.0  # a marker older than this is a build that died (the build child touches it every 30 s)
 
 
 @functools.lru_cache(maxsize=1)
 def vm_library():
-    """The interpreter's kv_run (a ctypes function), built once per machine into the cache folder (~0.4 s;
-    start_build may have begun it), or None: off x86-64, a failed compile (one CompileWarning)."""
+    """The interpreter's kv_run (a ctypes function), built once per machine into the cache folder (~0.3 s;
+    start_build may have begun it), or None: off x86-64, a failed compile (a CompileWarning; the evaluator then
+    builds no row kernel either: one line for a compiler that fails)."""
     spec = _spec()
     if spec is None:
         return None
     name, cc, flags, src = spec
     so = _so(name)
     _wait_for_build(so)
-    instead = "evaluating CasADi's compiled map instead (slower, same numbers)"
+    instead = "evaluating with CasADi instead (slower, same numbers)"
     for attempt in range(2):
         if not os.path.exists(so):
             def write(tmp):
@@ -264,6 +269,8 @@ def vm_library():
             except (OSError, subprocess.SubprocessError) as e:
                 codegen._warn_once("the row interpreter", codegen._failure_text(e, cc), instead)
                 return None
+            if codegen._age(so + ".building") >= _STALE_S:  # a dead build's marker: gone with it
+                codegen._remove(so + ".building")
         try:
             f = ctypes.CDLL(so).kv_run
         except OSError:  # truncated, another toolchain's: built again once
@@ -351,7 +358,8 @@ class RowProgram:
             np.array([fun.nnz_out(k) for k in range(n_out)], dtype=np.int32),
             np.array(consts or [0.0]), np.zeros(max(1, len(sprog))), np.zeros(self.n_slots * _BLOCK))
         sp, pr, bc, szi, szo, cs, S, W = self._arrays
-        # zero-filled B-row copies for calls of fewer rows (input 0, the parameters, is read from the caller's array)
+        # B-row copies for calls of fewer rows (input 0, the parameters, is read from the caller's array; the rows past
+        # n hold zeros or an earlier call's rows: computed and dropped)
         self._pads = ([np.zeros(_BLOCK * max(1, fun.nnz_in(k))) for k in range(n_in)],
                       [np.zeros(_BLOCK * max(1, fun.nnz_out(k))) for k in range(n_out)])
         self._pad_ptrs = ((ctypes.c_void_p * n_in)(*(a.ctypes.data for a in self._pads[0])),
@@ -437,6 +445,11 @@ def _fuse(prog):
         out.append(p)
         k += 1
     return out
+
+
+def available() -> bool:
+    """The interpreter runs here (x86-64, not turned off, its library built or loadable)."""
+    return _enabled() and vm_library() is not None
 
 
 def row_program(fun: ca.Function):

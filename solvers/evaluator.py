@@ -20,7 +20,7 @@ import numpy as np
 
 # the compiled-code cache lives with the models (the chain's kinematics use it too); its names stay importable here
 from kinecal.models.codegen import CompileWarning, RowKernel, cache_dir, compiled  # noqa: F401
-from kinecal.models.rowvm import row_program
+from kinecal.models import rowvm
 
 _BLAS = None  # threadpoolctl's controller, made on first use (False: not installed)
 _THREADED_FLOPS = 1 << 18  # OpenBLAS runs a product of fewer multiply-adds (m n k) on one thread anyway
@@ -85,9 +85,10 @@ class LeastSquaresEvaluator:
         # the chunks' passes: the row-vectorised kernel (models.codegen.RowKernel) once it is built; until then the
         # row interpreter (models.rowvm: no compile of its own); CasADi's compiled map where neither runs. The same
         # bits on every path, so a first run neither waits for gcc nor gives other numbers.
-        self._row_kernel = RowKernel(rj) if compile else None
+        # (no kernel build where the interpreter's own compile failed: the same compiler, one warning, not two)
+        self._row_kernel = RowKernel(rj, build=rowvm.available) if compile else None
         self._rows = None if self._row_kernel is None else self._row_kernel.ready()
-        self._vm = row_program(rj) if compile and self._rows is None else None
+        self._vm = rowvm.row_program(rj) if compile and self._rows is None else None
         self._rj_fun = None
         info = {"compiled": compile, "compile_s": 0.0, "cache": "row kernel" if self._rows else "row interpreter"}
         if self._rows is None and self._vm is None:
@@ -98,7 +99,7 @@ class LeastSquaresEvaluator:
         self.info = {"compiled": info["compiled"], "compile_s": info["compile_s"], "cache": info.get("cache"),
                      "row_kernel_lanes": None if self._rows is None else self._rows[1],
                      "row_interpreter": self._vm is not None, "build_s": time.perf_counter() - t0}
-        self._r_fun = None  # residuals alone (built on first use: evaluate_f)
+        self._r_fun = self._r_prog = None  # residuals alone (built on first use: evaluate_f), its interpreter program
         self._r_bufs = None
         self._f_x = self._f_last = None  # x and f of the last residual-only pass
         self._f_pending = False  # the last point asked for f alone has not been asked for its gradient (yet)
@@ -359,7 +360,7 @@ class LeastSquaresEvaluator:
                 qs, ys, ws = (ca.SX.sym(n, k) for n, k in (("q", self.nq), ("y", self.ny), ("w", self.nr)))
                 self._r_fun = ca.Function("kc_r_row", [xs, qs, ys, ws], [ca.densify(self.residual(xs, qs, ys, ws))])
             out, xbuf = np.zeros((self._C, self.nr)), np.zeros(self.nx)
-            prog = row_program(self._r_fun) if self.info["compiled"] else None
+            prog = self._r_prog = rowvm.row_program(self._r_fun) if self.info["compiled"] else None
             if prog is not None:  # the row interpreter (no compile of its own; the same bits)
                 calls = [prog.args(self._C, [xbuf, *args], [out]) for args in self._chunks]
                 self._r_bufs = (lambda k: prog(*calls[k]), xbuf, out)

@@ -116,9 +116,11 @@ def test_the_calibration_residuals_and_sums_are_casadis_bits(robot, model, measu
             assert (_bits(u) == _bits(v)).all(), on
     # the residual-only passes (Ipopt's f after a rejected trial): the interpreter's program of r alone
     e = ev["interpreter"]
+    monkeypatch.setenv("KINECAL_ROW_KERNEL", "interpreter")  # (read when the residual-only program is made)
     e._f_pending = True
     x2 = x + 1e-4
-    assert e.evaluate_f(x2) == ev["0"].evaluate(x2)[0] and e.n_f_evals == 1
+    assert _bits(e.evaluate_f(x2)) == _bits(ev["0"].evaluate(x2)[0]) and e.n_f_evals == 1
+    assert e._r_prog is not None  # (on the interpreter, not CasADi's map)
     one = {}
     for on in modes:  # one chunk (the cross-validation's folds)
         monkeypatch.setenv("KINECAL_ROW_KERNEL", on)
@@ -261,14 +263,21 @@ def test_builds_wait_for_the_one_in_flight_and_start_at_exit_at_the_latest(tmp_p
     import sys
     import time
 
-    code = ("import casadi as ca, sys\nfrom kinecal.models import codegen\n"
+    code = ("import atexit, casadi as ca, subprocess, sys\nfrom kinecal.models import codegen\n"
+            "started = []\n"
+            "class Counted(subprocess.Popen):\n"
+            "    def __init__(self, *a, **k):\n"
+            "        started.append(1)\n"
+            "        super().__init__(*a, **k)\n"
+            "atexit.register(lambda: print('children', len(started), flush=True))  # (runs after codegen's)\n"
+            "codegen.subprocess.Popen = Counted\n"
             "x, q = ca.SX.sym('x', 2), ca.SX.sym('q', 2)\n"
             "ks = [codegen.RowKernel(ca.Function(f'f{k}', [x, q], [ca.sin(x * q + k)])) for k in range(3)]\n"
             "print(ks[0].proc is not None, all(k.proc is None and k in codegen._DEFERRED for k in ks[1:]), flush=True)\n")
     env = dict(os.environ, KINECAL_CACHE=str(tmp_path), KINECAL_ROW_KERNEL="1")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["True", "True"]
+    assert out.stdout.split() == ["True", "True", "children", "2"]  # the one in flight, one for the two left
     deadline = time.monotonic() + 120
     libs = lambda: [p for p in (tmp_path / "jit").iterdir() if p.name.startswith("kr_")]  # noqa: E731
     while (len(libs()) < 3 or any(p.suffix != ".so" for p in libs())) and time.monotonic() < deadline:

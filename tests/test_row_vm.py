@@ -79,10 +79,13 @@ def test_a_failed_interpreter_compile_is_one_warning_and_the_map_gives_the_numbe
 
 _CHILD = """
 import os, sys
-from kinecal.models import rowvm
+from kinecal.models import codegen, rowvm
 rowvm.start_build()
 assert len(rowvm._PENDING) == 1
 if sys.argv[1] == "take":
+    def no_second_build(*a, **k):
+        raise OSError("vm_library compiled the interpreter itself")
+    codegen._build_library = no_second_build  # it must take the background build's library
     assert rowvm.vm_library() is not None and not rowvm._PENDING
 """
 
