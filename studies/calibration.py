@@ -1627,6 +1627,9 @@ class Calibration:
                 json.dump(self.result, f, indent=1)
 
         if self.result["success"]:  # its presence means success
+            from .interrupts import check
+
+            check()  # (a Ctrl-C that CasADi swallowed on the way: not a result)
             _atomic(os.path.join(out_dir, "result.json"), dump)
         self.saved_to = out_dir
         return out_dir

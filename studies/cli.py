@@ -186,14 +186,22 @@ def _one_line_warnings():
 
 
 def main(argv=None) -> int:
+    from . import interrupts
+
     interrupted = False
+    restore = interrupts.install()  # a Ctrl-C a library swallows (CasADi, in a callback) is still the user's
     try:
         words = sys.argv[1:] if argv is None else list(argv)
         rc = _main(words, _figure_worker(words))  # the worker first: its imports overlap the job's
-    except KeyboardInterrupt:  # Ctrl-C: one line, not a traceback; the fold workers are stopped by their context,
+        interrupts.check()
+    except BaseException as e:  # Ctrl-C: one line, not a traceback; the fold workers are stopped by their context,
         # the figure worker at exit, and result.json (written last, atomically) is absent unless the job had finished
+        if not (isinstance(e, KeyboardInterrupt) or interrupts.seen()):
+            raise
         error("interrupted")
         rc, interrupted = 130, True  # (128 + SIGINT: what a caller passing argv gets back)
+    finally:
+        restore()
     if argv is None:  # the command itself (console script, python -m): a caller passing argv gets rc back
         _end_process(rc, by_signal=interrupted)
     return rc

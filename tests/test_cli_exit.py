@@ -80,3 +80,37 @@ def test_ctrl_c_in_process_returns_130(monkeypatch, capsys):
     monkeypatch.setattr(cli, "_main", interrupted)
     assert main(["data"]) == 130
     assert capsys.readouterr().err == "kinecal: error: interrupted\n"
+
+
+@pytest.mark.parametrize("then", ["fails", "raises", "saves"])
+def test_a_ctrl_c_a_library_swallowed_is_still_the_users_interrupt(monkeypatch, capsys, tmp_path, then):
+    """CasADi turns a KeyboardInterrupt raised in a Python callback into a failed evaluation or a RuntimeError (found
+    by the suite: a Ctrl-C during an Ipopt solve gave 'the solve did not converge', one during an Ipopt instance's
+    construction a CasADi error). The command line notes the SIGINT itself: whatever the job then returns or raises
+    is 'interrupted', and a Calibration is not saved as a result after it."""
+    import signal
+
+    from kinecal.studies import cli
+
+    def swallowing(argv, worker):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)  # (Python's handler runs at the next bytecode: here)
+            for _ in range(1000):
+                pass
+        except KeyboardInterrupt:  # what CasADi does with it
+            pass
+        if then == "raises":
+            raise RuntimeError("Error in Call::ad_reverse for 'kc_f' [CallbackInternal]: KeyboardInterrupt")
+        if then == "saves":
+            from kinecal.studies.calibration import calibrate
+
+            calibrate(poses=12, holdout=0).save(str(tmp_path))  # (a result, were it not for the interrupt)
+        return 3  # a failed solve
+
+    monkeypatch.setattr(cli, "_main", swallowing)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert cli.main(["calibrate"]) == 130
+    assert capsys.readouterr().err.endswith("kinecal: error: interrupted\n")
+    assert not (tmp_path / "result.json").exists()
+    assert (tmp_path / "parameters.csv").exists() == (then == "saves")  # (the save ran, up to result.json)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back for a caller passing argv
