@@ -130,9 +130,31 @@ def _portable_warnings(caught) -> list:
     return out
 
 
-def _recorded(caught) -> list:
-    """This process's own fold's warnings, in _portable_warnings's form (nothing to pickle)."""
-    return [(w.category, w.message, w.filename, w.lineno) for w in caught]
+def _run_here(work, f):
+    """(ok, work(f) or the exception it raised, the warnings to show) for a fold this process computes: its warnings
+    go through this process's filters and registries as in a serial run, and those to be shown are kept, to be
+    shown in fold order (_show_kept). Not catch_warnings: entering it marks the filters changed, which empties every
+    module's registry, so a warning already shown once (a worker's fold's) was shown again (a flaky test found it)."""
+    kept = []
+    show = warnings.showwarning
+
+    def keep(message, category, filename, lineno, file=None, line=None):
+        kept.append((message, category, filename, lineno, file, line))
+
+    warnings.showwarning = keep
+    try:
+        try:
+            return True, work(f), kept
+        except Exception as e:  # every failure is raised by the parent, in fold order
+            return False, e, kept
+    finally:
+        warnings.showwarning = show
+
+
+def _show_kept(kept):
+    """Show the warnings _run_here kept (they passed the filters when they were issued)."""
+    for message, category, filename, lineno, file, line in kept:
+        warnings.showwarning(message, category, filename, lineno, file, line)
 
 
 def _run_recording(work, f):
@@ -267,7 +289,7 @@ class FoldUnits:
 
         take_here = self._taker(None)
         done = {}  # fold -> (ok, payload or exception)
-        shown = {}  # fold -> the warnings recorded while computing it (by a worker or here)
+        shown = {}  # fold -> (how to show them, the warnings of its computation: a worker's sent, or kept here)
         live = {p.sentinel: (p, conn, slot) for p, conn, slot in self.workers}
         readers = {conn: slot for _, conn, slot in self.workers}
 
@@ -277,7 +299,7 @@ class FoldUnits:
             except (EOFError, OSError):  # the worker closed its end (finished, or died: its sentinel says which)
                 readers.pop(conn, None)
                 return
-            shown[f] = sent_warnings
+            shown[f] = (_show_warnings, sent_warnings)
             done[f] = (True, payload) if ok else (False, _rebuild(*payload))
             if not ok:
                 self._stop_taking()  # the serial loop would stop at the first failure: no new folds
@@ -307,7 +329,8 @@ class FoldUnits:
         while nxt < self.k:
             if nxt in done:
                 ok, value = done.pop(nxt)
-                _show_warnings(shown.pop(nxt, ()))
+                show, fold_warnings = shown.pop(nxt, (_show_kept, ()))
+                show(fold_warnings)
                 if not ok:
                     raise value
                 yield value
@@ -319,8 +342,8 @@ class FoldUnits:
             f = take_here()
             if f is not None:  # this process takes a fold too (it has finished its main fit)
                 self.here.append(f)
-                ok, value, caught = _run_recording(self.work, f)
-                done[f], shown[f] = (ok, value), _recorded(caught)
+                ok, value, kept = _run_here(self.work, f)
+                done[f], shown[f] = (ok, value), (_show_kept, kept)
                 if not ok:
                     self._stop_taking()
                 continue
