@@ -200,19 +200,25 @@ def instructions(fun: ca.Function) -> list:
     return _LAST_WALK[1]
 
 
+def check_row_function(fun: ca.Function):
+    """_Unsupported unless fun is an SX Function of dense column inputs and dense outputs (what the row kernel and
+    the row interpreter evaluate over rows)."""
+    if not fun.is_a("SXFunction"):
+        raise _Unsupported("not an SX Function")
+    if any(not fun.sparsity_in(k).is_dense() or fun.size2_in(k) != 1 for k in range(fun.n_in())):
+        raise _Unsupported("inputs must be dense columns")
+    if any(not fun.sparsity_out(k).is_dense() for k in range(fun.n_out())):
+        raise _Unsupported("outputs must be dense")
+
+
 def row_kernel_source(fun: ca.Function, name: str, lanes: int) -> str:
     """C of ``void name(int n, x, q, y, ..., out0, out1, ...)``: fun's instructions for rows i = 0 .. n-1 (n a
     multiple of lanes), lanes rows at a time; input 0 shared, input k of row i at a_k + i nnz_in(k), output k of row
     i at r_k + i nnz_out(k) (a chunk's column-major arrays). The instructions that read only input 0 and constants
     run once, before the rows (scalars, the same expressions). _Unsupported for a sparse or non-column input, a
     sparse output, an operation not in the tables above."""
-    if not fun.is_a("SXFunction"):
-        raise _Unsupported("not an SX Function")
+    check_row_function(fun)
     n_in, n_out = fun.n_in(), fun.n_out()
-    if any(not fun.sparsity_in(k).is_dense() or fun.size2_in(k) != 1 for k in range(n_in)):
-        raise _Unsupported("inputs must be dense columns")
-    if any(not fun.sparsity_out(k).is_dense() for k in range(n_out)):
-        raise _Unsupported("outputs must be dense")
     sz_in = [fun.nnz_in(k) for k in range(n_in)]
     sz_out = [fun.nnz_out(k) for k in range(n_out)]
     pre, body, used, written = [], [], set(), [set() for _ in range(n_out)]

@@ -295,13 +295,8 @@ class RowProgram:
     ``program(*args)`` evaluates."""
 
     def __init__(self, fun: ca.Function, run):
-        if not fun.is_a("SXFunction"):
-            raise _Unsupported("not an SX Function")
+        codegen.check_row_function(fun)
         n_in, n_out = fun.n_in(), fun.n_out()
-        if any(not fun.sparsity_in(k).is_dense() or fun.size2_in(k) != 1 for k in range(n_in)):
-            raise _Unsupported("inputs must be dense columns")
-        if any(not fun.sparsity_out(k).is_dense() for k in range(n_out)):
-            raise _Unsupported("outputs must be dense")
         sz_w = fun.sz_w()
         sprog, prog, consts = [], [], []
         shared = {}  # work slot -> index in S of the row-independent value it holds now
