@@ -143,9 +143,9 @@ def compiled(fun: ca.Function, enable: bool = True) -> tuple[ca.Function, dict]:
 # scalar expressions CasADi's C writes, lane by lane, the same libm calls), compiled without floating-point
 # contraction: the same bits as CasADi's compiled map but for the sign and payload of a NaN made from two NaNs (x86
 # returns the first operand's, and gcc orders the operands of + and * as it likes, in CasADi's code too; a copysign
-# of such a NaN then differs) (x86-64 only: there CasADi's -O1 build has no FMA to contract
-# to; elsewhere, e.g. aarch64, it may contract and the CasADi map stays). Measured (tiago, 66 parameters, 256 rows):
-# 0.22 ms with AVX (4 rows a vector), 0.48 ms with SSE2 (2 rows), against 1.1 ms for CasADi's map.
+# of such a NaN then differs). x86-64 only: there CasADi's -O1 build has no FMA to contract to; elsewhere (aarch64)
+# it may contract, and the CasADi map stays. Measured (tiago, 66 parameters, 256 rows): 0.22 ms with AVX (4 rows a
+# vector), 0.48 ms with SSE2 (2 rows), against 1.1 ms for CasADi's map.
 _ROW_VERSION = "rows-3"
 _ROW_KERNELS = BoundedCache(64)
 
@@ -211,74 +211,104 @@ def check_row_function(fun: ca.Function):
         raise _Unsupported("outputs must be dense")
 
 
+def expression(op, a, b=None) -> str:
+    """CasADi's C expression of operation op on the operand texts a (and b)."""
+    if op in _BIN:
+        return _BIN[op].format(a=a, b=b)
+    if op in _LANE1:
+        return _LANE1[op].format(a=a)
+    return _LANE2[op].format(a=a, b=b)
+
+
+def row_steps(fun: ca.Function) -> list:
+    """fun's instructions (check_row_function's kind of Function) split into the values of input 0 and constants
+    alone (computed once for all rows) and those of each row, in fun's order:
+
+      ("scalar", k, op, value, args): instruction k's value; OP_CONST (value: the constant), OP_INPUT of input 0
+                                      (value: the entry), or op of the scalars of instructions args;
+      ("load", slot, input, entry):   a row input's entry into work slot `slot`;
+      ("row", slot, op, refs):        op of refs into work slot `slot`;
+      ("store", output, entry, ref):  an output entry;
+
+    a ref is ("w", slot), a row value, or ("s", k), the scalar of instruction k (CasADi's work slots are reused: a
+    slot holds a scalar or a row value by turns). _Unsupported for an operation not in the tables, or an output
+    entry never written. What the row kernel's generator and the row interpreter both read."""
+    check_row_function(fun)
+    steps, shared, written = [], {}, [set() for _ in range(fun.n_out())]  # shared: slot -> k of its scalar now
+
+    def ref(slot):
+        return ("s", shared[slot]) if slot in shared else ("w", slot)
+
+    for k, (op, o, i, c) in enumerate(instructions(fun)):
+        if op == ca.OP_OUTPUT:
+            written[o[0]].add(o[1])
+            steps.append(("store", o[0], o[1], ref(i[0])))
+        elif op == ca.OP_CONST or (op == ca.OP_INPUT and i[0] == 0):
+            steps.append(("scalar", k, op, c if op == ca.OP_CONST else i[1], ()))
+            shared[o[0]] = k
+        elif op == ca.OP_INPUT:
+            shared.pop(o[0], None)
+            steps.append(("load", o[0], i[0], i[1]))
+        elif op not in _BIN and op not in _LANE1 and op not in _LANE2:
+            raise _Unsupported(f"operation {op}")
+        else:
+            refs = tuple(ref(j) for j in [j for j in i if j >= 0][: 2 if op in _BIN or op in _LANE2 else 1])
+            if all(r[0] == "s" for r in refs):
+                steps.append(("scalar", k, op, None, tuple(r[1] for r in refs)))
+                shared[o[0]] = k
+            else:
+                shared.pop(o[0], None)
+                steps.append(("row", o[0], op, refs))
+    if any(len(w) != fun.nnz_out(j) for j, w in enumerate(written)):
+        raise _Unsupported("an output entry is never written")
+    return steps
+
+
 def row_kernel_source(fun: ca.Function, name: str, lanes: int) -> str:
     """C of ``void name(int n, x, q, y, ..., out0, out1, ...)``: fun's instructions for rows i = 0 .. n-1 (n a
     multiple of lanes), lanes rows at a time; input 0 shared, input k of row i at a_k + i nnz_in(k), output k of row
     i at r_k + i nnz_out(k) (a chunk's column-major arrays). The instructions that read only input 0 and constants
-    run once, before the rows (scalars, the same expressions). _Unsupported for a sparse or non-column input, a
-    sparse output, an operation not in the tables above."""
-    check_row_function(fun)
+    run once, before the rows (scalars, the same expressions). _Unsupported as row_steps."""
+    steps = row_steps(fun)
     n_in, n_out = fun.n_in(), fun.n_out()
     sz_in = [fun.nnz_in(k) for k in range(n_in)]
     sz_out = [fun.nnz_out(k) for k in range(n_out)]
-    pre, body, used, written = [], [], set(), [set() for _ in range(n_out)]
-    shared = {}  # work slot -> the instruction whose shared (row-independent) value it holds now
-    vec = {}  # instruction -> its shared value broadcast (made before the rows, once, when a row operation reads it)
+    pre, body, used, vec = [], [], set(), set()  # vec: the scalars broadcast to a vector (once, when a row reads it)
 
-    def row(slot):  # the vector operand of work slot `slot`
-        k = shared.get(slot)
-        if k is None:
-            return f"w{slot}"
-        if k not in vec:
-            vec[k] = f"v{k}"
-            pre.append(f"const vd v{k} = bc(s{k});")
-        return vec[k]
+    def vector(r):  # the vector operand of a ref
+        if r[0] == "w":
+            return f"w{r[1]}"
+        if r[1] not in vec:
+            vec.add(r[1])
+            pre.append(f"const vd v{r[1]} = bc(s{r[1]});")
+        return f"v{r[1]}"
 
     def const(c):
         return repr(c) if c == c and abs(c) != float("inf") else ("NAN" if c != c else "INFINITY" if c > 0 else
                                                                   "(-INFINITY)")
 
-    for k, (op, o, i, c) in enumerate(instructions(fun)):
-        if op == ca.OP_OUTPUT:
-            written[o[0]].add(o[1])
-            body.append(f"st(o{o[0]} + {o[1]}, {sz_out[o[0]]}, {row(i[0])});")
-            continue
-        args = [] if op in (ca.OP_INPUT, ca.OP_CONST) else [j for j in i if j >= 0][: 2 if op in _BIN or op in _LANE2
-                                                                                      else 1]
-        if op == ca.OP_CONST or (op == ca.OP_INPUT and i[0] == 0) or (args and all(j in shared for j in args)):
-            sa = [f"s{shared[j]}" for j in args]
-            if op == ca.OP_CONST:
-                e = const(c)
-            elif op == ca.OP_INPUT:
-                e = f"a0[{i[1]}]"
-            elif op in _BIN:
-                e = _BIN[op].format(a=sa[0], b=sa[1])
-            elif op in _LANE1:
-                e = _LANE1[op].format(a=sa[0])
-            elif op in _LANE2:
-                e = _LANE2[op].format(a=sa[0], b=sa[1])
-            else:
-                raise _Unsupported(f"operation {op}")
+    for step in steps:
+        if step[0] == "scalar":
+            _, k, op, value, args = step
+            e = (const(value) if op == ca.OP_CONST else f"a0[{value}]" if op == ca.OP_INPUT else
+                 expression(op, *(f"s{j}" for j in args)))
             pre.append(f"const double s{k} = {e};")
-            shared[o[0]] = k
-            continue
-        ra = [row(j) for j in args]
-        shared.pop(o[0], None)
-        used.add(o[0])
-        if op == ca.OP_INPUT:
-            body.append(f"w{o[0]} = ld(b{i[0]} + {i[1]}, {sz_in[i[0]]});")
-        elif op in _BIN:
-            body.append(f"w{o[0]} = " + _BIN[op].format(a=ra[0], b=ra[1]) + ";")
-        elif op in _LANE1:
-            body.append(f"{{ vd t; for (int l = 0; l < L; l++) t[l] = {_LANE1[op].format(a=ra[0] + '[l]')}; "
-                        f"w{o[0]} = t; }}")
-        elif op in _LANE2:
-            body.append(f"{{ vd t; for (int l = 0; l < L; l++) t[l] = "
-                        f"{_LANE2[op].format(a=ra[0] + '[l]', b=ra[1] + '[l]')}; w{o[0]} = t; }}")
+        elif step[0] == "store":
+            _, out, entry, r = step
+            body.append(f"st(o{out} + {entry}, {sz_out[out]}, {vector(r)});")
+        elif step[0] == "load":
+            _, slot, k_in, entry = step
+            used.add(slot)
+            body.append(f"w{slot} = ld(b{k_in} + {entry}, {sz_in[k_in]});")
         else:
-            raise _Unsupported(f"operation {op}")
-    if any(len(w) != n for w, n in zip(written, sz_out)):
-        raise _Unsupported("an output entry is never written")
+            _, slot, op, refs = step
+            ra = [vector(r) for r in refs]
+            used.add(slot)
+            if op in _BIN:
+                body.append(f"w{slot} = " + expression(op, *ra) + ";")
+            else:
+                body.append(f"{{ vd t; for (int l = 0; l < L; l++) t[l] = {expression(op, *(v + '[l]' for v in ra))}; "
+                            f"w{slot} = t; }}")
     args = ", ".join(f"const double* restrict a{k}" for k in range(n_in))
     outs = ", ".join(f"double* restrict r{k}" for k in range(n_out))
     rows_in = "\n".join(f"    const double* b{k} = a{k} + (long)i * {sz_in[k]};" for k in range(1, n_in))

@@ -10,8 +10,9 @@ A multiply followed by the addition or subtraction that reads it is one step. Ea
 expression CasADi's generated C writes for its operation (the tables of codegen), in the same order, compiled
 without floating-point contraction and with fmin/fmax called in libm: the same bits as CasADi's compiled map and
 the row kernel (tests/test_row_kernel.py, tests/test_row_vm.py), but for the sign and payload of a NaN made from two
-NaNs (see codegen: gcc orders the operands of + and * as it likes, in CasADi's code too). Measured (the 66-parameter head-camera chain, 256
-rows, one pass): 0.35 ms, against 1.1 ms for CasADi's compiled map and 0.22 ms for the kernel.
+NaNs (see codegen: gcc orders the operands of + and * as it likes, in CasADi's code too). Measured (the 66-parameter
+head-camera chain, 256 rows, one pass): 0.35 ms, against 1.1 ms for CasADi's compiled map and 0.22 ms for the kernel.
+The split into scalars and row steps is codegen.row_steps, which the kernel's generator reads too.
 
 x86-64 only, as the row kernel (_row_target): elsewhere CasADi's -O1 build may contract to FMA and the numbers
 would differ from its compiled code. ``KINECAL_ROW_KERNEL=0`` turns it off with the kernel (CasADi's compiled map
@@ -52,27 +53,17 @@ _FUSED_EXPR = {MA_L: "(m+{c})", MA_R: "({c}+m)", MS_L: "(m-{c})", MS_R: "({c}-m)
 # 8330 steps; measured 0.51 -> 0.35-0.43 ms a pass)
 _SCALAR_A = {code: MS_R + 1 + k for k, code in enumerate([*(_CODE[op] for op in _BIN), *_FUSED_EXPR])}
 _SCALAR_B = {_CODE[op]: MS_R + 1 + len(_SCALAR_A) + k for k, op in enumerate(_BIN)}
-_N_ARGS = {op: (2 if op in _BIN or op in _LANE2 else 1) for op in _OPS}
 _VECTOR = [*_BIN, ca.OP_NEG, ca.OP_SQ, ca.OP_TWICE, ca.OP_INV, ca.OP_FABS]  # the steps vectorised in the block loop
-
-
-def _expression(op, a, b):
-    """CasADi's C expression of op on operands a and b (text)."""
-    if op in _BIN:
-        return _BIN[op].format(a=a, b=b)
-    if op in _LANE1:
-        return _LANE1[op].format(a=a)
-    return _LANE2[op].format(a=a, b=b)
 
 
 def vm_source(block: int = _BLOCK) -> str:
     """The interpreter's C: kv_run(ctx, n, inputs, outputs) (see RowProgram)."""
-    scalar = "\n".join(f"      case {_CODE[op]}: S[p->o] = {_expression(op, 'S[p->a]', 'S[p->b]')}; break;"
+    scalar = "\n".join(f"      case {_CODE[op]}: S[p->o] = {codegen.expression(op, 'S[p->a]', 'S[p->b]')}; break;"
                        for op in _OPS)
-    rows = [f"    case {_CODE[op]}: LOOP(o[r] = {_expression(op, 'a[r]', 'b[r]')}) break;" for op in _VECTOR]
+    rows = [f"    case {_CODE[op]}: LOOP(o[r] = {codegen.expression(op, 'a[r]', 'b[r]')}) break;" for op in _VECTOR]
     # the other operations (libm calls, comparisons, logic: few steps) in a function of their own, not vectorised
     # (gcc's vectorised comparisons were half the library's compile time; the libm calls run lane by lane anyway)
-    lanes = "\n".join(f"    case {_CODE[op]}: LOOP(o[r] = {_expression(op, 'a[r]', 'b[r]')}) break;"
+    lanes = "\n".join(f"    case {_CODE[op]}: LOOP(o[r] = {codegen.expression(op, 'a[r]', 'b[r]')}) break;"
                       for op in _OPS if op not in _VECTOR)
     for code, e in _FUSED_EXPR.items():
         for step, fa, pre, post in ((code, "a[r]", "", ""),
@@ -288,60 +279,47 @@ def vm_library():
 class RowProgram:
     """`fun`'s instructions as the interpreter's program: fun(x, a1, ..., ak) -> dense outputs over rows (x shared;
     input k of row i at a_k + i nnz_in(k), output k at r_k + i nnz_out(k): a chunk's column-major arrays, as the
-    row kernel reads them). _Unsupported as row_kernel_source: a sparse or non-column input, a sparse output, an
-    operation not in the tables.
+    row kernel reads them). _Unsupported as codegen.row_steps.
 
     ``args(n, inputs, outputs)`` gives the arguments of one call (the arrays kept alive by the caller);
     ``program(*args)`` evaluates."""
 
     def __init__(self, fun: ca.Function, run):
-        codegen.check_row_function(fun)
+        steps = codegen.row_steps(fun)
         n_in, n_out = fun.n_in(), fun.n_out()
         sz_w = fun.sz_w()
         sprog, prog, consts = [], [], []
-        shared = {}  # work slot -> index in S of the row-independent value it holds now
+        index = {}  # instruction -> the index in S of its scalar
         bcast = {}  # S index -> the work slot its value is copied to, on every row (above CasADi's slots)
-        written = [set() for _ in range(n_out)]
 
-        def row(slot):
-            s = shared.get(slot)
-            if s is None:
-                return slot
+        def slot(r):
+            if r[0] == "w":
+                return r[1]
+            s = index[r[1]]
             if s not in bcast:
                 bcast[s] = sz_w + len(bcast)
             return bcast[s]
 
-        for op, o, i, const in codegen.instructions(fun):
-            if op == ca.OP_OUTPUT:
-                written[o[0]].add(o[1])
-                prog.append([ST, o[0], row(i[0]), o[1], 0, -1])
-                continue
-            if op == ca.OP_CONST:
-                consts.append(const)
-                shared[o[0]] = len(sprog)
-                sprog.append([CONST, len(sprog), len(consts) - 1, 0, 0, -1])
-                continue
-            if op == ca.OP_INPUT:
-                if i[0] == 0:
-                    shared[o[0]] = len(sprog)
-                    sprog.append([LD, len(sprog), 0, i[1], 0, -1])
+        for step in steps:
+            if step[0] == "scalar":
+                _, k, op, value, args = step
+                index[k] = len(sprog)
+                if op == ca.OP_CONST:
+                    consts.append(value)
+                    sprog.append([CONST, len(sprog), len(consts) - 1, 0, 0, -1])
+                elif op == ca.OP_INPUT:
+                    sprog.append([LD, len(sprog), 0, value, 0, -1])
                 else:
-                    shared.pop(o[0], None)
-                    prog.append([LD, o[0], i[0], i[1], 0, -1])
-                continue
-            if op not in _CODE:
-                raise _Unsupported(f"operation {op}")
-            args = [j for j in i if j >= 0][: _N_ARGS[op]]
-            a, b = args[0], args[-1]
-            if all(j in shared for j in args):
-                sprog.append([_CODE[op], len(sprog), shared[a], shared[b], 0, -1])  # (operands before o[0] is set)
-                shared[o[0]] = len(sprog) - 1
-                continue
-            ra, rb = row(a), row(b)
-            shared.pop(o[0], None)
-            prog.append([_CODE[op], o[0], ra, rb, 0, -1])
-        if any(len(w) != fun.nnz_out(k) for k, w in enumerate(written)):
-            raise _Unsupported("an output entry is never written")
+                    sprog.append([_CODE[op], len(sprog), index[args[0]], index[args[-1]], 0, -1])
+            elif step[0] == "store":
+                _, out, entry, r = step
+                prog.append([ST, out, slot(r), entry, 0, -1])
+            elif step[0] == "load":
+                _, to, k_in, entry = step
+                prog.append([LD, to, k_in, entry, 0, -1])
+            else:
+                _, to, op, refs = step
+                prog.append([_CODE[op], to, slot(refs[0]), slot(refs[-1]), 0, -1])
         prog = _scalar_operands(_fuse(prog), {slot: s for s, slot in bcast.items()})
         read = {j for p in prog for j in _reads(p)}
         bcast = {s: slot for s, slot in bcast.items() if slot in read}  # (slots still read as slots)

@@ -441,6 +441,7 @@ def _calibrate_command(args, argv, worker=None) -> int:
     start_build()  # the row interpreter's one compile on a new machine, while the job imports and reads its data
     from .calibration import DEFAULT_OUT, SolveFailed, calibrate, options_from_args, print_table, remove_stale_results
     from .parallel import WorkerDied
+
     opts = options_from_args(args, args.config)
     out = opts.out or (os.path.join("kinecal-out", "calibrate_closed") if opts.mechanism else DEFAULT_OUT)
     check_output_dir(out)
