@@ -186,18 +186,11 @@ class _Unsupported(Exception):
     pass
 
 
-_LAST_WALK: list = [None, None]  # (Function, its instructions): the last one read
-
-
 def instructions(fun: ca.Function) -> list:
-    """fun's instructions as (op, outputs, inputs, constant or None) (the row kernel's generator and the row
-    interpreter read the same Function one after the other: one walk, ~0.05 s for 14500 instructions)."""
-    if _LAST_WALK[0] is not fun:
-        walk = [(op, fun.instruction_output(k), fun.instruction_input(k),
-                 float(fun.instruction_constant(k)) if op == ca.OP_CONST else None)
-                for k, op in ((k, fun.instruction_id(k)) for k in range(fun.n_instructions()))]
-        _LAST_WALK[:] = [fun, walk]
-    return _LAST_WALK[1]
+    """fun's instructions as (op, outputs, inputs, constant or None)."""
+    return [(op, fun.instruction_output(k), fun.instruction_input(k),
+             float(fun.instruction_constant(k)) if op == ca.OP_CONST else None)
+            for k, op in ((k, fun.instruction_id(k)) for k in range(fun.n_instructions()))]
 
 
 def check_row_function(fun: ca.Function):
@@ -232,7 +225,10 @@ def row_steps(fun: ca.Function) -> list:
 
     a ref is ("w", slot), a row value, or ("s", k), the scalar of instruction k (CasADi's work slots are reused: a
     slot holds a scalar or a row value by turns). _Unsupported for an operation not in the tables, or an output
-    entry never written. What the row kernel's generator and the row interpreter both read."""
+    entry never written. What the row kernel's generator and the row interpreter both read (one after the other,
+    of the same Function: kept for the last one, ~0.1 s for 14500 instructions)."""
+    if _LAST_STEPS[0] is fun:
+        return _LAST_STEPS[1]
     check_row_function(fun)
     steps, shared, written = [], {}, [set() for _ in range(fun.n_out())]  # shared: slot -> k of its scalar now
 
@@ -261,7 +257,11 @@ def row_steps(fun: ca.Function) -> list:
                 steps.append(("row", o[0], op, refs))
     if any(len(w) != fun.nnz_out(j) for j, w in enumerate(written)):
         raise _Unsupported("an output entry is never written")
+    _LAST_STEPS[:] = [fun, steps]
     return steps
+
+
+_LAST_STEPS: list = [None, None]  # (Function, its row_steps): the last one split
 
 
 def row_kernel_source(fun: ca.Function, name: str, lanes: int) -> str:
