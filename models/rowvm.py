@@ -329,27 +329,38 @@ class RowProgram:
             np.array([v for s, slot in bcast.items() for v in (slot, s)] or [0], dtype=np.int32),
             np.array([fun.nnz_in(k) for k in range(n_in)], dtype=np.int32),
             np.array([fun.nnz_out(k) for k in range(n_out)], dtype=np.int32),
-            np.array(consts or [0.0]), np.zeros(max(1, len(sprog))), np.zeros(self.n_slots * _BLOCK))
-        sp, pr, bc, szi, szo, cs, S, W = self._arrays
-        # B-row copies for calls of fewer rows (input 0, the parameters, is read from the caller's array; the rows past
-        # n hold zeros or an earlier call's rows: computed and dropped)
-        self._pads = ([np.zeros(_BLOCK * max(1, fun.nnz_in(k))) for k in range(n_in)],
-                      [np.zeros(_BLOCK * max(1, fun.nnz_out(k))) for k in range(n_out)])
-        self._pad_ptrs = ((ctypes.c_void_p * n_in)(*(a.ctypes.data for a in self._pads[0])),
-                          (ctypes.c_void_p * n_out)(*(a.ctypes.data for a in self._pads[1])))
-        self._ctx = _Ctx(len(sprog), len(bcast), len(prog), n_in, n_out, sp.ctypes.data,
-                         bc.ctypes.data, pr.ctypes.data, szi.ctypes.data, szo.ctypes.data, cs.ctypes.data,
-                         S.ctypes.data, W.ctypes.data, ctypes.addressof(self._pad_ptrs[0]),
-                         ctypes.addressof(self._pad_ptrs[1]))
+            np.array(consts or [0.0]))
+        self._fun_sizes = ([max(1, fun.nnz_in(k)) for k in range(n_in)], [max(1, fun.nnz_out(k)) for k in range(n_out)])
+        self._n_sprog, self._n_bcast, self._n_prog = len(sprog), len(bcast), len(prog)
+        self._context = self.context()
         self.n_in, self.n_out, self.run = n_in, n_out, run
         self.n_instructions = len(prog)
 
-    def args(self, n, inputs, outputs):
-        """The arguments of run for n rows of these arrays (input 0 the shared one)."""
+    def context(self):
+        """A working context of the program: its own scalars S, work slots W and B-row copies (for calls of fewer
+        rows) over the shared program arrays. A call writes its context's memory: calls that run at the same time
+        (threads: the evaluator's chunk passes) each need their own (args(..., context=))."""
+        sp, pr, bc, szi, szo, cs = self._arrays
+        S, W = np.zeros(max(1, self._n_sprog)), np.zeros(self.n_slots * _BLOCK)
+        # B-row copies for calls of fewer rows (input 0, the parameters, is read from the caller's array; the rows past
+        # n hold zeros or an earlier call's rows: computed and dropped)
+        pads = ([np.zeros(_BLOCK * k) for k in self._fun_sizes[0]], [np.zeros(_BLOCK * k) for k in self._fun_sizes[1]])
+        pad_ptrs = ((ctypes.c_void_p * len(pads[0]))(*(a.ctypes.data for a in pads[0])),
+                    (ctypes.c_void_p * len(pads[1]))(*(a.ctypes.data for a in pads[1])))
+        ctx = _Ctx(self._n_sprog, self._n_bcast, self._n_prog, len(pads[0]), len(pads[1]), sp.ctypes.data,
+                   bc.ctypes.data, pr.ctypes.data, szi.ctypes.data, szo.ctypes.data, cs.ctypes.data,
+                   S.ctypes.data, W.ctypes.data, ctypes.addressof(pad_ptrs[0]), ctypes.addressof(pad_ptrs[1]))
+        return ctx, S, W, pads, pad_ptrs  # (the arrays kept alive with the structure that points at them)
+
+    def args(self, n, inputs, outputs, context=None):
+        """The arguments of run for n rows of these arrays (input 0 the shared one), in `context` (one of
+        context(); default the program's own)."""
         assert len(inputs) == self.n_in and len(outputs) == self.n_out
+        context = self._context if context is None else context
         ins = (ctypes.c_void_p * self.n_in)(*(a.ctypes.data for a in inputs))
         outs = (ctypes.c_void_p * self.n_out)(*(a.ctypes.data for a in outputs))
-        return (ctypes.addressof(self._ctx), int(n), ctypes.addressof(ins), ctypes.addressof(outs), ins, outs)
+        return (ctypes.addressof(context[0]), int(n), ctypes.addressof(ins), ctypes.addressof(outs), ins, outs,
+                context)
 
     def __call__(self, ctx, n, ins, outs, *_keep):
         self.run(ctx, n, ins, outs)

@@ -13,6 +13,8 @@ plain arrays that can be swapped between solves (cross-validation folds, Monte C
 from __future__ import annotations
 
 import contextlib
+import os
+import threading
 import time
 
 import casadi as ca
@@ -55,6 +57,104 @@ def _one_thread_scope():
             yield
         finally:
             _ONE_THREAD[0] -= 1
+
+
+_PASS_THREADS = [None]  # a limit set by pass_threads_limit (None: none)
+
+
+def pass_threads() -> int:
+    """Threads for a pass over several chunks: KINECAL_PASS_THREADS if set (1: one thread, to compare), else 1 under
+    a limit of pass_threads_limit or in a daemonic worker process (the cross-validation's folds, an executor's tasks:
+    its siblings have the other cores), else the cores this process may run on, at most 8."""
+    env = os.environ.get("KINECAL_PASS_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"KINECAL_PASS_THREADS={env!r}: give a whole number of threads (1: one)") from None
+    if _PASS_THREADS[0] is not None:
+        return _PASS_THREADS[0]
+    from multiprocessing import process
+
+    if process.current_process().daemon:
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 8))
+
+
+@contextlib.contextmanager
+def pass_threads_limit(n: int):
+    """At most n threads for the passes over several chunks inside (the parent's own folds, beside its workers)."""
+    old = _PASS_THREADS[0]
+    _PASS_THREADS[0] = max(1, int(n)) if old is None else min(old, max(1, int(n)))
+    try:
+        yield
+    finally:
+        _PASS_THREADS[0] = old
+
+
+_GEQRF = []  # [numpy's LAPACK dgeqrf as a ctypes function, or None: np.linalg.qr], settled on first use
+
+
+def _geqrf():
+    """LAPACK dgeqrf of the library numpy's own linear algebra calls (the ILP64 scipy-openblas of numpy's wheels:
+    scipy_dgeqrf_64_), as a ctypes function, or None (another build; then np.linalg.qr). np.linalg.qr holds the GIL
+    while it factors, so chunk QRs on several threads ran one at a time; a ctypes call releases it. Taken only when
+    it gives np.linalg.qr's bytes on a test matrix (the same routine with the same workspace query)."""
+    if not _GEQRF:
+        fn = None
+        try:
+            import ctypes
+
+            cfg = np.__config__.CONFIG["Build Dependencies"]["lapack"]
+            if cfg.get("name") == "scipy-openblas" and "USE64BITINT" in cfg.get("openblas configuration", ""):
+                one_blas_thread()  # (makes the threadpoolctl controller, which lists the loaded libraries)
+                paths = [lib.filepath for lib in getattr(_BLAS, "lib_controllers", [])
+                         if os.path.basename(lib.filepath).startswith("libscipy_openblas64_")]
+                if paths:
+                    f = ctypes.CDLL(paths[0]).scipy_dgeqrf_64_
+                    f.argtypes = [ctypes.c_void_p] * 8
+                    f.restype = None
+                    fn = f
+                    A = np.random.default_rng(7).standard_normal((37, 5))
+                    if _qr_r(A, f).tobytes() != np.linalg.qr(A, mode="r").tobytes():
+                        fn = None
+        except Exception:  # noqa: BLE001  any layout or loading surprise: np.linalg.qr, the same numbers
+            fn = None
+        _GEQRF.append(fn)
+    return _GEQRF[0]
+
+
+def chunk_qr_r(J) -> np.ndarray:
+    """R of J = Q R (min(m, n) x n upper triangular), the bytes of ``np.linalg.qr(J, mode="r")``, without holding the
+    GIL where numpy's LAPACK is reachable (_geqrf)."""
+    fn = _geqrf()
+    return np.linalg.qr(J, mode="r") if fn is None else _qr_r(J, fn)
+
+
+def _qr_r(A, geqrf):
+    """np.linalg.qr(A, mode="r") by dgeqrf (`geqrf` the Fortran routine, 64-bit integers): a column-major copy, the
+    workspace query, the factorisation, the upper triangle of the top min(m, n) rows."""
+    import ctypes
+
+    m, n = A.shape
+    a = np.array(A, dtype=np.float64, order="F", copy=True)
+    if m == 0 or n == 0:
+        return np.linalg.qr(A, mode="r")
+    tau = np.empty(min(m, n))
+    mm, nn, lda = (ctypes.c_int64(v) for v in (m, n, max(1, m)))
+    info, lwork, query = ctypes.c_int64(0), ctypes.c_int64(-1), np.empty(1)
+    ref = ctypes.byref
+    geqrf(ref(mm), ref(nn), a.ctypes.data, ref(lda), tau.ctypes.data, query.ctypes.data, ref(lwork), ref(info))
+    work = np.empty(max(1, int(query[0])))
+    lwork = ctypes.c_int64(len(work))
+    geqrf(ref(mm), ref(nn), a.ctypes.data, ref(lda), tau.ctypes.data, work.ctypes.data, ref(lwork), ref(info))
+    if info.value < 0:
+        raise ValueError(f"illegal value in {-info.value}th argument of internal geqrf")
+    return np.triu(a[: min(m, n), :])
 
 
 def _same(a, b) -> bool:
@@ -181,10 +281,9 @@ class LeastSquaresEvaluator:
     def _bind(self):
         """The evaluation of the chunks: the row kernel's calls with each chunk's pointers, or CasADi's map buffer."""
         C = self._C  # (the output arrays stay: what they hold at _x_at stays valid)
+        self._rj_threads = None  # the other threads' buffers and calls (_threads), made for these chunks on first use
         if self._rows is not None and C % self._rows[1] == 0:  # the kernel: each chunk's pointers, made once here
-            ptr = lambda a: a.ctypes.data  # noqa: E731
-            self._kargs = [(C, ptr(self._xbuf), *(ptr(a) for a in args), *(ptr(o) for o in self._outs))
-                           for args in self._chunks]
+            self._kargs = self._kernel_args(self._outs)
             self._bufs = (None, self._rows[0])
             return
         if self._vm is not None:
@@ -200,6 +299,59 @@ class LeastSquaresEvaluator:
         for i, o in enumerate(self._outs):
             buf.set_res(i, memoryview(o))
         self._bufs = (buf, ev)  # buf kept alive: ev writes through it
+
+    def _kernel_args(self, outs):
+        """The row kernel's arguments for each chunk, writing into `outs` (pointers, made once per buffer)."""
+        ptr = lambda a: a.ctypes.data  # noqa: E731
+        return [(self._C, ptr(self._xbuf), *(ptr(a) for a in args), *(ptr(o) for o in outs)) for args in self._chunks]
+
+    def _rj_calls(self):
+        """This thread's (r, J') buffers and run(k) (chunk k evaluated into them): the evaluator's own."""
+        buf, ev = self._bufs
+        kargs = self._kargs
+        if kargs is not None:
+            return self._outs, lambda k: ev(*kargs[k])
+
+        def run(k):
+            for i, a in enumerate(self._chunks[k]):
+                buf.set_arg(i + 1, memoryview(a))
+            ev()
+
+        return self._outs, run
+
+    def _threads(self, kind, T):
+        """Up to T threads' (buffers, run(k)) for passes of `kind` ("rj": r and J'; "r": residuals alone), the first
+        this thread's; one where the calls hold the GIL (CasADi's map). The others write into buffers of their own:
+        the kernel is stateless C, the interpreter gets a context per thread (its scalars and work slots)."""
+        if kind == "rj":
+            mine, threads = self._rj_calls(), self._rj_threads
+            if self._kargs is None or T <= 1:
+                return [mine]
+            if threads is None or len(threads) < T - 1:
+                threads = self._rj_threads = [*(threads or []), *(self._thread_rj() for _ in range(T - 1 - len(
+                    threads or [])))]
+            return [mine, *threads[:T - 1]]
+        run, xbuf, out, prog, threads = self._r_bufs
+        if prog is None or T <= 1:
+            return [((out,), run)]
+        if len(threads) < T - 1:
+            for _ in range(T - 1 - len(threads)):
+                o = np.zeros_like(out)
+                ctx = prog.context()
+                calls = [prog.args(self._C, [xbuf, *args], [o], ctx) for args in self._chunks]
+                threads.append(((o,), lambda k, calls=calls: prog(*calls[k])))
+        return [((out,), run), *threads[:T - 1]]
+
+    def _thread_rj(self):
+        """Another thread's (r, J') buffers and run(k)."""
+        outs = [np.zeros_like(o) for o in self._outs]
+        ev = self._bufs[1]
+        if self._vm is not None and ev is self._vm:
+            ctx = self._vm.context()
+            kargs = [self._vm.args(self._C, [self._xbuf, *args], outs, ctx) for args in self._chunks]
+        else:
+            kargs = self._kernel_args(outs)
+        return outs, lambda k: ev(*kargs[k])
 
     def _chunk_passes(self, x):
         """For each chunk, its residuals r (C x nr) and stacked Jacobian J (C nr x nx) at x (the same two arrays,
@@ -274,25 +426,67 @@ class LeastSquaresEvaluator:
             return old
         return np.empty((self._N, self.nr))
 
-    def _sum_passes(self, passes, full=True, each=None):
-        """Sums over chunk passes (r, J), in chunk order: f = 0.5 sum |r|^2 and, `full`, J'r and J'J (each from +0.0)
-        with the residuals copied into one N x nr array (padded rows dropped); returns f, or (f, J'r, J'J, r_all).
-        each(J): called on each chunk's Jacobian (jacobian_r's QR). The one place these sums are written: evaluate,
-        jacobian_r(prime) and evaluate_f give the same bits because they run the same additions in the same order."""
+    def _pass(self, x, kind="rj", full=True, each=None):
+        """Sums over the chunks' passes at x (several chunks), added in chunk order: f = 0.5 sum |r|^2 and, `full`,
+        J'r and J'J (each from +0.0) with the residuals copied into one N x nr array (padded rows dropped). Returns
+        (f, J'r, J'J, r_all, each(J) of every chunk in chunk order), None for what was not asked. kind "rj": the
+        (r, J') passes; "r": the residuals alone (f only).
+
+        The chunks run on up to pass_threads() threads (chunk k on thread k mod T), each into buffers of its own;
+        a thread computes its chunks' products (r'r, J'r, J'J: BLAS on one thread each), which are kept until they
+        are added here, in chunk order. The same additions in the same order whatever the number of threads: the
+        same bits. The one place these sums are written: evaluate, jacobian_r(prime) and evaluate_f give the same
+        bits because they run the same additions in the same order."""
+        n = len(self._chunks)
+        lanes = self._threads(kind, min(pass_threads(), n))
+        T = len(lanes)
+        if kind == "rj":
+            self._xbuf[:] = x
+            self._x_at = None
+        else:
+            self._r_bufs[1][:] = x
+        C, N = self._C, self._N
+        r_all = self._r_store() if full else None
+        parts = [None] * n
+        failed = []
+
+        def work(t):
+            outs, run = lanes[t]
+            try:
+                for k in range(t, n, T):
+                    run(k)
+                    r = outs[0]
+                    rv = r.reshape(-1)
+                    fk = 0.5 * float(rv @ rv)
+                    J = outs[1] if kind == "rj" else None
+                    if full:
+                        r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
+                        parts[k] = (fk, J.T @ rv, J.T @ J, None if each is None else each(J))
+                    else:
+                        parts[k] = (fk, None, None, None if each is None else each(J))
+            except BaseException as e:  # raised by the caller's thread, after every thread has ended
+                failed.append(e)
+
+        others = [threading.Thread(target=work, args=(t,), name=f"kinecal-pass-{t}", daemon=True) for t in range(1, T)]
+        try:
+            for th in others:
+                th.start()
+            work(0)
+        finally:  # no thread outlives the pass (a fork beside a running thread is not safe: studies/parallel.py)
+            for th in others:
+                th.join()
+        if failed:
+            raise failed[0]
         f = 0.0
+        g = H = None
         if full:
             g, H = np.zeros(self.nx), np.zeros((self.nx, self.nx))
-            r_all, C, N = self._r_store(), self._C, self._N
-        for k, (r, J) in enumerate(passes):
-            rv = r.reshape(-1)
-            f += 0.5 * float(rv @ rv)
+        for fk, gk, Hk, _ in parts:
+            f += fk
             if full:
-                g += J.T @ rv
-                H += J.T @ J
-                r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
-            if each is not None:
-                each(J)
-        return (f, g, H, r_all) if full else f
+                g += gk
+                H += Hk
+        return f, g, H, r_all, (None if each is None else [p[3] for p in parts])
 
     def _blas_scope(self):
         """One BLAS thread for a chunk's products big enough to be threaded (below that, OpenBLAS uses one anyway)."""
@@ -314,7 +508,7 @@ class LeastSquaresEvaluator:
                 H = J.T @ J
                 H += 0.0
             else:
-                f, g, H, r_all = self._sum_passes(self._chunk_passes(x))
+                f, g, H, r_all, _ = self._pass(x)
                 self.n_evals += 1
                 return self._keep(x, (f, g, H), r_all)
         return self._keep(x, (f, g, H))
@@ -363,7 +557,7 @@ class LeastSquaresEvaluator:
             prog = self._r_prog = rowvm.row_program(self._r_fun) if self.info["compiled"] else None
             if prog is not None:  # the row interpreter (no compile of its own; the same bits)
                 calls = [prog.args(self._C, [xbuf, *args], [out]) for args in self._chunks]
-                self._r_bufs = (lambda k: prog(*calls[k]), xbuf, out)
+                self._r_bufs = (lambda k: prog(*calls[k]), xbuf, out, prog, [])
             else:  # CasADi's compiled map
                 F = compiled(self._r_fun, self.info["compiled"])[0].map(f"r_{self._C}", "serial", self._C, [0], [])
                 buf, ev = F.buffer()
@@ -375,18 +569,10 @@ class LeastSquaresEvaluator:
                         buf.set_arg(i + 1, memoryview(a))
                     ev()
 
-                self._r_bufs = (run, xbuf, out)
-        run, xbuf, out = self._r_bufs
-        xbuf[:] = x
-
-        def passes():
-            for k in range(len(self._chunks)):
-                run(k)
-                yield out, None
-
+                self._r_bufs = (run, xbuf, out, None, [])
         # evaluate's multi-chunk sum, in its order and BLAS-thread setting: the same bits
         with self._blas_scope():
-            f = self._sum_passes(passes(), full=False)
+            f = self._pass(x, kind="r", full=False)[0]
         self.n_f_evals += 1
         self._f_x, self._f_last = x.copy(), f
         return f
@@ -401,19 +587,15 @@ class LeastSquaresEvaluator:
         x = np.asarray(x, float).ravel()
         prime = prime and len(self._chunks) > 1 and self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS
         with one_blas_thread():
-            Rs = []
+            qr = chunk_qr_r
 
-            def qr(J):
-                Rs.append(np.linalg.qr(J, mode="r"))
-
-            if prime:  # evaluate's multi-chunk sums, in its order
-                f, g, H, r_all = self._sum_passes(self._chunk_passes(x), each=qr)
+            if len(self._chunks) == 1:  # (its buffer may hold x's pass already)
+                return [qr(J) for _, J in self._chunk_passes(x)][0]
+            f, g, H, r_all, Rs = self._pass(x, full=prime, each=qr)  # prime: evaluate's multi-chunk sums, its order
+            if prime:
                 self.n_evals += 1
                 self._keep(x, (f, g, H), r_all)
-            else:
-                for _, J in self._chunk_passes(x):
-                    qr(J)
-            return Rs[0] if len(Rs) == 1 else np.linalg.qr(np.vstack(Rs), mode="r")
+            return np.linalg.qr(np.vstack(Rs), mode="r")
 
     def residuals(self, x) -> np.ndarray:
         """Residuals (N x nr), rows in data order (a copy; from the last or previous evaluation's pass when at its x)."""

@@ -144,7 +144,11 @@ def _run_here(work, f):
     warnings.showwarning = keep
     try:
         try:
-            return True, work(f), kept
+            # one thread for its passes over several chunks: the workers have the other cores
+            from kinecal.solvers.evaluator import pass_threads_limit
+
+            with pass_threads_limit(1):
+                return True, work(f), kept
         except Exception as e:  # every failure is raised by the parent, in fold order
             return False, e, kept
     finally:
