@@ -9,11 +9,14 @@ once, untimed, then ``check=False``):
 Each is ``kinecal.solvers.solve(problem, method, check=False)`` with the method IpoptGaussNewton(), ScipyLM() or
 GaussNewton(); times are best of k repeats of ``Solution.solve_s`` (solve only). Build = the least-squares back end
 of the problem's residual (code generation + gcc, or loading the cached shared library), built with the solver and
-compiled-function caches in memory cleared: "cold" once per run with an empty $KINECAL_CACHE, "warm" per N with the
-disk cache filled. Total = problem statement (column spec_s) + warm build + ``solve(problem)`` with its
-identifiability check (check_solve_s: wall clock of the call a user makes, best of k, no evaluation cached; the
-check's pass over the data serves the solve's first evaluation); total_parts_s is the sum of the separately timed
-parts (spec + build + check + solve, the check's pass then counted twice).
+compiled-function caches in memory cleared: "cold" once per run with an empty $KINECAL_CACHE, waiting for the row
+kernel's build (which a calibration runs in the background), "warm" per N with the disk cache filled; the column
+`evaluator` says which code ran the passes (the row kernel, unless the compiler or the machine has none), and
+`pass_threads` on how many threads a pass over several chunks ran (KINECAL_PASS_THREADS=1: one, to compare).
+Check = ``check_identifiability(problem)``, best of k. Total = problem statement (column spec_s) + warm build +
+``solve(problem)`` with its identifiability check (check_solve_s: wall clock of the call a user makes, best of k,
+no evaluation cached; the check's pass over the data serves the solve's first evaluation); total_parts_s is the sum
+of the separately timed parts (spec + build + check + solve, the check's pass then counted twice).
 Peak memory: tracemalloc peak of Python/numpy allocations during one extra (untimed) kinecal solve, and the process
 max RSS at the end of each N.
 
@@ -47,18 +50,34 @@ def _problem(chain, N, seed):
     return problem, truth, time.perf_counter() - t0
 
 
-def _build(problem):
+def _build(problem, wait=False):
     """(back end, seconds) of building the solver of `problem` with every in-memory cache cleared (the compiled
-    library then comes from the disk cache, or from gcc when that is empty)."""
+    library then comes from the disk cache, or from gcc when that is empty). wait: for the row kernel's build too
+    (it runs in the background otherwise, and the passes run on the row interpreter until it is there: a cold
+    build that did not wait would have the next timings measure the interpreter beside a compiler)."""
     from kinecal.solvers import clear_caches
     from kinecal.models import codegen as _ev
     from kinecal.solvers.methods import least_squares_backend
 
     clear_caches()
     _ev._COMPILED.clear()
-    t0 = time.perf_counter()
-    backend = least_squares_backend(problem)
-    return backend, time.perf_counter() - t0
+    old = os.environ.get("KINECAL_ROW_KERNEL")
+    if wait and old is None:
+        os.environ["KINECAL_ROW_KERNEL"] = "wait"
+    try:
+        t0 = time.perf_counter()
+        backend = least_squares_backend(problem)
+        return backend, time.perf_counter() - t0
+    finally:
+        if wait and old is None:
+            os.environ.pop("KINECAL_ROW_KERNEL", None)
+
+
+def _path(backend) -> str:
+    """Which code evaluates the passes: the row kernel, the row interpreter or CasADi's compiled map."""
+    info = backend.evaluator.info
+    return "row kernel" if info.get("row_kernel_lanes") else ("row interpreter" if info.get("row_interpreter")
+                                                              else "casadi map")
 
 
 def _best(backend, problem, method, repeats):
@@ -119,6 +138,7 @@ def main(out_dir, quick=False, large=True):
 
     from kinecal.models import load_robot
     from kinecal.solvers import GaussNewton, IpoptGaussNewton, ScipyLM, check_identifiability, solve
+    from kinecal.solvers.evaluator import pass_threads
 
     os.makedirs(out_dir, exist_ok=True)
     Ns = (100, 1000) if quick else ((100, 1000, 10000, 100000) if large else (100, 1000, 10000))
@@ -132,12 +152,15 @@ def main(out_dir, quick=False, large=True):
         for N in Ns:
             reps = 1 if (quick or N > 10000) else 3
             problem, truth, spec_s = _problem(chain, N, seed=N)
-            if cold_s is None:  # empty disk cache, empty memory cache: generate C code and compile
-                _, cold_s = _build(problem)
+            if cold_s is None:  # empty disk cache, empty memory cache: generate C code and compile (the kernel too)
+                _, cold_s = _build(problem, wait=True)
             backend, warm_s = _build(problem)  # disk cache hit, memory cache cleared
-            t0 = time.perf_counter()
-            free, _ident, _notices = check_identifiability(problem)
-            check_s = time.perf_counter() - t0
+            check_s = np.inf
+            for _ in range(reps):  # best of k, as the solves
+                backend.evaluator.clear_cache()
+                t0 = time.perf_counter()
+                free, _ident, _notices = check_identifiability(problem)
+                check_s = min(check_s, time.perf_counter() - t0)
             problem2 = problem.with_free(free)
 
             k_s, k_res, (k_passes, k_f_passes) = _best(backend, problem2, IpoptGaussNewton(), reps)
@@ -156,7 +179,7 @@ def main(out_dir, quick=False, large=True):
             fr = k_res.free
             err_true = float(np.max(np.abs(k_res.x[fr] - truth[fr]))) if len(truth) == len(k_res.x) else float("nan")
             rows.append(dict(
-                poses=N, n_free=int(free.sum()), kinecal_s=k_s, scipy_s=s_s, gn_s=g_s,
+                poses=N, n_free=int(free.sum()), evaluator=_path(backend), pass_threads=pass_threads(), kinecal_s=k_s, scipy_s=s_s, gn_s=g_s,
                 speedup_vs_scipy=s_s / k_s, build_cold_s=cold_s if N == Ns[0] else np.nan, build_warm_s=warm_s,
                 spec_s=spec_s, check_s=check_s, check_solve_s=cs_s, total_s=spec_s + warm_s + cs_s,
                 total_parts_s=spec_s + warm_s + check_s + k_s,
@@ -196,6 +219,7 @@ def main(out_dir, quick=False, large=True):
                      and r.max_abs_dx_check_solve == 0.0 for r in df.itertuples()))  # (same iterates: bit for bit)
     summary = {
         "poses": list(Ns), "quick": bool(quick),
+        "evaluator": {str(N): by[N].evaluator for N in Ns}, "pass_threads": int(df["pass_threads"].iloc[0]),
         "speedup_vs_scipy": col("speedup_vs_scipy"),
         "build_s": {str(N): {"cold": float(cold_s) if N == Ns[0] else None, "warm": float(by[N].build_warm_s)} for N in Ns},
         "build_cold_s": float(cold_s),
@@ -231,7 +255,8 @@ def main(out_dir, quick=False, large=True):
     show = df[["poses", "kinecal_s", "scipy_s", "gn_s", "speedup_vs_scipy", "build_warm_s", "check_s",
                "check_solve_s", "total_s",
                "kinecal_iter", "scipy_nfev", "gn_iter", "peak_mem_mb", "maxrss_mb", "max_abs_dx_vs_scipy"]]
-    print(f"build cold (codegen + gcc, once): {cold_s:.2f} s")
+    print(f"build cold (codegen + gcc, once, the row kernel included): {cold_s:.2f} s; passes on "
+          f"{', '.join(sorted(set(df['evaluator'])))}, {summary['pass_threads']} thread(s) for several chunks")
     print(show.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     print("targets:", summary["targets"], "| estimates agree:", agree)
     print(f"at {big} poses: check {by[big].check_s:.3f} s vs solve {by[big].kinecal_s:.3f} s; scipy's solve / kinecal's "
