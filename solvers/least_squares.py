@@ -99,15 +99,15 @@ class _Current:
 
 
 def _noting_interrupts(current: _Current):
-    """Decorator of a Callback's eval: a KeyboardInterrupt is noted on `current` before CasADi turns it into a
+    """Decorator of a Callback's eval_buffer: a KeyboardInterrupt is noted on `current` before CasADi turns it into a
     failed evaluation."""
     import functools
 
     def decorate(eval_):
         @functools.wraps(eval_)
-        def run(self, arg):
+        def run(self, *args):
             try:
-                return eval_(self, arg)
+                return eval_(self, *args)
             except KeyboardInterrupt:
                 current.interrupted = True
                 raise
@@ -117,8 +117,20 @@ def _noting_interrupts(current: _Current):
     return decorate
 
 
+def _in(buf) -> np.ndarray:
+    """A Callback's input nonzeros (a memoryview CasADi owns during the call) as a float array of their own."""
+    return np.frombuffer(buf, dtype=np.float64).copy()
+
+
+def _out(buf, shape) -> np.ndarray:
+    """A view of a Callback's output nonzeros (column-major) with `shape`, to write into."""
+    return np.frombuffer(buf, dtype=np.float64).reshape(shape, order="F")
+
+
 def _callbacks(prob: _Current, n: int):
-    """CasADi Callbacks: f(x) whose Jacobian callback gives the gradient and whose Hessian callback gives J'J."""
+    """CasADi Callbacks: f(x) whose Jacobian callback gives the gradient and whose Hessian callback gives J'J. Each
+    writes into CasADi's own buffers (eval_buffer: no DM made and converted per call, ~24 calls a solve; the 100-pose
+    UR5 solve 4.1 -> 2.5-2.9 ms, the same bits)."""
 
     class Hess(ca.Callback):
         def __init__(self, name, opts={}):
@@ -139,10 +151,13 @@ def _callbacks(prob: _Current, n: int):
             return [ca.Sparsity.dense(n, n), ca.Sparsity(n, 0), ca.Sparsity(n, 1), ca.Sparsity(0, n),
                     ca.Sparsity(0, 0), ca.Sparsity(0, 1)][i]
 
+        def has_eval_buffer(self):
+            return True
+
         @_noting_interrupts(prob)
-        def eval(self, arg):
-            H = prob.fgh(arg[0])[2]
-            return [H, ca.DM(n, 0), ca.DM(n, 1), ca.DM(0, n), ca.DM(0, 0), ca.DM(0, 1)]
+        def eval_buffer(self, arg, res):
+            _out(res[0], (n, n))[:] = prob.fgh(_in(arg[0]))[2]
+            return 0
 
     class Grad(ca.Callback):
         def __init__(self, name, opts={}):
@@ -161,9 +176,13 @@ def _callbacks(prob: _Current, n: int):
         def get_sparsity_out(self, i):
             return [ca.Sparsity.dense(1, n), ca.Sparsity(1, 0)][i]
 
+        def has_eval_buffer(self):
+            return True
+
         @_noting_interrupts(prob)
-        def eval(self, arg):
-            return [prob.fgh(arg[0])[1].reshape(1, -1), ca.DM(1, 0)]
+        def eval_buffer(self, arg, res):
+            _out(res[0], (n,))[:] = prob.fgh(_in(arg[0]))[1]
+            return 0
 
         def has_jacobian(self):
             return True
@@ -189,9 +208,13 @@ def _callbacks(prob: _Current, n: int):
         def get_sparsity_out(self, i):
             return ca.Sparsity.dense(1, 1)
 
+        def has_eval_buffer(self):
+            return True
+
         @_noting_interrupts(prob)
-        def eval(self, arg):  # f alone: a line search's trial point needs no Jacobian (most are rejected)
-            return [prob.f(arg[0])]
+        def eval_buffer(self, arg, res):  # f alone: a line search's trial point needs no Jacobian (most are rejected)
+            _out(res[0], (1,))[0] = prob.f(_in(arg[0]))
+            return 0
 
         def has_jacobian(self):
             return True
