@@ -433,9 +433,9 @@ class LeastSquaresEvaluator:
         (r, J') passes; "r": the residuals alone (f only).
 
         The chunks run on up to pass_threads() threads (chunk k on thread k mod T), each into buffers of its own;
-        a thread computes its chunks' products (r'r, J'r, J'J: BLAS on one thread each), which are kept until they
-        are added here, in chunk order. The same additions in the same order whatever the number of threads: the
-        same bits. The one place these sums are written: evaluate, jacobian_r(prime) and evaluate_f give the same
+        a thread computes its chunks' products (r'r, J'r, J'J: BLAS on one thread each), which are added in chunk
+        order as soon as every earlier chunk's are (kept until then: a few, so memory stays bounded by the chunk size
+        and the threads). The same additions in the same order whatever the number of threads: the same bits. The one place these sums are written: evaluate, jacobian_r(prime) and evaluate_f give the same
         bits because they run the same additions in the same order."""
         n = len(self._chunks)
         lanes = self._threads(kind, min(pass_threads(), n))
@@ -447,8 +447,26 @@ class LeastSquaresEvaluator:
             self._r_bufs[1][:] = x
         C, N = self._C, self._N
         r_all = self._r_store() if full else None
-        parts = [None] * n
-        failed = []
+        g = H = None
+        if full:
+            g, H = np.zeros(self.nx), np.zeros((self.nx, self.nx))
+        sums = [0.0, 0]  # f, and the next chunk whose products are to be added
+        parts, extras, failed = {}, [], []
+        lock = threading.Lock()
+
+        def add_ready():
+            """Add the products of the chunks done, in chunk order from the next one (under the lock: one adder at a
+            time; the products wait only while an earlier chunk is being computed, so few are kept)."""
+            with lock:
+                while sums[1] in parts:
+                    fk, gk, Hk, ek = parts.pop(sums[1])
+                    sums[0] += fk
+                    if full:
+                        np.add(g, gk, out=g)
+                        np.add(H, Hk, out=H)
+                    if each is not None:
+                        extras.append(ek)
+                    sums[1] += 1
 
         def work(t):
             outs, run = lanes[t]
@@ -461,9 +479,12 @@ class LeastSquaresEvaluator:
                     J = outs[1] if kind == "rj" else None
                     if full:
                         r_all[k * C:min((k + 1) * C, N)] = r[: min(C, N - k * C)]
-                        parts[k] = (fk, J.T @ rv, J.T @ J, None if each is None else each(J))
+                        part = (fk, J.T @ rv, J.T @ J, None if each is None else each(J))
                     else:
-                        parts[k] = (fk, None, None, None if each is None else each(J))
+                        part = (fk, None, None, None if each is None else each(J))
+                    with lock:
+                        parts[k] = part
+                    add_ready()
             except BaseException as e:  # raised by the caller's thread, after every thread has ended
                 failed.append(e)
 
@@ -477,16 +498,9 @@ class LeastSquaresEvaluator:
                 th.join()
         if failed:
             raise failed[0]
-        f = 0.0
-        g = H = None
-        if full:
-            g, H = np.zeros(self.nx), np.zeros((self.nx, self.nx))
-        for fk, gk, Hk, _ in parts:
-            f += fk
-            if full:
-                g += gk
-                H += Hk
-        return f, g, H, r_all, (None if each is None else [p[3] for p in parts])
+        assert sums[1] == n
+        f = sums[0]
+        return f, g, H, r_all, (extras if each is not None else None)
 
     def _blas_scope(self):
         """One BLAS thread for a chunk's products big enough to be threaded (below that, OpenBLAS uses one anyway)."""
