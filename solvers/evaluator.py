@@ -13,7 +13,9 @@ plain arrays that can be swapped between solves (cross-validation folds, Monte C
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import os
+import signal
 import threading
 import time
 
@@ -63,9 +65,11 @@ _PASS_THREADS = [None]  # a limit set by pass_threads_limit (None: none)
 
 
 def pass_threads() -> int:
-    """Threads for a pass over several chunks: KINECAL_PASS_THREADS if set (1: one thread, to compare), else 1 under
-    a limit of pass_threads_limit or in a daemonic worker process (the cross-validation's folds, an executor's tasks:
-    its siblings have the other cores), else the cores this process may run on, at most 8."""
+    """Threads for a pass over several chunks: KINECAL_PASS_THREADS if set (it overrides the rules that follow; 1:
+    one thread, to compare), else 1 under a limit of pass_threads_limit (the parent's own folds), off the main
+    thread (a caller's thread pool: its threads share the cores) or in a process started by multiprocessing (the
+    cross-validation's folds, an executor's tasks, a user's process pool: its siblings have the other cores), else
+    the cores this process may run on, at most 8."""
     env = os.environ.get("KINECAL_PASS_THREADS", "").strip()
     if env:
         try:
@@ -74,9 +78,11 @@ def pass_threads() -> int:
             raise ValueError(f"KINECAL_PASS_THREADS={env!r}: give a whole number of threads (1: one)") from None
     if _PASS_THREADS[0] is not None:
         return _PASS_THREADS[0]
+    if threading.current_thread() is not threading.main_thread():
+        return 1
     from multiprocessing import process
 
-    if process.current_process().daemon:
+    if process.current_process().daemon or process.parent_process() is not None:
         return 1
     try:
         cores = len(os.sched_getaffinity(0))
@@ -97,40 +103,41 @@ def pass_threads_limit(n: int):
 
 
 _GEQRF = []  # [numpy's LAPACK dgeqrf as a ctypes function, or None: np.linalg.qr], settled on first use
+_GEQRF_LOCK = threading.Lock()  # (the first use may be in several pass threads at once)
 
 
 def _geqrf():
     """LAPACK dgeqrf of the library numpy's own linear algebra calls (the ILP64 scipy-openblas of numpy's wheels:
-    scipy_dgeqrf_64_), as a ctypes function, or None (another build; then np.linalg.qr). np.linalg.qr holds the GIL
-    while it factors, so chunk QRs on several threads ran one at a time; a ctypes call releases it. Taken only when
-    it gives np.linalg.qr's bytes on a test matrix (the same routine with the same workspace query)."""
-    if not _GEQRF:
-        fn = None
-        try:
-            import ctypes
+    scipy_dgeqrf_64_, looked up through numpy.linalg's extension, which links it), as a ctypes function, or None
+    (another build; then np.linalg.qr). np.linalg.qr holds the GIL while it factors, so chunk QRs on several threads
+    ran one at a time; a ctypes call releases it. Taken only when it gives np.linalg.qr's bytes on test matrices
+    (the unblocked and the blocked code paths of the routine; the same routine with the same workspace query)."""
+    with _GEQRF_LOCK:
+        if not _GEQRF:
+            fn = None
+            try:
+                import ctypes
 
-            cfg = np.__config__.CONFIG["Build Dependencies"]["lapack"]
-            if cfg.get("name") == "scipy-openblas" and "USE64BITINT" in cfg.get("openblas configuration", ""):
-                one_blas_thread()  # (makes the threadpoolctl controller, which lists the loaded libraries)
-                paths = [lib.filepath for lib in getattr(_BLAS, "lib_controllers", [])
-                         if os.path.basename(lib.filepath).startswith("libscipy_openblas64_")]
-                if paths:
-                    f = ctypes.CDLL(paths[0]).scipy_dgeqrf_64_
+                from numpy.linalg import _umath_linalg
+
+                cfg = np.__config__.CONFIG["Build Dependencies"]["lapack"]
+                if cfg.get("name") == "scipy-openblas" and "USE64BITINT" in cfg.get("openblas configuration", ""):
+                    f = ctypes.CDLL(_umath_linalg.__file__).scipy_dgeqrf_64_
                     f.argtypes = [ctypes.c_void_p] * 8
                     f.restype = None
-                    fn = f
-                    A = np.random.default_rng(7).standard_normal((37, 5))
-                    if _qr_r(A, f).tobytes() != np.linalg.qr(A, mode="r").tobytes():
-                        fn = None
-        except Exception:  # noqa: BLE001  any layout or loading surprise: np.linalg.qr, the same numbers
-            fn = None
-        _GEQRF.append(fn)
+                    rng = np.random.default_rng(7)
+                    if all(_qr_r(A, f).tobytes() == np.linalg.qr(A, mode="r").tobytes()
+                           for A in (rng.standard_normal((37, 5)), rng.standard_normal((300, 150)))):
+                        fn = f
+            except Exception:  # noqa: BLE001  any layout or loading surprise: np.linalg.qr, the same numbers
+                fn = None
+            _GEQRF.append(fn)
     return _GEQRF[0]
 
 
 def chunk_qr_r(J) -> np.ndarray:
-    """R of J = Q R (min(m, n) x n upper triangular), the bytes of ``np.linalg.qr(J, mode="r")``, without holding the
-    GIL where numpy's LAPACK is reachable (_geqrf)."""
+    """R of J = Q R (min(m, n) x n upper triangular) for a float64 J, the bytes of ``np.linalg.qr(J, mode="r")``,
+    without holding the GIL where numpy's LAPACK is reachable (_geqrf)."""
     fn = _geqrf()
     return np.linalg.qr(J, mode="r") if fn is None else _qr_r(J, fn)
 
@@ -155,6 +162,40 @@ def _qr_r(A, geqrf):
     if info.value < 0:
         raise ValueError(f"illegal value in {-info.value}th argument of internal geqrf")
     return np.triu(a[: min(m, n), :])
+
+
+@contextlib.contextmanager
+def _sigint_held(hold: bool):
+    """SIGINT blocked inside (POSIX): a Ctrl-C then arrives when it is unblocked, at a point where it is handled
+    (the threads started inside inherit the mask; Python handles signals in the main thread anyway)."""
+    if not hold or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _wait_all(threads, live, turn, failed):
+    """Wait until every started thread has left its work (live: entered, left), even through a Ctrl-C (put first
+    in `failed`, so that the threads stop at their next chunk and the caller raises it once they have all ended),
+    then join them (they are ending)."""
+    while True:
+        try:
+            with turn:
+                turn.wait_for(lambda: live[0] >= len(threads) and live[1] == live[0])
+            break
+        except KeyboardInterrupt as e:
+            with turn:
+                failed.insert(0, e)
+                turn.notify_all()
+    for th in threads:
+        try:
+            th.join()
+        except KeyboardInterrupt as e:  # (its work is done: it is ending)
+            failed.insert(0, e)
 
 
 def _same(a, b) -> bool:
@@ -434,8 +475,10 @@ class LeastSquaresEvaluator:
 
         The chunks run on up to pass_threads() threads (chunk k on thread k mod T), each into buffers of its own;
         a thread computes its chunks' products (r'r, J'r, J'J: BLAS on one thread each), which are added in chunk
-        order as soon as every earlier chunk's are (kept until then: a few, so memory stays bounded by the chunk size
-        and the threads). The same additions in the same order whatever the number of threads: the same bits. The one place these sums are written: evaluate, jacobian_r(prime) and evaluate_f give the same
+        order as soon as every earlier chunk's are (kept until then; a thread waits rather than run more than 2T
+        chunks ahead, so memory stays bounded by the chunk size and the threads). The same additions in the same
+        order whatever the number of threads: the same bits. A failure or a Ctrl-C stops every thread at its next
+        chunk; it is raised once all have ended. The one place these sums are written: evaluate, jacobian_r(prime) and evaluate_f give the same
         bits because they run the same additions in the same order."""
         n = len(self._chunks)
         lanes = self._threads(kind, min(pass_threads(), n))
@@ -452,12 +495,12 @@ class LeastSquaresEvaluator:
             g, H = np.zeros(self.nx), np.zeros((self.nx, self.nx))
         sums = [0.0, 0]  # f, and the next chunk whose products are to be added
         parts, extras, failed = {}, [], []
-        lock = threading.Lock()
+        turn = threading.Condition()
+        ahead = 2 * T  # chunks a thread may run ahead of the next to add: a few products kept, whatever the lag
 
         def add_ready():
-            """Add the products of the chunks done, in chunk order from the next one (under the lock: one adder at a
-            time; the products wait only while an earlier chunk is being computed, so few are kept)."""
-            with lock:
+            """Add the products of the chunks done, in chunk order from the next one (one adder at a time)."""
+            with turn:
                 while sums[1] in parts:
                     fk, gk, Hk, ek = parts.pop(sums[1])
                     sums[0] += fk
@@ -467,11 +510,16 @@ class LeastSquaresEvaluator:
                     if each is not None:
                         extras.append(ek)
                     sums[1] += 1
+                turn.notify_all()
 
         def work(t):
             outs, run = lanes[t]
             try:
                 for k in range(t, n, T):
+                    with turn:  # (the thread of the next chunk to add never waits: no deadlock)
+                        turn.wait_for(lambda: failed or k - sums[1] < ahead)
+                        if failed:
+                            return
                     run(k)
                     r = outs[0]
                     rv = r.reshape(-1)
@@ -482,20 +530,47 @@ class LeastSquaresEvaluator:
                         part = (fk, J.T @ rv, J.T @ J, None if each is None else each(J))
                     else:
                         part = (fk, None, None, None if each is None else each(J))
-                    with lock:
+                    with turn:
                         parts[k] = part
                     add_ready()
             except BaseException as e:  # raised by the caller's thread, after every thread has ended
-                failed.append(e)
+                with turn:
+                    failed.append(e)
+                    turn.notify_all()
 
-        others = [threading.Thread(target=work, args=(t,), name=f"kinecal-pass-{t}", daemon=True) for t in range(1, T)]
-        try:
-            for th in others:
-                th.start()
-            work(0)
-        finally:  # no thread outlives the pass (a fork beside a running thread is not safe: studies/parallel.py)
-            for th in others:
-                th.join()
+        # each thread in a copy of the caller's context: numpy's floating-point error settings (np.errstate) hold
+        # in the threads as in the caller. Their ends are counted here (`live`), not by Thread.join alone: on Python
+        # 3.11 a join that a KeyboardInterrupt interrupts marks a running thread as ended, and the next join returns
+        live = [0, 0]  # threads that entered their work, threads that left it
+
+        def thread(t):
+            with turn:
+                live[0] += 1
+            try:
+                work(t)
+            finally:
+                with turn:
+                    live[1] += 1
+                    turn.notify_all()
+
+        started = []
+        # SIGINT held for the pass (POSIX; the threads inherit the mask): a Ctrl-C lands when it ends (a pass is
+        # short), not inside Thread.start, where it could leave a thread started but not known
+        with _sigint_held(T > 1):
+            try:
+                for t in range(1, T):
+                    th = threading.Thread(target=contextvars.copy_context().run, args=(thread, t),
+                                          name=f"kinecal-pass-{t}", daemon=True)
+                    th.start()
+                    started.append(th)
+                work(0)
+            except BaseException as e:  # (a thread that could not start): the threads stop at their next chunk
+                with turn:
+                    failed.append(e)
+                    turn.notify_all()
+            finally:  # no thread outlives the pass (a fork beside a running thread is not safe: studies/parallel.py),
+                # nor writes into the buffers the next pass uses (one that starts late finds `failed` and returns)
+                _wait_all(started, live, turn, failed)
         if failed:
             raise failed[0]
         assert sums[1] == n

@@ -75,6 +75,8 @@ def test_any_number_of_threads_gives_the_one_threads_bits(spec, mode, monkeypatc
             assert ev._kargs is not None and (_Counted.started > 0) == (t > 1)
         if mode == "interpreter":
             assert ev._vm is not None and ev._r_prog is not None
+        if mode == "wait":
+            assert ev._rows is not None  # (the kernel, not the interpreter again)
     for t in (2, 3):
         for k, (u, v) in enumerate(zip(got[t], got[1])):
             u, v = np.asarray(u), np.asarray(v)
@@ -102,6 +104,67 @@ def test_a_thread_that_fails_raises_in_the_caller_after_every_thread_ended(spec,
     assert np.isfinite(f) and np.isfinite(H).all()
 
 
+def _slowed(ev, seconds):
+    """ev with the second thread's chunks made slow (its lane's run sleeps first)."""
+    import time
+
+    threads = ev._threads
+
+    def slow(kind, T):
+        lanes = threads(kind, T)
+        if len(lanes) > 1:
+            outs, run = lanes[1]
+            lanes = [lanes[0], (outs, lambda k, run=run: (time.sleep(seconds), run(k)))]
+        return lanes
+
+    ev._threads = slow
+    return ev
+
+
+@pytest.mark.skipif(not hasattr(__import__("signal"), "pthread_kill"), reason="POSIX signals")
+def test_a_ctrl_c_during_a_threaded_pass_is_raised_after_every_thread_ended(spec, monkeypatch):
+    """The interrupt lands while the caller waits for a slow thread: it is raised once no thread writes into the
+    buffers any more, and the next passes give the same bits as before it (on Python 3.11 an interrupted
+    Thread.join marked a running thread as ended)."""
+    import signal
+
+    monkeypatch.setenv("KINECAL_PASS_THREADS", "2")
+    ev = evmod.LeastSquaresEvaluator(spec.residual, chunk=48)
+    ev.set_data(spec.q, spec.y, spec.w)
+    if ev._kargs is None:
+        pytest.skip("CasADi's map runs on one thread")
+    x = spec.x0.copy()
+    ref = [np.array(a, copy=True) for a in ev.evaluate(x)]
+    ev.clear_cache()
+    _slowed(ev, 0.2)
+    main = threading.main_thread().ident
+    timer = threading.Timer(0.1, lambda: signal.pthread_kill(main, signal.SIGINT))
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate(x)
+    timer.join()
+    assert not [t for t in threading.enumerate() if t.name.startswith("kinecal-pass")]
+    del ev._threads  # (the slow lanes gone)
+    for _ in range(5):
+        ev.clear_cache()
+        assert all((_bits(u) == _bits(v)).all() for u, v in zip(ev.evaluate(x), ref))
+
+
+def test_numpys_error_settings_hold_in_the_threads(spec, monkeypatch):
+    """np.errstate is the caller's in every thread: an overflow in one chunk raises on any number of threads."""
+    w = np.array(spec.w, float, copy=True)
+    w[60:100] = 1e160  # rows of the second chunk (chunks of 48 rows)
+    for t in ("1", "3"):
+        monkeypatch.setenv("KINECAL_PASS_THREADS", t)
+        ev = evmod.LeastSquaresEvaluator(spec.residual, chunk=48)
+        ev.set_data(spec.q, spec.y, w)
+        with np.errstate(all="raise"), pytest.raises(FloatingPointError):
+            ev.evaluate(spec.x0)
+        ev.clear_cache()
+        with np.errstate(all="ignore"):
+            assert ev.evaluate(spec.x0)[0] == np.inf
+
+
 def test_chunk_qr_is_numpys_qr_to_the_last_bit():
     cfg = np.__config__.CONFIG["Build Dependencies"]["lapack"]
     if cfg.get("name") == "scipy-openblas" and "USE64BITINT" in cfg.get("openblas configuration", ""):
@@ -125,7 +188,12 @@ def test_threads_for_a_pass(monkeypatch):
         with evmod.pass_threads_limit(4):  # a limit inside a limit does not raise it
             assert evmod.pass_threads() == 1
     assert evmod.pass_threads() == n
-    monkeypatch.setenv("KINECAL_PASS_THREADS", "3")
+    seen = []
+    th = threading.Thread(target=lambda: seen.append(evmod.pass_threads()))  # a caller's thread pool shares the cores
+    th.start()
+    th.join()
+    assert seen == [1]
+    monkeypatch.setenv("KINECAL_PASS_THREADS", "3")  # (overrides every rule)
     assert evmod.pass_threads() == 3
     monkeypatch.setenv("KINECAL_PASS_THREADS", "two")
     with pytest.raises(ValueError, match="KINECAL_PASS_THREADS='two'"):
@@ -137,9 +205,11 @@ def _report(q):
 
 
 @pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="fork")
-def test_a_daemonic_worker_and_the_parents_own_folds_use_one_thread(monkeypatch):
-    """The cross-validation's workers and an executor's are daemonic processes: their siblings have the other
-    cores. The parent's own folds, beside its workers, run on one thread too."""
+def test_worker_processes_and_the_parents_own_folds_use_one_thread(monkeypatch):
+    """The cross-validation's workers and an executor's (daemonic processes), and a user's process pool (not
+    daemonic): their siblings have the other cores. The parent's own folds, beside its workers, run on one thread."""
+    from concurrent.futures import ProcessPoolExecutor
+
     from kinecal.studies import parallel
 
     monkeypatch.delenv("KINECAL_PASS_THREADS", raising=False)
@@ -149,5 +219,7 @@ def test_a_daemonic_worker_and_the_parents_own_folds_use_one_thread(monkeypatch)
     p.start()
     assert q.get(timeout=60) == 1
     p.join()
+    with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+        assert pool.submit(evmod.pass_threads).result(timeout=60) == 1
     ok, value, _ = parallel._run_here(lambda f: evmod.pass_threads(), 0)
     assert ok and value == 1
