@@ -9,6 +9,9 @@ numpy buffers in place; f = 0.5 sum_c r_c'r_c, J'r = sum_c J_c'r_c and J'J = sum
 (The per-row J'J in generated code cost 2-4x more to evaluate and most of the compile time: nx^2 scalar sums per
 row against one matrix product per chunk.) The expression graph never grows with the number of rows; the data are
 plain arrays that can be swapped between solves (cross-validation folds, Monte Carlo draws, reweighting).
+A pass over several chunks runs on up to pass_threads() threads (the kernel's and the interpreter's calls and the
+BLAS products release the GIL), each into buffers of its own, the chunks' products added in chunk order: the same
+bits on any number of threads.
 """
 from __future__ import annotations
 
