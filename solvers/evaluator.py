@@ -481,8 +481,8 @@ class LeastSquaresEvaluator:
         order as soon as every earlier chunk's are (kept until then; a thread waits rather than run more than 2T
         chunks ahead, so memory stays bounded by the chunk size and the threads). The same additions in the same
         order whatever the number of threads: the same bits. A failure or a Ctrl-C stops every thread at its next
-        chunk; it is raised once all have ended. The one place these sums are written: evaluate, jacobian_r(prime) and evaluate_f give the same
-        bits because they run the same additions in the same order."""
+        chunk; it is raised once all have ended. The one place these sums are written: evaluate, jacobian_r(prime)
+        and evaluate_f give the same bits because they run the same additions in the same order."""
         n = len(self._chunks)
         lanes = self._threads(kind, min(pass_threads(), n))
         T = len(lanes)

@@ -179,7 +179,8 @@ def main(out_dir, quick=False, large=True):
             fr = k_res.free
             err_true = float(np.max(np.abs(k_res.x[fr] - truth[fr]))) if len(truth) == len(k_res.x) else float("nan")
             rows.append(dict(
-                poses=N, n_free=int(free.sum()), evaluator=_path(backend), pass_threads=pass_threads(), kinecal_s=k_s, scipy_s=s_s, gn_s=g_s,
+                poses=N, n_free=int(free.sum()), evaluator=_path(backend), pass_threads=pass_threads(),
+                kinecal_s=k_s, scipy_s=s_s, gn_s=g_s,
                 speedup_vs_scipy=s_s / k_s, build_cold_s=cold_s if N == Ns[0] else np.nan, build_warm_s=warm_s,
                 spec_s=spec_s, check_s=check_s, check_solve_s=cs_s, total_s=spec_s + warm_s + cs_s,
                 total_parts_s=spec_s + warm_s + check_s + k_s,

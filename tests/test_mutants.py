@@ -69,8 +69,8 @@ MUTANTS = {
         ["tests/test_robust.py::test_a_failed_first_reweighted_solve_falls_back_to_least_squares_and_says_so"]),
     "ipopt_hessian_x3": (
         "solvers/least_squares.py",
-        "H = prob.fgh(arg[0])[2]",
-        "H = 3 * prob.fgh(arg[0])[2]",
+        "_out(res[0], (n, n))[:] = prob.fgh(_in(arg[0]))[2]",
+        "_out(res[0], (n, n))[:] = 3 * prob.fgh(_in(arg[0]))[2]",
         [REF + "test_ipopt_with_the_gauss_newton_hessian_takes_the_gauss_newton_steps"]),
 }
 
@@ -118,7 +118,7 @@ def test_mutant_is_killed(name, tmp_path):
 def test_the_copy_without_a_mutant_passes(tmp_path):
     """The harness itself: the same copy with a no-op edit passes the cheapest of the tests above (so a killed
     mutant is the mutant's doing, not the copy's)."""
-    copy = mutated_copy(str(tmp_path), "solvers/least_squares.py", "H = prob.fgh(arg[0])[2]",
-                        "H = prob.fgh(arg[0])[2]")
+    anchor = MUTANTS["ipopt_hessian_x3"][1]
+    copy = mutated_copy(str(tmp_path), "solvers/least_squares.py", anchor, anchor)
     status, out = run_tests_on(copy, MUTANTS["ipopt_hessian_x3"][3])
     assert status == 0, out
