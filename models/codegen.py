@@ -1,8 +1,13 @@
-"""Compiled CasADi Functions: C code generated once, built with the system's compiler (gcc -O1) and cached on disk
-keyed by the hash of the Function's serialised form (the structure of a model, never its data), and in memory.
+"""Compiled CasADi Functions: C code generated once, built with the system's compiler and cached on disk keyed by
+the hash of the Function's serialised form (the structure of a model, never its data), and in memory: CasADi's own
+C (gcc -O1, `compiled`), and the row-vectorised kernels of per-row Functions (C written here, -O2, built by a
+background child while the caller evaluates on the row interpreter of models.rowvm: RowKernel; a marker file
+NAME.so.building beside a library in flight).
 
 Used by the least-squares evaluator (solvers.evaluator) and by the chain's forward kinematics over many rows.
 ``$KINECAL_CACHE`` sets the cache folder (default ~/.cache/kinecal); the libraries live in its ``jit`` folder.
+``$KINECAL_ROW_KERNEL`` (row_mode): 0 turns the kernels and the interpreter off (CasADi's compiled map),
+``interpreter`` runs the interpreter alone, ``wait`` waits for a kernel's build.
 """
 from __future__ import annotations
 
@@ -27,7 +32,8 @@ _WARNED: set = set()  # compile failures already reported in this process (one l
 
 
 class CompileWarning(RuntimeWarning):
-    """The C compiler failed: the function is evaluated by CasADi's virtual machine (slower, same numbers)."""
+    """The C compiler failed: the function is evaluated another way (CasADi's virtual machine for `compiled`; the
+    row interpreter or CasADi's compiled map for a row kernel): slower, the same numbers."""
 
 
 def _failure_text(e: BaseException, cc: str) -> str:
@@ -60,6 +66,43 @@ def _build_key(fun: ca.Function, cc: str, build: str = "-O1") -> str:
     return hashlib.sha256((env + "\n" + fun.serialize()).encode()).hexdigest()[:24]
 
 
+def row_mode() -> str:
+    """$KINECAL_ROW_KERNEL (read at each use: tests and benchmarks change it): "off" (0, off, false, no: CasADi's
+    compiled map), "interpreter" (the row interpreter alone, no kernel built), "wait" (wait for a kernel's build), or
+    "on"."""
+    mode = os.environ.get("KINECAL_ROW_KERNEL", "1").strip().lower()
+    if mode in ("0", "off", "false", "no"):
+        return "off"
+    return mode if mode in ("interpreter", "wait") else "on"
+
+
+def _compile_cmd(cc: str, flags, c_file: str, out: str) -> list:
+    """The compiler's command for a shared library `out` from `c_file`."""
+    return [cc, *flags, "-fPIC", "-shared", c_file, "-o", out, "-lm"]
+
+
+def _marker(so: str) -> str:
+    """The marker file of a background build of the library `so` (created by the process that starts it)."""
+    return so + ".building"
+
+
+def _stage(name: str, src: str):
+    """(folder, C file, library path) of a build of `src` in a new folder inside the cache folder (the rename of the
+    library into place then stays on one filesystem)."""
+    tmp = tempfile.mkdtemp(dir=cache_dir())
+    c_file, tmp_so = os.path.join(tmp, name + ".c"), os.path.join(tmp, name + ".so")
+    with open(c_file, "w") as fh:
+        fh.write(src)
+    return tmp, c_file, tmp_so
+
+
+def _spawn_build(args, stderr=subprocess.DEVNULL):
+    """The background build child (_BUILD_CHILD) with its argv, in the caller's session and a process group of its
+    own; -I: it imports nothing of the working directory or the environment's paths."""
+    return subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, *args], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=stderr, process_group=0)
+
+
 def _build_library(name: str, write_source, cc: str, flags) -> str:
     """Compile the C file that write_source(folder) writes into `folder` (returning its path) to the shared library
     name.so of the cache folder: built in a temporary folder inside the cache folder and renamed into place (one
@@ -69,8 +112,7 @@ def _build_library(name: str, write_source, cc: str, flags) -> str:
     with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
         src = write_source(tmp)
         tmp_so = os.path.join(tmp, name + ".so")
-        subprocess.run([cc, *flags, "-fPIC", "-shared", src, "-o", tmp_so, "-lm"], check=True, capture_output=True,
-                       timeout=600)
+        subprocess.run(_compile_cmd(cc, flags, src, tmp_so), check=True, capture_output=True, timeout=600)
         os.replace(tmp_so, so)
     return so
 
@@ -414,9 +456,9 @@ class RowKernel:
         self.result = None  # (kernel, lanes) or () for none, once settled
         self.proc, self.owner, self._tmp, self._src, self._waiting = None, os.getpid(), None, None, False
         target = _row_target()
-        mode = os.environ.get("KINECAL_ROW_KERNEL", "1").strip().lower()
-        # 0: CasADi's map (to compare); interpreter: models.rowvm alone (no kernel: the first run's path, to compare)
-        if target is None or mode in ("0", "off", "false", "no", "interpreter"):
+        mode = row_mode()
+        # off: CasADi's map (to compare); interpreter: models.rowvm alone (no kernel: the first run's path, to compare)
+        if target is None or mode in ("off", "interpreter"):
             self.result = ()
             return
         wait = wait or mode == "wait"
@@ -428,7 +470,7 @@ class RowKernel:
         key = _build_key(fun, cc, f"{' '.join(self._flags)}|{_ROW_VERSION}|{self.lanes}|{libc}")
         self.key, self.name, self.what, self.cc = key, f"kr_{key}", f"the row kernel of {fun.name()}", cc
         self.so = os.path.join(cache_dir(), self.name + ".so")
-        self.marker = self.so + ".building"
+        self.marker = _marker(self.so)
         self._n_args = fun.n_in() + fun.n_out()
         self._ctypes = ctypes
         if self._known():
@@ -517,19 +559,14 @@ class RowKernel:
             if self._settle_from_disk():  # built between the look above and the marker: no second build
                 _remove(self.marker)
                 return
-            self._tmp = tempfile.mkdtemp(dir=cache_dir())
-            c_file, tmp_so = os.path.join(self._tmp, self.name + ".c"), os.path.join(self._tmp, self.name + ".so")
-            with open(c_file, "w") as fh:
-                fh.write(self._src)
+            self._tmp, c_file, tmp_so = _stage(self.name, self._src)
             self._src = None
-            self._cmd = [self.cc, *self._flags, "-fPIC", "-shared", c_file, "-o", tmp_so, "-lm"]
+            self._cmd = _compile_cmd(self.cc, self._flags, c_file, tmp_so)
             job = [tmp_so, self.so, self._tmp, self.marker, "0" if self._wait else "1", *self._cmd]
             if batch is not None:
                 batch.append(job)
                 return
-            # -I: the child imports nothing of the working directory or the environment's paths
-            self.proc = subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, *job], stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, process_group=0)
+            self.proc = _spawn_build(job, stderr=subprocess.PIPE)
         except OSError as e:  # a cache folder that cannot be written, no room, no interpreter to start
             _remove(self.marker)
             if self._tmp is not None:
@@ -628,8 +665,7 @@ def _start_deferred():
         return
     args = [a for job in batch for a in ("--then", *job)][1:]
     try:
-        subprocess.Popen([sys.executable, "-I", "-c", _BUILD_CHILD, *args], stdin=subprocess.DEVNULL,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, process_group=0)
+        _spawn_build(args)
     except OSError:  # (at exit: nobody to tell; the next run builds them)
         for job in batch:
             _remove(job[3])

@@ -28,7 +28,6 @@ import platform
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 
 import casadi as ca
@@ -74,9 +73,9 @@ def vm_source(block: int = _BLOCK) -> str:
                         f"else {{ LOOP(double m = ({fa}*b[r]); o[r] = {e_}) }}{post} break;")
     for op in _BIN:
         rows.append(f"    case {_SCALAR_A[_CODE[op]]}: {{ const double sa = S[p->a]; "
-                    f"LOOP(o[r] = {_BIN[op].format(a='sa', b='b[r]')}) break; }}")
+                    f"LOOP(o[r] = {codegen.expression(op, 'sa', 'b[r]')}) break; }}")
         rows.append(f"    case {_SCALAR_B[_CODE[op]]}: {{ const double sb = S[p->b]; "
-                    f"LOOP(o[r] = {_BIN[op].format(a='a[r]', b='sb')}) break; }}")
+                    f"LOOP(o[r] = {codegen.expression(op, 'a[r]', 'sb')}) break; }}")
     rows = "\n".join(rows)
     return f"""#include <math.h>
 #include <stddef.h>
@@ -173,8 +172,8 @@ def _spec():
 
 
 def _enabled() -> bool:
-    """Not turned off by KINECAL_ROW_KERNEL (read at each use: tests and benchmarks change it)."""
-    return os.environ.get("KINECAL_ROW_KERNEL", "1").strip().lower() not in ("0", "off", "false", "no")
+    """Not turned off by KINECAL_ROW_KERNEL (codegen.row_mode)."""
+    return codegen.row_mode() != "off"
 
 
 def _so(name) -> str:
@@ -195,7 +194,7 @@ def start_build():
         return
     name, cc, flags, src = spec
     so = _so(name)
-    marker = so + ".building"
+    marker = codegen._marker(so)
     if os.path.exists(so) or so in _PENDING or not sys.executable:
         return
     tmp = None
@@ -204,14 +203,8 @@ def start_build():
     except OSError:  # built by another process now (or a stale marker: vm_library builds it itself)
         return
     try:
-        tmp = tempfile.mkdtemp(dir=codegen.cache_dir())  # (the rename into place stays on one filesystem)
-        c_file, tmp_so = os.path.join(tmp, name + ".c"), os.path.join(tmp, name + ".so")
-        with open(c_file, "w") as fh:
-            fh.write(src)
-        cmd = [cc, *flags, "-fPIC", "-shared", c_file, "-o", tmp_so, "-lm"]
-        proc = subprocess.Popen([sys.executable, "-I", "-c", codegen._BUILD_CHILD, tmp_so, so, tmp, marker, "0", *cmd],
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                process_group=0)
+        tmp, c_file, tmp_so = codegen._stage(name, src)
+        proc = codegen._spawn_build([tmp_so, so, tmp, marker, "0", *codegen._compile_cmd(cc, flags, c_file, tmp_so)])
     except OSError:  # vm_library builds it itself and says why
         codegen._remove(marker)
         if tmp is not None:
@@ -227,7 +220,7 @@ def _wait_for_build(so):
     if pending is not None and pending[0] == os.getpid():
         pending[1].wait()
         return
-    marker = so + ".building"
+    marker = codegen._marker(so)
     while os.path.exists(marker) and not os.path.exists(so) and codegen._age(marker) < _STALE_S:
         time.sleep(0.02)
 
@@ -260,8 +253,8 @@ def vm_library():
             except (OSError, subprocess.SubprocessError) as e:
                 codegen._warn_once("the row interpreter", codegen._failure_text(e, cc), instead)
                 return None
-            if codegen._age(so + ".building") >= _STALE_S:  # a dead build's marker: gone with it
-                codegen._remove(so + ".building")
+            if codegen._age(codegen._marker(so)) >= _STALE_S:  # a dead build's marker: gone with it
+                codegen._remove(codegen._marker(so))
         try:
             f = ctypes.CDLL(so).kv_run
         except OSError:  # truncated, another toolchain's: built again once
@@ -332,14 +325,19 @@ class RowProgram:
             np.array(consts or [0.0]))
         self._fun_sizes = ([max(1, fun.nnz_in(k)) for k in range(n_in)], [max(1, fun.nnz_out(k)) for k in range(n_out)])
         self._n_sprog, self._n_bcast, self._n_prog = len(sprog), len(bcast), len(prog)
-        self._context = self.context()
+        self._contexts = [self._new_context()]
         self.n_in, self.n_out, self.run = n_in, n_out, run
-        self.n_instructions = len(prog)
 
-    def context(self):
-        """A working context of the program: its own scalars S, work slots W and B-row copies (for calls of fewer
-        rows) over the shared program arrays. A call writes its context's memory: calls that run at the same time
-        (threads: the evaluator's chunk passes) each need their own (args(..., context=))."""
+    def context(self, t: int = 0):
+        """Working context t of the program (made on first use, kept: context 0 is the default of args): its own
+        scalars S, work slots W and B-row copies (for calls of fewer rows) over the shared program arrays. A call
+        writes its context's memory: calls that run at the same time (threads: the evaluator's chunk passes) each
+        need their own (args(..., context=))."""
+        while len(self._contexts) <= t:
+            self._contexts.append(self._new_context())
+        return self._contexts[t]
+
+    def _new_context(self):
         sp, pr, bc, szi, szo, cs = self._arrays
         S, W = np.zeros(max(1, self._n_sprog)), np.zeros(self.n_slots * _BLOCK)
         # B-row copies for calls of fewer rows (input 0, the parameters, is read from the caller's array; the rows past
@@ -356,7 +354,7 @@ class RowProgram:
         """The arguments of run for n rows of these arrays (input 0 the shared one), in `context` (one of
         context(); default the program's own)."""
         assert len(inputs) == self.n_in and len(outputs) == self.n_out
-        context = self._context if context is None else context
+        context = self._contexts[0] if context is None else context
         ins = (ctypes.c_void_p * self.n_in)(*(a.ctypes.data for a in inputs))
         outs = (ctypes.c_void_p * self.n_out)(*(a.ctypes.data for a in outputs))
         return (ctypes.addressof(context[0]), int(n), ctypes.addressof(ins), ctypes.addressof(outs), ins, outs,
