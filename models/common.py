@@ -134,3 +134,11 @@ def number_text(v) -> str:
         mantissa, exponent = s.split("e")
         s = f"{mantissa}.0e{exponent}"
     return s
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system says, else the CPU count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1

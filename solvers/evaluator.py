@@ -28,6 +28,7 @@ import numpy as np
 # the compiled-code cache lives with the models (the chain's kinematics use it too); its names stay importable here
 from kinecal.models.codegen import CompileWarning, RowKernel, cache_dir, compiled  # noqa: F401
 from kinecal.models import rowvm
+from kinecal.models.common import available_cores
 
 _BLAS = None  # threadpoolctl's controller, made on first use (False: not installed)
 _THREADED_FLOPS = 1 << 18  # OpenBLAS runs a product of fewer multiply-adds (m n k) on one thread anyway
@@ -87,11 +88,7 @@ def pass_threads() -> int:
 
     if process.current_process().daemon or process.parent_process() is not None:
         return 1
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, 8))
+    return max(1, min(available_cores(), 8))
 
 
 @contextlib.contextmanager
@@ -316,14 +313,16 @@ class LeastSquaresEvaluator:
             if hi - lo < C:  # padding: the last row's joints and measurement (a valid pose), weight zero
                 args[0][hi - lo:], args[1][hi - lo:] = q[hi - 1], y[hi - 1]
             self._chunks.append(args)
-        # zero-copy evaluation: CasADi (or the row kernel) reads a chunk's arrays and writes its r and J' into ONE pair
-        # of output arrays (memory bounded by the chunk size whatever the number of rows)
+        # zero-copy evaluation: the row kernel, the row interpreter or CasADi's map reads a chunk's arrays and writes its
+        # r and J' into ONE pair of output arrays (memory bounded by the chunk size whatever the number of rows; a
+        # threaded pass adds a pair per thread)
         self._xbuf = np.zeros(self.nx)
         self._outs = [np.zeros((C, self.nr)), np.zeros((C * self.nr, self.nx))]
         self._bind()
 
     def _bind(self):
-        """The evaluation of the chunks: the row kernel's calls with each chunk's pointers, or CasADi's map buffer."""
+        """The evaluation of the chunks: the row kernel's or the row interpreter's calls with each chunk's pointers,
+        or CasADi's map buffer (again when the kernel's build is done: set_data)."""
         C = self._C  # (the output arrays stay: what they hold at _x_at stays valid)
         self._rj_threads = None  # the other threads' buffers and calls (_threads), made for these chunks on first use
         if self._rows is not None and C % self._rows[1] == 0:  # the kernel: each chunk's pointers, made once here
@@ -355,13 +354,16 @@ class LeastSquaresEvaluator:
         kargs = self._kargs
         if kargs is not None:
             return self._outs, lambda k: ev(*kargs[k])
+        return self._outs, self._map_run(buf, ev)
 
+    def _map_run(self, buf, ev):
+        """run(k): chunk k's arrays bound to CasADi's map buffer `buf` (argument 0, x, bound once), then evaluated."""
         def run(k):
             for i, a in enumerate(self._chunks[k]):
                 buf.set_arg(i + 1, memoryview(a))
             ev()
 
-        return self._outs, run
+        return run
 
     def _threads(self, kind, T):
         """Up to T threads' (buffers, run(k)) for passes of `kind` ("rj": r and J'; "r": residuals alone), the first
@@ -371,27 +373,25 @@ class LeastSquaresEvaluator:
             mine, threads = self._rj_calls(), self._rj_threads
             if self._kargs is None or T <= 1:
                 return [mine]
-            if threads is None or len(threads) < T - 1:
-                threads = self._rj_threads = [*(threads or []), *(self._thread_rj() for _ in range(T - 1 - len(
-                    threads or [])))]
+            threads = self._rj_threads = self._rj_threads or []
+            threads.extend(self._thread_rj(t) for t in range(len(threads) + 1, T))
             return [mine, *threads[:T - 1]]
         run, xbuf, out, prog, threads = self._r_bufs
         if prog is None or T <= 1:
             return [((out,), run)]
         if len(threads) < T - 1:
-            for _ in range(T - 1 - len(threads)):
+            for t in range(len(threads) + 1, T):
                 o = np.zeros_like(out)
-                ctx = prog.context()
-                calls = [prog.args(self._C, [xbuf, *args], [o], ctx) for args in self._chunks]
+                calls = [prog.args(self._C, [xbuf, *args], [o], prog.context(t)) for args in self._chunks]
                 threads.append(((o,), lambda k, calls=calls: prog(*calls[k])))
         return [((out,), run), *threads[:T - 1]]
 
-    def _thread_rj(self):
-        """Another thread's (r, J') buffers and run(k)."""
+    def _thread_rj(self, t):
+        """Thread t's (r, J') buffers and run(k)."""
         outs = [np.zeros_like(o) for o in self._outs]
         ev = self._bufs[1]
         if self._vm is not None and ev is self._vm:
-            ctx = self._vm.context()
+            ctx = self._vm.context(t)
             kargs = [self._vm.args(self._C, [self._xbuf, *args], outs, ctx) for args in self._chunks]
         else:
             kargs = self._kernel_args(outs)
@@ -401,26 +401,21 @@ class LeastSquaresEvaluator:
         """For each chunk, its residuals r (C x nr) and stacked Jacobian J (C nr x nx) at x (the same two arrays,
         overwritten chunk after chunk: consume them before the next)."""
         x = np.asarray(x, float).ravel()
-        buf, ev = self._bufs
         if len(self._chunks) == 1 and self._x_at is not None and np.array_equal(x, self._x_at):
             yield self._outs  # a single chunk already evaluated at x
             return
         self._xbuf[:] = x
         self._x_at = None
-        for k, args in enumerate(self._chunks):
-            if self._kargs is not None:
-                ev(*self._kargs[k])
-            else:
-                for i, a in enumerate(args):
-                    buf.set_arg(i + 1, memoryview(a))
-                ev()
-            yield self._outs
+        outs, run = self._rj_calls()
+        for k in range(len(self._chunks)):
+            run(k)
+            yield outs
         if len(self._chunks) == 1:
             self._x_at = x.copy()
 
     def _single_pass(self, x):
-        """_chunk_passes for one chunk: its inputs stay bound to the buffer after the first call (set_data makes a
-        new buffer when the data change)."""
+        """_chunk_passes for one chunk: the kernel's or the interpreter's call with the chunk's pointers, or CasADi's
+        map buffer, whose inputs stay bound after the first call (_bind makes a new buffer for new data)."""
         if _same(x, self._x_at):
             return self._outs  # already evaluated at x (the residuals of a reweighting, then the solve's start)
         buf, ev = self._bufs
@@ -627,8 +622,8 @@ class LeastSquaresEvaluator:
         the gradient only at an accepted point (Ipopt's line search). A full pass serves an accepted point's
         gradient and Hessian from the cache; once a point asked for f was not asked for more (a rejected trial:
         Ipopt at 10^4 rows ends with 3-4 of them at the rounding floor), f requests take passes of the residuals
-        alone (their own function, compiled and cached like the other; about a third of a full pass and no
-        products) until such a point is accepted. One chunk: evaluate (its buffer already serves a repeated x)."""
+        alone (their own function, on the row interpreter, or CasADi's compiled map where it does not run; about a
+        third of a full pass and no products) until such a point is accepted. One chunk: evaluate (its buffer already serves a repeated x)."""
         x = np.asarray(x, float).ravel()
         if len(self._chunks) == 1 or any(k is not None and np.array_equal(x, k) for k in (self._last_x, self._prev_x)):
             return self._evaluate(x)[0]
@@ -645,8 +640,10 @@ class LeastSquaresEvaluator:
                 xs = ca.SX.sym("x", nx)
                 qs, ys, ws = (ca.SX.sym(n, k) for n, k in (("q", self.nq), ("y", self.ny), ("w", self.nr)))
                 self._r_fun = ca.Function("kc_r_row", [xs, qs, ys, ws], [ca.densify(self.residual(xs, qs, ys, ws))])
+                # (made once per evaluator: the program does not depend on the data)
+                self._r_prog = rowvm.row_program(self._r_fun) if self.info["compiled"] else None
             out, xbuf = np.zeros((self._C, self.nr)), np.zeros(self.nx)
-            prog = self._r_prog = rowvm.row_program(self._r_fun) if self.info["compiled"] else None
+            prog = self._r_prog
             if prog is not None:  # the row interpreter (no compile of its own; the same bits)
                 calls = [prog.args(self._C, [xbuf, *args], [out]) for args in self._chunks]
                 self._r_bufs = (lambda k: prog(*calls[k]), xbuf, out, prog, [])
@@ -655,13 +652,7 @@ class LeastSquaresEvaluator:
                 buf, ev = F.buffer()
                 buf.set_arg(0, memoryview(xbuf))
                 buf.set_res(0, memoryview(out))
-
-                def run(k, buf=buf, ev=ev):
-                    for i, a in enumerate(self._chunks[k]):
-                        buf.set_arg(i + 1, memoryview(a))
-                    ev()
-
-                self._r_bufs = (run, xbuf, out, None, [])
+                self._r_bufs = (self._map_run(buf, ev), xbuf, out, None, [])
         # evaluate's multi-chunk sum, in its order and BLAS-thread setting: the same bits
         with self._blas_scope():
             f = self._pass(x, kind="r", full=False)[0]
@@ -679,11 +670,10 @@ class LeastSquaresEvaluator:
         x = np.asarray(x, float).ravel()
         prime = prime and len(self._chunks) > 1 and self._C * self.nr * self.nx ** 2 > _THREADED_FLOPS
         with one_blas_thread():
-            qr = chunk_qr_r
-
             if len(self._chunks) == 1:  # (its buffer may hold x's pass already)
-                return [qr(J) for _, J in self._chunk_passes(x)][0]
-            f, g, H, r_all, Rs = self._pass(x, full=prime, each=qr)  # prime: evaluate's multi-chunk sums, its order
+                return [chunk_qr_r(J) for _, J in self._chunk_passes(x)][0]
+            # prime: evaluate's multi-chunk sums, in its order
+            f, g, H, r_all, Rs = self._pass(x, full=prime, each=chunk_qr_r)
             if prime:
                 self.n_evals += 1
                 self._keep(x, (f, g, H), r_all)

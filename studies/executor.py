@@ -64,7 +64,7 @@ from multiprocessing.connection import wait as _wait_ready
 
 import numpy as np
 
-from kinecal.models.common import BoundedCache, atomic_write
+from kinecal.models.common import BoundedCache, atomic_write, available_cores
 
 CHUNKS_PER_WORKER = 8
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -586,13 +586,6 @@ class DaskExecutor(Executor):
 
 
 # ---------------------------------------------------------------------------------------------- factory
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def local_dask_cluster(n_workers: int = 2):
     """A dask LocalCluster of n worker processes on loopback, one thread each, no dashboard."""
     from distributed import LocalCluster

@@ -36,20 +36,14 @@ import threading
 import traceback
 import warnings
 
+from kinecal.models.common import available_cores
+
 from .calibration import OptionError, parse_jobs
 
 
 class WorkerDied(RuntimeError):
     """A worker process of the calibrate job died (killed by a signal, out of memory): nothing is a result. Not a
     SolveFailed: no solve failed, and there is no attempt to report (the CLI: one line, exit status 1)."""
-
-
-def available_cores() -> int:
-    """The cores this process may run on (its CPU affinity where the system says, else the CPU count)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def fork_available() -> bool:
