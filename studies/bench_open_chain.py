@@ -51,8 +51,9 @@ def _problem(chain, N, seed):
 
 
 def _build(problem, wait=False):
-    """(back end, seconds) of building the solver of `problem` with every in-memory cache cleared (the compiled
-    library then comes from the disk cache, or from gcc when that is empty). wait: for the row kernel's build too
+    """(back end, seconds) of building the solver of `problem` with the solver and compiled-function caches in
+    memory cleared (the compiled library then comes from the disk cache, or from gcc when that is empty; a row
+    kernel this process has loaded stays loaded). wait: for the row kernel's build too
     (it runs in the background otherwise, and the passes run on the row interpreter until it is there: a cold
     build that did not wait would have the next timings measure the interpreter beside a compiler)."""
     from kinecal.solvers import clear_caches
